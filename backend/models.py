@@ -1,0 +1,320 @@
+"""The ORM (SQLAlchemy 2, typed). Arrays live in the blob store; rows keep what queries need."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Optional
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    Date,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class UTCDateTime(TypeDecorator):
+    """Stored as naive UTC (SQLite keeps no zone), always returned timezone-aware."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=dt.UTC)
+        return value.astimezone(dt.UTC).replace(tzinfo=None)
+
+    def process_result_value(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        return None if value is None else value.replace(tzinfo=dt.UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map = {dt.datetime: UTCDateTime, dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class ApiToken(Base):
+    """An API token; only its sha256 is stored, the secret is shown once at creation."""
+
+    __tablename__ = "api_tokens"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(String(12))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    last_used_at: Mapped[Optional[dt.datetime]]
+    revoked: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+class Operator(Base):
+    __tablename__ = "operators"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    anon_id: Mapped[str] = mapped_column(String(100), unique=True)
+    display_name: Mapped[Optional[str]] = mapped_column(String(200))
+    experience: Mapped[Optional[str]] = mapped_column(Text)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class Phantom(Base):
+    """A vascular model: the library's phantom JSON (centerline graph, outset, target) and its mask."""
+
+    __tablename__ = "phantoms"
+    id: Mapped[str] = mapped_column(String(100), primary_key=True)
+    height: Mapped[int] = mapped_column(Integer)
+    width: Mapped[int] = mapped_column(Integer)
+    definition: Mapped[dict[str, Any]]
+    """``Phantom.to_json()`` of the library: centerline graph with radii, outset, target."""
+    mask_blob: Mapped[str] = mapped_column(String(64))
+    """Blob key of the bit-packed vessel mask (``np.packbits`` of the flattened H x W mask)."""
+    outset_x: Mapped[float] = mapped_column(Float)
+    outset_y: Mapped[float] = mapped_column(Float)
+    target_x: Mapped[float] = mapped_column(Float)
+    target_y: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class DemoSession(Base):
+    """One sitting of one operator at one phantom: a set of episodes uploaded together."""
+
+    __tablename__ = "demo_sessions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    content_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    kind: Mapped[str] = mapped_column(String(20), default="demonstration")  # or "autonomous"
+    operator_id: Mapped[int] = mapped_column(ForeignKey("operators.id"), index=True)
+    phantom_id: Mapped[str] = mapped_column(ForeignKey("phantoms.id"), index=True)
+    date: Mapped[dt.date] = mapped_column(Date)
+    robot: Mapped[Optional[str]] = mapped_column(String(200))
+    device: Mapped[Optional[str]] = mapped_column(String(200))
+    notes: Mapped[Optional[str]] = mapped_column(Text)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    operator: Mapped[Operator] = relationship()
+    episodes: Mapped[list[Episode]] = relationship(back_populates="session", order_by="Episode.index")
+
+
+class Episode(Base):
+    __tablename__ = "episodes"
+    __table_args__ = (Index("ix_episodes_filters", "operator_id", "phantom_id", "outcome"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("demo_sessions.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int] = mapped_column(Integer)
+    name: Mapped[str] = mapped_column(String(200))
+    blob_key: Mapped[str] = mapped_column(String(64), unique=True)
+    """sha256 of the ``.npz`` exactly as uploaded (the library's format); also the idempotency key."""
+    operator_id: Mapped[int] = mapped_column(ForeignKey("operators.id"))
+    phantom_id: Mapped[str] = mapped_column(ForeignKey("phantoms.id"))
+    date: Mapped[dt.date] = mapped_column(Date, index=True)
+    outcome: Mapped[str] = mapped_column(String(20))
+    success: Mapped[bool] = mapped_column(Boolean)
+    length: Mapped[int] = mapped_column(Integer)
+    episode_reward: Mapped[float] = mapped_column(Float)
+    backward_steps: Mapped[int] = mapped_column(Integer)
+    high_speed_rotations: Mapped[int] = mapped_column(Integer)
+    low_speed_rotations: Mapped[int] = mapped_column(Integer)
+    terminated: Mapped[bool] = mapped_column(Boolean)
+    truncated: Mapped[bool] = mapped_column(Boolean)
+    height: Mapped[int] = mapped_column(Integer)
+    width: Mapped[int] = mapped_column(Integer)
+    notes: Mapped[Optional[str]] = mapped_column(Text)
+    meta: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    session: Mapped[DemoSession] = relationship(back_populates="episodes")
+    operator: Mapped[Operator] = relationship()
+    flags: Mapped[list[EpisodeFlag]] = relationship(cascade="all, delete-orphan", order_by="EpisodeFlag.flag")
+
+
+class EpisodeFlag(Base):
+    __tablename__ = "episode_flags"
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True)
+    flag: Mapped[str] = mapped_column(String(50), primary_key=True, index=True)
+
+
+class Step(Base):
+    """One observation o_t of an episode; ``action``/``reward`` are those taken from it (none at t = T)."""
+
+    __tablename__ = "steps"
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True)
+    t: Mapped[int] = mapped_column(Integer, primary_key=True)
+    action: Mapped[Optional[int]] = mapped_column(Integer)
+    reward: Mapped[Optional[float]] = mapped_column(Float)
+    tip_x: Mapped[float] = mapped_column(Float)
+    tip_y: Mapped[float] = mapped_column(Float)
+    torque: Mapped[float] = mapped_column(Float)
+    on_path: Mapped[bool] = mapped_column(Boolean)
+
+
+class DatasetEpisode(Base):
+    __tablename__ = "dataset_episodes"
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"), primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id"), primary_key=True, index=True)
+
+
+class Dataset(Base):
+    """A named set of episodes; frozen (immutable) once a training job uses it."""
+
+    __tablename__ = "datasets"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    description: Mapped[Optional[str]] = mapped_column(Text)
+    filter: Mapped[dict[str, Any]]
+    frozen_at: Mapped[Optional[dt.datetime]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    episodes: Mapped[list[Episode]] = relationship(secondary="dataset_episodes", order_by="Episode.id")
+
+
+class TrainingJob(Base):
+    """The source of truth for a job's state; the queue only dispatches job ids."""
+
+    __tablename__ = "training_jobs"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    algorithm: Mapped[str] = mapped_column(String(40))
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id"), index=True)
+    preset: Mapped[str] = mapped_column(String(40))
+    overrides: Mapped[dict[str, Any]]
+    seed: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(20), index=True)  # queued running succeeded failed canceled
+    stage: Mapped[Optional[str]] = mapped_column(String(40))  # training evaluating td
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    current_step: Mapped[int] = mapped_column(Integer, default=0)
+    total_steps: Mapped[Optional[int]] = mapped_column(Integer)
+    metrics: Mapped[list[Any]]
+    """History: one dict per logged training step (as the trainer writes it)."""
+    heartbeat_at: Mapped[Optional[dt.datetime]]
+    worker: Mapped[Optional[str]] = mapped_column(String(200))
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    error: Mapped[Optional[str]] = mapped_column(Text)
+    log_tail: Mapped[Optional[str]] = mapped_column(Text)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[Optional[dt.datetime]]
+    finished_at: Mapped[Optional[dt.datetime]]
+
+    dataset: Mapped[Dataset] = relationship()
+
+
+class Model(Base):
+    """A trained model version: safetensors checkpoint and JSON config in the blob store."""
+
+    __tablename__ = "models"
+    __table_args__ = (UniqueConstraint("name", "version", name="uq_models_name_version"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    version: Mapped[int] = mapped_column(Integer)
+    algorithm: Mapped[str] = mapped_column(String(40))
+    job_id: Mapped[Optional[int]] = mapped_column(ForeignKey("training_jobs.id"), unique=True)
+    dataset_id: Mapped[Optional[int]] = mapped_column(ForeignKey("datasets.id"))
+    checkpoint_blob: Mapped[str] = mapped_column(String(64))
+    config_blob: Mapped[str] = mapped_column(String(64))
+    config: Mapped[dict[str, Any]]
+    metrics: Mapped[dict[str, Any]]
+    training_hours: Mapped[Optional[float]] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    evaluations: Mapped[list[Evaluation]] = relationship(back_populates="model", order_by="Evaluation.id")
+
+
+class Evaluation(Base):
+    """One row of the paper's results table: deliveries in the simulator with a model."""
+
+    __tablename__ = "evaluations"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"), index=True)
+    n_episodes: Mapped[int] = mapped_column(Integer)
+    seeds: Mapped[list[Any]]
+    success_rate: Mapped[float] = mapped_column(Float)
+    backward_steps_mean: Mapped[Optional[float]] = mapped_column(Float)
+    backward_steps_std: Mapped[Optional[float]] = mapped_column(Float)
+    episode_reward_mean: Mapped[float] = mapped_column(Float)
+    episode_reward_std: Mapped[float] = mapped_column(Float)
+    training_hours: Mapped[Optional[float]] = mapped_column(Float)
+    details: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    model: Mapped[Model] = relationship(back_populates="evaluations")
+
+
+class TDError(Base):
+    """Per-step temporal-difference error of a model on an episode (for the review heatmaps)."""
+
+    __tablename__ = "td_errors"
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"), primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True,
+                                            index=True)
+    t: Mapped[int] = mapped_column(Integer, primary_key=True)
+    td_error: Mapped[float] = mapped_column(Float)
+
+
+class Deployment(Base):
+    """History of what the policy endpoint serves; the latest row is the current deployment."""
+
+    __tablename__ = "deployments"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    model: Mapped[Model] = relationship()
+
+
+class PolicySession(Base):
+    """A delivery driven by the policy endpoint; o_{t-1} and a_{t-1} are its last step's."""
+
+    __tablename__ = "policy_sessions"
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    phantom_id: Mapped[Optional[str]] = mapped_column(ForeignKey("phantoms.id"))
+    robot: Mapped[Optional[str]] = mapped_column(String(200))
+    notes: Mapped[Optional[str]] = mapped_column(Text)
+    status: Mapped[str] = mapped_column(String(20), default="open")  # open closed
+    outcome: Mapped[Optional[str]] = mapped_column(String(20))
+    n_steps: Mapped[int] = mapped_column(Integer, default=0)
+    episode_id: Mapped[Optional[int]] = mapped_column(ForeignKey("episodes.id"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    closed_at: Mapped[Optional[dt.datetime]]
+
+
+class PolicyStep(Base):
+    """One served step: what the robot saw and what it was told."""
+
+    __tablename__ = "policy_steps"
+    session_id: Mapped[str] = mapped_column(ForeignKey("policy_sessions.id", ondelete="CASCADE"),
+                                            primary_key=True)
+    t: Mapped[int] = mapped_column(Integer, primary_key=True)
+    model_id: Mapped[Optional[int]] = mapped_column(ForeignKey("models.id"))
+    action: Mapped[int] = mapped_column(Integer)
+    probs: Mapped[list[Any]]
+    torque: Mapped[float] = mapped_column(Float)
+    safety: Mapped[bool] = mapped_column(Boolean, default=False)
+    height: Mapped[int] = mapped_column(Integer)
+    width: Mapped[int] = mapped_column(Integer)
+    vessel_packed: Mapped[bytes] = mapped_column(LargeBinary)
+    wire_packed: Mapped[bytes] = mapped_column(LargeBinary)
+    tip_x: Mapped[Optional[float]] = mapped_column(Float)
+    tip_y: Mapped[Optional[float]] = mapped_column(Float)
+    server_ms: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -1,0 +1,340 @@
+"""Request (``...Create``) and response (``...Public``) bodies; ORM rows never leave the service as is."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ALGORITHMS = ("casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain")
+Algorithm = Literal["casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain"]
+Preset = Literal["smoke", "cpu", "paper"]
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+
+T = TypeVar("T")
+
+
+class Public(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    total: int
+    limit: int
+    offset: int
+
+
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+    file: str | None = None
+    field: str | None = None
+
+
+class ErrorBody(BaseModel):
+    error: ErrorDetail
+    model_config = ConfigDict(json_schema_extra={"examples": [{"error": {
+        "code": "invalid", "message": "expected shape (41,), got (40,)", "file": "ep0003.npz",
+        "field": "rewards"}}]})
+
+
+# ----------------------------------------------------------------------------- operators, phantoms
+class OperatorCreate(BaseModel):
+    anon_id: str = Field(min_length=1, max_length=100, examples=["volunteer-1"])
+    display_name: str | None = Field(None, max_length=200, examples=["V1"])
+    experience: str | None = Field(None, examples=["gamepad experience, no PCI experience"])
+
+
+class OperatorPublic(Public):
+    id: int
+    anon_id: str
+    display_name: str | None
+    experience: str | None
+
+
+class PhantomPublic(Public):
+    id: str
+    height: int
+    width: int
+    outset_x: float
+    outset_y: float
+    target_x: float
+    target_y: float
+    created_at: dt.datetime
+
+
+class PhantomCreate(BaseModel):
+    """The library's ``Phantom.to_json()``; the vessel mask is rasterised from the graph if not given."""
+
+    definition: dict[str, Any]
+    vessel_mask_png_base64: str | None = None
+
+
+# ----------------------------------------------------------------------------- sessions and episodes
+class SessionCreate(BaseModel):
+    """Metadata of an uploaded demonstration session; operator and phantom default to the episodes'."""
+
+    operator: OperatorCreate | None = None
+    phantom_id: str | None = Field(None, examples=["default"])
+    date: dt.date | None = Field(None, examples=["2024-03-01"])
+    robot: str | None = Field(None, max_length=200, examples=["vascular robot v2"])
+    device: str | None = Field(None, max_length=200, examples=["Terumo RF*GA35153M"])
+    notes: str | None = None
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "operator": {"anon_id": "volunteer-1", "display_name": "V1"}, "phantom_id": "default",
+        "date": "2024-03-01", "robot": "bench robot", "device": "0.035in guidewire"}]})
+
+
+class EpisodePublic(Public):
+    id: int
+    session_id: int
+    index: int
+    name: str
+    blob_key: str
+    operator_id: int
+    phantom_id: str
+    date: dt.date
+    outcome: str
+    success: bool
+    length: int
+    episode_reward: float
+    backward_steps: int
+    high_speed_rotations: int
+    low_speed_rotations: int
+    terminated: bool
+    truncated: bool
+    flags: list[str] = []
+    notes: str | None
+
+
+class SessionPublic(Public):
+    id: int
+    kind: str
+    content_hash: str
+    operator: OperatorPublic
+    phantom_id: str
+    date: dt.date
+    robot: str | None
+    device: str | None
+    notes: str | None
+    episode_ids: list[int]
+    created: bool = Field(description="false when this exact upload was already stored (idempotent)")
+
+
+class StepPublic(Public):
+    t: int
+    action: int | None
+    action_name: str | None
+    reward: float | None
+    tip_x: float
+    tip_y: float
+    torque: float
+    on_path: bool
+    td_error: float | None = None
+
+
+class EpisodeDetail(EpisodePublic):
+    steps: list[StepPublic]
+    meta: dict[str, Any]
+
+
+class EpisodeAnnotate(BaseModel):
+    """Set flags (replacing them) and/or notes."""
+
+    flags: list[str] | None = Field(None, examples=[["tracking-lost"]])
+    notes: str | None = Field(None, examples=["wire slipped in the driver at t=40"])
+
+
+class EpisodeFilter(BaseModel):
+    operator: str | None = Field(None, description="operator anon_id")
+    phantom: str | None = None
+    outcome: str | None = None
+    success: bool | None = None
+    date_from: dt.date | None = None
+    date_to: dt.date | None = None
+    flag: str | None = None
+    unflagged: bool | None = Field(None, description="true: only episodes without any flag")
+    min_length: int | None = None
+    max_length: int | None = None
+    session_id: int | None = None
+    kind: str | None = Field("demonstration", description="demonstration, autonomous, or null for both")
+
+
+class OperatorStats(BaseModel):
+    """One column of the paper's volunteer table (Table 3); means of backward steps over successes."""
+
+    operator: str
+    episodes: int
+    successes: int
+    success_rate: float
+    mean_backward_steps: float | None
+    mean_episode_reward: float
+    mean_high_speed_rotations: float
+    mean_low_speed_rotations: float
+
+
+class OperatorStatsTable(BaseModel):
+    operators: list[OperatorStats]
+    overall: OperatorStats | None
+
+
+# ----------------------------------------------------------------------------- datasets
+class DatasetCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200, examples=["volunteers-v1"])
+    description: str | None = None
+    filter: EpisodeFilter = Field(default_factory=EpisodeFilter)
+    episode_ids: list[int] | None = Field(None, description="explicit episodes (instead of the filter)")
+
+
+class DatasetPublic(Public):
+    id: int
+    name: str
+    description: str | None
+    filter: dict[str, Any]
+    frozen_at: dt.datetime | None
+    created_at: dt.datetime
+    n_episodes: int
+    episode_ids: list[int]
+
+
+# ----------------------------------------------------------------------------- jobs, models
+class JobCreate(BaseModel):
+    algorithm: Algorithm = "casog"
+    dataset_id: int
+    preset: Preset = "smoke"
+    overrides: dict[str, Any] = Field(default_factory=dict, examples=[{"batch_size": 32}])
+    seed: int = 0
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"algorithm": "casog", "dataset_id": 1, "preset": "smoke", "overrides": {}, "seed": 0}]})
+
+
+class JobPublic(Public):
+    id: int
+    algorithm: str
+    dataset_id: int
+    preset: str
+    overrides: dict[str, Any]
+    seed: int
+    status: JobStatus
+    stage: str | None
+    progress: float
+    current_step: int
+    total_steps: int | None
+    metrics: list[Any]
+    heartbeat_at: dt.datetime | None
+    worker: str | None
+    attempts: int
+    cancel_requested: bool
+    error: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    model_id: int | None = None
+
+
+class EvaluationPublic(Public):
+    id: int
+    model_id: int
+    n_episodes: int
+    seeds: list[Any]
+    success_rate: float
+    backward_steps_mean: float | None
+    backward_steps_std: float | None
+    episode_reward_mean: float
+    episode_reward_std: float
+    training_hours: float | None
+    created_at: dt.datetime
+
+
+class ModelPublic(Public):
+    id: int
+    name: str
+    version: int
+    algorithm: str
+    job_id: int | None
+    dataset_id: int | None
+    checkpoint_blob: str
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    training_hours: float | None
+    created_at: dt.datetime
+    evaluations: list[EvaluationPublic]
+    deployed: bool = False
+
+
+class DeploymentCreate(BaseModel):
+    model_id: int = Field(examples=[1])
+
+
+class DeploymentPublic(BaseModel):
+    id: int
+    model_id: int
+    model_name: str
+    model_version: int
+    created_at: dt.datetime
+
+
+# ----------------------------------------------------------------------------- policy endpoint
+class PolicySessionCreate(BaseModel):
+    phantom_id: str | None = Field(None, examples=["default"])
+    robot: str | None = Field(None, examples=["bench robot"])
+    notes: str | None = None
+
+
+class PolicySessionPublic(BaseModel):
+    id: str
+    status: str
+    n_steps: int
+    model_id: int | None = Field(description="the model serving at the time of the answer")
+    created_at: dt.datetime
+    episode_id: int | None = None
+    outcome: str | None = None
+
+
+class PackedObservation(BaseModel):
+    """Bit-packed masks: ``np.packbits(mask.reshape(-1))`` of each H x W bool mask, base64."""
+
+    height: int = Field(140, ge=1, le=2048)
+    width: int = Field(140, ge=1, le=2048)
+    vessel_packed: str = Field(description="base64 of np.packbits(vessel_mask.reshape(-1))")
+    wire_packed: str = Field(description="base64 of np.packbits(wire_mask.reshape(-1))")
+    torque: float = Field(ge=0, description="measured motor torque (same units as the threshold)")
+    tip_x: float | None = None
+    tip_y: float | None = None
+
+
+class ActPublic(BaseModel):
+    session_id: str
+    t: int
+    action: int = Field(examples=[0])
+    action_name: str = Field(examples=["forward"])
+    probs: list[float]
+    model_id: int | None
+    model_version: str | None = Field(examples=["casog-job3:v1"])
+    safety: bool = Field(description="true: the torque was over the threshold and the answer is a retract")
+    safety_reason: str | None = None
+    server_ms: float
+    inference_ms: float | None
+
+
+class PolicySessionClose(BaseModel):
+    outcome: Literal["success", "torque", "exit", "truncated", "stopped"] = "stopped"
+
+
+class TokenCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=100, examples=["bridge-lab-2"])
+
+
+class TokenPublic(BaseModel):
+    id: int
+    name: str
+    prefix: str
+    created_at: dt.datetime
+    token: str | None = Field(None, description="the secret, shown only in the answer that creates it")
+
+
+class Health(BaseModel):
+    status: str
+    checks: dict[str, Any] = {}

@@ -1,0 +1,121 @@
+"""Datasets: named episode sets built from a filter, frozen once trained on, exported as the library's
+dataset folder (``phantoms/<id>.json`` + ``.png``, ``*.npz``)."""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+from sqlalchemy import func, insert, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from backend import models
+from backend.blobs import BlobStore
+from backend.errors import Conflict, InvalidInput, NotFound
+from backend.schemas import DatasetCreate
+from backend.services import episodes as episodes_service
+from backend.services import phantoms as phantoms_service
+
+
+def create(db: Session, body: DatasetCreate) -> models.Dataset:
+    if body.episode_ids is not None:
+        wanted = sorted(set(body.episode_ids))
+        found = set(db.scalars(select(models.Episode.id).where(models.Episode.id.in_(wanted))))
+        missing = [i for i in wanted if i not in found]
+        if missing:
+            raise InvalidInput(f"episodes not found: {missing[:20]}", field="episode_ids")
+        ids = wanted
+        flt = {"episode_ids": ids}
+    else:
+        ids = episodes_service.ids(db, body.filter)
+        flt = body.filter.model_dump(mode="json", exclude_none=True)
+    if not ids:
+        raise InvalidInput("the dataset would have no episodes", field="filter")
+    ds = models.Dataset(name=body.name, description=body.description, filter=flt)
+    db.add(ds)
+    try:
+        db.flush()
+    except IntegrityError:
+        db.rollback()
+        raise Conflict(f"a dataset named {body.name!r} exists", field="name") from None
+    db.execute(insert(models.DatasetEpisode), [{"dataset_id": ds.id, "episode_id": i} for i in ids])
+    db.commit()
+    return ds
+
+
+def get(db: Session, dataset_id: int) -> models.Dataset:
+    ds = db.get(models.Dataset, dataset_id)
+    if ds is None:
+        raise NotFound(f"dataset {dataset_id} not found", field="dataset_id")
+    return ds
+
+
+def episode_ids(db: Session, dataset_id: int) -> list[int]:
+    DE = models.DatasetEpisode
+    return list(db.scalars(select(DE.episode_id).where(DE.dataset_id == dataset_id).order_by(DE.episode_id)))
+
+
+def count(db: Session, dataset_id: int) -> int:
+    DE = models.DatasetEpisode
+    return db.scalar(select(func.count()).where(DE.dataset_id == dataset_id)) or 0
+
+
+def list_all(db: Session) -> list[models.Dataset]:
+    return list(db.scalars(select(models.Dataset).order_by(models.Dataset.id)))
+
+
+def freeze(db: Session, ds: models.Dataset) -> None:
+    """Mark as frozen (episodes can no longer change); called when a job is queued on it."""
+    if ds.frozen_at is None:
+        ds.frozen_at = models.utcnow()
+
+
+def delete(db: Session, dataset_id: int) -> None:
+    ds = get(db, dataset_id)
+    if ds.frozen_at is not None:
+        raise Conflict(f"dataset {dataset_id} is frozen (a training job used it)")
+    db.delete(ds)
+    db.commit()
+
+
+def _members(db: Session, dataset_id: int) -> list[models.Episode]:
+    E, DE = models.Episode, models.DatasetEpisode
+    return list(db.scalars(select(E).join(DE, DE.episode_id == E.id).where(DE.dataset_id == dataset_id)
+                           .order_by(E.id)))
+
+
+def _file_name(ep: models.Episode) -> str:
+    return f"{ep.id:06d}-{ep.name}.npz"
+
+
+def export_folder(db: Session, blobs: BlobStore, dataset_id: int, folder: Path) -> Path:
+    """Write the dataset as the folder the library trains on (``casog.data.load_dataset``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    eps = _members(db, dataset_id)
+    for pid in sorted({e.phantom_id for e in eps}):
+        phantoms_service.load(db, blobs, pid).save(folder / "phantoms")
+    for ep in eps:
+        target = folder / _file_name(ep)
+        if not target.exists():
+            fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                f.write(blobs.get(ep.blob_key))
+            os.replace(tmp, target)
+    return folder
+
+
+def export_zip(db: Session, blobs: BlobStore, dataset_id: int) -> bytes:
+    """The dataset folder as a zip (episodes are stored, not recompressed: ``.npz`` already is)."""
+    get(db, dataset_id)
+    buf = io.BytesIO()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = export_folder(db, blobs, dataset_id, Path(tmp))
+        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+            for p in sorted(root.rglob("*")):
+                if p.is_file():
+                    zf.write(p, p.relative_to(root).as_posix())
+    return buf.getvalue()

@@ -1,0 +1,144 @@
+"""Reviewing episodes: filters and paging, per-step data, frames, flags and notes, operator statistics."""
+
+from __future__ import annotations
+
+import io
+
+import cv2
+import numpy as np
+from sqlalchemy import Select, case, exists, func, select
+from sqlalchemy.orm import Session, selectinload
+
+from backend import models
+from backend.blobs import BlobStore
+from backend.errors import InvalidInput, NotFound
+from backend.schemas import EpisodeFilter, OperatorStats, OperatorStatsTable
+from backend.services import phantoms
+from casog.data.episode import Episode, episode_from_npz
+
+
+def filtered(f: EpisodeFilter) -> Select:
+    """``SELECT episodes`` restricted by the filter (every condition in SQL)."""
+    E = models.Episode
+    q = select(E)
+    if f.operator is not None:
+        q = q.join(models.Operator, models.Operator.id == E.operator_id).where(models.Operator.anon_id == f.operator)
+    if f.kind is not None:
+        q = q.join(models.DemoSession, models.DemoSession.id == E.session_id).where(models.DemoSession.kind == f.kind)
+    if f.phantom is not None:
+        q = q.where(E.phantom_id == f.phantom)
+    if f.outcome is not None:
+        q = q.where(E.outcome == f.outcome)
+    if f.success is not None:
+        q = q.where(E.success.is_(f.success))
+    if f.date_from is not None:
+        q = q.where(E.date >= f.date_from)
+    if f.date_to is not None:
+        q = q.where(E.date <= f.date_to)
+    if f.min_length is not None:
+        q = q.where(E.length >= f.min_length)
+    if f.max_length is not None:
+        q = q.where(E.length <= f.max_length)
+    if f.session_id is not None:
+        q = q.where(E.session_id == f.session_id)
+    if f.flag is not None:
+        q = q.where(exists().where(models.EpisodeFlag.episode_id == E.id, models.EpisodeFlag.flag == f.flag))
+    if f.unflagged:
+        q = q.where(~exists().where(models.EpisodeFlag.episode_id == E.id))
+    return q
+
+
+def list_page(db: Session, f: EpisodeFilter, limit: int, offset: int) -> tuple[list[models.Episode], int]:
+    q = filtered(f)
+    total = db.scalar(select(func.count()).select_from(q.subquery())) or 0
+    rows = db.scalars(q.options(selectinload(models.Episode.flags)).order_by(models.Episode.id)
+                      .limit(limit).offset(offset))
+    return list(rows), total
+
+
+def ids(db: Session, f: EpisodeFilter) -> list[int]:
+    return list(db.scalars(filtered(f).with_only_columns(models.Episode.id).order_by(models.Episode.id)))
+
+
+def get(db: Session, episode_id: int) -> models.Episode:
+    row = db.get(models.Episode, episode_id, options=[selectinload(models.Episode.flags)])
+    if row is None:
+        raise NotFound(f"episode {episode_id} not found")
+    return row
+
+
+def steps(db: Session, episode_id: int, td_model_id: int | None = None) -> list[tuple[models.Step, float | None]]:
+    """The per-step rows, with the TD error of ``td_model_id`` at each step where it was computed."""
+    S = models.Step
+    if td_model_id is None:
+        return [(s, None) for s in db.scalars(select(S).where(S.episode_id == episode_id).order_by(S.t))]
+    TD = models.TDError
+    q = (select(S, TD.td_error).outerjoin(TD, (TD.episode_id == S.episode_id) & (TD.t == S.t)
+                                         & (TD.model_id == td_model_id))
+         .where(S.episode_id == episode_id).order_by(S.t))
+    return [(s, td) for s, td in db.execute(q)]
+
+
+def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str | None) -> models.Episode:
+    row = get(db, episode_id)
+    if flags is not None:
+        clean = sorted({f.strip() for f in flags if f.strip()})
+        if any(len(f) > 50 for f in clean):
+            raise InvalidInput("a flag is at most 50 characters", field="flags")
+        row.flags = [models.EpisodeFlag(episode_id=row.id, flag=f) for f in clean]
+    if notes is not None:
+        row.notes = notes
+    db.commit()
+    db.refresh(row)
+    return row
+
+
+def load_arrays(blobs: BlobStore, row: models.Episode) -> Episode:
+    with np.load(io.BytesIO(blobs.get(row.blob_key)), allow_pickle=False) as z:
+        return episode_from_npz(z, row.name)
+
+
+def frame_png(db: Session, blobs: BlobStore, row: models.Episode, t: int) -> bytes:
+    """Observation o_t as a PNG: vessel mask grey, guidewire white, tip red."""
+    ep = load_arrays(blobs, row)
+    if not 0 <= t <= ep.length:
+        raise NotFound(f"episode {row.id} has observations 0..{ep.length}, not {t}", field="t")
+    vessel = phantoms.vessel_mask(blobs, phantoms.get_row(db, row.phantom_id))
+    img = np.zeros((*ep.image_shape, 3), dtype=np.uint8)
+    img[vessel] = (90, 90, 90)
+    img[ep.wire[t]] = (255, 255, 255)
+    x, y = ep.tip[t]
+    if 0 <= x < img.shape[1] and 0 <= y < img.shape[0]:
+        img[int(y), int(x)] = (0, 0, 255)  # BGR
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def operator_stats(db: Session, f: EpisodeFilter) -> OperatorStatsTable:
+    """The paper's volunteer table, computed by the database: backward steps averaged over successes."""
+    base = filtered(f).subquery()
+    O = models.Operator
+    cols = (
+        func.count().label("episodes"),
+        func.sum(case((base.c.success, 1), else_=0)).label("successes"),
+        func.avg(case((base.c.success, base.c.backward_steps), else_=None)).label("mean_backward_steps"),
+        func.avg(base.c.episode_reward).label("mean_episode_reward"),
+        func.avg(base.c.high_speed_rotations).label("mean_high_speed_rotations"),
+        func.avg(base.c.low_speed_rotations).label("mean_low_speed_rotations"),
+    )
+    per = db.execute(select(O.anon_id, *cols).join(base, base.c.operator_id == O.id)
+                     .group_by(O.anon_id).order_by(O.anon_id)).all()
+    overall = db.execute(select(*cols).select_from(base)).one()
+
+    def row(name: str, r) -> OperatorStats:  # noqa: ANN001
+        n, s = int(r.episodes), int(r.successes or 0)
+        return OperatorStats(
+            operator=name, episodes=n, successes=s, success_rate=s / n if n else 0.0,
+            mean_backward_steps=None if r.mean_backward_steps is None else float(r.mean_backward_steps),
+            mean_episode_reward=float(r.mean_episode_reward or 0.0),
+            mean_high_speed_rotations=float(r.mean_high_speed_rotations or 0.0),
+            mean_low_speed_rotations=float(r.mean_low_speed_rotations or 0.0))
+
+    return OperatorStatsTable(operators=[row(r.anon_id, r) for r in per],
+                              overall=row("all", overall) if overall.episodes else None)

@@ -1,0 +1,56 @@
+"""Phantoms: the library's :class:`casog.sim.phantom.Phantom` stored as JSON plus a packed mask blob."""
+
+from __future__ import annotations
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend import models
+from backend.blobs import BlobStore
+from backend.errors import InvalidInput, NotFound
+from casog.sim.phantom import Phantom, PhantomError
+
+
+def register(db: Session, blobs: BlobStore, phantom: Phantom) -> tuple[models.Phantom, bool]:
+    """Store ``phantom`` unless one with its id exists (then the stored one is returned, unchanged)."""
+    row = db.get(models.Phantom, phantom.id)
+    if row is not None:
+        return row, False
+    key, _ = blobs.put(np.packbits(phantom.vessel_mask.reshape(-1).astype(bool)).tobytes())
+    (ox, oy), (tx, ty) = phantom.outset, phantom.target
+    row = models.Phantom(id=phantom.id, height=phantom.shape[0], width=phantom.shape[1],
+                         definition=phantom.to_json(), mask_blob=key,
+                         outset_x=ox, outset_y=oy, target_x=tx, target_y=ty)
+    db.add(row)
+    db.flush()
+    return row, True
+
+
+def from_definition(definition: dict, mask: np.ndarray | None = None) -> Phantom:
+    try:
+        return Phantom.from_json(definition, mask)
+    except (PhantomError, KeyError, TypeError, ValueError) as e:
+        raise InvalidInput(f"not a valid phantom definition: {e}", field="definition") from None
+
+
+def get_row(db: Session, phantom_id: str) -> models.Phantom:
+    row = db.get(models.Phantom, phantom_id)
+    if row is None:
+        raise NotFound(f"phantom {phantom_id!r} is not registered", field="phantom_id")
+    return row
+
+
+def vessel_mask(blobs: BlobStore, row: models.Phantom) -> np.ndarray:
+    packed = np.frombuffer(blobs.get(row.mask_blob), dtype=np.uint8)
+    return np.unpackbits(packed, count=row.height * row.width).reshape(row.height, row.width).astype(bool)
+
+
+def load(db: Session, blobs: BlobStore, phantom_id: str) -> Phantom:
+    """The library phantom, rebuilt from the stored JSON and mask."""
+    row = get_row(db, phantom_id)
+    return Phantom.from_json(row.definition, vessel_mask(blobs, row))
+
+
+def list_all(db: Session) -> list[models.Phantom]:
+    return list(db.scalars(select(models.Phantom).order_by(models.Phantom.id)))

@@ -1,0 +1,212 @@
+"""Uploading a demonstration session: validate every file with the library, then store all or nothing.
+
+Validation is the library's (:func:`casog.data.episode.episode_from_npz`), never a copy of it. The
+session is idempotent by content hash: the same metadata with the same files returns the stored ids.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+from sqlalchemy import insert, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from backend import models
+from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
+from backend.errors import Conflict, InvalidInput, TooLarge
+from backend.schemas import OperatorCreate, SessionCreate
+from casog.data.episode import Episode, EpisodeFormatError, episode_from_npz
+from casog.sim.actions import ACTIONS
+
+
+@dataclass
+class UploadedFile:
+    name: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_episode_bytes: int
+    max_files: int
+    max_total_bytes: int
+
+
+@dataclass
+class _Checked:
+    file: UploadedFile
+    sha: str
+    episode: Episode
+
+
+def files_from_archive(archive: UploadedFile, limits: Limits) -> list[UploadedFile]:
+    """The ``*.npz`` members of a zip archive (e.g. a zipped dataset folder), sizes checked before reading."""
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(archive.data))
+    except zipfile.BadZipFile as e:
+        raise InvalidInput(f"not a zip archive ({e})", file=archive.name, field="<file>") from None
+    with zf:
+        infos = [i for i in zf.infolist() if not i.is_dir() and i.filename.endswith(".npz")
+                 and not PurePosixPath(i.filename).name.startswith(".")]
+        if len(infos) > limits.max_files:
+            raise TooLarge(f"{len(infos)} episode files, more than the limit of {limits.max_files}",
+                           file=archive.name)
+        total = 0
+        out = []
+        for info in infos:
+            if info.file_size > limits.max_episode_bytes:
+                raise TooLarge(f"{info.file_size} bytes unpacked, more than {limits.max_episode_bytes}",
+                               file=info.filename)
+            total += info.file_size
+            if total > limits.max_total_bytes:
+                raise TooLarge(f"archive unpacks to more than {limits.max_total_bytes} bytes", file=archive.name)
+            out.append(UploadedFile(info.filename, zf.read(info)))
+    return out
+
+
+def parse_episode(f: UploadedFile) -> Episode:
+    """Validate one uploaded ``.npz`` with the library's loader; errors name the file and field."""
+    try:
+        with np.load(io.BytesIO(f.data), allow_pickle=False) as z:
+            return episode_from_npz(z, f.name)
+    except EpisodeFormatError as e:
+        raise InvalidInput(e.problem, file=f.name, field=e.field) from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise InvalidInput(f"not a readable .npz archive ({e})", file=f.name, field="<file>") from None
+
+
+def episode_stats(ep: Episode) -> dict:
+    """The per-episode numbers of the paper's tables: backward steps and rotation counts by speed."""
+    acts = [ACTIONS[int(a)] for a in ep.actions]
+    return {
+        "backward_steps": sum(a.translation < 0 for a in acts),
+        "high_speed_rotations": sum(a.fast for a in acts),
+        "low_speed_rotations": sum(a.slow for a in acts),
+    }
+
+
+def _resolve(meta_value: str | None, checked: list[_Checked], key: str) -> str:
+    """The session's operator/phantom: the metadata's, which every episode must match, or the episodes'."""
+    for c in checked:
+        v = str(c.episode.meta[key])
+        if meta_value is None:
+            meta_value = v
+        elif v != meta_value:
+            raise InvalidInput(f"episode names {v!r} but the session is {meta_value!r}",
+                               file=c.file.name, field=f"meta.{key}")
+    assert meta_value is not None
+    return meta_value
+
+
+def _get_or_create_operator(db: Session, op: OperatorCreate) -> models.Operator:
+    row = db.scalar(select(models.Operator).where(models.Operator.anon_id == op.anon_id))
+    if row is None:
+        row = models.Operator(anon_id=op.anon_id, display_name=op.display_name, experience=op.experience)
+        db.add(row)
+        db.flush()
+    return row
+
+
+def _insert_steps(db: Session, episode_id: int, ep: Episode) -> None:
+    t_len = ep.length
+    rows = [{
+        "episode_id": episode_id, "t": t,
+        "action": int(ep.actions[t]) if t < t_len else None,
+        "reward": float(ep.rewards[t]) if t < t_len else None,
+        "tip_x": float(ep.tip[t, 0]), "tip_y": float(ep.tip[t, 1]),
+        "torque": float(ep.torque[t]), "on_path": bool(ep.on_path[t]),
+    } for t in range(t_len + 1)]
+    db.execute(insert(models.Step), rows)
+
+
+def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
+                   files: list[UploadedFile], limits: Limits, kind: str = "demonstration",
+                   ) -> tuple[models.DemoSession, bool]:
+    """Validate and store a session; returns (session, created). Nothing is stored unless all of it is."""
+    if not files:
+        raise InvalidInput("no episode files in the upload", field="files")
+    if len(files) > limits.max_files:
+        raise TooLarge(f"{len(files)} files, more than the limit of {limits.max_files}")
+    checked: list[_Checked] = []
+    seen: dict[str, str] = {}
+    for f in files:
+        if len(f.data) > limits.max_episode_bytes:
+            raise TooLarge(f"{len(f.data)} bytes, more than the limit of {limits.max_episode_bytes}", file=f.name)
+        sha = sha256_hex(f.data)
+        if sha in seen:
+            raise InvalidInput(f"same content as {seen[sha]!r}", file=f.name, field="<file>")
+        seen[sha] = f.name
+        checked.append(_Checked(f, sha, parse_episode(f)))
+
+    operator = meta.operator or OperatorCreate(anon_id=_resolve(None, checked, "operator_id"))
+    _resolve(operator.anon_id, checked, "operator_id")
+    phantom_id = _resolve(meta.phantom_id, checked, "phantom_id")
+    phantom = db.get(models.Phantom, phantom_id)
+    if phantom is None:
+        raise InvalidInput(f"phantom {phantom_id!r} is not registered on this server", field="phantom_id",
+                           file=checked[0].file.name if meta.phantom_id is None else None)
+    for c in checked:
+        if c.episode.image_shape != (phantom.height, phantom.width):
+            raise InvalidInput(f"image shape {c.episode.image_shape} differs from phantom {phantom_id!r} "
+                               f"{(phantom.height, phantom.width)}", file=c.file.name, field="image_shape")
+    date = meta.date or _episode_date(checked) or dt.date.today()
+    resolved = {"operator": operator.model_dump(), "phantom_id": phantom_id, "date": date.isoformat(),
+                "robot": meta.robot, "device": meta.device, "notes": meta.notes, "kind": kind}
+    content_hash = sha256_hex(dump_json({"meta": resolved, "files": [c.sha for c in checked]}))
+
+    existing = db.scalar(select(models.DemoSession).where(models.DemoSession.content_hash == content_hash))
+    if existing is not None:
+        return existing, False
+    clash = db.scalars(select(models.Episode).where(models.Episode.blob_key.in_([c.sha for c in checked]))).first()
+    if clash is not None:
+        name = next(c.file.name for c in checked if c.sha == clash.blob_key)
+        raise Conflict(f"this episode is already stored (episode {clash.id} of session {clash.session_id})",
+                       file=name)
+
+    try:
+        with blob_batch(blobs, journal_dir) as batch:
+            op_row = _get_or_create_operator(db, operator)
+            session = models.DemoSession(content_hash=content_hash, kind=kind, operator_id=op_row.id,
+                                         phantom_id=phantom_id, date=date, robot=meta.robot,
+                                         device=meta.device, notes=meta.notes)
+            db.add(session)
+            db.flush()
+            for i, c in enumerate(checked):
+                key = batch.put(c.file.data)
+                ep = c.episode
+                row = models.Episode(
+                    session_id=session.id, index=i, name=PurePosixPath(c.file.name).stem, blob_key=key,
+                    operator_id=op_row.id, phantom_id=phantom_id, date=date,
+                    outcome=str(ep.meta["outcome"]), success=ep.success, length=ep.length,
+                    episode_reward=ep.total_reward, terminated=ep.terminated, truncated=ep.truncated,
+                    height=ep.image_shape[0], width=ep.image_shape[1], meta=ep.meta, **episode_stats(ep))
+                db.add(row)
+                db.flush()
+                _insert_steps(db, row.id, ep)
+            db.commit()
+    except IntegrityError:
+        db.rollback()
+        # A concurrent identical upload won the race: answer with its ids.
+        existing = db.scalar(select(models.DemoSession).where(models.DemoSession.content_hash == content_hash))
+        if existing is None:
+            raise
+        return existing, False
+    except BaseException:
+        db.rollback()
+        raise
+    db.refresh(session)
+    return session, True
+
+
+def _episode_date(checked: list[_Checked]) -> dt.date | None:
+    raw = checked[0].episode.meta.get("date")
+    try:
+        return dt.date.fromisoformat(str(raw)[:10]) if raw else None
+    except ValueError:
+        return None

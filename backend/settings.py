@@ -1,0 +1,106 @@
+"""Service settings (pydantic-settings, env prefix ``CASOG_``, optional ``.env``).
+
+Settings are built by :func:`get_settings` when the app, worker or a command asks for them — never at
+import — so tests and processes each build their own.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_DATABASE_URL = "sqlite:///./data/casog.db"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CASOG_", env_file=".env", extra="ignore")
+
+    environment: Literal["development", "test", "production"] = "development"
+    """``development`` allows the unsafe conveniences (no authentication); anything else refuses them."""
+
+    database_url: str = DEFAULT_DATABASE_URL
+    """SQLAlchemy URL; ``postgresql+psycopg://user@host/db`` in production."""
+
+    queue_url: str | None = None
+    """``redis://host:6379/0`` dispatches through RedisHuey to ``casog worker`` processes; unset: SqliteHuey
+    in ``data_dir/queue.db`` with a consumer inside ``casog serve``."""
+
+    queue_name: str = "casog"
+    data_dir: Path = Path("./data")
+    blob_dir: Path | None = None
+    """Content-addressed blob store root; default ``data_dir/blobs``."""
+    work_dir: Path | None = None
+    """Where training jobs write their run folders; default ``data_dir/jobs``."""
+
+    embedded_worker: bool = True
+    """Run a queue consumer inside ``casog serve`` (only when the queue is SQLite)."""
+    migrate_on_start: bool = True
+    register_default_phantom: bool = True
+
+    require_auth: bool = False
+    """Require an API token (``Authorization: Bearer ...``) on every write and on the policy endpoint."""
+    admin_token: SecretStr | None = None
+    """A token registered (hashed) at start-up, to create further tokens with."""
+
+    max_upload_bytes: int = 512 * 1024 * 1024
+    max_episode_bytes: int = 64 * 1024 * 1024
+    max_files_per_upload: int = 1000
+    max_frame_bytes: int = 8 * 1024 * 1024
+
+    trainer_command: list[str] = Field(default_factory=list)
+    """The ``casog`` CLI the worker runs (``train``, ``eval``, ``td`` sub-commands); default
+    ``[python, -m, casog.cli]``. Tests pass a fake trainer executable here."""
+    heartbeat_interval_s: float = 2.0
+    stale_after_s: float = 60.0
+    """A running job whose heartbeat is older than this is taken as dead and re-queued (resumed)."""
+    max_attempts: int = 3
+    eval_episodes: int = 50
+    eval_seeds: list[int] = Field(default_factory=lambda: [0])
+
+    policy_loader: str = "backend.policy_loader:load_policy"
+    """``module:function`` taking a model folder and returning an object with
+    ``act(obs, prev_obs, prev_action) -> (action, probs)``."""
+    torque_threshold: float = 0.8
+    """Measured motor torque at or above which the endpoint answers a retract instead of the policy."""
+    retract_action: int = 5
+    """The action answered on a torque alarm (5 = backward, no rotation)."""
+
+    @property
+    def resolved_blob_dir(self) -> Path:
+        return self.blob_dir or self.data_dir / "blobs"
+
+    @property
+    def resolved_work_dir(self) -> Path:
+        return self.work_dir or self.data_dir / "jobs"
+
+    @property
+    def resolved_trainer_command(self) -> list[str]:
+        return self.trainer_command or [sys.executable, "-m", "casog.cli"]
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.database_url.startswith("sqlite")
+
+    @model_validator(mode="after")
+    def _refuse_unsafe_defaults(self) -> Settings:
+        if self.environment == "development":
+            return self
+        problems = []
+        if not self.require_auth:
+            problems.append("CASOG_REQUIRE_AUTH must be true")
+        if self.admin_token is not None and len(self.admin_token.get_secret_value()) < 32:
+            problems.append("CASOG_ADMIN_TOKEN must be at least 32 characters")
+        if self.environment == "production" and self.database_url == DEFAULT_DATABASE_URL:
+            problems.append("CASOG_DATABASE_URL must be set explicitly (not the relative default)")
+        if problems:
+            raise ValueError(f"unsafe settings for environment {self.environment!r}: " + "; ".join(problems))
+        return self
+
+
+def get_settings(**overrides) -> Settings:
+    """Build settings from the environment (and ``.env``), with keyword overrides on top."""
+    return Settings(**overrides)

@@ -1,0 +1,15 @@
+"""Episodes on disk and the transitions offline RL trains on."""
+
+from casog.data.episode import Episode, EpisodeFormatError, load_episode, save_episode
+from casog.data.dataset import Dataset, load_dataset
+from casog.data.transitions import Transitions
+
+__all__ = [
+    "Dataset",
+    "Episode",
+    "EpisodeFormatError",
+    "Transitions",
+    "load_dataset",
+    "load_episode",
+    "save_episode",
+]

@@ -1,0 +1,192 @@
+"""One demonstration (or autonomous delivery) as one ``.npz`` file.
+
+See ``docs/episode-format.md``. Observations are binary masks; the guidewire mask of every step is
+stored bit-packed (``np.packbits`` over the flattened image), the vessel mask once per phantom beside
+the episodes. Nothing is ever unpickled: the loader passes ``allow_pickle=False`` and checks every
+field's shape, dtype and value range, raising :class:`EpisodeFormatError` naming the file and field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from casog.sim.actions import N_ACTIONS
+
+FORMAT_VERSION = 1
+MAX_STEPS = 10_000  # a sanity bound on one episode's length, far above the simulator's 200
+MAX_SIDE = 2048  # largest image side accepted
+
+REQUIRED_META = ("operator_id", "phantom_id", "outcome")
+OUTCOMES = ("success", "torque", "exit", "truncated", "stopped")
+
+
+class EpisodeFormatError(ValueError):
+    """A malformed episode file; the message names the file and the field at fault."""
+
+    def __init__(self, path: str | os.PathLike, field_name: str, problem: str):
+        self.path = str(path)
+        self.field = field_name
+        self.problem = problem
+        super().__init__(f"{self.path}: field '{field_name}': {problem}")
+
+
+@dataclass
+class Episode:
+    """T actions taken from T+1 observations.
+
+    ``wire[t]`` is the guidewire mask seen before action ``actions[t]``; ``wire[T]`` the one after the
+    last action. ``rewards[t]`` is r_t for ``actions[t]``. ``terminated`` means the episode ended in a
+    terminal state (success, torque limit, or leaving the model); ``truncated`` that it was cut off.
+    """
+
+    wire: np.ndarray  # (T+1, H, W) bool
+    actions: np.ndarray  # (T,) int64 in [0, 10)
+    rewards: np.ndarray  # (T,) float32
+    tip: np.ndarray  # (T+1, 2) float32 pixel (x, y)
+    torque: np.ndarray  # (T+1,) float32, motor-torque proxy
+    on_path: np.ndarray  # (T+1,) bool, tip on the correct path
+    terminated: bool
+    truncated: bool
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return int(self.wire.shape[1]), int(self.wire.shape[2])
+
+    @property
+    def success(self) -> bool:
+        return self.meta.get("outcome") == "success"
+
+    @property
+    def total_reward(self) -> float:
+        return float(self.rewards.sum())
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The ``.npz`` members (all plain arrays, no objects)."""
+        n = self.wire.shape[0]
+        return {
+            "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+            "image_shape": np.array(self.image_shape, dtype=np.int64),
+            "wire_packed": np.packbits(self.wire.reshape(n, -1).astype(bool), axis=1),
+            "actions": self.actions.astype(np.int8),
+            "rewards": self.rewards.astype(np.float32),
+            "tip": self.tip.astype(np.float32),
+            "torque": self.torque.astype(np.float32),
+            "on_path": self.on_path.astype(bool),
+            "terminated": np.array(bool(self.terminated)),
+            "truncated": np.array(bool(self.truncated)),
+            "meta": np.frombuffer(json.dumps(self.meta, sort_keys=True).encode(), dtype=np.uint8),
+        }
+
+
+def save_episode(episode: Episode, path: str | os.PathLike) -> Path:
+    """Write atomically: a temporary file in the same folder, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **episode.to_arrays())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _get(z: Any, path: Path, name: str, dtype_kind: str, ndim: int) -> np.ndarray:
+    if name not in z.files:
+        raise EpisodeFormatError(path, name, "missing")
+    try:
+        a = z[name]
+    except ValueError as e:  # object arrays refused by allow_pickle=False
+        raise EpisodeFormatError(path, name, f"unreadable ({e})") from None
+    if a.dtype.kind not in dtype_kind:
+        raise EpisodeFormatError(path, name, f"dtype {a.dtype} not allowed (expected kind {dtype_kind!r})")
+    if a.ndim != ndim:
+        raise EpisodeFormatError(path, name, f"expected {ndim} dimensions, got shape {a.shape}")
+    return a
+
+
+def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
+    """Validate an opened ``np.load`` archive and build the episode."""
+    path = Path(path)
+    version = int(_get(z, path, "format_version", "iu", 0))
+    if version != FORMAT_VERSION:
+        raise EpisodeFormatError(path, "format_version", f"unsupported version {version}")
+    shape = _get(z, path, "image_shape", "iu", 1)
+    if shape.shape != (2,) or not (1 <= shape.min() and shape.max() <= MAX_SIDE):
+        raise EpisodeFormatError(path, "image_shape", f"expected two sides in [1, {MAX_SIDE}], got {shape}")
+    h, w = int(shape[0]), int(shape[1])
+    actions = _get(z, path, "actions", "iu", 1)
+    t = actions.shape[0]
+    if not 1 <= t <= MAX_STEPS:
+        raise EpisodeFormatError(path, "actions", f"length {t} outside [1, {MAX_STEPS}]")
+    if actions.min() < 0 or actions.max() >= N_ACTIONS:
+        raise EpisodeFormatError(path, "actions", f"values must lie in [0, {N_ACTIONS})")
+    packed = _get(z, path, "wire_packed", "u", 2)
+    nbytes = (h * w + 7) // 8
+    if packed.dtype != np.uint8 or packed.shape != (t + 1, nbytes):
+        raise EpisodeFormatError(path, "wire_packed", f"expected uint8 {(t + 1, nbytes)}, got {packed.dtype} {packed.shape}")
+    wire = np.unpackbits(packed, axis=1, count=h * w).reshape(t + 1, h, w).astype(bool)
+
+    def floats(name: str, expected: tuple[int, ...]) -> np.ndarray:
+        a = _get(z, path, name, "f", len(expected))
+        if a.shape != expected:
+            raise EpisodeFormatError(path, name, f"expected shape {expected}, got {a.shape}")
+        if not np.isfinite(a).all():
+            raise EpisodeFormatError(path, name, "contains NaN or infinity")
+        return a.astype(np.float32)
+
+    rewards = floats("rewards", (t,))
+    tip = floats("tip", (t + 1, 2))
+    if tip.min() < -1 or tip[:, 0].max() > w or tip[:, 1].max() > h:
+        raise EpisodeFormatError(path, "tip", f"positions must lie inside the {w}x{h} image")
+    torque = floats("torque", (t + 1,))
+    if torque.min() < 0:
+        raise EpisodeFormatError(path, "torque", "must be non-negative")
+    on_path = _get(z, path, "on_path", "b", 1)
+    if on_path.shape != (t + 1,):
+        raise EpisodeFormatError(path, "on_path", f"expected shape {(t + 1,)}, got {on_path.shape}")
+    terminated = bool(_get(z, path, "terminated", "b", 0))
+    truncated = bool(_get(z, path, "truncated", "b", 0))
+    raw = _get(z, path, "meta", "u", 1)
+    try:
+        meta = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise EpisodeFormatError(path, "meta", f"not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise EpisodeFormatError(path, "meta", "must be a JSON object")
+    for key in REQUIRED_META:
+        if key not in meta:
+            raise EpisodeFormatError(path, f"meta.{key}", "missing")
+    if meta["outcome"] not in OUTCOMES:
+        raise EpisodeFormatError(path, "meta.outcome", f"{meta['outcome']!r} not one of {OUTCOMES}")
+    return Episode(wire, actions.astype(np.int64), rewards, tip, torque, on_path.astype(bool),
+                   terminated, truncated, meta)
+
+
+def load_episode(path: str | os.PathLike) -> Episode:
+    """Load and validate one episode file."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return episode_from_npz(z, path)
+    except EpisodeFormatError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise EpisodeFormatError(path, "<file>", f"not a readable .npz archive ({e})") from None

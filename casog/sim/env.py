@@ -1,0 +1,161 @@
+"""``casog/GuidewireDelivery-v0``: the paper's guidewire-delivery POMDP as a gymnasium environment."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, replace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from casog.sim.actions import N_ACTIONS
+from casog.sim.phantom import Phantom
+from casog.sim.physics import Events, SimParams, WireState, reset_state, reward, tip_pixels, transition
+
+
+class GuidewireDeliveryEnv(gym.Env):
+    """Deliver a guidewire through a planar vessel phantom to a target, seen by a top camera.
+
+    ## Description
+    A 2-DOF vascular robot translates and rotates a guidewire with an angled tip inside a 15×15 cm
+    vessel phantom imaged at 140×140 px (Li et al., CASOG). The tip's roll is hidden: the image shows
+    only its projected bend. See ``casog.sim.physics`` for the model and ``docs/simulator.md``.
+
+    ## Action space
+    ``Discrete(10)``: {forward, backward} × {none, slow CW, fast CW, slow CCW, fast CCW}, each held for
+    0.5 s; the table is ``casog.sim.actions.ACTIONS`` (0 = forward, 5 = backward, ...).
+
+    ## Observation space
+    ``Box(0, 1, (2, H, W), uint8)``: channel 0 the vessel mask, channel 1 the guidewire mask
+    (H = W = 140 for the default phantom). ``render()`` (``render_mode="rgb_array"``) gives a
+    camera-like RGB frame that ``casog.sim.preprocess`` turns back into the two masks.
+
+    ## Rewards
+    As the paper's "Reward" paragraph: the decrease of the Dijkstra distance to the target while on
+    the correct path; −20 entering a wrong branch, +20 coming back; −50 leaving the model through an
+    open outlet; −100 when the motor torque exceeds the safe threshold. ``info["reward_terms"]``.
+
+    ## Starting state
+    Tip 10–15 px from the outset along the correct path; tip roll uniformly random.
+
+    ## Episode end
+    Terminated on success (tip on the correct path within 5 px of the target), on the torque limit,
+    and on leaving the model (``SimParams.exit_terminates``). Truncated after 200 steps.
+
+    ## Arguments
+    ``phantom`` (default ``Phantom.default()``), ``params`` (:class:`SimParams`), ``render_mode``,
+    and any :class:`SimParams` field as a keyword (e.g. ``branch_noise_deg=0``).
+
+    ## Version history
+    v0: first version.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, phantom: Phantom | None = None, params: SimParams | None = None,
+                 render_mode: str | None = None, **param_overrides: Any):
+        self.phantom = phantom if phantom is not None else Phantom.default()
+        self.params = replace(params or SimParams(), **param_overrides)
+        self.render_mode = render_mode
+        self.tree = self.phantom.tree
+        h, w = self.phantom.shape
+        self.observation_space = spaces.Box(0, 1, (2, h, w), np.uint8)
+        self.action_space = spaces.Discrete(N_ACTIONS)
+        self._vessel = self.phantom.vessel_mask.astype(np.uint8).reshape(-1)
+        self._shaft = np.zeros(h * w, dtype=np.int32)  # how many shaft nodes cover each pixel
+        self._tip_px: list[int] = []
+        self.state: WireState | None = None
+        self._outcome = ""
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.state = reset_state(self.phantom, self.params, self.np_random)
+        if options and "tip_roll" in options:  # for tests and demonstrations of the ambiguity
+            self.state.tip_roll = self.state.motor_roll = float(options["tip_roll"])
+        self._shaft[:] = 0
+        node = self.state.tip
+        while node >= 0:
+            self._shaft[self.tree.pixel[node]] += 1
+            node = int(self.tree.parent[node])
+        self._tip_px = tip_pixels(self.phantom, self.params, self.state)
+        self._outcome = ""
+        ev = Events(0, False, False, False, False, 0.0, False, False, self.state.last_on_path_distance, 0.0)
+        return self._obs(), self._info(ev, {})
+
+    def step(self, action):
+        assert self.state is not None, "call reset() first"
+        old = self.state.tip
+        self.state, ev = transition(self.phantom, self.params, self.state, int(action), self.np_random)
+        self._move_shaft(old, self.state.tip)
+        self._tip_px = tip_pixels(self.phantom, self.params, self.state)
+        terms = reward(self.params, ev)
+        r = float(sum(terms.values()))
+        terminated = ev.success or ev.over_torque or (ev.exited and self.params.exit_terminates)
+        truncated = not terminated and self.state.steps >= self.params.max_steps
+        if ev.success:
+            self._outcome = "success"
+        elif ev.over_torque:
+            self._outcome = "torque"
+        elif ev.exited and self.params.exit_terminates:
+            self._outcome = "exit"
+        elif truncated:
+            self._outcome = "truncated"
+        return self._obs(), r, terminated, truncated, self._info(ev, terms)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self.render_frame()
+        return None
+
+    # ------------------------------------------------------------------ helpers
+    def render_frame(self, scale: int = 1) -> np.ndarray:
+        """A camera-like RGB frame (H·scale, W·scale, 3) uint8 of the current state."""
+        from casog.sim.render import camera_frame
+
+        return camera_frame(self.phantom.vessel_mask, self.wire_mask(), self.np_random, scale=scale)
+
+    def wire_mask(self) -> np.ndarray:
+        m = self._shaft > 0
+        m[self._tip_px] = True
+        return m.reshape(self.phantom.shape)
+
+    def _obs(self) -> np.ndarray:
+        h, w = self.phantom.shape
+        obs = np.empty((2, h * w), dtype=np.uint8)
+        obs[0] = self._vessel
+        np.greater(self._shaft, 0, out=obs[1], casting="unsafe")
+        obs[1, self._tip_px] = 1
+        return obs.reshape(2, h, w)
+
+    def _move_shaft(self, old: int, new: int) -> None:
+        """Follow the leader: add the nodes the tip advanced over, remove those it retracted from."""
+        depth, parent, pixel = self.tree.depth, self.tree.parent, self.tree.pixel
+        if depth[new] > depth[old]:
+            node, sign, stop = new, 1, old
+        else:
+            node, sign, stop = old, -1, new
+        while node != stop and node >= 0:
+            self._shaft[pixel[node]] += sign
+            node = int(parent[node])
+
+    def _info(self, ev: Events, terms: dict[str, float]) -> dict[str, Any]:
+        s = self.state
+        x, y = self.phantom.nodes[s.tip]
+        return {
+            "tip": (float(x), float(y)),
+            "tip_node": int(s.tip),
+            "roll": float(math.remainder(s.tip_roll, 2 * math.pi)),
+            "motor_roll": float(s.motor_roll),
+            "torque": float(ev.torque),
+            "on_path": bool(self.tree.on_path[s.tip]),
+            "distance": float(ev.distance),
+            "inserted_px": float(self.tree.depth[s.tip]),
+            "success": bool(ev.success),
+            "outcome": self._outcome,
+            "step": int(s.steps),
+            "reward_terms": terms,
+            "events": asdict(ev),
+        }

@@ -1,0 +1,253 @@
+"""Guidewire physics and the paper's reward, as pure functions over a small state.
+
+One implementation of each rule: the gymnasium env (``env.py``) is a thin wrapper around
+:func:`reset_state`, :func:`transition` and :func:`reward`, and everything else (synthetic
+volunteers, evaluation, tests) goes through the env.
+
+Model (``docs/simulator.md`` says why each choice was made):
+
+- **Follow the leader.** The tip sits on a node of the centerline tree; the shaft is the tree path
+  from the outset to the tip, so it lies exactly where the tip has been. Retracting walks back along it.
+- **Angled tip, hidden roll.** The tip is bent by ``bend`` from the shaft, towards the roll angle
+  φ around the shaft. The camera sees the projection: an in-plane deflection
+  ψ = atan2(sin(bend)·cos φ, cos(bend)). φ and −φ project identically (a roll and its mirror image),
+  yet the same rotation moves them in opposite directions — the paper's partial observability.
+- **Roll transmission.** The motor roll reaches the tip through backlash: the tip turns only once the
+  motor has taken up a dead band that grows with inserted length and with the path's total curvature.
+- **Rotation acts only while translating**: an action's rotation is applied in proportion to the
+  translation actually realised, one node at a time.
+- **Bifurcations.** Passing a branching node, the tip enters the child whose direction best matches
+  its projected direction ψ (plus Gaussian noise). When the two best children match almost equally
+  the tip meets the carina and the advance is blocked for that step.
+- **Torque.** The motor-torque proxy is friction (grows with inserted length and curvature) plus a
+  pressure term that builds when a commanded advance is not realised (dead end, carina, wall) and
+  relaxes when the wire moves; over ``torque_limit`` the delivery stops with −100.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from casog.sim.actions import ACTIONS
+from casog.sim.phantom import Phantom, Tree
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Simulator parameters. Defaults: a skilled operator needs about 50–60 steps on the default phantom."""
+
+    translation_px: int = 4
+    """Advance or retraction per 0.5 s action, in centerline nodes (about 1 px each)."""
+    slow_rotation_deg: float = 25.0
+    """Motor roll per slow-rotation action."""
+    fast_rotation_deg: float = 75.0
+    """Motor roll per fast-rotation action."""
+    bend_deg: float = 50.0
+    """Angle of the tip bend relative to the shaft; bounds the visible deflection."""
+    tip_length_px: float = 4.0
+    """Length of the bent tip segment drawn in the guidewire mask."""
+    branch_noise_deg: float = 8.0
+    """Standard deviation of the noise on the tip direction when choosing a branch."""
+    carina_margin_deg: float = 6.0
+    """When the best two branches match within this margin, the tip meets the carina (blocked)."""
+    backlash_deg: float = 5.0
+    """Dead band of the roll transmission at zero inserted length."""
+    backlash_per_100px_deg: float = 10.0
+    """Extra dead band per 100 px inserted."""
+    backlash_per_rad_deg: float = 4.0
+    """Extra dead band per radian of accumulated path curvature."""
+    friction_per_100px: float = 0.10
+    """Torque from friction per 100 px of inserted wire."""
+    friction_per_rad: float = 0.03
+    """Torque from friction per radian of accumulated path curvature."""
+    block_pressure: float = 0.5
+    """Pressure added per fully blocked advance."""
+    pressure_decay: float = 0.6
+    """Pressure kept from one step to the next while pushing."""
+    pressure_release: float = 0.2
+    """Pressure kept after a step that moved the wire (forward or back)."""
+    torque_limit: float = 1.0
+    """Safe motor-torque threshold: above it the delivery stops with −100."""
+    min_inserted_px: float = 2.0
+    """The wire cannot be retracted out of the outset beyond this."""
+    start_min_px: float = 10.0
+    start_max_px: float = 15.0
+    """Initial tip distance from the outset along the path (paper: 10–15 px)."""
+    success_radius_px: float = 5.0
+    """Success: tip on the correct path within this Euclidean distance of the target."""
+    max_steps: int = 200
+    """Truncation (paper: the maximum time step is 200)."""
+    exit_terminates: bool = True
+    """Leaving the model through an open outlet ends the episode (with −50); False keeps the tip at the outlet."""
+    wrong_branch_penalty: float = 20.0
+    exit_penalty: float = 50.0
+    torque_penalty: float = 100.0
+
+
+@dataclass
+class WireState:
+    tip: int  # node index of the distal tip
+    tip_roll: float  # φ, the hidden roll of the angled tip (rad)
+    motor_roll: float  # roll commanded at the proximal end (rad)
+    pressure: float  # blocked-advance pressure (torque units)
+    last_on_path_distance: float  # distance to target when last on the correct path (for the reward)
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class Events:
+    """What one action did; :func:`reward` turns it into the paper's reward terms."""
+
+    moved: int  # nodes actually travelled (forward or back)
+    blocked: bool  # a commanded advance was not (fully) realised
+    left_path: bool  # tip went from the correct path into a wrong branch
+    returned: bool  # tip came back from a wrong branch to the correct path
+    exited: bool  # wire left the model through an open outlet
+    torque: float
+    over_torque: bool
+    success: bool
+    distance: float  # Dijkstra distance of the tip pixel to the target
+    progress: float  # decrease of distance while on the correct path
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def deflection(params: SimParams, roll: float) -> float:
+    """Projected in-plane deflection ψ of the bent tip for roll φ: atan2(sin β cos φ, cos β)."""
+    b = math.radians(params.bend_deg)
+    return math.atan2(math.sin(b) * math.cos(roll), math.cos(b))
+
+
+def backlash(params: SimParams, tree: Tree, node: int) -> float:
+    """Dead band (rad) of the roll transmission with the tip at ``node``."""
+    return math.radians(params.backlash_deg + params.backlash_per_100px_deg * tree.depth[node] / 100.0
+                        + params.backlash_per_rad_deg * tree.cum_turn[node])
+
+
+def friction(params: SimParams, tree: Tree, node: int) -> float:
+    return params.friction_per_100px * tree.depth[node] / 100.0 + params.friction_per_rad * tree.cum_turn[node]
+
+
+def tip_distance(phantom: Phantom, node: int) -> float:
+    """Dijkstra distance (px over vessel pixels) from the tip's pixel to the target."""
+    px = int(phantom.tree.pixel[node])
+    return float(phantom.distance_map.flat[px])
+
+
+def reset_state(phantom: Phantom, params: SimParams, rng: np.random.Generator) -> WireState:
+    """Tip 10–15 px from the outset along the correct path, roll uniformly random."""
+    tree = phantom.tree
+    start = rng.uniform(params.start_min_px, params.start_max_px)
+    path = tree.correct_path
+    node = int(path[np.searchsorted(tree.depth[path], start)])
+    roll = float(rng.uniform(-math.pi, math.pi))
+    return WireState(node, roll, roll, 0.0, tip_distance(phantom, node))
+
+
+def _rotate(params: SimParams, tree: Tree, s: WireState, dmotor: float) -> None:
+    """Turn the motor by ``dmotor``; the tip follows once the backlash dead band is taken up."""
+    s.motor_roll += dmotor
+    band = backlash(params, tree, s.tip)
+    lag = s.motor_roll - s.tip_roll
+    if lag > band:
+        s.tip_roll += lag - band
+    elif lag < -band:
+        s.tip_roll += lag + band
+
+
+def choose_child(params: SimParams, tree: Tree, node: int, roll: float, rng: np.random.Generator) -> int | None:
+    """The child a tip with roll φ enters at ``node``; None when it meets the carina (blocked)."""
+    kids = tree.children[node]
+    if len(kids) == 1:
+        return kids[0]
+    psi = deflection(params, roll) + rng.normal(0.0, math.radians(params.branch_noise_deg))
+    mismatch = np.abs(np.angle(np.exp(1j * (tree.child_angle[node] - psi))))
+    order = np.argsort(mismatch)
+    if mismatch[order[1]] - mismatch[order[0]] < math.radians(params.carina_margin_deg):
+        return None
+    return kids[int(order[0])]
+
+
+def transition(phantom: Phantom, params: SimParams, state: WireState, action: int,
+               rng: np.random.Generator) -> tuple[WireState, Events]:
+    """Apply one 0.5 s action; returns the new state and what happened."""
+    tree = phantom.tree
+    a = ACTIONS[action]
+    s = replace(state, steps=state.steps + 1)
+    was_on_path = bool(tree.on_path[s.tip])
+    rot_total = math.radians(params.fast_rotation_deg if a.fast else params.slow_rotation_deg) * np.sign(a.rotation)
+    n = params.translation_px
+    moved, blocked, exited = 0, False, False
+    for _ in range(n):
+        if a.translation > 0:
+            kids = tree.children[s.tip]
+            if not kids:
+                if tree.outlet[s.tip]:
+                    exited = True
+                else:
+                    blocked = True  # dead end
+                break
+            nxt = choose_child(params, tree, s.tip, s.tip_roll, rng)
+            if nxt is None:
+                blocked = True  # carina
+                break
+        else:
+            if tree.depth[s.tip] <= params.min_inserted_px or tree.parent[s.tip] < 0:
+                break
+            nxt = int(tree.parent[s.tip])
+        s.tip = nxt
+        moved += 1
+        _rotate(params, tree, s, rot_total / n)  # rotation takes effect only while translating
+    if a.translation > 0 and blocked:
+        s.pressure = s.pressure * params.pressure_decay + params.block_pressure * (1 - moved / n)
+    elif moved:
+        s.pressure *= params.pressure_release
+    torque = friction(params, tree, s.tip) + s.pressure
+    on_path = bool(tree.on_path[s.tip])
+    dist = tip_distance(phantom, s.tip)
+    progress = 0.0
+    if on_path:
+        progress = s.last_on_path_distance - dist
+        s.last_on_path_distance = dist
+    tx, ty = phantom.nodes[s.tip]
+    gx, gy = phantom.nodes[phantom.target_node]
+    success = on_path and math.hypot(tx - gx, ty - gy) <= params.success_radius_px
+    return s, Events(moved, blocked, was_on_path and not on_path, (not was_on_path) and on_path, exited,
+                     torque, torque > params.torque_limit, success, dist, progress)
+
+
+def reward(params: SimParams, ev: Events) -> dict[str, float]:
+    """The paper's reward terms; r_t is their sum.
+
+    progress: decrease of the distance to the target while on the correct path (telescoping: after a
+    detour it is measured from the last on-path distance); branch: −20 entering a wrong branch, +20
+    coming back; exit: −50 leaving the model; torque: −100 over the safe threshold.
+    """
+    return {
+        "progress": ev.progress,
+        "branch": params.wrong_branch_penalty * (float(ev.returned) - float(ev.left_path)),
+        "exit": -params.exit_penalty * float(ev.exited),
+        "torque": -params.torque_penalty * float(ev.over_torque),
+    }
+
+
+def tip_pixels(phantom: Phantom, params: SimParams, state: WireState) -> list[int]:
+    """Flat pixel indices of the bent tip segment as the camera sees it (projected)."""
+    tree = phantom.tree
+    h, w = phantom.shape
+    b = math.radians(params.bend_deg)
+    psi = deflection(params, state.tip_roll)
+    proj = math.hypot(math.cos(b), math.sin(b) * math.cos(state.tip_roll))  # foreshortening
+    ang = tree.heading[state.tip] + psi
+    x0, y0 = phantom.nodes[state.tip]
+    out = []
+    for k in range(1, int(round(params.tip_length_px * proj)) + 1):
+        x, y = int(round(x0 + k * math.cos(ang))), int(round(y0 + k * math.sin(ang)))
+        if 0 <= x < w and 0 <= y < h and phantom.vessel_mask[y, x]:
+            out.append(y * w + x)
+    return out
