@@ -96,17 +96,17 @@ class Phantom:
             ([b3, (66.0, 55.0), b4], side),
             # B4, the triple bifurcation: the target branch turns 40 deg left and ends a little
             # past the target; straight on is a dead end; 55 deg right runs to the top edge
-            ([b4, (49.8, 37.0), (39.0, 32.6), (32.0, 30.0)], small),
+            ([b4, (49.8, 37.0), (39.0, 32.6), (28.0, 29.0)], small),
             ([b4, (54.6, 29.8), (52.5, 20.0)], small),
             ([b4, (64.7, 30.4), (71.0, 20.0), (77.0, 10.0), (80.0, -0.5)], small),
             # B1 left: long branch to an open outlet at the left edge
             ([b1, (52.0, 112.0), (30.0, 110.0), (12.0, 104.0), (-0.5, 101.0)], side),
             # B2 right: dead end
-            ([b2, (98.0, 86.0), (110.0, 78.0), (114.0, 70.0)], side),
+            ([b2, (84.5, 82.0), (91.0, 74.0), (96.0, 66.0)], side),
             # B3 right: branch to an open outlet at the right edge
-            ([b3, (88.0, 60.0), (104.0, 54.0), (120.0, 50.0), (139.5, 47.0)], side),
+            ([b3, (76.5, 55.0), (88.0, 47.0), (104.0, 42.0), (139.5, 38.0)], side),
         ]
-        return cls.from_polylines("default", polylines, outset=(70.0, 139.5), target=(39.0, 32.6),
+        return cls.from_polylines("default", polylines, outset=(70.0, 139.5), target=(33.5, 30.8),
                                   name="default (paper Fig. 1 layout)")
 
     @classmethod

@@ -39,8 +39,9 @@ from casog.sim.phantom import Phantom, Tree
 class SimParams:
     """Simulator parameters. Defaults: a skilled operator needs about 50–60 steps on the default phantom."""
 
-    translation_px: int = 4
-    """Advance or retraction per 0.5 s action, in centerline nodes (about 1 px each)."""
+    translation_px: float = 3.5
+    """Advance or retraction per 0.5 s action (px). The tip moves node by node (nodes are about 1 px
+    apart); the fractional remainder carries over to the next action."""
     slow_rotation_deg: float = 25.0
     """Motor roll per slow-rotation action."""
     fast_rotation_deg: float = 75.0
@@ -51,13 +52,13 @@ class SimParams:
     """Length of the bent tip segment drawn in the guidewire mask."""
     branch_noise_deg: float = 8.0
     """Standard deviation of the noise on the tip direction when choosing a branch."""
-    carina_margin_deg: float = 6.0
+    carina_margin_deg: float = 10.0
     """When the best two branches match within this margin, the tip meets the carina (blocked)."""
-    backlash_deg: float = 5.0
+    backlash_deg: float = 4.0
     """Dead band of the roll transmission at zero inserted length."""
-    backlash_per_100px_deg: float = 10.0
+    backlash_per_100px_deg: float = 8.0
     """Extra dead band per 100 px inserted."""
-    backlash_per_rad_deg: float = 4.0
+    backlash_per_rad_deg: float = 3.0
     """Extra dead band per radian of accumulated path curvature."""
     friction_per_100px: float = 0.10
     """Torque from friction per 100 px of inserted wire."""
@@ -95,6 +96,7 @@ class WireState:
     pressure: float  # blocked-advance pressure (torque units)
     last_on_path_distance: float  # distance to target when last on the correct path (for the reward)
     steps: int = 0
+    carry: float = 0.0  # fractional node travel carried to the next action
 
 
 @dataclass(frozen=True)
@@ -181,7 +183,9 @@ def transition(phantom: Phantom, params: SimParams, state: WireState, action: in
     s = replace(state, steps=state.steps + 1)
     was_on_path = bool(tree.on_path[s.tip])
     rot_total = math.radians(params.fast_rotation_deg if a.fast else params.slow_rotation_deg) * np.sign(a.rotation)
-    n = params.translation_px
+    travel = s.carry + params.translation_px
+    n = int(travel)
+    s.carry = travel - n
     moved, blocked, exited = 0, False, False
     for _ in range(n):
         if a.translation > 0:

@@ -1,0 +1,40 @@
+"""``casog dataset generate|stats``: the synthetic volunteer dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+dataset_app = typer.Typer(help="Demonstration datasets: generate the synthetic volunteers' dataset, print statistics.",
+                          no_args_is_help=True)
+
+
+@dataset_app.command("generate")
+def generate(
+    out: Path = typer.Option(..., "--out", help="Folder to write the dataset into (created)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the volunteers' and the simulator's randomness."),
+) -> None:
+    """Write the default dataset: 7 scripted volunteers x 6 deliveries on the default phantom."""
+    from casog.demos.generate import generate_dataset
+
+    paths = generate_dataset(out, seed=seed, progress=True)
+    typer.echo(f"wrote {len(paths)} episodes to {out}")
+
+
+@dataset_app.command("stats")
+def stats(
+    data: Path = typer.Argument(..., help="Dataset folder (phantoms/ and *.npz episodes)."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of the Markdown table."),
+) -> None:
+    """Per-volunteer table in the paper's layout: success, backward steps, reward, rotations."""
+    from casog.data.dataset import load_dataset
+    from casog.data.stats import format_table, table_json, volunteer_table
+
+    rows = volunteer_table(load_dataset(data).episodes)
+    typer.echo(json.dumps(table_json(rows), indent=2) if as_json else format_table(rows))
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(dataset_app, name="dataset")
