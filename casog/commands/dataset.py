@@ -7,8 +7,10 @@ from pathlib import Path
 
 import typer
 
-dataset_app = typer.Typer(help="Demonstration datasets: generate the synthetic volunteers' dataset, print statistics.",
-                          no_args_is_help=True)
+dataset_app = typer.Typer(
+    help="Demonstration datasets: generate the synthetic volunteers' dataset, print statistics.",
+    no_args_is_help=True,
+)
 
 
 @dataset_app.command("generate")

@@ -1,7 +1,7 @@
 """Episodes on disk and the transitions offline RL trains on."""
 
-from casog.data.episode import Episode, EpisodeFormatError, load_episode, save_episode
 from casog.data.dataset import Dataset, load_dataset
+from casog.data.episode import Episode, EpisodeFormatError, load_episode, save_episode
 from casog.data.transitions import Transitions
 
 __all__ = [

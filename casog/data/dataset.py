@@ -48,9 +48,13 @@ def load_dataset(root: str | os.PathLike) -> Dataset:
         ep = load_episode(p)
         pid = ep.meta["phantom_id"]
         if pid not in phantoms:
-            raise EpisodeFormatError(p, "meta.phantom_id", f"phantom {pid!r} not found in {root / 'phantoms'}")
+            raise EpisodeFormatError(
+                p, "meta.phantom_id", f"phantom {pid!r} not found in {root / 'phantoms'}"
+            )
         if ep.image_shape != phantoms[pid].shape:
-            raise EpisodeFormatError(p, "image_shape", f"{ep.image_shape} differs from phantom {pid!r} {phantoms[pid].shape}")
+            raise EpisodeFormatError(
+                p, "image_shape", f"{ep.image_shape} differs from phantom {pid!r} {phantoms[pid].shape}"
+            )
         episodes.append(ep)
     return Dataset(episodes, phantoms, paths)
 

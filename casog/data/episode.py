@@ -141,7 +141,9 @@ def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
     packed = _get(z, path, "wire_packed", "u", 2)
     nbytes = (h * w + 7) // 8
     if packed.dtype != np.uint8 or packed.shape != (t + 1, nbytes):
-        raise EpisodeFormatError(path, "wire_packed", f"expected uint8 {(t + 1, nbytes)}, got {packed.dtype} {packed.shape}")
+        raise EpisodeFormatError(
+            path, "wire_packed", f"expected uint8 {(t + 1, nbytes)}, got {packed.dtype} {packed.shape}"
+        )
     wire = np.unpackbits(packed, axis=1, count=h * w).reshape(t + 1, h, w).astype(bool)
 
     def floats(name: str, expected: tuple[int, ...]) -> np.ndarray:
@@ -176,8 +178,17 @@ def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
             raise EpisodeFormatError(path, f"meta.{key}", "missing")
     if meta["outcome"] not in OUTCOMES:
         raise EpisodeFormatError(path, "meta.outcome", f"{meta['outcome']!r} not one of {OUTCOMES}")
-    return Episode(wire, actions.astype(np.int64), rewards, tip, torque, on_path.astype(bool),
-                   terminated, truncated, meta)
+    return Episode(
+        wire,
+        actions.astype(np.int64),
+        rewards,
+        tip,
+        torque,
+        on_path.astype(bool),
+        terminated,
+        truncated,
+        meta,
+    )
 
 
 def load_episode(path: str | os.PathLike) -> Episode:

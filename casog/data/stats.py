@@ -27,8 +27,9 @@ class EpisodeStats:
 
 def episode_stats(ep: Episode) -> EpisodeStats:
     a = ep.actions
-    return EpisodeStats(ep.success, ep.length, int(_BACK[a].sum()), ep.total_reward,
-                        int(_FAST[a].sum()), int(_SLOW[a].sum()))
+    return EpisodeStats(
+        ep.success, ep.length, int(_BACK[a].sum()), ep.total_reward, int(_FAST[a].sum()), int(_SLOW[a].sum())
+    )
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,9 @@ class GroupStats:
 def group_stats(name: str, stats: list[EpisodeStats]) -> GroupStats:
     ok = [s for s in stats if s.success]
     return GroupStats(
-        name, len(stats), len(ok),
+        name,
+        len(stats),
+        len(ok),
         float(np.mean([s.backward_steps for s in ok])) if ok else float("nan"),
         float(np.mean([s.reward for s in stats])),
         float(np.mean([s.fast_rotations for s in stats])),
@@ -79,15 +82,18 @@ def format_table(rows: list[GroupStats]) -> str:
     def line(label: str, fmt) -> str:
         return f"| {label} | " + " | ".join(fmt(r) for r in rows) + " |"
 
-    return "\n".join([
-        head, sep,
-        line("Success rate", lambda r: f"{r.successes}/{r.episodes}"),
-        line("Mean backward steps", lambda r: f"{r.mean_backward_steps:.2f}"),
-        line("Mean episode reward", lambda r: f"{r.mean_episode_reward:.2f}"),
-        line("Mean high-speed rotation", lambda r: f"{r.mean_fast_rotations:.2f}"),
-        line("Mean low-speed rotation", lambda r: f"{r.mean_slow_rotations:.2f}"),
-        line("Steps", lambda r: f"{r.steps}"),
-    ])
+    return "\n".join(
+        [
+            head,
+            sep,
+            line("Success rate", lambda r: f"{r.successes}/{r.episodes}"),
+            line("Mean backward steps", lambda r: f"{r.mean_backward_steps:.2f}"),
+            line("Mean episode reward", lambda r: f"{r.mean_episode_reward:.2f}"),
+            line("Mean high-speed rotation", lambda r: f"{r.mean_fast_rotations:.2f}"),
+            line("Mean low-speed rotation", lambda r: f"{r.mean_slow_rotations:.2f}"),
+            line("Steps", lambda r: f"{r.steps}"),
+        ]
+    )
 
 
 def table_json(rows: list[GroupStats]) -> list[dict]:

@@ -36,8 +36,19 @@ class Transitions:
     step: np.ndarray  # (N,) int64 t within the episode (0-based)
     tip: np.ndarray  # (N, 2) float32 tip pixel (x, y) at o_t
 
-    PER_TRANSITION = ("prev_frame", "frame", "next_frame", "phantom", "prev_action", "action",
-                      "reward", "done", "episode", "step", "tip")
+    PER_TRANSITION = (
+        "prev_frame",
+        "frame",
+        "next_frame",
+        "phantom",
+        "prev_action",
+        "action",
+        "reward",
+        "done",
+        "episode",
+        "step",
+        "tip",
+    )
 
     def __len__(self) -> int:
         return int(self.action.shape[0])

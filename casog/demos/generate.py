@@ -17,8 +17,9 @@ from casog.sim.phantom import Phantom
 DELIVERIES_PER_VOLUNTEER = 6
 
 
-def record_episode(env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int], seed: int,
-                   meta: dict) -> Episode:
+def record_episode(
+    env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int], seed: int, meta: dict
+) -> Episode:
     """Run one delivery with ``act(obs) -> action`` and record it in the episode format."""
     obs, info = env.reset(seed=seed)
     wires, tips, torques, on_path = [obs[1].astype(bool)], [info["tip"]], [0.0], [info["on_path"]]
@@ -33,16 +34,33 @@ def record_episode(env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int], 
         tips.append(info["tip"])
         torques.append(info["torque"])
         on_path.append(info["on_path"])
-    meta = {**meta, "seed": seed, "outcome": info["outcome"], "phantom_id": env.phantom.id,
-            "software_version": casog.__version__}
-    return Episode(np.stack(wires), np.asarray(actions, dtype=np.int64), np.asarray(rewards, dtype=np.float32),
-                   np.asarray(tips, dtype=np.float32), np.asarray(torques, dtype=np.float32),
-                   np.asarray(on_path, dtype=bool), terminated, truncated, meta)
+    meta = {
+        **meta,
+        "seed": seed,
+        "outcome": info["outcome"],
+        "phantom_id": env.phantom.id,
+        "software_version": casog.__version__,
+    }
+    return Episode(
+        np.stack(wires),
+        np.asarray(actions, dtype=np.int64),
+        np.asarray(rewards, dtype=np.float32),
+        np.asarray(tips, dtype=np.float32),
+        np.asarray(torques, dtype=np.float32),
+        np.asarray(on_path, dtype=bool),
+        terminated,
+        truncated,
+        meta,
+    )
 
 
-def volunteer_episodes(seed: int = 0, phantom: Phantom | None = None,
-                       volunteers: tuple[Habits, ...] = VOLUNTEERS,
-                       deliveries: int = DELIVERIES_PER_VOLUNTEER, progress: bool = False) -> list[Episode]:
+def volunteer_episodes(
+    seed: int = 0,
+    phantom: Phantom | None = None,
+    volunteers: tuple[Habits, ...] = VOLUNTEERS,
+    deliveries: int = DELIVERIES_PER_VOLUNTEER,
+    progress: bool = False,
+) -> list[Episode]:
     """Each volunteer performs ``deliveries`` deliveries; seeds derive from ``seed``."""
     from tqdm import tqdm
 

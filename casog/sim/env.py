@@ -12,7 +12,16 @@ from gymnasium import spaces
 
 from casog.sim.actions import N_ACTIONS
 from casog.sim.phantom import Phantom
-from casog.sim.physics import Events, SimParams, WireState, reset_state, reward, tip_pixels, transition
+from casog.sim.physics import (
+    Events,
+    SimParams,
+    WireState,
+    reset_state,
+    reward,
+    tip_distance,
+    tip_pixels,
+    transition,
+)
 
 
 class GuidewireDeliveryEnv(gym.Env):
@@ -54,8 +63,13 @@ class GuidewireDeliveryEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
-    def __init__(self, phantom: Phantom | None = None, params: SimParams | None = None,
-                 render_mode: str | None = None, **param_overrides: Any):
+    def __init__(
+        self,
+        phantom: Phantom | None = None,
+        params: SimParams | None = None,
+        render_mode: str | None = None,
+        **param_overrides: Any,
+    ):
         self.phantom = phantom if phantom is not None else Phantom.default()
         self.params = replace(params or SimParams(), **param_overrides)
         self.render_mode = render_mode
@@ -73,17 +87,42 @@ class GuidewireDeliveryEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.state = reset_state(self.phantom, self.params, self.np_random)
-        if options and "tip_roll" in options:  # for tests and demonstrations of the ambiguity
-            self.state.tip_roll = self.state.motor_roll = float(options["tip_roll"])
+        options = options or {}
+        if "tip_node" in options or "tip_roll" in options:  # constructed situations (tests, figures)
+            self.place(
+                int(options.get("tip_node", self.state.tip)),
+                float(options.get("tip_roll", self.state.tip_roll)),
+            )
+        self._redraw()
+        self._outcome = ""
+        return self._obs(), self._info(self._still(), {})
+
+    def place(self, tip_node: int, tip_roll: float, motor_roll: float | None = None) -> np.ndarray:
+        """Put the tip at ``tip_node`` (the shaft on the tree path to it) with the given roll; returns
+        the observation. For constructed situations: tests, figures, demonstrations."""
+        s = self.state
+        s.tip, s.tip_roll = int(tip_node), float(tip_roll)
+        s.motor_roll = float(tip_roll if motor_roll is None else motor_roll)
+        s.pressure, s.carry = 0.0, 0.0
+        on = self.tree.on_path[s.tip]
+        # the reward telescopes from the last on-path distance; off the path that is where the tip left it
+        node = s.tip
+        while not self.tree.on_path[node]:
+            node = int(self.tree.parent[node])
+        s.last_on_path_distance = tip_distance(self.phantom, s.tip if on else node)
+        self._redraw()
+        return self._obs()
+
+    def _redraw(self) -> None:
         self._shaft[:] = 0
         node = self.state.tip
         while node >= 0:
             self._shaft[self.tree.pixel[node]] += 1
             node = int(self.tree.parent[node])
         self._tip_px = tip_pixels(self.phantom, self.params, self.state)
-        self._outcome = ""
-        ev = Events(0, False, False, False, False, 0.0, False, False, self.state.last_on_path_distance, 0.0)
-        return self._obs(), self._info(ev, {})
+
+    def _still(self) -> Events:
+        return Events(0, False, False, False, False, 0.0, False, False, self.state.last_on_path_distance, 0.0)
 
     def step(self, action):
         assert self.state is not None, "call reset() first"

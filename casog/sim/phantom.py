@@ -50,9 +50,15 @@ class Phantom:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_polylines(cls, pid: str, polylines: list[tuple[list[tuple[float, float]], float]],
-                       outset: tuple[float, float], target: tuple[float, float],
-                       shape: tuple[int, int] = (IMAGE_SIZE, IMAGE_SIZE), name: str = "") -> Phantom:
+    def from_polylines(
+        cls,
+        pid: str,
+        polylines: list[tuple[list[tuple[float, float]], float]],
+        outset: tuple[float, float],
+        target: tuple[float, float],
+        shape: tuple[int, int] = (IMAGE_SIZE, IMAGE_SIZE),
+        name: str = "",
+    ) -> Phantom:
         """Build from vessel polylines ``(points, radius)``; polylines join where they share a point."""
         nodes: list[tuple[float, float]] = []
         radius: list[float] = []
@@ -80,8 +86,16 @@ class Phantom:
         nodes_a = np.asarray(nodes, dtype=np.float32)
         rad = np.asarray(radius, dtype=np.float32)
         mask = rasterize(nodes_a, rad, shape)
-        return cls(pid, nodes_a, np.asarray(edges, dtype=np.int64), rad,
-                   _nearest_node(nodes_a, outset), _nearest_node(nodes_a, target), mask, name)
+        return cls(
+            pid,
+            nodes_a,
+            np.asarray(edges, dtype=np.int64),
+            rad,
+            _nearest_node(nodes_a, outset),
+            _nearest_node(nodes_a, target),
+            mask,
+            name,
+        )
 
     @classmethod
     def default(cls) -> Phantom:
@@ -106,8 +120,13 @@ class Phantom:
             # B3 right: branch to an open outlet at the right edge
             ([b3, (76.5, 55.0), (88.0, 47.0), (104.0, 42.0), (139.5, 38.0)], side),
         ]
-        return cls.from_polylines("default", polylines, outset=(70.0, 139.5), target=(33.5, 30.8),
-                                  name="default (paper Fig. 1 layout)")
+        return cls.from_polylines(
+            "default",
+            polylines,
+            outset=(70.0, 139.5),
+            target=(33.5, 30.8),
+            name="default (paper Fig. 1 layout)",
+        )
 
     @classmethod
     def generate(cls, seed: int, min_path: float = 110.0, max_path: float = 170.0) -> Phantom:
@@ -121,8 +140,13 @@ class Phantom:
         raise PhantomError(f"could not generate a phantom for seed {seed}")
 
     @classmethod
-    def from_mask(cls, png_path: str | os.PathLike, outset: tuple[float, float],
-                  target: tuple[float, float], pid: str | None = None) -> Phantom:
+    def from_mask(
+        cls,
+        png_path: str | os.PathLike,
+        outset: tuple[float, float],
+        target: tuple[float, float],
+        pid: str | None = None,
+    ) -> Phantom:
         """A phantom from a binary vessel-mask image (non-zero = vessel), by skeletonization.
 
         The skeleton's pixels become the centerline nodes (8-connected), radii come from the distance
@@ -162,8 +186,16 @@ class Phantom:
         edt = ndimage.distance_transform_edt(comp)
         radius = np.maximum(edt[ys, xs] - 0.5, 1.0).astype(np.float32)
         stem = Path(png_path).stem
-        return cls(pid or f"mask-{stem}", nodes, np.concatenate(edges).astype(np.int64), radius,
-                   _nearest_node(nodes, outset), _nearest_node(nodes, target), comp, name=stem)
+        return cls(
+            pid or f"mask-{stem}",
+            nodes,
+            np.concatenate(edges).astype(np.int64),
+            radius,
+            _nearest_node(nodes, outset),
+            _nearest_node(nodes, target),
+            comp,
+            name=stem,
+        )
 
     # ------------------------------------------------------------------ serialisation
     def to_json(self) -> dict:
@@ -193,8 +225,16 @@ class Phantom:
             raise PhantomError("inconsistent phantom graph (radius or edge indices)")
         if not (0 <= d["outset_node"] < n and 0 <= d["target_node"] < n):
             raise PhantomError("outset_node/target_node out of range")
-        return cls(str(d["id"]), nodes, edges, radius, int(d["outset_node"]), int(d["target_node"]),
-                   vessel_mask.astype(bool), str(d.get("name", "")))
+        return cls(
+            str(d["id"]),
+            nodes,
+            edges,
+            radius,
+            int(d["outset_node"]),
+            int(d["target_node"]),
+            vessel_mask.astype(bool),
+            str(d.get("name", "")),
+        )
 
     def save(self, folder: str | os.PathLike) -> Path:
         """Write ``<folder>/<id>.json`` (graph) and ``<folder>/<id>.png`` (vessel mask), atomically."""
@@ -349,16 +389,29 @@ def _prune_spurs(skel: np.ndarray, min_len: int) -> np.ndarray:
             branch = [(y, x)]
             cy, cx = y, x
             while len(branch) <= min_len:
-                nbrs = [(cy + dy, cx + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-                        if (dy or dx) and 0 <= cy + dy < skel.shape[0] and 0 <= cx + dx < skel.shape[1]
-                        and skel[cy + dy, cx + dx] and (cy + dy, cx + dx) not in branch]
+                nbrs = [
+                    (cy + dy, cx + dx)
+                    for dy in (-1, 0, 1)
+                    for dx in (-1, 0, 1)
+                    if (dy or dx)
+                    and 0 <= cy + dy < skel.shape[0]
+                    and 0 <= cx + dx < skel.shape[1]
+                    and skel[cy + dy, cx + dx]
+                    and (cy + dy, cx + dx) not in branch
+                ]
                 if len(nbrs) != 1:
                     break
                 cy, cx = nbrs[0]
                 branch.append((cy, cx))
-            n_nb = sum(1 for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-                       if (dy or dx) and 0 <= cy + dy < skel.shape[0] and 0 <= cx + dx < skel.shape[1]
-                       and skel[cy + dy, cx + dx])
+            n_nb = sum(
+                1
+                for dy in (-1, 0, 1)
+                for dx in (-1, 0, 1)
+                if (dy or dx)
+                and 0 <= cy + dy < skel.shape[0]
+                and 0 <= cx + dx < skel.shape[1]
+                and skel[cy + dy, cx + dx]
+            )
             if len(branch) <= min_len and n_nb >= 3:  # a short spur off a junction
                 for by, bx in branch[:-1]:
                     skel[by, bx] = False
@@ -441,8 +494,18 @@ class Tree:
                 child_angle[v] = np.asarray(angles)
         xi = np.clip(np.round(x).astype(np.int64), 0, w - 1)
         yi = np.clip(np.round(y).astype(np.int64), 0, h - 1)
-        return cls(parent, children, depth, heading, cum_turn, on_path, np.asarray(path), outlet,
-                   child_angle, yi * w + xi)
+        return cls(
+            parent,
+            children,
+            depth,
+            heading,
+            cum_turn,
+            on_path,
+            np.asarray(path),
+            outlet,
+            child_angle,
+            yi * w + xi,
+        )
 
 
 def _wrap(a: float) -> float:
@@ -508,7 +571,7 @@ def _random_tree(rng: np.random.Generator, pid: str) -> Phantom | None:
     junction_px = np.zeros(ph.shape, dtype=bool)
     yy, xx = np.mgrid[: ph.shape[0], : ph.shape[1]]
     for pts, _ in polylines:
-        junction_px |= (xx - pts[0][0]) ** 2 + (yy - pts[0][1]) ** 2 <= 12 ** 2
+        junction_px |= (xx - pts[0][0]) ** 2 + (yy - pts[0][1]) ** 2 <= 12**2
     if (count[~junction_px] > 1).any():
         return None
     try:

@@ -127,12 +127,17 @@ def deflection(params: SimParams, roll: float) -> float:
 
 def backlash(params: SimParams, tree: Tree, node: int) -> float:
     """Dead band (rad) of the roll transmission with the tip at ``node``."""
-    return math.radians(params.backlash_deg + params.backlash_per_100px_deg * tree.depth[node] / 100.0
-                        + params.backlash_per_rad_deg * tree.cum_turn[node])
+    return math.radians(
+        params.backlash_deg
+        + params.backlash_per_100px_deg * tree.depth[node] / 100.0
+        + params.backlash_per_rad_deg * tree.cum_turn[node]
+    )
 
 
 def friction(params: SimParams, tree: Tree, node: int) -> float:
-    return params.friction_per_100px * tree.depth[node] / 100.0 + params.friction_per_rad * tree.cum_turn[node]
+    return (
+        params.friction_per_100px * tree.depth[node] / 100.0 + params.friction_per_rad * tree.cum_turn[node]
+    )
 
 
 def tip_distance(phantom: Phantom, node: int) -> float:
@@ -162,7 +167,9 @@ def _rotate(params: SimParams, tree: Tree, s: WireState, dmotor: float) -> None:
         s.tip_roll += lag + band
 
 
-def choose_child(params: SimParams, tree: Tree, node: int, roll: float, rng: np.random.Generator) -> int | None:
+def choose_child(
+    params: SimParams, tree: Tree, node: int, roll: float, rng: np.random.Generator
+) -> int | None:
     """The child a tip with roll φ enters at ``node``; None when it meets the carina (blocked)."""
     kids = tree.children[node]
     if len(kids) == 1:
@@ -175,14 +182,17 @@ def choose_child(params: SimParams, tree: Tree, node: int, roll: float, rng: np.
     return kids[int(order[0])]
 
 
-def transition(phantom: Phantom, params: SimParams, state: WireState, action: int,
-               rng: np.random.Generator) -> tuple[WireState, Events]:
+def transition(
+    phantom: Phantom, params: SimParams, state: WireState, action: int, rng: np.random.Generator
+) -> tuple[WireState, Events]:
     """Apply one 0.5 s action; returns the new state and what happened."""
     tree = phantom.tree
     a = ACTIONS[action]
     s = replace(state, steps=state.steps + 1)
     was_on_path = bool(tree.on_path[s.tip])
-    rot_total = math.radians(params.fast_rotation_deg if a.fast else params.slow_rotation_deg) * np.sign(a.rotation)
+    rot_total = math.radians(params.fast_rotation_deg if a.fast else params.slow_rotation_deg) * np.sign(
+        a.rotation
+    )
     travel = s.carry + params.translation_px
     n = int(travel)
     s.carry = travel - n
@@ -221,8 +231,18 @@ def transition(phantom: Phantom, params: SimParams, state: WireState, action: in
     tx, ty = phantom.nodes[s.tip]
     gx, gy = phantom.nodes[phantom.target_node]
     success = on_path and math.hypot(tx - gx, ty - gy) <= params.success_radius_px
-    return s, Events(moved, blocked, was_on_path and not on_path, (not was_on_path) and on_path, exited,
-                     torque, torque > params.torque_limit, success, dist, progress)
+    return s, Events(
+        moved,
+        blocked,
+        was_on_path and not on_path,
+        (not was_on_path) and on_path,
+        exited,
+        torque,
+        torque > params.torque_limit,
+        success,
+        dist,
+        progress,
+    )
 
 
 def reward(params: SimParams, ev: Events) -> dict[str, float]:

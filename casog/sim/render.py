@@ -16,13 +16,18 @@ NOISE_SIGMA = 6.0  # sensor noise (grey levels)
 BLUR_SIGMA = 0.6  # optics (px at 140 px scale)
 
 
-def camera_frame(vessel: np.ndarray, wire: np.ndarray, rng: np.random.Generator | None = None,
-                 scale: int = 1) -> np.ndarray:
+def camera_frame(
+    vessel: np.ndarray, wire: np.ndarray, rng: np.random.Generator | None = None, scale: int = 1
+) -> np.ndarray:
     """(H·scale, W·scale, 3) uint8 RGB frame from the two (H, W) masks."""
     rng = rng if rng is not None else np.random.default_rng(0)
     if scale != 1:
-        vessel = cv2.resize(vessel.astype(np.uint8), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) > 0
-        wire = cv2.resize(wire.astype(np.uint8), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) > 0
+        vessel = (
+            cv2.resize(vessel.astype(np.uint8), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) > 0
+        )
+        wire = (
+            cv2.resize(wire.astype(np.uint8), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) > 0
+        )
     h, w = vessel.shape
     img = np.empty((h, w, 3), dtype=np.float32)
     img[:] = BACKGROUND
