@@ -1,0 +1,177 @@
+"""Evaluation as in the paper's "Results": N deliveries per seed in the simulator, over several seeds.
+
+For each seed: success rate; backward steps (number of backward translations in a *successful*
+delivery) mean and standard deviation over the successful deliveries; episode reward mean and
+standard deviation over all deliveries. The table reports each per-seed figure as mean ± std over the
+seeds (so "Backward Steps STD 12.51 ± 2.14" is the across-seed spread of the within-seed STD). The
+"Human" row comes from the dataset itself, without a spread (paper: six deliveries per volunteer are
+too few).
+
+All N deliveries of a seed run in lockstep, so the policy sees one batch per time step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from casog.data.episode import Episode
+from casog.data.stats import episode_stats
+from casog.sim.actions import ACTIONS
+from casog.sim.env import GuidewireDeliveryEnv
+from casog.sim.phantom import Phantom
+from casog.sim.physics import SimParams
+
+BatchPolicy = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray]
+"""(obs (N,2,H,W), prev_obs (N,2,H,W) | None, prev_action (N,) | None) -> actions (N,)."""
+
+_BACK = np.array([a.translation < 0 for a in ACTIONS])
+
+
+@dataclass(frozen=True)
+class Delivery:
+    seed: int
+    success: bool
+    outcome: str
+    steps: int
+    backward_steps: int
+    reward: float
+
+
+@dataclass(frozen=True)
+class SeedResult:
+    seed: int
+    success_rate: float
+    backward_mean: float  # over successful deliveries (nan when none succeeded)
+    backward_std: float
+    reward_mean: float
+    reward_std: float
+    deliveries: list[Delivery] = field(default_factory=list, repr=False)
+
+
+def run_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | None = None,
+                   params: SimParams | None = None) -> list[Delivery]:
+    """``n`` deliveries from the env's random initial states (seeded ``seed``), the policy batched."""
+    phantom = phantom or Phantom.default()
+    envs = [GuidewireDeliveryEnv(phantom, params) for _ in range(n)]
+    seeds = np.random.SeedSequence(seed).generate_state(n)
+    obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
+    prev_obs = obs.copy()
+    prev_action = np.full(n, -1, dtype=np.int64)  # −1: the start token
+    active = np.ones(n, dtype=bool)
+    rewards = np.zeros(n)
+    steps = np.zeros(n, dtype=np.int64)
+    backward = np.zeros(n, dtype=np.int64)
+    outcome = [""] * n
+    first = True
+    while active.any():
+        idx = np.flatnonzero(active)
+        a = np.asarray(act(obs[idx], None if first else prev_obs[idx], None if first else prev_action[idx]))
+        first = False
+        for j, i in enumerate(idx):
+            o, r, term, trunc, info = envs[i].step(int(a[j]))
+            prev_obs[i], obs[i], prev_action[i] = obs[i], o, a[j]
+            rewards[i] += r
+            steps[i] += 1
+            backward[i] += int(_BACK[a[j]])
+            if term or trunc:
+                active[i] = False
+                outcome[i] = info["outcome"]
+    return [Delivery(seed, outcome[i] == "success", outcome[i], int(steps[i]), int(backward[i]), float(rewards[i]))
+            for i in range(n)]
+
+
+def summarise_seed(seed: int, deliveries: list[Delivery]) -> SeedResult:
+    ok = [d.backward_steps for d in deliveries if d.success]
+    rew = [d.reward for d in deliveries]
+    return SeedResult(seed, float(np.mean([d.success for d in deliveries])),
+                      float(np.mean(ok)) if ok else math.nan, float(np.std(ok)) if ok else math.nan,
+                      float(np.mean(rew)), float(np.std(rew)), deliveries)
+
+
+def evaluate(act: BatchPolicy, n: int = 50, seeds: Sequence[int] = (0, 1, 2), phantom: Phantom | None = None,
+             params: SimParams | None = None) -> list[SeedResult]:
+    return [summarise_seed(s, run_deliveries(act, n, s, phantom, params)) for s in seeds]
+
+
+def evaluate_model(model_dir: str, n: int = 50, seeds: Sequence[int] = (0, 1, 2), device: str = "cpu",
+                   phantom: Phantom | None = None) -> list[SeedResult]:
+    """Evaluate a trained model folder (greedy actions, as in deterministic evaluation)."""
+    from casog.train.policy import Policy
+
+    policy = Policy.load(model_dir, device=device)
+    return evaluate(lambda o, po, pa: policy.act_batch(o, po, pa)[0], n, seeds, phantom)
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One row of the paper's table "Performance of CASOG and baselines" (mean, std over seeds)."""
+
+    method: str
+    success: tuple[float, float]
+    backward_mean: tuple[float, float]
+    backward_std: tuple[float, float]
+    reward_mean: tuple[float, float]
+    reward_std: tuple[float, float]
+    hours: tuple[float, float] | None = None
+    seeds: int = 0
+
+
+def _ms(values: list[float]) -> tuple[float, float]:
+    v = [x for x in values if not math.isnan(x)]
+    return (float(np.mean(v)), float(np.std(v))) if v else (math.nan, math.nan)
+
+
+def table_row(method: str, results: list[SeedResult], hours: list[float] | None = None) -> TableRow:
+    return TableRow(method, _ms([r.success_rate for r in results]), _ms([r.backward_mean for r in results]),
+                    _ms([r.backward_std for r in results]), _ms([r.reward_mean for r in results]),
+                    _ms([r.reward_std for r in results]), _ms(hours) if hours else None, len(results))
+
+
+def human_row(episodes: list[Episode]) -> TableRow:
+    """The "Human" row from the demonstrations themselves (no spread over seeds)."""
+    stats = [episode_stats(e) for e in episodes]
+    ok = [s.backward_steps for s in stats if s.success]
+    rew = [s.reward for s in stats]
+    nan = math.nan
+    return TableRow("Human", (float(np.mean([s.success for s in stats])), nan),
+                    (float(np.mean(ok)) if ok else nan, nan), (float(np.std(ok)) if ok else nan, nan),
+                    (float(np.mean(rew)), nan), (float(np.std(rew)), nan), None, 0)
+
+
+def _cell(v: tuple[float, float] | None, pct: bool = False) -> str:
+    if v is None or math.isnan(v[0]):
+        return "\\"
+    m, s = (100 * v[0], 100 * v[1]) if pct else v
+    unit = "%" if pct else ""
+    return f"{m:.2f}{unit}" if math.isnan(s) else f"{m:.2f}{unit} ± {s:.2f}{unit}"
+
+
+def format_results(rows: list[TableRow]) -> str:
+    """Markdown in the paper's layout."""
+    lines = ["| Method | Success rate | Backward steps mean | Backward steps STD | Episode reward mean | "
+             "Episode reward STD | Time/hours |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.method} | {_cell(r.success, True)} | {_cell(r.backward_mean)} | {_cell(r.backward_std)} | "
+                     f"{_cell(r.reward_mean)} | {_cell(r.reward_std)} | {_cell(r.hours)} |")
+    return "\n".join(lines)
+
+
+def results_csv(rows: list[TableRow]) -> str:
+    cols = ["method", "success_mean", "success_std", "backward_mean_mean", "backward_mean_std",
+            "backward_std_mean", "backward_std_std", "reward_mean_mean", "reward_mean_std",
+            "reward_std_mean", "reward_std_std", "hours_mean", "hours_std", "seeds"]
+    out = [",".join(cols)]
+    for r in rows:
+        h = r.hours or (math.nan, math.nan)
+        vals = [r.method, *r.success, *r.backward_mean, *r.backward_std, *r.reward_mean, *r.reward_std, *h, r.seeds]
+        out.append(",".join(str(v) if isinstance(v, str | int) else f"{v:.6g}" for v in vals))
+    return "\n".join(out) + "\n"
+
+
+def seed_results_json(results: list[SeedResult]) -> str:
+    return json.dumps([asdict(r) for r in results], indent=1)

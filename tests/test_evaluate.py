@@ -1,0 +1,73 @@
+"""The evaluation protocol on policies whose outcome is known, and the Human row on hand-made episodes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from casog.data.episode import Episode
+from casog.evaluate import evaluate, format_results, human_row, results_csv, run_deliveries, table_row
+from casog.sim.actions import action_index
+
+
+def always(a):
+    return lambda obs, prev_obs, prev_action: np.full(len(obs), a)
+
+
+def test_always_forward_fails_at_the_triple_bifurcation():
+    deliveries = run_deliveries(always(action_index(1, 0)), n=6, seed=0)
+    assert len(deliveries) == 6
+    assert all(d.backward_steps == 0 for d in deliveries)
+    assert all(d.outcome in {"success", "torque", "exit", "truncated"} for d in deliveries)
+    assert not all(d.success for d in deliveries)
+
+
+def test_always_backward_truncates_and_is_reproducible():
+    res = evaluate(always(action_index(-1, 0)), n=4, seeds=(0, 1))
+    assert [r.success_rate for r in res] == [0.0, 0.0]
+    assert all(d.outcome == "truncated" and d.steps == 200 for r in res for d in r.deliveries)
+    assert math.isnan(res[0].backward_mean)
+    again = evaluate(always(action_index(-1, 0)), n=4, seeds=(0, 1))
+    assert [d.reward for d in res[0].deliveries] == [d.reward for d in again[0].deliveries]
+
+
+def test_first_step_gets_no_previous_observation():
+    calls = []
+
+    def policy(obs, prev_obs, prev_action):
+        calls.append((prev_obs is None, prev_action is None))
+        return np.full(len(obs), action_index(-1, 0))
+
+    run_deliveries(policy, n=2, seed=0)
+    assert calls[0] == (True, True) and all(c == (False, False) for c in calls[1:])
+
+
+def _ep(actions, success, reward):
+    t = len(actions)
+    r = np.zeros(t, dtype=np.float32)
+    r[-1] = reward
+    return Episode(np.zeros((t + 1, 4, 4), bool), np.asarray(actions), r, np.zeros((t + 1, 2), np.float32),
+                   np.zeros(t + 1, np.float32), np.ones(t + 1, bool), True, False,
+                   {"operator_id": "V", "phantom_id": "p", "outcome": "success" if success else "torque"})
+
+
+def test_human_row_hand_computed():
+    b, f = action_index(-1, 0), action_index(1, 0)
+    eps = [_ep([f, b, b, f], True, 120.0), _ep([f, b, f, b, b, b], True, 130.0), _ep([b, f], False, -50.0)]
+    row = human_row(eps)
+    assert row.success[0] == pytest.approx(2 / 3)
+    assert row.backward_mean[0] == pytest.approx(3.0)  # (2 + 4) / 2, failures excluded
+    assert row.backward_std[0] == pytest.approx(1.0)
+    assert row.reward_mean[0] == pytest.approx(200 / 3)
+    text = format_results([row])
+    assert "66.67%" in text and "| Human |" in text
+    assert results_csv([row]).splitlines()[1].startswith("Human,0.666667")
+
+
+def test_table_row_mean_and_std_over_seeds():
+    res = evaluate(always(action_index(-1, 0)), n=2, seeds=(0, 1, 2))
+    row = table_row("back", res, hours=[1.0, 2.0, 3.0])
+    assert row.seeds == 3 and row.success == (0.0, 0.0)
+    assert row.hours[0] == pytest.approx(2.0) and row.hours[1] == pytest.approx(np.std([1, 2, 3]))
