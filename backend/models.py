@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Optional
+from typing import Any
 
 from sqlalchemy import (
     JSON,
@@ -67,7 +67,7 @@ class ApiToken(Base):
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     prefix: Mapped[str] = mapped_column(String(12))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-    last_used_at: Mapped[Optional[dt.datetime]]
+    last_used_at: Mapped[dt.datetime | None]
     revoked: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
@@ -75,8 +75,8 @@ class Operator(Base):
     __tablename__ = "operators"
     id: Mapped[int] = mapped_column(primary_key=True)
     anon_id: Mapped[str] = mapped_column(String(100), unique=True)
-    display_name: Mapped[Optional[str]] = mapped_column(String(200))
-    experience: Mapped[Optional[str]] = mapped_column(Text)
+    display_name: Mapped[str | None] = mapped_column(String(200))
+    experience: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
@@ -108,9 +108,9 @@ class DemoSession(Base):
     operator_id: Mapped[int] = mapped_column(ForeignKey("operators.id"), index=True)
     phantom_id: Mapped[str] = mapped_column(ForeignKey("phantoms.id"), index=True)
     date: Mapped[dt.date] = mapped_column(Date)
-    robot: Mapped[Optional[str]] = mapped_column(String(200))
-    device: Mapped[Optional[str]] = mapped_column(String(200))
-    notes: Mapped[Optional[str]] = mapped_column(Text)
+    robot: Mapped[str | None] = mapped_column(String(200))
+    device: Mapped[str | None] = mapped_column(String(200))
+    notes: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     operator: Mapped[Operator] = relationship()
@@ -140,7 +140,7 @@ class Episode(Base):
     truncated: Mapped[bool] = mapped_column(Boolean)
     height: Mapped[int] = mapped_column(Integer)
     width: Mapped[int] = mapped_column(Integer)
-    notes: Mapped[Optional[str]] = mapped_column(Text)
+    notes: Mapped[str | None] = mapped_column(Text)
     meta: Mapped[dict[str, Any]]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
@@ -161,8 +161,8 @@ class Step(Base):
     __tablename__ = "steps"
     episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True)
     t: Mapped[int] = mapped_column(Integer, primary_key=True)
-    action: Mapped[Optional[int]] = mapped_column(Integer)
-    reward: Mapped[Optional[float]] = mapped_column(Float)
+    action: Mapped[int | None] = mapped_column(Integer)
+    reward: Mapped[float | None] = mapped_column(Float)
     tip_x: Mapped[float] = mapped_column(Float)
     tip_y: Mapped[float] = mapped_column(Float)
     torque: Mapped[float] = mapped_column(Float)
@@ -181,9 +181,9 @@ class Dataset(Base):
     __tablename__ = "datasets"
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
-    description: Mapped[Optional[str]] = mapped_column(Text)
+    description: Mapped[str | None] = mapped_column(Text)
     filter: Mapped[dict[str, Any]]
-    frozen_at: Mapped[Optional[dt.datetime]]
+    frozen_at: Mapped[dt.datetime | None]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     episodes: Mapped[list[Episode]] = relationship(secondary="dataset_episodes", order_by="Episode.id")
@@ -200,21 +200,21 @@ class TrainingJob(Base):
     overrides: Mapped[dict[str, Any]]
     seed: Mapped[int] = mapped_column(Integer)
     status: Mapped[str] = mapped_column(String(20), index=True)  # queued running succeeded failed canceled
-    stage: Mapped[Optional[str]] = mapped_column(String(40))  # training evaluating td
+    stage: Mapped[str | None] = mapped_column(String(40))  # training evaluating td
     progress: Mapped[float] = mapped_column(Float, default=0.0)
     current_step: Mapped[int] = mapped_column(Integer, default=0)
-    total_steps: Mapped[Optional[int]] = mapped_column(Integer)
+    total_steps: Mapped[int | None] = mapped_column(Integer)
     metrics: Mapped[list[Any]]
     """History: one dict per logged training step (as the trainer writes it)."""
-    heartbeat_at: Mapped[Optional[dt.datetime]]
-    worker: Mapped[Optional[str]] = mapped_column(String(200))
+    heartbeat_at: Mapped[dt.datetime | None]
+    worker: Mapped[str | None] = mapped_column(String(200))
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
-    error: Mapped[Optional[str]] = mapped_column(Text)
-    log_tail: Mapped[Optional[str]] = mapped_column(Text)
+    error: Mapped[str | None] = mapped_column(Text)
+    log_tail: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-    started_at: Mapped[Optional[dt.datetime]]
-    finished_at: Mapped[Optional[dt.datetime]]
+    started_at: Mapped[dt.datetime | None]
+    finished_at: Mapped[dt.datetime | None]
 
     dataset: Mapped[Dataset] = relationship()
 
@@ -228,13 +228,13 @@ class Model(Base):
     name: Mapped[str] = mapped_column(String(100))
     version: Mapped[int] = mapped_column(Integer)
     algorithm: Mapped[str] = mapped_column(String(40))
-    job_id: Mapped[Optional[int]] = mapped_column(ForeignKey("training_jobs.id"), unique=True)
-    dataset_id: Mapped[Optional[int]] = mapped_column(ForeignKey("datasets.id"))
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("training_jobs.id"), unique=True)
+    dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"))
     checkpoint_blob: Mapped[str] = mapped_column(String(64))
     config_blob: Mapped[str] = mapped_column(String(64))
     config: Mapped[dict[str, Any]]
     metrics: Mapped[dict[str, Any]]
-    training_hours: Mapped[Optional[float]] = mapped_column(Float)
+    training_hours: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     evaluations: Mapped[list[Evaluation]] = relationship(back_populates="model", order_by="Evaluation.id")
@@ -249,11 +249,11 @@ class Evaluation(Base):
     n_episodes: Mapped[int] = mapped_column(Integer)
     seeds: Mapped[list[Any]]
     success_rate: Mapped[float] = mapped_column(Float)
-    backward_steps_mean: Mapped[Optional[float]] = mapped_column(Float)
-    backward_steps_std: Mapped[Optional[float]] = mapped_column(Float)
+    backward_steps_mean: Mapped[float | None] = mapped_column(Float)
+    backward_steps_std: Mapped[float | None] = mapped_column(Float)
     episode_reward_mean: Mapped[float] = mapped_column(Float)
     episode_reward_std: Mapped[float] = mapped_column(Float)
-    training_hours: Mapped[Optional[float]] = mapped_column(Float)
+    training_hours: Mapped[float | None] = mapped_column(Float)
     details: Mapped[dict[str, Any]]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
@@ -287,15 +287,15 @@ class PolicySession(Base):
 
     __tablename__ = "policy_sessions"
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
-    phantom_id: Mapped[Optional[str]] = mapped_column(ForeignKey("phantoms.id"))
-    robot: Mapped[Optional[str]] = mapped_column(String(200))
-    notes: Mapped[Optional[str]] = mapped_column(Text)
+    phantom_id: Mapped[str | None] = mapped_column(ForeignKey("phantoms.id"))
+    robot: Mapped[str | None] = mapped_column(String(200))
+    notes: Mapped[str | None] = mapped_column(Text)
     status: Mapped[str] = mapped_column(String(20), default="open")  # open closed
-    outcome: Mapped[Optional[str]] = mapped_column(String(20))
+    outcome: Mapped[str | None] = mapped_column(String(20))
     n_steps: Mapped[int] = mapped_column(Integer, default=0)
-    episode_id: Mapped[Optional[int]] = mapped_column(ForeignKey("episodes.id"))
+    episode_id: Mapped[int | None] = mapped_column(ForeignKey("episodes.id"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
-    closed_at: Mapped[Optional[dt.datetime]]
+    closed_at: Mapped[dt.datetime | None]
 
 
 class PolicyStep(Base):
@@ -305,7 +305,7 @@ class PolicyStep(Base):
     session_id: Mapped[str] = mapped_column(ForeignKey("policy_sessions.id", ondelete="CASCADE"),
                                             primary_key=True)
     t: Mapped[int] = mapped_column(Integer, primary_key=True)
-    model_id: Mapped[Optional[int]] = mapped_column(ForeignKey("models.id"))
+    model_id: Mapped[int | None] = mapped_column(ForeignKey("models.id"))
     action: Mapped[int] = mapped_column(Integer)
     probs: Mapped[list[Any]]
     torque: Mapped[float] = mapped_column(Float)
@@ -314,7 +314,7 @@ class PolicyStep(Base):
     width: Mapped[int] = mapped_column(Integer)
     vessel_packed: Mapped[bytes] = mapped_column(LargeBinary)
     wire_packed: Mapped[bytes] = mapped_column(LargeBinary)
-    tip_x: Mapped[Optional[float]] = mapped_column(Float)
-    tip_y: Mapped[Optional[float]] = mapped_column(Float)
+    tip_x: Mapped[float | None] = mapped_column(Float)
+    tip_y: Mapped[float | None] = mapped_column(Float)
     server_ms: Mapped[float] = mapped_column(Float)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 ALGORITHMS = ("casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain")
 Algorithm = Literal["casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain"]
@@ -107,6 +107,11 @@ class EpisodePublic(Public):
     truncated: bool
     flags: list[str] = []
     notes: str | None
+
+    @field_validator("flags", mode="before")
+    @classmethod
+    def _flag_names(cls, v: list) -> list[str]:
+        return [getattr(f, "flag", f) for f in v]
 
 
 class SessionPublic(Public):

@@ -52,16 +52,18 @@ class Settings(BaseSettings):
     max_frame_bytes: int = 8 * 1024 * 1024
 
     trainer_command: list[str] = Field(default_factory=list)
-    """The ``casog`` CLI the worker runs (``train``, ``eval``, ``td`` sub-commands); default
-    ``[python, -m, casog.cli]``. Tests pass a fake trainer executable here."""
+    """The executable the worker runs with ``train``/``eval``/``td`` sub-commands (contract in
+    ``backend/trainer_cli.py``); default ``[python, -m, backend.trainer_cli]``. Tests pass a fake here."""
     heartbeat_interval_s: float = 2.0
     stale_after_s: float = 60.0
     """A running job whose heartbeat is older than this is taken as dead and re-queued (resumed)."""
+    maintenance_every_s: float = 5.0
+    """How often a consumer looks for stale jobs and for blobs of killed uploads."""
     max_attempts: int = 3
     eval_episodes: int = 50
     eval_seeds: list[int] = Field(default_factory=lambda: [0])
 
-    policy_loader: str = "backend.policy_loader:load_policy"
+    policy_loader: str = "casog.train.policy:load_policy"
     """``module:function`` taking a model folder and returning an object with
     ``act(obs, prev_obs, prev_action) -> (action, probs)``."""
     torque_threshold: float = 0.8
@@ -79,7 +81,7 @@ class Settings(BaseSettings):
 
     @property
     def resolved_trainer_command(self) -> list[str]:
-        return self.trainer_command or [sys.executable, "-m", "casog.cli"]
+        return self.trainer_command or [sys.executable, "-m", "backend.trainer_cli"]
 
     @property
     def is_sqlite(self) -> bool:

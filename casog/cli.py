@@ -16,6 +16,9 @@ app = typer.Typer(
 # Each module registers its commands; the order is the order of `casog --help`.
 COMMAND_MODULES = (
     "casog.commands.dataset",
+    "casog.commands.evaluate",
+    "casog.commands.serve",
+    "casog.commands.train",
 )
 
 for _name in COMMAND_MODULES:

@@ -183,16 +183,20 @@ def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, pad: int) -> torch.Tens
 
     Needs |δ| < pad. Implemented with ``grid_sample`` on the replicate-padded map (as official
     A-LIX): the sampling point of output pixel (h, w) is padded pixel (h + pad + δ_h, w + pad + δ_w),
-    whose normalised coordinate under ``align_corners=False`` is (2·x + 1)/size − 1.
+    whose normalised coordinate under ``align_corners=False`` is (2·x + 1)/size − 1. Returns float32
+    (float64 for float64 input); the next conv casts back under autocast.
     """
     b, _, h, w = z.shape
-    zp = F.pad(z, (pad, pad, pad, pad), mode="replicate")
+    # Sampling coordinates and weights in float32 (float64 for float64 input): a bf16 grid would place
+    # the samples up to ~0.15 pixel off. Under autocast grid_sample runs in float32 anyway.
+    gdt = torch.float64 if z.dtype == torch.float64 else torch.float32
+    zp = F.pad(z.to(gdt), (pad, pad, pad, pad), mode="replicate")
     hp, wp = h + 2 * pad, w + 2 * pad
-    shift = shift.to(torch.float32)
-    ys = (2 * (torch.arange(h, device=z.device, dtype=torch.float32) + pad + shift[0]) + 1) / hp - 1
-    xs = (2 * (torch.arange(w, device=z.device, dtype=torch.float32) + pad + shift[1]) + 1) / wp - 1
+    shift = shift.to(gdt)
+    ys = (2 * (torch.arange(h, device=z.device, dtype=gdt) + pad + shift[0]) + 1) / hp - 1
+    xs = (2 * (torch.arange(w, device=z.device, dtype=gdt) + pad + shift[1]) + 1) / wp - 1
     grid = torch.stack(torch.broadcast_tensors(xs[None, :], ys[:, None]), dim=-1)  # (H, W, 2) as (x, y)
-    grid = grid.to(zp.dtype).unsqueeze(0).expand(b, h, w, 2)
+    grid = grid.unsqueeze(0).expand(b, h, w, 2)
     return F.grid_sample(zp, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
@@ -283,7 +287,11 @@ class CasogNet(nn.Module):
 
     def preprocess(self, obs: torch.Tensor, prev_obs: torch.Tensor) -> torch.Tensor:
         """Two (B, 2, H, W) binary observations (any dtype) → (B, 4, H/k, W/k) float network input."""
-        x = torch.cat([obs, prev_obs], dim=1).float()
+        return self.prepare(torch.cat([obs, prev_obs], dim=1))
+
+    def prepare(self, x: torch.Tensor) -> torch.Tensor:
+        """Binary image channels (B, C, H, W), any dtype → float, max-pooled by ``downsample``."""
+        x = x.float()
         if self.cfg.downsample > 1:
             x = F.max_pool2d(x, self.cfg.downsample)
         return x
@@ -297,10 +305,6 @@ class CasogNet(nn.Module):
 
     def q_values(self, feat: torch.Tensor) -> torch.Tensor:
         return self.q(feat)  # (E, B, 10)
-
-    def encoder_and_q(self) -> list[nn.Parameter]:
-        """The "Q-function" parameters that the target Q̄ averages: encoder convs and Q head (not S)."""
-        return [p for n, p in self.named_parameters() if not n.startswith("policy.") and "shift_param" not in n]
 
 
 @dataclass

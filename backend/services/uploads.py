@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 
 from backend import models
 from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
-from backend.errors import Conflict, InvalidInput, TooLarge
+from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas import OperatorCreate, SessionCreate
 from casog.data.episode import Episode, EpisodeFormatError, episode_from_npz
 from casog.sim.actions import ACTIONS
@@ -210,3 +210,14 @@ def _episode_date(checked: list[_Checked]) -> dt.date | None:
         return dt.date.fromisoformat(str(raw)[:10]) if raw else None
     except ValueError:
         return None
+
+
+def list_sessions(db: Session, limit: int, offset: int) -> list[models.DemoSession]:
+    return list(db.scalars(select(models.DemoSession).order_by(models.DemoSession.id).limit(limit).offset(offset)))
+
+
+def get_session(db: Session, session_id: int) -> models.DemoSession:
+    s = db.get(models.DemoSession, session_id)
+    if s is None:
+        raise NotFound(f"session {session_id} not found")
+    return s

@@ -1,0 +1,61 @@
+"""Dependencies as types: a route reads ``def f(db: SessionDep, rt: RuntimeDep, _: WriteAccess)``."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from backend import models
+from backend.errors import Unauthorized
+from backend.runtime import Runtime
+from backend.services import tokens
+from backend.services.uploads import Limits
+from backend.settings import Settings
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def get_settings_dep(rt: RuntimeDep) -> Settings:
+    return rt.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+
+
+def get_db(rt: RuntimeDep) -> Iterator[Session]:
+    with rt.sessions() as db:
+        yield db
+
+
+SessionDep = Annotated[Session, Depends(get_db)]
+
+_bearer = HTTPBearer(auto_error=False, description="an API token: `Authorization: Bearer casog_...`")
+
+
+def require_token(db: SessionDep, settings: SettingsDep,
+                  cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> models.ApiToken | None:
+    """The caller's token; required when ``CASOG_REQUIRE_AUTH`` (always outside development)."""
+    if cred is None:
+        if settings.require_auth:
+            raise Unauthorized("this endpoint needs an API token (Authorization: Bearer ...)")
+        return None
+    return tokens.authenticate(db, cred.credentials)
+
+
+WriteAccess = Annotated[models.ApiToken | None, Depends(require_token)]
+
+
+def get_limits(settings: SettingsDep) -> Limits:
+    return Limits(settings.max_episode_bytes, settings.max_files_per_upload, settings.max_upload_bytes)
+
+
+LimitsDep = Annotated[Limits, Depends(get_limits)]

@@ -1,0 +1,74 @@
+"""Reviewing episodes: filter and page, per-step data, frames, raw arrays, flags and notes."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Response
+
+from backend import models
+from backend.api.deps import RuntimeDep, SessionDep
+from backend.schemas import EpisodeAnnotate, EpisodeDetail, EpisodeFilter, EpisodePublic, Page, StepPublic
+from backend.services import episodes
+from casog.sim.actions import ACTION_NAMES
+
+router = APIRouter(prefix="/episodes", tags=["episodes"])
+
+
+def episode_filter(operator: str | None = None, phantom: str | None = None, outcome: str | None = None,
+                   success: bool | None = None, date_from: dt.date | None = None, date_to: dt.date | None = None,
+                   flag: str | None = None, unflagged: bool | None = None, min_length: int | None = None,
+                   max_length: int | None = None, session_id: int | None = None,
+                   kind: str | None = Query("demonstration", description="demonstration | autonomous | all"),
+                   ) -> EpisodeFilter:
+    return EpisodeFilter(operator=operator, phantom=phantom, outcome=outcome, success=success, date_from=date_from,
+                         date_to=date_to, flag=flag, unflagged=unflagged, min_length=min_length,
+                         max_length=max_length, session_id=session_id, kind=None if kind == "all" else kind)
+
+
+FilterDep = Annotated[EpisodeFilter, Depends(episode_filter)]
+
+
+def public(row: models.Episode) -> EpisodePublic:
+    return EpisodePublic.model_validate(row, from_attributes=True)
+
+
+@router.get("", response_model=Page[EpisodePublic])
+def list_episodes(db: SessionDep, f: FilterDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+                  offset: Annotated[int, Query(ge=0)] = 0) -> Page[EpisodePublic]:
+    """Episodes matching the filter, by id, one page at a time."""
+    rows, total = episodes.list_page(db, f, limit, offset)
+    return Page[EpisodePublic](items=[public(r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{episode_id}", response_model=EpisodeDetail)
+def get_episode(db: SessionDep, episode_id: int, td_model_id: int | None = None) -> EpisodeDetail:
+    """One episode with its per-step rows (and the TD errors of ``td_model_id`` when given)."""
+    row = episodes.get(db, episode_id)
+    steps = [StepPublic(t=s.t, action=s.action, action_name=None if s.action is None else ACTION_NAMES[s.action],
+                        reward=s.reward, tip_x=s.tip_x, tip_y=s.tip_y, torque=s.torque, on_path=s.on_path,
+                        td_error=td) for s, td in episodes.steps(db, episode_id, td_model_id)]
+    return EpisodeDetail(**public(row).model_dump(), steps=steps, meta=row.meta)
+
+
+@router.patch("/{episode_id}", response_model=EpisodePublic)
+def annotate_episode(db: SessionDep, episode_id: int, body: EpisodeAnnotate) -> EpisodePublic:
+    """Set an episode's flags and/or notes."""
+    return public(episodes.annotate(db, episode_id, body.flags, body.notes))
+
+
+@router.get("/{episode_id}/frames/{t}.png", response_class=Response,
+            responses={200: {"content": {"image/png": {}}}})
+def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: int, t: int) -> Response:
+    """Observation o_t as a PNG (vessel grey, guidewire white, tip red)."""
+    return Response(episodes.frame_png(db, rt.blobs, episodes.get(db, episode_id), t), media_type="image/png")
+
+
+@router.get("/{episode_id}/arrays.npz", response_class=Response,
+            responses={200: {"content": {"application/octet-stream": {}}}})
+def get_arrays(db: SessionDep, rt: RuntimeDep, episode_id: int) -> Response:
+    """The episode's ``.npz`` exactly as uploaded (library format)."""
+    row = episodes.get(db, episode_id)
+    return Response(rt.blobs.get(row.blob_key), media_type="application/octet-stream",
+                    headers={"Content-Disposition": f'attachment; filename="{row.name}.npz"'})

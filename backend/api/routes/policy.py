@@ -1,0 +1,100 @@
+"""The policy endpoint the robot bridge calls every control step (see ``docs/bridge-contract.md``)."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Request
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from backend.api.deps import LimitsDep, RuntimeDep, SessionDep
+from backend.errors import InvalidInput, TooLarge
+from backend.schemas import (
+    ActPublic,
+    ErrorBody,
+    PackedObservation,
+    PolicySessionClose,
+    PolicySessionCreate,
+    PolicySessionPublic,
+)
+from backend.services import policy_sessions
+
+router = APIRouter(prefix="/policy", tags=["policy"])
+
+ACT_BODY = {"requestBody": {"required": True, "content": {
+    "image/png": {"schema": {"type": "string", "format": "binary"}},
+    "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+    "application/json": {"schema": PackedObservation.model_json_schema()},
+}}, "parameters": [
+    {"name": "torque", "in": "query", "required": False, "schema": {"type": "number", "minimum": 0},
+     "description": "measured motor torque; required with an image body (JSON bodies carry it inside)"},
+]}
+
+
+def _public(s, model_id: int | None) -> PolicySessionPublic:  # noqa: ANN001
+    return PolicySessionPublic(id=s.id, status=s.status, n_steps=s.n_steps, model_id=model_id,
+                               created_at=s.created_at, episode_id=s.episode_id, outcome=s.outcome)
+
+
+@router.post("/sessions", response_model=PolicySessionPublic, status_code=201,
+             responses={503: {"model": ErrorBody, "description": "no model deployed"}})
+def open_session(db: SessionDep, rt: RuntimeDep, body: PolicySessionCreate) -> PolicySessionPublic:
+    """Open a delivery; the server keeps o_{t-1} and a_{t-1} for it."""
+    loaded = rt.policy.require(db)
+    return _public(policy_sessions.open_session(db, body), loaded.model_id)
+
+
+@router.get("/sessions/{session_id}", response_model=PolicySessionPublic)
+def get_session(db: SessionDep, rt: RuntimeDep, session_id: str) -> PolicySessionPublic:
+    """A delivery's state."""
+    cur = rt.policy.current
+    return _public(policy_sessions.get(db, session_id), cur.model_id if cur else None)
+
+
+@router.post("/sessions/{session_id}/act", response_model=ActPublic, openapi_extra=ACT_BODY,
+             responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 413: {"model": ErrorBody},
+                        503: {"model": ErrorBody, "description": "no model deployed"}})
+async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
+    """The action for the current observation (camera frame or packed masks) and measured torque."""
+    started = time.perf_counter()
+    s = rt.settings
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    body = await request.body()
+    if len(body) > s.max_frame_bytes:
+        raise TooLarge(f"{len(body)} bytes, more than the limit of {s.max_frame_bytes}", field="body")
+
+    def answer() -> ActPublic:
+        with rt.sessions() as db:
+            loaded = rt.policy.require(db)  # the reference this request keeps, whatever swaps meanwhile
+            if ctype in ("image/png", "image/jpeg"):
+                try:
+                    torque = float(request.query_params["torque"])
+                except (KeyError, ValueError):
+                    raise InvalidInput("an image body needs ?torque=<measured torque>", field="torque") from None
+                if not torque >= 0:
+                    raise InvalidInput("torque must be a non-negative number", field="torque")
+                obs = policy_sessions.decode_frame(body, torque, loaded.shape)
+            elif ctype == "application/json":
+                try:
+                    packed = PackedObservation.model_validate_json(body)
+                except ValidationError as e:
+                    first = e.errors()[0]
+                    raise InvalidInput(first["msg"], field=".".join(str(p) for p in first["loc"])) from None
+                obs = policy_sessions.decode_packed(packed)
+            else:
+                raise InvalidInput(f"unsupported content type {ctype!r}: send image/png, image/jpeg or "
+                                   "application/json (packed masks)", field="content-type")
+            return ActPublic(**policy_sessions.act(db, loaded, session_id, obs, s.torque_threshold,
+                                                   s.retract_action, started))
+
+    return await run_in_threadpool(answer)
+
+
+@router.post("/sessions/{session_id}/close", response_model=PolicySessionPublic)
+def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id: str,
+                  body: PolicySessionClose) -> PolicySessionPublic:
+    """End the delivery; it is stored as an autonomous episode when its phantom is known."""
+    sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits)
+    cur = rt.policy.current
+    return _public(sess, cur.model_id if cur else None)

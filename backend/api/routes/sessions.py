@@ -1,0 +1,95 @@
+"""Uploading and reading demonstration sessions."""
+
+from __future__ import annotations
+
+import json
+
+from fastapi import APIRouter, Request, Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartException
+
+from backend import models
+from backend.api.deps import LimitsDep, RuntimeDep, SessionDep
+from backend.errors import InvalidInput, TooLarge
+from backend.schemas import ErrorBody, SessionCreate, SessionPublic
+from backend.services import uploads
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+UPLOAD_BODY = {
+    "requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": ["metadata"],
+        "properties": {
+            "metadata": {"type": "string", "description": "SessionCreate as JSON",
+                         "example": json.dumps(SessionCreate.model_config["json_schema_extra"]["examples"][0])},
+            "files": {"type": "array", "items": {"type": "string", "format": "binary"},
+                      "description": "the session's episode .npz files (library format)"},
+            "archive": {"type": "string", "format": "binary",
+                        "description": "alternatively one .zip holding the .npz files"},
+        }}}}}}
+
+
+def _public(s: models.DemoSession, created: bool) -> SessionPublic:
+    return SessionPublic(id=s.id, kind=s.kind, content_hash=s.content_hash, operator=s.operator,
+                         phantom_id=s.phantom_id, date=s.date, robot=s.robot, device=s.device, notes=s.notes,
+                         episode_ids=[e.id for e in s.episodes], created=created)
+
+
+async def _read_form(request: Request, limits: uploads.Limits) -> tuple[SessionCreate, list[uploads.UploadedFile]]:
+    try:
+        form = await request.form(max_files=limits.max_files + 1, max_fields=10)
+    except MultiPartException as e:
+        raise InvalidInput(f"unreadable multipart body: {e}", field="body") from None
+    raw = form.get("metadata")
+    if not isinstance(raw, str):
+        raise InvalidInput("the form needs a 'metadata' field with the session's JSON", field="metadata")
+    try:
+        meta = SessionCreate.model_validate_json(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        raise InvalidInput(f"metadata: {first['msg']}",
+                           field="metadata." + ".".join(str(p) for p in first["loc"])) from None
+    files = []
+    for key in ("files", "archive"):
+        for item in form.getlist(key):
+            if not isinstance(item, UploadFile):
+                raise InvalidInput(f"'{key}' must be a file part", field=key)
+            if item.size is not None and item.size > limits.max_total_bytes:
+                raise TooLarge(f"{item.size} bytes, more than {limits.max_total_bytes}", file=item.filename)
+            data = await item.read()
+            f = uploads.UploadedFile(item.filename or f"{key}{len(files)}", data)
+            files.extend(uploads.files_from_archive(f, limits) if key == "archive" else [f])
+    await form.close()
+    return meta, files
+
+
+@router.post("", response_model=SessionPublic, status_code=201, openapi_extra=UPLOAD_BODY,
+             responses={200: {"model": SessionPublic, "description": "already stored (same content)"},
+                        409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+async def upload_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
+    """Upload a session: metadata plus its episode files; all of it is stored, or nothing."""
+    meta, files = await _read_form(request, limits)
+
+    def ingest() -> SessionPublic:
+        with rt.sessions() as db:
+            session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits)
+            return _public(session, created)
+
+    out = await run_in_threadpool(ingest)  # validation and the database work stay off the event loop
+    if not out.created:
+        response.status_code = 200
+    return out
+
+
+@router.get("", response_model=list[SessionPublic])
+def list_sessions(db: SessionDep, limit: int = 100, offset: int = 0) -> list[SessionPublic]:
+    """Sessions, newest last."""
+    return [_public(s, False) for s in uploads.list_sessions(db, min(limit, 1000), offset)]
+
+
+@router.get("/{session_id}", response_model=SessionPublic)
+def get_session(db: SessionDep, session_id: int) -> SessionPublic:
+    """One session with its episode ids."""
+    return _public(uploads.get_session(db, session_id), False)

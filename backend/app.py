@@ -1,0 +1,160 @@
+"""The FastAPI app factory. ``create_app(settings)`` builds everything from the settings it is given."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from backend import __doc__ as backend_doc
+from backend.api.deps import require_token
+from backend.api.routes import (
+    datasets,
+    episodes,
+    health,
+    jobs,
+    models,
+    operators,
+    phantoms,
+    policy,
+    sessions,
+    tokens,
+)
+from backend.db import session_scope
+from backend.errors import ServiceError, TooLarge
+from backend.runtime import Runtime
+from backend.settings import Settings, get_settings
+
+log = logging.getLogger("casog.app")
+
+API_PREFIX = "/api/v1"
+
+
+class BodyLimit:
+    """Refuse request bodies over ``limit`` bytes with 413, by Content-Length or while streaming."""
+
+    def __init__(self, app: ASGIApp, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            return await _send_error(send, TooLarge(f"request body of {int(length)} bytes exceeds the limit of "
+                                                    f"{self.limit}", field="body"))
+        seen = 0
+        started = False
+
+        async def limited() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _BodyTooLarge()
+            return msg
+
+        async def tracking_send(msg: Message) -> None:
+            nonlocal started
+            started = started or msg["type"] == "http.response.start"
+            await send(msg)
+
+        try:
+            await self.app(scope, limited, tracking_send)
+        except _BodyTooLarge:
+            if not started:
+                await _send_error(send, TooLarge(f"request body exceeds the limit of {self.limit}", field="body"))
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+async def _send_error(send: Send, err: ServiceError) -> None:
+    resp = JSONResponse(err.body(), status_code=err.status)
+    await send({"type": "http.response.start", "status": resp.status_code, "headers": resp.raw_headers})
+    await send({"type": "http.response.body", "body": resp.body})
+
+
+def startup(rt: Runtime) -> None:
+    """Migrate, register the default phantom and the admin token, clean up after killed uploads."""
+    from backend import migrate
+    from backend.services import phantoms, tokens
+
+    s = rt.settings
+    if s.migrate_on_start:
+        migrate.upgrade(rt.engine)
+    with session_scope(rt.sessions) as db:
+        if s.register_default_phantom:
+            from casog.sim.phantom import Phantom
+
+            phantoms.register(db, rt.blobs, Phantom.default())
+        if s.admin_token is not None:
+            tokens.ensure(db, "admin", s.admin_token.get_secret_value())
+    # Workers of a shared queue may be mid-commit: only old journals are theirs to lose.
+    rt.recover(min_age_s=600.0 if s.queue_url else 0.0)
+    with rt.sessions() as db:
+        rt.policy.sync(db, force=True)
+
+
+def create_app(settings: Settings | None = None, runtime: Runtime | None = None) -> FastAPI:
+    settings = settings or (runtime.settings if runtime else get_settings())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        rt = runtime or Runtime(settings)
+        app.state.runtime = rt
+        startup(rt)
+        if settings.embedded_worker and rt.queue.kind == "sqlite":
+            rt.queue.start_consumer()
+        try:
+            yield
+        finally:
+            if runtime is None:
+                rt.close()
+            else:
+                rt.queue.close()
+
+    app = FastAPI(title="casog", version="0.1.0", lifespan=lifespan,
+                  description=(backend_doc or "").strip() + "\n\nThe robot-bridge contract: docs/bridge-contract.md.",
+                  openapi_tags=[{"name": n} for n in ("sessions", "episodes", "operators", "datasets", "jobs",
+                                                       "models", "deployments", "policy", "phantoms", "tokens",
+                                                       "health")])
+
+    @app.exception_handler(ServiceError)
+    async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse(exc.body(), status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        first = exc.errors()[0] if exc.errors() else {"msg": "invalid request", "loc": []}
+        field = ".".join(str(p) for p in first.get("loc", []))
+        return JSONResponse({"error": {"code": "invalid", "message": first["msg"], "field": field,
+                                       "details": jsonable(exc.errors())}}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse({"error": {"code": "http_error", "message": str(exc.detail)}},
+                            status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)])
+    for module in (sessions, episodes, operators, datasets, jobs, models, policy, phantoms, tokens):
+        api.include_router(module.router)
+    api.include_router(models.deployments_router)
+    app.include_router(api)
+    app.include_router(health.router)
+    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)
+    return app
+
+
+def jsonable(obj):  # noqa: ANN001, ANN201
+    from fastapi.encoders import jsonable_encoder
+
+    return jsonable_encoder(obj, custom_encoder={Exception: str})

@@ -1,0 +1,124 @@
+"""The deployed policy, hot-swappable. A swap loads the new model, runs a test inference, then replaces
+the reference in one assignment; a request holds the reference it started with, so requests in flight
+never fail, and a model that fails to load or to infer never replaces the serving one.
+
+Every API process has its own :class:`PolicyServer`; the ``deployments`` table is the truth, and a
+process that finds a newer deployment there swaps to it before answering.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from backend.errors import InvalidInput, Unavailable
+from backend.services import registry
+from casog.sim.actions import N_ACTIONS, START_ACTION
+
+log = logging.getLogger("casog.policy")
+
+SYNC_EVERY_S = 1.0
+
+
+def resolve(spec: str):  # noqa: ANN201
+    """``module:function`` (``CASOG_POLICY_LOADER``) -> the function."""
+    module, _, name = spec.partition(":")
+    if not name:
+        raise ValueError(f"policy loader {spec!r} is not 'module:function'")
+    return getattr(importlib.import_module(module), name)
+
+
+def _config_shape(config: dict) -> tuple[int, int] | None:
+    shape = config.get("image_shape") or (config.get("net") or {}).get("image_shape")
+    return (int(shape[0]), int(shape[1])) if shape else None
+
+
+@dataclass(frozen=True)
+class Loaded:
+    model_id: int
+    label: str
+    deployment_id: int | None
+    policy: Any
+    shape: tuple[int, int]
+
+
+def check_answer(action: Any, probs: Any) -> tuple[int, list[float]]:
+    """Validate a policy's answer: an action in [0, 10) and 10 probabilities summing to 1."""
+    a = int(action)
+    p = np.asarray(probs, dtype=np.float64).reshape(-1)
+    if not 0 <= a < N_ACTIONS:
+        raise ValueError(f"action {a} outside [0, {N_ACTIONS})")
+    if p.shape != (N_ACTIONS,) or not np.isfinite(p).all() or abs(p.sum() - 1.0) > 1e-3 or p.min() < -1e-6:
+        raise ValueError(f"probabilities must be {N_ACTIONS} finite values summing to 1, got {p.tolist()}")
+    return a, p.tolist()
+
+
+class PolicyServer:
+    def __init__(self, rt):  # noqa: ANN001 - backend.runtime.Runtime
+        self.rt = rt
+        self._current: Loaded | None = None
+        self._swap_lock = threading.Lock()
+        self._last_sync = 0.0
+        self._failed: dict[int, str] = {}  # deployment id -> why loading it failed (not retried)
+
+    @property
+    def current(self) -> Loaded | None:
+        return self._current
+
+    def load(self, db: Session, model_id: int, deployment_id: int | None = None) -> Loaded:
+        """Load and test a model without serving it; raises :class:`InvalidInput` if it is unusable."""
+        row = registry.get(db, model_id)
+        folder = registry.materialise(self.rt.blobs, row, self.rt.models_dir)
+        try:
+            policy = resolve(self.rt.settings.policy_loader)(folder)
+            shape = tuple(getattr(policy, "image_shape", None) or _config_shape(row.config) or (140, 140))
+            obs = np.zeros((2, *shape), dtype=np.uint8)
+            check_answer(*policy.act(obs, obs, START_ACTION))
+        except Exception as e:
+            raise InvalidInput(f"model {registry.label(row)} failed to load or to answer a test inference: "
+                               f"{type(e).__name__}: {e}", field="model_id") from None
+        return Loaded(row.id, registry.label(row), deployment_id, policy, (int(shape[0]), int(shape[1])))
+
+    def deploy(self, db: Session, model_id: int):  # noqa: ANN201 - models.Deployment
+        """Load and test, record the deployment, then switch (the serving model is untouched on failure)."""
+        with self._swap_lock:
+            loaded = self.load(db, model_id)
+            dep = registry.record_deployment(db, model_id)
+            self._current = Loaded(loaded.model_id, loaded.label, dep.id, loaded.policy, loaded.shape)
+            log.info("now serving %s (deployment %s)", loaded.label, dep.id)
+            return dep
+
+    def sync(self, db: Session, force: bool = False) -> Loaded | None:
+        """Follow the latest deployment in the database (another process may have deployed)."""
+        now = time.monotonic()
+        if not force and now - self._last_sync < SYNC_EVERY_S:
+            return self._current
+        self._last_sync = now
+        dep = registry.current_deployment(db)
+        cur = self._current
+        if dep is None or (cur is not None and cur.deployment_id == dep.id) or dep.id in self._failed:
+            return cur
+        with self._swap_lock:
+            if self._current is not cur:
+                return self._current
+            try:
+                loaded = self.load(db, dep.model_id, dep.id)
+            except InvalidInput as e:
+                self._failed[dep.id] = e.message
+                log.error("deployment %s not loaded, still serving %s: %s", dep.id, cur and cur.label, e.message)
+                return cur
+            self._current = loaded
+            return loaded
+
+    def require(self, db: Session) -> Loaded:
+        loaded = self.sync(db)
+        if loaded is None:
+            raise Unavailable("no model is deployed: POST /api/v1/deployments {\"model_id\": ...} first")
+        return loaded

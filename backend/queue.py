@@ -1,0 +1,99 @@
+"""Job dispatch through Huey: ``SqliteHuey`` (consumer thread inside ``casog serve``) by default,
+``RedisHuey`` with ``casog worker`` processes in production. The queue carries only job ids."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from huey import RedisHuey, SqliteHuey
+
+from backend.db import session_scope
+
+log = logging.getLogger("casog.queue")
+
+JOURNAL_MIN_AGE_S = 600.0
+
+
+class JobQueue:
+    def __init__(self, rt):  # noqa: ANN001 - backend.runtime.Runtime (import cycle)
+        self.rt = rt
+        s = rt.settings
+        url = s.queue_url or ""
+        if url.startswith(("redis://", "rediss://", "unix://")):
+            self.huey = RedisHuey(s.queue_name, url=url, results=False, utc=True)
+            self.kind = "redis"
+        else:
+            path = url.removeprefix("sqlite:///") if url.startswith("sqlite:///") else str(s.data_dir / "queue.db")
+            self.huey = SqliteHuey(s.queue_name, filename=path, results=False, utc=True)
+            self.kind = "sqlite"
+        self._task = self.huey.task(name="casog.run_job")(self._run_job)
+        self.stop_event = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    # ------------------------------------------------------------------ producer side
+    def enqueue(self, job_id: int) -> None:
+        self._task(job_id)
+
+    def pending(self) -> int:
+        return self.huey.pending_count()
+
+    def ping(self) -> None:
+        """Raise if the queue's storage is unreachable."""
+        if self.kind == "redis":
+            self.huey.storage.conn.ping()
+        else:
+            self.huey.pending_count()
+
+    # ------------------------------------------------------------------ consumer side
+    def _run_job(self, job_id: int) -> None:
+        from backend.worker import run_job
+
+        run_job(self.rt, job_id, self.stop_event)
+
+    def maintenance(self) -> None:
+        """Re-queue jobs with stale heartbeats (their worker died) and clean killed uploads' blobs."""
+        from backend.services import jobs
+
+        with session_scope(self.rt.sessions) as db:
+            ids = jobs.reap_stale(db, self.rt.settings.stale_after_s, self.rt.settings.max_attempts)
+        for job_id in ids:
+            log.warning("job %s: re-dispatching (stale heartbeat or lost dispatch)", job_id)
+            self.enqueue(job_id)
+        self.rt.recover(min_age_s=JOURNAL_MIN_AGE_S)
+
+    def run_once(self) -> bool:
+        """Execute one queued task if there is one; true if one ran."""
+        task = self.huey.dequeue()
+        if task is None:
+            return False
+        self.huey.execute(task)
+        return True
+
+    def run_forever(self, poll_s: float = 0.5, maintenance: bool = True) -> None:
+        last = 0.0
+        while not self.stop_event.is_set():
+            try:
+                if maintenance and time.monotonic() - last > self.rt.settings.maintenance_every_s:
+                    last = time.monotonic()
+                    self.maintenance()
+                if not self.run_once() and self.kind == "sqlite":
+                    self.stop_event.wait(poll_s)  # RedisHuey's dequeue already blocks
+            except Exception:  # the loop must survive a bad task or a database hiccup
+                log.exception("queue consumer error")
+                self.stop_event.wait(poll_s)
+
+    def start_consumer(self, workers: int = 1) -> None:
+        self.stop_event.clear()
+        for i in range(workers):
+            t = threading.Thread(target=self.run_forever, kwargs={"maintenance": i == 0},
+                                 name=f"casog-consumer-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def close(self, timeout: float = 30.0) -> None:
+        self.stop_event.set()
+        for t in self._threads:
+            t.join(timeout)
+        self._threads.clear()

@@ -1,0 +1,68 @@
+"""Everything one process of the service holds, built from settings: engine, sessions, blob store, queue,
+policy server. The app, ``casog worker`` and tests each build their own (nothing at import time)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+from sqlalchemy import Engine, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from backend import models
+from backend.blobs import LocalBlobStore, recover_journals
+from backend.db import make_engine, make_session_factory
+from backend.settings import Settings
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    engine: Engine = field(init=False)
+    sessions: sessionmaker[Session] = field(init=False)
+    blobs: LocalBlobStore = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.settings.data_dir.mkdir(parents=True, exist_ok=True)
+        self.engine = make_engine(self.settings.database_url)
+        self.sessions = make_session_factory(self.engine)
+        self.blobs = LocalBlobStore(self.settings.resolved_blob_dir)
+
+    @property
+    def journal_dir(self) -> Path:
+        return self.settings.data_dir / "journals"
+
+    @property
+    def models_dir(self) -> Path:
+        """Model folders materialised from the blob store for loading (a cache; safe to delete)."""
+        return self.settings.data_dir / "models"
+
+    @cached_property
+    def queue(self):  # -> backend.queue.JobQueue
+        from backend.queue import JobQueue
+
+        return JobQueue(self)
+
+    @cached_property
+    def policy(self):  # -> backend.policy.PolicyServer
+        from backend.policy import PolicyServer
+
+        return PolicyServer(self)
+
+    def blob_referenced(self, key: str) -> bool:
+        with self.sessions() as db:
+            for col in (models.Episode.blob_key, models.Phantom.mask_blob, models.Model.checkpoint_blob,
+                        models.Model.config_blob):
+                if db.scalar(select(col).where(col == key).limit(1)) is not None:
+                    return True
+        return False
+
+    def recover(self, min_age_s: float = 0.0) -> list[str]:
+        """Delete blobs of uploads and registrations that were killed before their commit."""
+        return recover_journals(self.blobs, self.journal_dir, self.blob_referenced, min_age_s)
+
+    def close(self) -> None:
+        if "queue" in self.__dict__:
+            self.queue.close()
+        self.engine.dispose()

@@ -1,0 +1,147 @@
+"""Training-job state. The jobs table is the truth (status, progress, heartbeat, worker, error); the
+queue only carries job ids, so a job dispatched twice runs once (claiming is a compare-and-set)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from backend import models
+from backend.errors import Conflict, InvalidInput, NotFound
+from backend.schemas import JobCreate
+from backend.services import datasets as datasets_service
+
+ACTIVE = ("queued", "running")
+
+
+def validate_config(body: JobCreate) -> None:
+    """Refuse overrides the library's trainer would refuse, before anything is queued."""
+    from casog.train import make_config
+
+    try:
+        make_config(body.algorithm, body.preset, body.overrides, seed=body.seed)
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise InvalidInput(f"the trainer refuses this configuration: {e}", field="overrides") from None
+
+
+def create(db: Session, body: JobCreate, validate: bool = True) -> models.TrainingJob:
+    if validate:
+        validate_config(body)
+    ds = datasets_service.get(db, body.dataset_id)
+    datasets_service.freeze(db, ds)
+    job = models.TrainingJob(algorithm=body.algorithm, dataset_id=ds.id, preset=body.preset,
+                             overrides=body.overrides, seed=body.seed, status="queued", metrics=[])
+    db.add(job)
+    db.commit()
+    return job
+
+
+def get(db: Session, job_id: int) -> models.TrainingJob:
+    job = db.get(models.TrainingJob, job_id)
+    if job is None:
+        raise NotFound(f"job {job_id} not found")
+    return job
+
+
+def list_all(db: Session, status: str | None, limit: int, offset: int) -> tuple[list[models.TrainingJob], int]:
+    q = select(models.TrainingJob)
+    if status:
+        q = q.where(models.TrainingJob.status == status)
+    total = db.scalar(select(func.count()).select_from(q.subquery())) or 0
+    return list(db.scalars(q.order_by(models.TrainingJob.id.desc()).limit(limit).offset(offset))), total
+
+
+def model_id_of(db: Session, job_id: int) -> int | None:
+    return db.scalar(select(models.Model.id).where(models.Model.job_id == job_id))
+
+
+def cancel(db: Session, job_id: int) -> models.TrainingJob:
+    """A queued job is canceled at once; a running one is asked to stop (its watcher kills the trainer)."""
+    job = get(db, job_id)
+    if job.status not in ACTIVE:
+        raise Conflict(f"job {job_id} is {job.status}; only queued or running jobs can be canceled")
+    now = models.utcnow()
+    done = db.execute(update(models.TrainingJob)
+                      .where(models.TrainingJob.id == job_id, models.TrainingJob.status == "queued")
+                      .values(status="canceled", finished_at=now, cancel_requested=True)).rowcount
+    if not done:
+        db.execute(update(models.TrainingJob).where(models.TrainingJob.id == job_id)
+                   .values(cancel_requested=True))
+    db.commit()
+    db.refresh(job)
+    return job
+
+
+def claim(db: Session, job_id: int, worker: str) -> bool:
+    """Take a queued job for ``worker``; false if another worker has it or it is no longer queued."""
+    now = models.utcnow()
+    J = models.TrainingJob
+    n = db.execute(update(J).where(J.id == job_id, J.status == "queued", J.cancel_requested.is_(False))
+                   .values(status="running", worker=worker, heartbeat_at=now, attempts=J.attempts + 1,
+                           started_at=func.coalesce(J.started_at, now), error=None)).rowcount
+    db.commit()
+    return n == 1
+
+
+def heartbeat(db: Session, job_id: int, worker: str, **values: Any) -> tuple[bool, bool]:
+    """Record liveness and progress; returns (still ours, cancel requested)."""
+    J = models.TrainingJob
+    n = db.execute(update(J).where(J.id == job_id, J.worker == worker, J.status == "running")
+                   .values(heartbeat_at=models.utcnow(), **values)).rowcount
+    db.commit()
+    cancel = bool(db.scalar(select(J.cancel_requested).where(J.id == job_id)))
+    return n == 1, cancel
+
+
+def finish(db: Session, job_id: int, worker: str, status: str, error: str | None = None, **values: Any) -> bool:
+    J = models.TrainingJob
+    n = db.execute(update(J).where(J.id == job_id, J.worker == worker, J.status == "running")
+                   .values(status=status, error=error, finished_at=models.utcnow(),
+                           heartbeat_at=models.utcnow(), **values)).rowcount
+    db.commit()
+    return n == 1
+
+
+def release(db: Session, job_id: int, worker: str, reason: str) -> bool:
+    """Give a running job back to the queue (worker shutting down): it resumes from its checkpoint."""
+    J = models.TrainingJob
+    n = db.execute(update(J).where(J.id == job_id, J.worker == worker, J.status == "running")
+                   .values(status="queued", worker=None, error=reason)).rowcount
+    db.commit()
+    return n == 1
+
+
+def reap_stale(db: Session, stale_after_s: float, max_attempts: int) -> list[int]:
+    """Running jobs whose heartbeat stopped: back to queued (or failed after ``max_attempts``).
+
+    Returns the ids to dispatch again. Also returns queued jobs never picked up for ``stale_after_s``
+    (their dispatch was lost, e.g. the queue was down): dispatching twice is harmless, claims are CAS.
+    """
+    J = models.TrainingJob
+    now = models.utcnow()
+    cutoff = now - dt.timedelta(seconds=stale_after_s)
+    requeue: list[int] = []
+    for job in db.scalars(select(J).where(J.status == "running", J.heartbeat_at < cutoff)):
+        if job.cancel_requested:
+            values: dict[str, Any] = {"status": "canceled", "finished_at": now, "worker": None}
+        elif job.attempts >= max_attempts:
+            values = {"status": "failed", "finished_at": now, "worker": None,
+                      "error": f"worker {job.worker} stopped sending heartbeats; gave up after {job.attempts} attempts"}
+        else:
+            values = {"status": "queued", "worker": None,
+                      "error": f"worker {job.worker} stopped sending heartbeats at {job.heartbeat_at}; re-queued"}
+        n = db.execute(update(J).where(J.id == job.id, J.status == "running", J.heartbeat_at == job.heartbeat_at)
+                       .values(**values)).rowcount
+        if n and values["status"] == "queued":
+            requeue.append(job.id)
+    lost = list(db.scalars(select(J.id).where(J.status == "queued", J.created_at < cutoff,
+                                              (J.heartbeat_at.is_(None)) | (J.heartbeat_at < cutoff))))
+    if lost:
+        # heartbeat_at of a queued job = when it was last dispatched: at most one re-dispatch per period
+        db.execute(update(J).where(J.id.in_(lost)).values(heartbeat_at=now))
+    requeue.extend(i for i in lost if i not in requeue)
+    db.commit()
+    return requeue

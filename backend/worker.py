@@ -1,0 +1,268 @@
+"""Running one training job: the trainer is the ``casog`` CLI in a subprocess that this task watches.
+
+While it runs the watcher sends heartbeats with the progress read from ``OUT/metrics.jsonl``, and stops
+the trainer when the job is canceled, when another worker took the job over (our heartbeat went stale),
+or when this worker shuts down (the job goes back to the queue and resumes with ``--resume``). After a
+successful run: register the model version, evaluate it in the simulator (``casog eval``) and store the
+per-step TD errors of the dataset's episodes (``casog td``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from backend.db import session_scope
+from backend.services import datasets, jobs, registry
+
+log = logging.getLogger("casog.worker")
+
+METRICS_FILE = "metrics.jsonl"
+MAX_METRICS_HISTORY = 1000
+LOG_TAIL_CHARS = 4000
+
+
+def worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{threading.get_ident()}"
+
+
+def train_command(trainer: list[str], job, data_dir: Path, out_dir: Path, resume: bool) -> list[str]:  # noqa: ANN001
+    cmd = [*trainer, "train", "--algo", job.algorithm, "--data", str(data_dir), "--preset", job.preset,
+           "--seed", str(job.seed), "--out", str(out_dir)]
+    for key, value in sorted(job.overrides.items()):
+        cmd += ["--set", f"{key}={json.dumps(value)}"]
+    return cmd + (["--resume"] if resume else [])
+
+
+def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], out: Path) -> list[str]:
+    cmd = [*trainer, "eval", str(model_dir), "--episodes", str(episodes), "--json", str(out)]
+    for s in seeds:
+        cmd += ["--seed", str(s)]
+    return cmd
+
+
+def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -> list[str]:
+    return [*trainer, "td", "--model", str(model_dir), "--data", str(data_dir), "--json", str(out)]
+
+
+@dataclass
+class _Progress:
+    path: Path
+    offset: int = 0
+    history: list[dict] = field(default_factory=list)
+    step: int = 0
+    total: int | None = None
+
+    def read(self) -> bool:
+        """Take in the complete new lines of the metrics file; true if there were any."""
+        if not self.path.is_file():
+            return False
+        with self.path.open("rb") as f:
+            f.seek(self.offset)
+            chunk = f.read()
+        end = chunk.rfind(b"\n")
+        if end < 0:
+            return False
+        self.offset += end + 1
+        changed = False
+        for line in chunk[:end].splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if not isinstance(rec, dict):
+                continue
+            changed = True
+            self.history.append(rec)
+            if isinstance(rec.get("step"), int):
+                self.step = rec["step"]
+            if isinstance(rec.get("total_steps"), int):
+                self.total = rec["total_steps"]
+        del self.history[:-MAX_METRICS_HISTORY]
+        return changed
+
+    def total_from_config(self) -> None:
+        """The real trainer's lines carry no total: take it from ``OUT/config.json`` when it is there."""
+        if self.total is not None:
+            return
+        try:
+            cfg = json.loads((self.path.parent / "config.json").read_text())
+            self.total = int(cfg["pretrain_steps"]) + int(cfg["rl_steps"]) or None
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+
+    def values(self) -> dict:
+        v: dict = {"current_step": self.step, "metrics": list(self.history)}
+        if self.total:
+            v["total_steps"] = self.total
+            v["progress"] = min(1.0, self.step / self.total)
+        return v
+
+
+class _Stopped(Exception):
+    def __init__(self, why: str):
+        super().__init__(why)
+        self.why = why  # canceled | lost | shutdown
+
+
+def _die_with_parent() -> None:
+    """In the child: be killed when the watching worker dies, so a re-queued job never runs twice."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: a dead worker's trainer keeps running until it ends
+
+
+def _terminate(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+
+
+def _tail(path: Path) -> str:
+    try:
+        with path.open("rb") as f:
+            f.seek(max(0, path.stat().st_size - LOG_TAIL_CHARS))
+            return f.read().decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _watch(rt, job_id: int, worker: str, cmd: list[str], log_path: Path, stop: threading.Event,  # noqa: ANN001
+           stage: str, progress: _Progress | None = None) -> int:
+    """Run ``cmd``, heartbeating; returns its exit code, or raises :class:`_Stopped`."""
+    log.info("job %s: %s", job_id, " ".join(cmd))
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("ab") as logf:
+        logf.write(f"\n$ {' '.join(cmd)}\n".encode())
+        logf.flush()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env=env, preexec_fn=_die_with_parent)
+    interval = rt.settings.heartbeat_interval_s
+    try:
+        while True:
+            deadline = time.monotonic() + interval
+            while proc.poll() is None and time.monotonic() < deadline and not stop.is_set():
+                time.sleep(0.05)
+            rc = proc.poll()
+            values: dict = {"stage": stage, "log_tail": _tail(log_path)}
+            if progress is not None:
+                progress.read()
+                progress.total_from_config()
+                values.update(progress.values())
+            with session_scope(rt.sessions) as db:
+                ours, cancel = jobs.heartbeat(db, job_id, worker, **values)
+            if rc is not None:
+                return rc
+            if cancel:
+                raise _Stopped("canceled")
+            if not ours:
+                raise _Stopped("lost")
+            if stop.is_set():
+                raise _Stopped("shutdown")
+    finally:
+        _terminate(proc)
+
+
+def run_job(rt, job_id: int, stop: threading.Event) -> None:  # noqa: ANN001 - backend.runtime.Runtime
+    """The queue task: claim the job, train, register, evaluate, store TD errors."""
+    worker = worker_id()
+    with session_scope(rt.sessions) as db:
+        if not jobs.claim(db, job_id, worker):
+            log.info("job %s: not claimable (taken, canceled or finished)", job_id)
+            return
+        job = jobs.get(db, job_id)
+        db.expunge(job)
+    s = rt.settings
+    work = s.resolved_work_dir / f"job-{job_id}"
+    data_dir, out_dir, log_path = work / "data", work / "run", work / "train.log"
+    trainer = s.resolved_trainer_command
+    try:
+        if not (work / "data.complete").exists():
+            with session_scope(rt.sessions) as db:
+                datasets.export_folder(db, rt.blobs, job.dataset_id, data_dir)
+            (work / "data.complete").touch()
+        resume = out_dir.is_dir() and any(out_dir.iterdir())
+        out_dir.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        progress = _Progress(out_dir / METRICS_FILE)
+        rc = _watch(rt, job_id, worker, train_command(trainer, job, data_dir, out_dir, resume), log_path,
+                    stop, "training", progress)
+        if rc != 0:
+            with session_scope(rt.sessions) as db:
+                jobs.finish(db, job_id, worker, "failed", f"trainer exited with code {rc}:\n{_tail(log_path)}")
+            return
+        hours = (time.monotonic() - t0) / 3600
+        with session_scope(rt.sessions) as db:
+            final = progress.history[-1] if progress.history else {}
+            existing = jobs.model_id_of(db, job_id)  # registered by an attempt that died afterwards
+            model = registry.get(db, existing) if existing is not None else registry.register(db, rt.blobs, rt.journal_dir, out_dir, name=job.algorithm,
+                                      algorithm=job.algorithm, job_id=job_id, dataset_id=job.dataset_id,
+                                      metrics=final, training_hours=hours)
+            model_id = model.id
+            model_dir = registry.materialise(rt.blobs, model, rt.models_dir)
+        warnings = _post_training(rt, job_id, worker, model_id, model_dir, data_dir, work, stop, hours)
+        with session_scope(rt.sessions) as db:
+            jobs.finish(db, job_id, worker, "succeeded", "; ".join(warnings) or None, progress=1.0, stage="done")
+    except _Stopped as e:
+        with session_scope(rt.sessions) as db:
+            if e.why == "canceled":
+                jobs.finish(db, job_id, worker, "canceled", "canceled on request")
+            elif e.why == "shutdown":
+                jobs.release(db, job_id, worker, "worker shut down; re-queued to resume")
+                if rt.settings.queue_url:  # a shared queue: another worker may take it now
+                    rt.queue.enqueue(job_id)
+        log.info("job %s stopped: %s", job_id, e.why)
+    except Exception as e:
+        log.exception("job %s failed", job_id)
+        with session_scope(rt.sessions) as db:
+            jobs.finish(db, job_id, worker, "failed", f"{type(e).__name__}: {e}")
+
+
+def _post_training(rt, job_id: int, worker: str, model_id: int, model_dir: Path, data_dir: Path,  # noqa: ANN001
+                   work: Path, stop: threading.Event, hours: float) -> list[str]:
+    """Evaluation and TD errors; a failure here leaves the model registered and is reported as a warning."""
+    s = rt.settings
+    trainer = s.resolved_trainer_command
+    warnings = []
+    eval_json = work / "eval.json"
+    rc = _watch(rt, job_id, worker, eval_command(trainer, model_dir, s.eval_episodes, s.eval_seeds, eval_json),
+                work / "eval.log", stop, "evaluating")
+    if rc == 0 and eval_json.is_file():
+        result = json.loads(eval_json.read_text())
+        result.setdefault("training_hours", hours)
+        with session_scope(rt.sessions) as db:
+            registry.add_evaluation(db, model_id, result)
+    else:
+        warnings.append(f"evaluation failed (exit {rc}): {_tail(work / 'eval.log')[-500:]}")
+    td_json = work / "td.json"
+    rc = _watch(rt, job_id, worker, td_command(trainer, model_dir, data_dir, td_json), work / "td.log", stop, "td")
+    if rc == 0 and td_json.is_file():
+        per_file = json.loads(td_json.read_text())
+        with session_scope(rt.sessions) as db:
+            registry.store_td_errors(db, model_id, per_file.get("episodes", per_file))
+    else:
+        warnings.append(f"TD errors failed (exit {rc}): {_tail(work / 'td.log')[-500:]}")
+    return warnings

@@ -1,0 +1,160 @@
+"""What every algorithm shares: the batch layout, the network and its target, the optimisers, the
+target update and the one logging path for loss values.
+
+An algorithm is a small class with ``compute(batch, phase) -> Loss`` (the forward pass and the pure
+losses of casog/algos/losses.py, graph attached, nothing stepped) and ``update(batch, phase)`` (one
+optimisation step). Keeping them apart lets tests backpropagate a single term, and lets
+``torch.compile`` wrap ``compute`` alone.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from casog.nets import CasogNet, NetConfig, param_groups
+
+PHASES = ("pretrain", "rl")
+
+
+@dataclass(frozen=True)
+class Batch:
+    """One sampled batch, already on the device and unpacked (see casog/train/data.py)."""
+
+    x: torch.Tensor  # (B, 4, H, W) float: [o_t, o_{t−1}], each [vessel, wire]
+    prev_action: torch.Tensor  # (B,) int64 a_{t−1}, 10 = start
+    action: torch.Tensor  # (B,) int64 a_t
+    reward: torch.Tensor  # (B,) float32 r_t
+    done: torch.Tensor  # (B,) bool: o_{t+1} terminal
+    next_x: torch.Tensor  # (B, 4, H, W) float: [o_{t+1}, o_t]
+    idx: torch.Tensor  # (B,) int64 transition indices (for the transition weights)
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+
+def loss_dict(loss: Any) -> dict[str, torch.Tensor]:
+    """The one logging path: a frozen loss dataclass → {name: detached float32 scalar}, None fields
+    (terms a phase does not have) left out. Not ``dataclasses.asdict``: it would deep-copy tensors."""
+    return {f.name: getattr(loss, f.name).detach().float()
+            for f in fields(loss) if getattr(loss, f.name) is not None}
+
+
+def ema_update_(target: list[torch.Tensor], online: list[torch.Tensor], rate: float) -> None:
+    """Q̄ ← (1 − rate)·Q̄ + rate·Q, for all parameters in one fused lerp."""
+    with torch.no_grad():
+        torch._foreach_lerp_(target, online, rate)
+
+
+def make_adam(groups: list[dict], device: torch.device) -> torch.optim.Adam:
+    groups = [g for g in groups if g["params"]]
+    # The fused kernel exists for CPU and CUDA in our torch; it saves one pass over every tensor.
+    return torch.optim.Adam(groups, fused=device.type in ("cpu", "cuda"))
+
+
+class Algorithm:
+    """Common state: ``net`` (trained), ``target`` (EMA of the encoder and Q head, always in eval
+    mode), one Adam with the paper's three learning rates, and the algorithm-specific extras."""
+
+    name = "base"
+    has_q = True
+    uses_transition_weights = False
+    uses_pretraining = False  # has an imitation pretraining loop besides its main loss
+
+    def __init__(self, cfg: Any, net_cfg: NetConfig, device: torch.device):
+        self.cfg = cfg
+        self.device = device
+        self.net = CasogNet(net_cfg).to(device)
+        self.target = copy.deepcopy(self.net).eval().requires_grad_(False)
+        g = param_groups(self.net)
+        self.extra: dict[str, nn.Parameter] = self.make_extra()
+        self.optimizer = make_adam([
+            {"params": g.encoder, "lr": cfg.lr_encoder, "name": "encoder"},
+            {"params": g.critic, "lr": cfg.lr_critic, "name": "critic"},
+            {"params": g.actor, "lr": cfg.lr_actor, "name": "actor"},
+            *({"params": [p], "lr": cfg.lr_alpha, "name": k} for k, p in self.extra.items()),
+        ], device)
+        self.optimizers: dict[str, torch.optim.Optimizer] = {"main": self.optimizer}
+        # Algorithm 1 steps "the policy and the encoder" by J_im and then "the Q-function and the
+        # encoder" by J(Q): two optimisers, so the encoder keeps one Adam state per loss. With one
+        # Adam over the summed gradient, J(Q)'s larger gradients set the encoder's step size and the
+        # imitation signal hardly moves it (observed on the toy task: no learning in 200 steps).
+        self._imitation_params = g.encoder + g.actor
+        if self.uses_pretraining:
+            self.imitation_optimizer = make_adam([
+                {"params": g.encoder, "lr": cfg.lr_encoder, "name": "encoder"},
+                {"params": g.actor, "lr": cfg.lr_actor, "name": "actor"},
+            ], device)
+            self.optimizers["imitation"] = self.imitation_optimizer
+        self._target_params = [p for n, p in self.target.named_parameters() if _averaged(n)]
+        self._online_params = [p for n, p in self.net.named_parameters() if _averaged(n)]
+        self.compute_fn = self.compute
+        if getattr(cfg, "compile", False):
+            self.compute_fn = torch.compile(self.compute)
+
+    # -- to override ---------------------------------------------------------------------------
+    def make_extra(self) -> dict[str, nn.Parameter]:
+        return {}
+
+    def compute(self, batch: Batch, phase: str) -> Any:
+        raise NotImplementedError
+
+    def update(self, batch: Batch, phase: str) -> tuple[Any, torch.Tensor | None]:
+        """One optimisation step; returns (loss values, |δ_TD| per row for the transition weights or None)."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def td_error(self, batch: Batch) -> torch.Tensor:
+        """δ_TD per transition (B,), networks in eval mode (no A-LIX shift)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def action_probs(net: CasogNet, feat: torch.Tensor, cfg: Any = None) -> torch.Tensor:
+        """The deployed policy's action distribution (B, A) from features; greedy = argmax."""
+        return F.softmax(net.policy_logits(feat), -1)
+
+    # -- shared --------------------------------------------------------------------------------
+    def step(self, total: torch.Tensor) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+
+    def step_imitation_and_rest(self, j_im: torch.Tensor, rest: torch.Tensor) -> None:
+        """Pretraining step: J_im → encoder + policy with the imitation Adam, ``rest`` (J(Q)...) →
+        its parameters with the main Adam; both gradients taken at the same parameters."""
+        grads = torch.autograd.grad(j_im, self._imitation_params, retain_graph=True, allow_unused=True)
+        self.step(rest)
+        for p, g in zip(self._imitation_params, grads, strict=True):
+            p.grad = g
+        self.imitation_optimizer.step()
+        self.imitation_optimizer.zero_grad(set_to_none=True)
+
+    def update_target(self) -> None:
+        ema_update_(self._target_params, self._online_params, self.cfg.target_ema)
+
+    def train_mode(self) -> None:
+        self.net.train()
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """Everything but the optimisers, for a checkpoint (the online net under "net.")."""
+        out = {f"net.{k}": v for k, v in self.net.state_dict().items()}
+        out.update({f"target.{k}": v for k, v in self.target.state_dict().items()})
+        out.update({f"extra.{k}": p.data for k, p in self.extra.items()})
+        return out
+
+    def load_state_tensors(self, t: dict[str, torch.Tensor]) -> None:
+        self.net.load_state_dict({k[4:]: v for k, v in t.items() if k.startswith("net.")})
+        self.target.load_state_dict({k[7:]: v for k, v in t.items() if k.startswith("target.")})
+        with torch.no_grad():
+            for k, p in self.extra.items():
+                p.copy_(t[f"extra.{k}"])
+
+
+def _averaged(name: str) -> bool:
+    """Parameters the target Q̄ tracks: the encoder and the Q head (the "Q-function"), not π or S."""
+    return not name.startswith("policy.") and "shift_param" not in name

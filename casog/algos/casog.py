@@ -1,0 +1,148 @@
+"""CASOG (paper, Algorithm 1): imitation pretraining, then conservative actor-critic with A-LIX and
+prioritised transition weights. The ablations are configuration switches of this one class
+(``per``, ``net.alix``, ``pretrain_steps``), never copies of it.
+
+Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target net):
+
+* pretraining:  J_im(π) → encoder, policy (imitation Adam);  J(Q) → encoder, Q (main Adam);
+  α, S and the transition weights frozen. Both gradients are taken at the same parameters.
+* offline RL:   J(π) on detached features → policy only;  J(Q) → encoder, Q;  J(α) → α;
+  then J(S) → S from the ND the critic's backward left at the last A-LIX layer.
+
+In offline RL the three losses share one backward: their parameter sets are disjoint (π sees
+detached features and detached Q values, J(Q) sees a detached π), so this equals the sequential
+updates of Algorithm 1 from the same sampled batch. After every critic step the Q head is projected
+to an l2 ball (ATAC), then Q̄ ← lerp(Q̄, Q, 0.05).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from casog.algos import losses as L
+from casog.algos.base import Algorithm, Batch
+from casog.nets import param_groups
+
+
+@dataclass(frozen=True)
+class CasogLoss:
+    critic: torch.Tensor  # J(Q)
+    bellman: torch.Tensor  # E[Σ_i (y − Q_i)²], before β
+    pessimism: torch.Tensor
+    imitation: torch.Tensor | None  # J_im (pretraining)
+    actor: torch.Tensor | None  # J(π) (offline RL)
+    alpha_loss: torch.Tensor | None  # J(α)
+    entropy: torch.Tensor  # E[H[π(o)]]
+    alpha: torch.Tensor
+    q_data: torch.Tensor  # E[Q(o, a)]
+    td_abs: torch.Tensor  # E|δ_TD| of the batch (sampled, so weighted by p(i))
+    nd: torch.Tensor | None = None  # ND at the last A-LIX layer (set by update, after backward)
+    shift: torch.Tensor | None = None  # S, pixels
+    shift_loss: torch.Tensor | None = None  # J(S) (offline RL)
+
+
+class Casog(Algorithm):
+    name = "casog"
+    uses_transition_weights = True
+    uses_pretraining = True
+
+    def __init__(self, cfg, net_cfg, device):
+        super().__init__(cfg, net_cfg, device)
+        shift = param_groups(self.net).shift
+        if shift:
+            # Official A-LIX tunes S with its own Adam (lr 2e-3, β1 0.5); the paper gives no value.
+            self.shift_optimizer = torch.optim.Adam(shift, lr=cfg.lr_shift, betas=(0.5, 0.999))
+            self.optimizers["shift"] = self.shift_optimizer
+
+    def make_extra(self) -> dict[str, nn.Parameter]:
+        alpha0 = torch.tensor(float(self.cfg.alpha_init), device=self.device)
+        return {"log_alpha": nn.Parameter(alpha0.log())}
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.extra["log_alpha"].exp()
+
+    def compute(self, b: Batch, phase: str) -> tuple[CasogLoss, torch.Tensor, torch.Tensor]:
+        """→ (loss values, the scalar the main optimiser backpropagates, |δ_TD| per row (B,))."""
+        cfg, net = self.cfg, self.net
+        n = len(b)
+        pretrain = phase == "pretrain"
+        x = torch.cat([b.x, b.next_x])  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
+        pa = torch.cat([b.prev_action, b.action])
+        feat = net.features(x, pa)  # (2B, F)
+        q = net.q_values(feat)  # (E, 2B, A)
+        with torch.no_grad():
+            q_bar = self.target.q_values(self.target.features(x, pa)).min(0).values  # (2B, A)
+        # Pretraining trains the encoder with the imitation gradient too; in offline RL the policy
+        # gradient is kept out of the encoder (SAC-AE) by detaching its input.
+        logits = net.policy_logits(feat if pretrain else feat.detach())  # (2B, A)
+        pi = F.softmax(logits, -1).detach()
+        q_min = q.min(0).values  # (2B, A), Eq. clipped Q
+
+        # J(Q). With residual_gradient (ATAC's double-Q residual), the online half of V^π(o') keeps
+        # its gradient; otherwise V^π(o') is a fixed target.
+        q_next = q_min[n:] if cfg.residual_gradient else q_min[n:].detach()
+        y = L.td_target(b.reward, b.done, cfg.gamma, L.v_pi(pi[n:], q_bar[n:], q_next, cfg.w))  # (B,)
+        q_data = L.gather_actions(q[:, :n], b.action)  # (E, B)
+        v_o = L.v_pi(pi[:n], q_bar[:n], q_min[:n], cfg.w)  # (B,)
+        j_q, bell, pess = L.critic_loss(q_data, y, v_o, cfg.beta, cfg.pessimism_sign)
+        td_rows = (y - q_data.min(0).values).detach().abs()
+
+        h = L.entropy(logits[:n])  # (B,)
+        alpha = self.alpha
+        if pretrain:
+            j_im = L.imitation_loss(logits[:n], b.action)
+            j_pi = j_alpha = None
+            total = j_q  # J_im goes through the imitation optimiser (update)
+        else:
+            j_im = None
+            probs = F.softmax(logits[:n], -1)
+            v_pi_actor = L.v_pi(probs, q_bar[:n], q_min[:n].detach(), cfg.w)  # gradient to π only
+            j_pi = L.actor_loss(h, v_pi_actor, alpha.detach())
+            j_alpha = L.alpha_loss(alpha, h.detach(), cfg.target_entropy)
+            total = j_pi + j_q + j_alpha
+        loss = CasogLoss(critic=j_q, bellman=bell, pessimism=pess, imitation=j_im, actor=j_pi,
+                         alpha_loss=j_alpha, entropy=h.mean(), alpha=alpha.detach(),
+                         q_data=q_data.min(0).values.mean(), td_abs=td_rows.mean())
+        return loss, total, td_rows
+
+    def update(self, b: Batch, phase: str):
+        loss, total, td_rows = self.compute_fn(b, phase)
+        if phase == "pretrain":
+            self.step_imitation_and_rest(loss.imitation, total)
+        else:
+            self.step(total)
+        self.net.q.project_l2_(self.cfg.q_l2_bound)  # ATAC: after every critic step
+        alix = self.net.alix
+        if alix is not None and alix.nd is not None:
+            j_s = None
+            if phase == "rl":
+                j_s = L.shift_loss(alix.shift_range, alix.nd, self.cfg.nd_target)
+                self.shift_optimizer.zero_grad(set_to_none=True)
+                j_s.backward()
+                self.shift_optimizer.step()
+                alix.project_()
+            loss = replace(loss, nd=alix.nd, shift=alix.shift_range.detach(), shift_loss=j_s)
+        self.update_target()
+        # Transition weights are frozen in pretraining (Algorithm 1).
+        return loss, (td_rows if phase == "rl" else None)
+
+    @torch.no_grad()
+    def td_error(self, b: Batch) -> torch.Tensor:
+        net, cfg = self.net, self.cfg
+        was_training = net.training
+        net.eval()
+        n = len(b)
+        x = torch.cat([b.x, b.next_x])
+        pa = torch.cat([b.prev_action, b.action])
+        feat = net.features(x, pa)
+        q_min = net.q_values(feat).min(0).values
+        q_bar = self.target.q_values(self.target.features(x, pa)).min(0).values
+        pi = F.softmax(net.policy_logits(feat[n:]), -1)
+        y = L.td_target(b.reward, b.done, cfg.gamma, L.v_pi(pi, q_bar[n:], q_min[n:], cfg.w))
+        net.train(was_training)
+        return y - L.gather_actions(q_min[:n], b.action)

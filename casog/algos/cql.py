@@ -1,0 +1,78 @@
+"""Discrete CQL (Kumar et al. 2020, CQL(H) on a DQN; as d3rlpy's ``DiscreteCQL``), on CASOG's encoder.
+
+    y = r + γ(1 − done)·max_a' Q̄(o', a')
+    loss = E[Σ_i Huber(y − Q_i(o, a))] + α_cql·Σ_i E[log Σ_a exp Q_i(o, a) − Q_i(o, a_data)]
+
+"CQL has the same imitation pretraining steps and offline RL training steps as CASOG" (paper): in
+pretraining the policy head and encoder also minimise J_im(π) (with their own Adam, as CASOG), so the
+encoder starts from the same kind of imitation features as CASOG; the Q head is trained by the CQL
+loss in both phases. The
+deployed policy is greedy in Q = min_i Q_i; the policy head is not used after pretraining.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from casog.algos import losses as L
+from casog.algos.base import Algorithm, Batch
+from casog.nets import CasogNet
+
+
+@dataclass(frozen=True)
+class CQLLoss:
+    critic: torch.Tensor  # TD + α_cql·conservative
+    td_loss: torch.Tensor
+    conservative: torch.Tensor  # logsumexp Q − Q(o, a)
+    imitation: torch.Tensor | None  # J_im (pretraining)
+    q_data: torch.Tensor
+    td_abs: torch.Tensor
+
+
+class CQL(Algorithm):
+    name = "cql"
+    uses_pretraining = True
+
+    def target_value(self, b: Batch) -> torch.Tensor:
+        with torch.no_grad():
+            q_bar = self.target.q_values(self.target.features(b.next_x, b.action)).min(0).values
+            return L.td_target(b.reward, b.done, self.cfg.gamma, q_bar.max(-1).values)
+
+    def compute(self, b: Batch, phase: str):
+        feat = self.net.features(b.x, b.prev_action)
+        q = self.net.q_values(feat)  # (E, B, A)
+        q_data = L.gather_actions(q, b.action)  # (E, B)
+        y = self.target_value(b)
+        td_loss = L.huber(y - q_data).sum(0).mean()
+        cons = L.cql_conservative_term(q, b.action)
+        critic = td_loss + self.cfg.cql_alpha * cons
+        j_im = L.imitation_loss(self.net.policy_logits(feat), b.action) if phase == "pretrain" else None
+        total = critic  # J_im, in pretraining, goes through the imitation optimiser (update)
+        td_rows = (y - q_data.min(0).values).detach().abs()
+        return CQLLoss(critic, td_loss, cons, j_im, q_data.min(0).values.mean(), td_rows.mean()), total, td_rows
+
+    def update(self, b: Batch, phase: str):
+        loss, total, _ = self.compute_fn(b, phase)
+        if loss.imitation is not None:
+            self.step_imitation_and_rest(loss.imitation, total)
+        else:
+            self.step(total)
+        self.update_target()
+        return loss, None
+
+    @torch.no_grad()
+    def td_error(self, b: Batch) -> torch.Tensor:
+        was = self.net.training
+        self.net.eval()
+        q = self.net.q_values(self.net.features(b.x, b.prev_action)).min(0).values
+        self.net.train(was)
+        return self.target_value(b) - L.gather_actions(q, b.action)
+
+    @staticmethod
+    def action_probs(net: CasogNet, feat: torch.Tensor, cfg: Any = None) -> torch.Tensor:
+        """softmax of Q = min_i Q_i; its argmax is the greedy CQL action."""
+        return F.softmax(net.q_values(feat).min(0).values, -1)

@@ -1,0 +1,162 @@
+"""``casog serve``, ``casog worker`` and ``casog upload``: the platform service from the command line.
+
+The service lives in ``backend/``; it is imported inside the command functions only, so the library
+never depends on it (and ``casog --help`` stays instant).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("serve")(serve)
+    app.command("worker")(worker)
+    app.command("upload")(upload)
+
+
+def serve(
+    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port")] = 8000,
+    seed_demo: Annotated[bool, typer.Option("--seed-demo", help="also load the synthetic volunteer dataset")] = False,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+) -> None:
+    """Run the platform service (API, embedded job queue consumer unless CASOG_QUEUE_URL is Redis).
+
+    Settings come from CASOG_* variables and .env: CASOG_DATABASE_URL (default sqlite:///./data/casog.db),
+    CASOG_QUEUE_URL (redis://... for separate `casog worker` processes), CASOG_DATA_DIR, ...
+    On first start it migrates the database and registers the default phantom.
+    """
+    import uvicorn
+
+    from backend.app import create_app, startup
+    from backend.runtime import Runtime
+    from backend.settings import get_settings
+
+    rt = Runtime(get_settings())
+    if seed_demo:
+        startup(rt)
+        _seed_demo(rt)
+    uvicorn.run(create_app(runtime=rt), host=host, port=port, log_level=log_level)
+
+
+def _seed_demo(rt) -> None:  # noqa: ANN001
+    """Generate the synthetic volunteers' demonstrations and store them (idempotent: same content)."""
+    import tempfile
+
+    from backend.schemas import SessionCreate
+    from backend.services import uploads
+    from casog.demos.generate import generate_dataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = generate_dataset(tmp, seed=0, progress=True)
+        groups: dict[tuple[str, str], list[uploads.UploadedFile]] = {}
+        from casog.data.episode import load_episode
+
+        for p in paths:
+            ep = load_episode(p)
+            key = (str(ep.meta["operator_id"]), str(ep.meta["phantom_id"]))
+            groups.setdefault(key, []).append(uploads.UploadedFile(p.name, p.read_bytes()))
+        s = rt.settings
+        limits = uploads.Limits(s.max_episode_bytes, s.max_files_per_upload, s.max_upload_bytes)
+        for (operator, phantom), files in sorted(groups.items()):
+            with rt.sessions() as db:
+                sess, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir,
+                                                       SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
+                                                       files, limits)
+                typer.echo(f"{operator}: session {sess.id} ({len(files)} episodes{'' if created else ', existed'})")
+
+
+def worker(
+    concurrency: Annotated[int, typer.Option(help="jobs run at once (one per GPU)")] = 1,
+) -> None:
+    """Run a job-queue consumer (production: CASOG_QUEUE_URL=redis://..., one worker per GPU).
+
+    SIGTERM/SIGINT stop it: a running job's trainer is stopped and the job re-queued to resume.
+    """
+    import logging
+    import signal
+
+    from backend.runtime import Runtime
+    from backend.settings import get_settings
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    settings = get_settings()
+    if not settings.queue_url:
+        typer.echo("note: no CASOG_QUEUE_URL; consuming the SQLite queue in "
+                   f"{settings.data_dir / 'queue.db'} (casog serve runs a consumer of its own)", err=True)
+    rt = Runtime(settings)
+    q = rt.queue
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: q.stop_event.set())
+    q.start_consumer(concurrency)
+    typer.echo(f"casog worker: consuming the {q.kind} queue {settings.queue_name!r} with {concurrency} slot(s)")
+    while not q.stop_event.wait(0.5):
+        pass
+    rt.close()
+
+
+def upload(
+    directory: Annotated[Path, typer.Argument(help="a dataset folder: phantoms/ and *.npz episodes")],
+    url: Annotated[str, typer.Option(help="the service's base URL")] = "http://127.0.0.1:8000",
+    token: Annotated[str | None, typer.Option(envvar="CASOG_TOKEN", help="API token")] = None,
+    robot: Annotated[str | None, typer.Option(help="robot name for the session metadata")] = None,
+    device: Annotated[str | None, typer.Option(help="device (guidewire) for the session metadata")] = None,
+    notes: Annotated[str | None, typer.Option(help="session notes")] = None,
+) -> None:
+    """Upload a folder of episodes: one session per (operator, phantom), phantoms registered first."""
+    import base64
+    import json
+
+    import httpx
+    from tqdm import tqdm
+
+    from casog.data.episode import EpisodeFormatError, load_episode
+
+    paths = sorted(directory.glob("*.npz"))
+    if not paths:
+        raise typer.BadParameter(f"{directory}: no *.npz episode files")
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    groups: dict[tuple[str, str], list[Path]] = {}
+    for p in paths:  # validate locally first: fail on the file at fault before sending anything
+        try:
+            ep = load_episode(p)
+        except EpisodeFormatError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        groups.setdefault((str(ep.meta["operator_id"]), str(ep.meta["phantom_id"])), []).append(p)
+    with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=300) as http:
+        for js in sorted((directory / "phantoms").glob("*.json")):
+            png = js.with_suffix(".png")
+            body = {"definition": json.loads(js.read_text())}
+            if png.exists():
+                body["vessel_mask_png_base64"] = base64.b64encode(png.read_bytes()).decode()
+            r = http.post("/api/v1/phantoms", json=body)
+            _check(r, f"phantom {js.name}")
+        total = sum(p.stat().st_size for p in paths)
+        with tqdm(total=total, unit="B", unit_scale=True, desc="upload") as bar:
+            for (operator, phantom), files in sorted(groups.items()):
+                meta = {"phantom_id": phantom, "robot": robot, "device": device, "notes": notes}
+                parts = [("files", (p.name, p.read_bytes(), "application/octet-stream")) for p in files]
+                r = http.post("/api/v1/sessions", data={"metadata": json.dumps(meta)}, files=parts)
+                _check(r, f"session of {operator}")
+                out = r.json()
+                bar.update(sum(p.stat().st_size for p in files))
+                bar.write(f"{operator} @ {phantom}: session {out['id']}, episodes {out['episode_ids']}"
+                          + ("" if out["created"] else " (already stored)"))
+
+
+def _check(r, what: str) -> None:  # noqa: ANN001
+    if r.status_code < 400:
+        return
+    try:
+        err = r.json()["error"]
+        where = " ".join(f"{k}={err[k]}" for k in ("file", "field") if err.get(k))
+        msg = f"{err['message']} {f'({where})' if where else ''}"
+    except Exception:  # noqa: BLE001
+        msg = r.text[:500]
+    typer.echo(f"error: {what}: HTTP {r.status_code}: {msg}", err=True)
+    raise typer.Exit(1)

@@ -1,0 +1,89 @@
+"""A trained policy: load a run folder, act on observations (one or a batch of environments).
+
+    policy = load_policy("runs/casog-s0")            # greedy (argmax) by default
+    action, probs = policy.act(obs, prev_obs, prev_action)
+    actions, probs = policy.act_batch(obs_b, prev_obs_b, prev_actions_b)   # (N,), (N, 10)
+
+Observations are the simulator's uint8 (2, H, W) [vessel, wire] masks (bool/float work too). At an
+episode's first step pass ``prev_obs=None, prev_action=None``: o_0 = o_1 and a_0 = the start token
+(paper, "Network structure"). ``probs`` is the policy's distribution: π for CASOG and BC, softmax(Q)
+for CQL, softmax(Q) over the actions BCQ's filter keeps for BCQ; the greedy action is its argmax.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from casog.algos import ALGORITHMS
+from casog.nets import CasogNet
+from casog.sim.actions import START_ACTION
+from casog.train.checkpoint import load_model_tensors
+from casog.train.config import TrainConfig
+
+
+class Policy:
+    def __init__(self, net: CasogNet, cfg: TrainConfig, device: torch.device | str = "cpu",
+                 sample: bool = False, seed: int | None = None):
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
+        self.cfg = cfg
+        self.sample = sample
+        self._probs = ALGORITHMS[cfg.family].action_probs
+        self.generator = torch.Generator(self.device)
+        self.generator.manual_seed(seed if seed is not None else cfg.seed)
+
+    @classmethod
+    def load(cls, model_dir: str | os.PathLike, device: torch.device | str = "cpu", sample: bool = False,
+             seed: int | None = None) -> Policy:
+        tensors, d = load_model_tensors(Path(model_dir), device)
+        cfg = TrainConfig.from_dict(d)
+        net = CasogNet(cfg.net)
+        net.load_state_dict(tensors)
+        return cls(net, cfg, device, sample, seed)
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return self.cfg.net.image_shape
+
+    @torch.no_grad()
+    def probs(self, obs, prev_obs=None, prev_action=None) -> torch.Tensor:
+        """Action distribution (N, 10) for batched inputs (N, 2, H, W), (N, 2, H, W) | None, (N,) | None."""
+        obs = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs, device=self.device)
+        if obs.dim() != 4 or tuple(obs.shape[1:]) != (2, *self.image_shape):
+            raise ValueError(f"obs must be (N, 2, {self.image_shape[0]}, {self.image_shape[1]}), got {tuple(obs.shape)}")
+        prev = obs if prev_obs is None else torch.as_tensor(
+            np.asarray(prev_obs) if not torch.is_tensor(prev_obs) else prev_obs, device=self.device)
+        if prev.shape != obs.shape:
+            raise ValueError(f"prev_obs shape {tuple(prev.shape)} differs from obs {tuple(obs.shape)}")
+        if prev_action is None:
+            pa = torch.full((obs.shape[0],), START_ACTION, dtype=torch.int64, device=self.device)
+        else:
+            pa = torch.as_tensor(np.asarray(prev_action), dtype=torch.int64, device=self.device).reshape(-1)
+            pa = torch.where(pa < 0, START_ACTION, pa)  # −1 also marks "no previous action"
+        feat = self.net.features(self.net.preprocess(obs, prev), pa)
+        return self._probs(self.net, feat, self.cfg)
+
+    def act_batch(self, obs, prev_obs=None, prev_action=None) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (N,) int64 and probabilities (N, 10) float32 for N environments at once."""
+        p = self.probs(obs, prev_obs, prev_action)
+        if self.sample:
+            a = torch.multinomial(p, 1, generator=self.generator).squeeze(1)
+        else:
+            a = p.argmax(-1)
+        return a.cpu().numpy(), p.float().cpu().numpy()
+
+    def act(self, obs, prev_obs=None, prev_action: int | None = None) -> tuple[int, np.ndarray]:
+        """One environment: obs (2, H, W) → (action, probs (10,))."""
+        prev_b = None if prev_obs is None else np.asarray(prev_obs)[None]
+        pa = None if prev_action is None else [prev_action]
+        a, p = self.act_batch(np.asarray(obs)[None], prev_b, pa)
+        return int(a[0]), p[0]
+
+
+def load_policy(model_dir: str | os.PathLike, device: torch.device | str = "cpu", sample: bool = False,
+                seed: int | None = None) -> Policy:
+    return Policy.load(model_dir, device, sample, seed)

@@ -1,0 +1,258 @@
+"""The one trainer for CASOG, its ablations, BC, BCQ and CQL.
+
+* device: CUDA when present (``device="auto"``), else CPU; the dataset lives there bit-packed;
+* no host synchronisation per step: loss values accumulate as device tensors and are read every
+  ``log_every`` steps; sampling and transition-weight updates stay on the device;
+* every ``eval_every`` steps: mean |δ_TD| over *all* training transitions (unweighted, in eval mode —
+  the paper's "TD error during training") and over the held-out episodes if any; BC: validation NLL,
+  keeping the best model;
+* every ``checkpoint_every`` steps: a resumable checkpoint, and the RNG is re-seeded from
+  (seed, step) so that a resumed run draws the same batches and shifts as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from casog.algos import ALGORITHMS, Algorithm, loss_dict
+from casog.data.transitions import Transitions
+from casog.train import checkpoint as ck
+from casog.train.config import TrainConfig
+from casog.train.data import DeviceData
+from casog.train.per import TransitionSampler
+
+log = logging.getLogger(__name__)
+
+METRICS_FILE = "metrics.jsonl"
+TARGET_FILE = "target.safetensors"
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    step: int
+    metrics: list[dict]  # the lines written to metrics.jsonl by this call
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def step_seed(seed: int, step: int) -> int:
+    """A 63-bit seed derived from (seed, step), independent across steps."""
+    return int.from_bytes(hashlib.sha256(f"casog:{seed}:{step}".encode()).digest()[:8], "little") >> 1
+
+
+def load_transitions(data: Any, successful_only: bool = False) -> Transitions:
+    """A dataset folder, a ``casog.data.Dataset`` or ``Transitions`` → ``Transitions``.
+
+    ``successful_only`` keeps only episodes with outcome "success"; it needs episode metadata, so a
+    bare ``Transitions`` must carry an ``episode_success`` (n_episodes,) bool array for it.
+    """
+    if isinstance(data, (str, os.PathLike)):
+        from casog.data import load_dataset
+
+        data = load_dataset(data)
+    if isinstance(data, Transitions):
+        if successful_only:
+            ok = getattr(data, "episode_success", None)
+            if ok is None:
+                raise ValueError("successful_only needs episode outcomes: pass a dataset folder or Dataset, "
+                                 "or set Transitions.episode_success")
+            data = data.select_episodes(np.flatnonzero(np.asarray(ok)))
+        return data
+    episodes = [e for e in data.episodes if e.success] if successful_only else list(data.episodes)
+    if not episodes:
+        raise ValueError("no episodes to train on" + (" (none successful)" if successful_only else ""))
+    return Transitions.from_episodes(episodes, data.phantoms)
+
+
+def split_episodes(t: Transitions, valid_fraction: float, seed: int) -> tuple[Transitions, Transitions | None]:
+    """Hold out ``valid_fraction`` of the episodes present (never splitting one); 0 → (t, None).
+
+    Over the episode ids actually present, so a subset (e.g. BC's successful episodes) splits 4:1 too.
+    """
+    if valid_fraction <= 0:
+        return t, None
+    ids = np.random.default_rng(seed).permutation(np.unique(t.episode))
+    n_valid = min(len(ids) - 1, max(1, round(valid_fraction * len(ids))))
+    if n_valid < 1:
+        raise ValueError("need at least 2 episodes to hold some out")
+    return t.select_episodes(ids[n_valid:]), t.select_episodes(ids[:n_valid])
+
+
+def build_algorithm(cfg: TrainConfig, device: torch.device) -> Algorithm:
+    return ALGORITHMS[cfg.family](cfg, cfg.net, device)
+
+
+class _Running:
+    """Sums of logged scalars as device tensors; one host read per ``flush``."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, torch.Tensor] = {}
+        self.count = 0
+
+    def add(self, values: dict[str, torch.Tensor]) -> None:
+        for k, v in values.items():
+            self.sums[k] = self.sums[k] + v if k in self.sums else v.clone()
+        self.count += 1
+
+    def flush(self) -> dict[str, float]:
+        if not self.count:
+            return {}
+        keys = list(self.sums)
+        means = (torch.stack([self.sums[k] for k in keys]) / self.count).tolist()  # the one sync
+        self.sums, self.count = {}, 0
+        return dict(zip(keys, means, strict=True))
+
+
+@torch.no_grad()
+def mean_abs_td(algo: Algorithm, data: DeviceData, batch_size: int) -> float:
+    """Unweighted mean |δ_TD| over every transition of ``data`` (eval mode: no A-LIX shift)."""
+    total = torch.zeros((), device=data.device)
+    for b in data.batches(batch_size):
+        total += algo.td_error(b).abs().sum()
+    return float(total) / max(len(data), 1)
+
+
+def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = False, progress: bool = True,
+          stop_at: int | None = None, callback: Callable[[int, dict], None] | None = None) -> TrainResult:
+    """Train ``cfg.algo`` on ``data`` (folder, Dataset or Transitions) into the run folder ``out``.
+
+    Writes ``out/config.json``, ``out/model.safetensors`` (online net; BC: best validation model),
+    ``out/target.safetensors`` (Q̄, for TD errors), ``out/metrics.jsonl`` and ``out/checkpoint/``.
+    ``resume`` continues from ``out/checkpoint`` (with the config saved there). ``stop_at`` ends the
+    call after that many total steps (a checkpoint is written), as a preemption would. ``callback``
+    gets (step, metrics line) at every log line — the service's progress/heartbeat hook.
+    """
+    out = Path(out)
+    saved = load_saved_config(out) if resume else None
+    if saved is not None:
+        if saved.to_dict() != dataclasses.replace(cfg, net=dataclasses.replace(
+                cfg.net, image_shape=saved.net.image_shape)).to_dict():
+            log.warning("resume: using the config saved in %s, not the one given", out)
+        cfg = saved
+    cfg.validate()
+    device = resolve_device(cfg.device)
+    if cfg.threads and device.type == "cpu":
+        torch.set_num_threads(cfg.threads)
+
+    transitions = load_transitions(data, cfg.successful_only)
+    train_t, valid_t = split_episodes(transitions, cfg.valid_fraction, cfg.split_seed)
+    cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, image_shape=tuple(transitions.image_shape)))
+
+    torch.manual_seed(cfg.seed)
+    algo = build_algorithm(cfg, device)
+    algo.train_mode()
+    train_data = DeviceData(train_t, device, algo.net.prepare)
+    valid_data = DeviceData(valid_t, device, algo.net.prepare) if valid_t is not None and len(valid_t) else None
+    sampler = TransitionSampler(len(train_data), device, prioritised=cfg.per and algo.uses_transition_weights,
+                                eps1=cfg.per_eps1, eps2=cfg.per_eps2, tau=cfg.per_tau, k=cfg.per_k)
+
+    start, best = 0, float("inf")
+    state = ck.load_checkpoint(out, device) if resume else None
+    if state is not None:
+        meta, tensors, optim = state
+        algo.load_state_tensors({k: v for k, v in tensors.items() if not k.startswith("sampler.")})
+        sampler.weights = tensors["sampler.weights"].clone()
+        for name, opt in algo.optimizers.items():
+            ck.load_optimizer(name, opt, optim, meta["optimizers"][name])
+        start = int(meta["step"])
+        best = float(meta["best_valid"]) if meta.get("best_valid") is not None else float("inf")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / ck.CONFIG_FILE).write_text(json.dumps({"format": ck.FORMAT, **cfg.to_dict()}, indent=2))
+    metrics_path = out / METRICS_FILE
+    _truncate_metrics(metrics_path, start)
+
+    written: list[dict] = []
+
+    def emit(line: dict) -> None:
+        written.append(line)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(line) + "\n")
+        if callback is not None:
+            callback(line["step"], line)
+
+    total = cfg.total_steps
+    end = min(total, stop_at) if stop_at is not None else total
+    running = _Running()
+    bar = tqdm(total=total, initial=start, disable=not progress, desc=cfg.algo, unit="step")
+    for step in range(start, end):
+        if step % cfg.checkpoint_every == 0:
+            torch.manual_seed(step_seed(cfg.seed, step))
+        phase = cfg.phase(step)
+        idx = sampler.sample(cfg.batch_size)
+        loss, td_rows = algo.update(train_data.batch(idx), phase)
+        if td_rows is not None:
+            sampler.update(idx, td_rows)
+        running.add(loss_dict(loss))
+        s = step + 1
+        bar.update(1)
+        if s % cfg.log_every == 0 or s == total or cfg.phase(s) != phase:
+            line = {"step": s, "phase": phase, "kind": "train", **running.flush()}
+            emit(line)
+            bar.set_postfix({k: f"{v:.3g}" for k, v in line.items() if k in ("critic", "imitation", "actor")})
+        if s % cfg.eval_every == 0 or s == total:
+            line = {"step": s, "phase": phase, "kind": "eval"}
+            if algo.has_q:
+                line["td_train"] = mean_abs_td(algo, train_data, cfg.eval_batch)
+                if valid_data is not None:
+                    line["td_valid"] = mean_abs_td(algo, valid_data, cfg.eval_batch)
+            if cfg.family == "bc" and valid_data is not None:
+                nll = sum(float(algo.validation_nll(b)) for b in valid_data.batches(cfg.eval_batch))
+                line["valid_nll"] = nll / len(valid_data)
+                if line["valid_nll"] < best:
+                    best = line["valid_nll"]
+                    ck.save_model(out, algo.net, cfg.to_dict())
+                line["best_valid_nll"] = best
+            if cfg.net.alix and algo.net.alix is not None:
+                line["shift"] = float(algo.net.alix.shift_range.detach())
+            if sampler.prioritised:
+                w = sampler.weights
+                line["weight_mean"], line["weight_max"] = float(w.mean()), float(w.max())
+            emit(line)
+        if s % cfg.checkpoint_every == 0 or s == end:
+            _save(out, cfg, algo, sampler, s, best)
+    bar.close()
+    return TrainResult(out=out, step=end, metrics=written)
+
+
+def _save(out: Path, cfg: TrainConfig, algo: Algorithm, sampler: TransitionSampler, step: int, best: float) -> None:
+    state = algo.state_tensors()
+    state["sampler.weights"] = sampler.weights
+    ck.save_checkpoint(out, step, state, algo.optimizers, {"best_valid": best if best < float("inf") else None})
+    if cfg.family != "bc" or not (out / ck.MODEL_FILE).exists() or best == float("inf"):
+        ck.save_model(out, algo.net, cfg.to_dict())
+    if algo.has_q:
+        ck._atomic_save(algo.target.state_dict(), out / TARGET_FILE)
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop lines after ``step`` (a resumed run rewrites them), or everything on a fresh start."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln and step > 0 and json.loads(ln)["step"] <= step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def load_saved_config(out: Path) -> TrainConfig | None:
+    p = Path(out) / ck.CONFIG_FILE
+    if not p.exists() or not (Path(out) / ck.CHECKPOINT_DIR / "state.json").exists():
+        return None
+    d = json.loads(p.read_text())
+    d.pop("format", None)
+    return TrainConfig.from_dict(d)

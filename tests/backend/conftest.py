@@ -1,0 +1,147 @@
+"""Fixtures for the service tests: every test gets a fresh database on SQLite and on PostgreSQL.
+
+PostgreSQL (127.0.0.1:5432) and Redis (127.0.0.1:6379) must be running (``.ci/run`` starts them); a test
+that needs one fails with a clear message when it is down — it never skips silently.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from backend.runtime import Runtime
+from backend.settings import Settings
+
+PG_ADMIN_URL = os.environ.get("CASOG_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+REDIS_URL = os.environ.get("CASOG_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+HERE = Path(__file__).resolve().parent
+FAKE_TRAINER = [sys.executable, str(HERE / "fake_trainer.py")]
+FAKE_POLICY_LOADER = "tests.backend.fakes:load_policy"
+
+
+def _pg_admin():
+    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as c:
+            c.execute(text("SELECT 1"))
+    except Exception as e:  # noqa: BLE001
+        pytest.fail(f"PostgreSQL is not reachable at {PG_ADMIN_URL} ({type(e).__name__}: {e}); "
+                    "start it (.ci/run does) — these tests do not skip", pytrace=False)
+    return engine
+
+
+@pytest.fixture(scope="session")
+def pg_template() -> Iterator[str]:
+    """A migrated template database; each test copies it (CREATE DATABASE ... TEMPLATE)."""
+    from backend import migrate
+    from backend.db import make_engine
+
+    admin = _pg_admin()
+    name = f"casog_tmpl_{os.getpid()}"
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(PG_ADMIN_URL).set(database=name).render_as_string(hide_password=False)
+    engine = make_engine(url)
+    migrate.upgrade(engine)
+    engine.dispose()
+    yield name
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory) -> Path:  # noqa: ANN001
+    from backend import migrate
+    from backend.db import make_engine
+
+    path = tmp_path_factory.mktemp("tmpl") / "template.db"
+    engine = make_engine(f"sqlite:///{path}")
+    migrate.upgrade(engine)
+    engine.dispose()
+    return path
+
+
+def fresh_pg(pg_template: str | None = None) -> tuple[str, callable]:
+    """A new empty (or template-copied) database; returns its URL and a function that drops it."""
+    admin = _pg_admin()
+    name = f"casog_t_{uuid.uuid4().hex[:12]}"
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{pg_template}"' if pg_template else "")))
+
+    def drop() -> None:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return make_url(PG_ADMIN_URL).set(database=name).render_as_string(hide_password=False), drop
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def engine_kind(request) -> str:  # noqa: ANN001
+    return request.param
+
+
+@pytest.fixture
+def db_url(engine_kind: str, tmp_path: Path, request) -> Iterator[str]:  # noqa: ANN001
+    """A fresh, migrated database of this test's engine, dropped afterwards."""
+    if engine_kind == "sqlite":
+        path = tmp_path / "casog.db"
+        shutil.copy(request.getfixturevalue("sqlite_template"), path)
+        yield f"sqlite:///{path}"
+        return
+    url, drop = fresh_pg(request.getfixturevalue("pg_template"))
+    yield url
+    drop()
+
+
+def make_settings(db_url: str, tmp_path: Path, **overrides) -> Settings:
+    values = dict(database_url=db_url, data_dir=tmp_path / "data", environment="development",
+                  embedded_worker=False, trainer_command=FAKE_TRAINER, policy_loader=FAKE_POLICY_LOADER,
+                  heartbeat_interval_s=0.2, stale_after_s=30.0, eval_episodes=3, max_upload_bytes=4_000_000,
+                  max_episode_bytes=1_000_000, _env_file=None)
+    values.update(overrides)
+    return Settings(**values)
+
+
+@pytest.fixture
+def settings(db_url: str, tmp_path: Path) -> Settings:
+    return make_settings(db_url, tmp_path)
+
+
+@pytest.fixture
+def runtime(settings: Settings) -> Iterator[Runtime]:
+    rt = Runtime(settings)
+    yield rt
+    rt.close()
+
+
+@pytest.fixture
+def client(runtime: Runtime):  # noqa: ANN201
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+
+    with TestClient(create_app(runtime=runtime)) as c:
+        yield c
+
+
+@pytest.fixture
+def redis_url() -> str:
+    import redis
+
+    try:
+        redis.Redis.from_url(REDIS_URL).ping()
+    except Exception as e:  # noqa: BLE001
+        pytest.fail(f"Redis is not reachable at {REDIS_URL} ({type(e).__name__}: {e}); "
+                    "start it (.ci/run does) — these tests do not skip", pytrace=False)
+    return REDIS_URL

@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""A stand-in for the ``casog`` CLI's ``train``/``eval``/``td`` commands, for queue tests that must be fast.
+
+It follows the same contract as the real CLI the worker runs (see ``backend/worker.py``): ``train`` writes
+``OUT/metrics.jsonl`` (one JSON object per logged step with ``step`` and ``total_steps``), a checkpoint
+it can ``--resume`` from, and at the end ``model.safetensors`` + ``config.json``. Behaviour comes from
+``--set`` overrides: ``steps``, ``sleep`` (seconds per step), ``fail`` (exit 3 at step 2).
+Every invocation is appended to ``OUT/invocations.jsonl`` so tests can check ``--resume``.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def train(args: argparse.Namespace, sets: dict) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "invocations.jsonl").open("a") as f:
+        f.write(json.dumps({"argv": sys.argv[1:], "pid": os.getpid(), "resume": args.resume}) + "\n")
+    steps, sleep = int(sets.get("steps", 5)), float(sets.get("sleep", 0.05))
+    start = 0
+    ckpt = out / "checkpoint.json"
+    if args.resume and ckpt.exists():
+        start = json.loads(ckpt.read_text())["step"]
+    metrics = out / "metrics.jsonl"
+    if metrics.exists():  # like the real trainer: a resumed run rewrites the lines after its checkpoint
+        keep = [ln for ln in metrics.read_text().splitlines() if ln.endswith("}") and json.loads(ln)["step"] <= start]
+        metrics.write_text("".join(ln + "\n" for ln in keep))
+    data = sorted(Path(args.data).glob("*.npz"))
+    assert data and (Path(args.data) / "phantoms").is_dir(), "dataset folder without episodes/phantoms"
+    for step in range(start + 1, steps + 1):
+        time.sleep(sleep)
+        if sets.get("fail") and step == 2:
+            print("fake trainer: failing on purpose", file=sys.stderr)
+            return 3
+        with (out / "metrics.jsonl").open("a") as f:
+            f.write(json.dumps({"step": step, "total_steps": steps, "loss": 1.0 / step}) + "\n")
+        tmp = out / ".checkpoint.tmp"
+        tmp.write_text(json.dumps({"step": step}))
+        os.replace(tmp, ckpt)  # atomic, as a real checkpoint must be
+        print(f"step {step}/{steps}", flush=True)
+    from safetensors.numpy import save_file
+
+    save_file({"w": np.arange(4, dtype=np.float32)}, str(out / "model.safetensors"))
+    (out / "config.json").write_text(json.dumps({"algo": args.algo, "image_shape": [140, 140],
+                                                 "fake": {"action": int(sets.get("action", 0))}}))
+    return 0
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    Path(args.json).write_text(json.dumps({
+        "n_episodes": args.episodes, "seeds": args.seed or [0], "success_rate": 0.9,
+        "backward_steps_mean": 14.0, "backward_steps_std": 2.0, "episode_reward_mean": 120.0,
+        "episode_reward_std": 10.0}))
+    return 0
+
+
+def td(args: argparse.Namespace) -> int:
+    out = {}
+    for p in sorted(Path(args.data).glob("*.npz")):
+        with np.load(p) as z:
+            n = int(z["actions"].shape[0])
+        out[p.name] = [0.1 * (t + 1) for t in range(n)]
+    Path(args.json).write_text(json.dumps({"episodes": out}))
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--algo", required=True)
+    t.add_argument("--data", required=True)
+    t.add_argument("--preset", required=True)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", required=True)
+    t.add_argument("--set", action="append", default=[])
+    t.add_argument("--resume", action="store_true")
+    e = sub.add_parser("eval")
+    e.add_argument("model")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, action="append")
+    e.add_argument("--json", required=True)
+    d = sub.add_parser("td")
+    d.add_argument("--model", required=True)
+    d.add_argument("--data", required=True)
+    d.add_argument("--json", required=True)
+    args = p.parse_args()
+    if args.cmd == "train":
+        sets = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
+        return train(args, sets)
+    return evaluate(args) if args.cmd == "eval" else td(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

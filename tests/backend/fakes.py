@@ -1,0 +1,77 @@
+"""Test doubles that are real code paths: episodes in the library's format, and a policy loader.
+
+The fake policy reads its model folder's ``config.json``: ``{"fake": {"action": 2, "broken": "load" |
+"infer", "sleep": 0.2}}``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from casog.data.episode import Episode
+from casog.sim.actions import N_ACTIONS, START_ACTION
+
+
+def make_episode(actions: list[int], outcome: str = "success", operator: str = "volunteer-1",
+                 phantom: str = "default", shape: tuple[int, int] = (140, 140), reward: float = 1.0,
+                 seed: int = 0, **meta) -> Episode:
+    rng = np.random.default_rng(seed)
+    t = len(actions)
+    h, w = shape
+    wire = rng.random((t + 1, h, w)) < 0.01
+    tip = np.stack([np.linspace(w / 2, w * 0.3, t + 1), np.linspace(h - 1, h * 0.2, t + 1)], axis=1).astype(np.float32)
+    return Episode(wire=wire, actions=np.asarray(actions, dtype=np.int64),
+                   rewards=np.full(t, reward, dtype=np.float32), tip=tip,
+                   torque=np.linspace(0, 0.5, t + 1).astype(np.float32), on_path=np.ones(t + 1, dtype=bool),
+                   terminated=outcome != "truncated", truncated=outcome == "truncated",
+                   meta={"operator_id": operator, "phantom_id": phantom, "outcome": outcome, **meta})
+
+
+def npz_bytes(ep: Episode, **replace: np.ndarray) -> bytes:
+    """The episode's ``.npz`` bytes, with members replaced (to make malformed files)."""
+    arrays = ep.to_arrays()
+    arrays.update(replace)
+    for k in [k for k, v in replace.items() if v is None]:
+        del arrays[k]
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+class FakePolicy:
+    def __init__(self, cfg: dict):
+        self.cfg = cfg
+        self.calls = 0
+
+    def act(self, obs: np.ndarray, prev_obs: np.ndarray, prev_action: int) -> tuple[int, np.ndarray]:
+        assert obs.dtype == np.uint8 and obs.ndim == 3 and obs.shape[0] == 2, obs.shape
+        assert prev_obs.shape == obs.shape and 0 <= prev_action <= START_ACTION
+        self.calls += 1
+        if self.cfg.get("broken") == "infer":
+            raise RuntimeError("this model cannot infer")
+        time.sleep(float(self.cfg.get("sleep", 0.0)))
+        a = int(self.cfg.get("action", 0))
+        probs = np.full(N_ACTIONS, 0.02)
+        probs[a] = 1 - 0.02 * (N_ACTIONS - 1)
+        return a, probs
+
+
+def load_policy(model_dir: str | Path) -> FakePolicy:
+    cfg = json.loads((Path(model_dir) / "config.json").read_text()).get("fake", {})
+    if cfg.get("broken") == "load":
+        raise RuntimeError("this checkpoint is corrupt")
+    return FakePolicy(cfg)
+
+
+def upload(client, episodes: list[Episode], **meta):  # noqa: ANN001, ANN201
+    """POST one session of ``episodes`` (operator and phantom from the episodes unless given)."""
+    files = [("files", (f"{e.meta.get('name', f'ep{i}')}.npz", npz_bytes(e), "application/octet-stream"))
+             for i, e in enumerate(episodes)]
+    r = client.post("/api/v1/sessions", data={"metadata": json.dumps(meta)}, files=files)
+    assert r.status_code in (200, 201), r.text
+    return r.json()

@@ -1,0 +1,153 @@
+"""The commands as users run them: ``casog serve`` (migrates a fresh database on first start),
+``casog upload DIR``, and ``casog worker`` killed mid-job (the job is re-queued and resumes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+
+from tests.backend.conftest import FAKE_POLICY_LOADER, FAKE_TRAINER
+from tests.backend.fakes import make_episode
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie left to an init that does not reap counts as dead)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\tZ" not in next(ln for ln in status.splitlines() if ln.startswith("State:"))
+
+
+def env_for(**values: str) -> dict:
+    return {**os.environ, "PYTHONPATH": str(ROOT), **{f"CASOG_{k.upper()}": str(v) for k, v in values.items()}}
+
+
+def test_serve_then_upload_a_folder(tmp_path: Path) -> None:
+    from casog.data.dataset import write_dataset
+    from casog.sim.phantom import Phantom
+
+    folder = tmp_path / "demos"
+    write_dataset(folder, [make_episode([0, 5, 0], operator="v1", seed=1, name="v1_01"),
+                           make_episode([0, 0], operator="v1", seed=2, name="v1_02"),
+                           make_episode([1, 0, 0, 0], operator="v2", seed=3, name="v2_01")], [Phantom.default()])
+    port = free_port()
+    env = env_for(data_dir=tmp_path / "data", database_url=f"sqlite:///{tmp_path / 'fresh.db'}")
+    server = subprocess.Popen([sys.executable, "-m", "casog.cli", "serve", "--port", str(port), "--log-level",
+                               "warning"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert server.poll() is None, server.stdout.read().decode()
+            assert time.monotonic() < deadline, "casog serve did not become ready"
+            time.sleep(0.3)
+        cmd = [sys.executable, "-m", "casog.cli", "upload", str(folder), "--url", url]
+        first = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        assert first.returncode == 0, first.stderr
+        assert "v1 @ default: session" in first.stdout + first.stderr
+        again = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        assert again.returncode == 0 and "already stored" in again.stdout + again.stderr
+        page = httpx.get(f"{url}/api/v1/episodes").json()
+        assert page["total"] == 3
+        stats = httpx.get(f"{url}/api/v1/operators/stats").json()
+        assert [r["operator"] for r in stats["operators"]] == ["v1", "v2"]
+
+        (folder / "broken.npz").write_bytes(b"junk")
+        bad = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and "broken.npz" in bad.stderr
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(20)
+
+
+def test_killed_worker_job_is_requeued_and_resumed(db_url: str, tmp_path: Path, redis_url: str) -> None:
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from backend.runtime import Runtime
+    from tests.backend.conftest import make_settings
+    from tests.backend.fakes import upload
+
+    queue_name = f"casog-test-{uuid.uuid4().hex}"
+    values = dict(database_url=db_url, data_dir=tmp_path / "data", queue_url=redis_url, queue_name=queue_name,
+                  heartbeat_interval_s=0.2, stale_after_s=1.5, maintenance_every_s=0.5)
+    settings = make_settings(db_url, tmp_path, **{k: v for k, v in values.items() if k != "database_url"})
+    rt = Runtime(settings)
+    worker = None
+    try:
+        with TestClient(create_app(runtime=rt)) as client:
+            upload(client, [make_episode([0, 5, 0], seed=1)])
+            ds = client.post("/api/v1/datasets", json={"name": "d"}).json()["id"]
+            job = client.post("/api/v1/jobs", json={"dataset_id": ds, "overrides": {"steps": 30, "sleep": 0.1}}).json()
+            env = env_for(**values, trainer_command=json.dumps(FAKE_TRAINER), policy_loader=FAKE_POLICY_LOADER)
+            worker = subprocess.Popen([sys.executable, "-m", "casog.cli", "worker"], env=env, cwd=tmp_path,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            deadline = time.monotonic() + 60
+            while (j := client.get(f"/api/v1/jobs/{job['id']}").json())["current_step"] < 3:
+                assert time.monotonic() < deadline and worker.poll() is None, (j, worker.poll())
+                time.sleep(0.1)
+            assert j["worker"].split(":")[1] == str(worker.pid)
+            worker.send_signal(signal.SIGKILL)  # no clean-up of any kind
+            worker.wait(10)
+            run = settings.resolved_work_dir / f"job-{job['id']}" / "run"
+            first_pid = json.loads((run / "invocations.jsonl").read_text().splitlines()[0])["pid"]
+            time.sleep(0.5)
+            assert not alive(first_pid)  # the trainer died with its worker (PR_SET_PDEATHSIG)
+
+            rt.queue.start_consumer()  # another worker: its maintenance notices the stale heartbeat
+            deadline = time.monotonic() + 60
+            while (j := client.get(f"/api/v1/jobs/{job['id']}").json())["status"] in ("queued", "running"):
+                assert time.monotonic() < deadline, j
+                time.sleep(0.2)
+            assert j["status"] == "succeeded" and j["attempts"] == 2, (j["error"], j["attempts"], j["log_tail"] if "log_tail" in j else "")
+            runs = [json.loads(ln) for ln in (run / "invocations.jsonl").read_text().splitlines()]
+            assert [r["resume"] for r in runs] == [False, True]
+            steps = [m["step"] for m in j["metrics"]]
+            assert steps == list(range(1, 31))  # resumed from the checkpoint: no step trained twice
+    finally:
+        if worker is not None and worker.poll() is None:
+            worker.kill()
+        rt.queue.huey.flush()
+        rt.close()
+
+
+def test_seed_demo_loads_the_synthetic_volunteers(tmp_path: Path) -> None:
+    from backend.app import startup
+    from backend.runtime import Runtime
+    from backend.schemas import EpisodeFilter
+    from backend.services import episodes
+    from casog.commands.serve import _seed_demo
+    from tests.backend.conftest import make_settings
+
+    rt = Runtime(make_settings(f"sqlite:///{tmp_path / 'seed.db'}", tmp_path))  # fresh: startup migrates
+    try:
+        startup(rt)
+        _seed_demo(rt)
+        with rt.sessions() as db:
+            table = episodes.operator_stats(db, EpisodeFilter())
+        assert len(table.operators) == 7 and table.overall.episodes == 42
+    finally:
+        rt.close()

@@ -1,0 +1,170 @@
+"""Training jobs through the queue with the fake trainer: run → model registered (+ evaluation, TD
+errors), failure, cancel (queued and running), stale heartbeat → re-queued and resumed, Redis dispatch."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select, update
+
+from backend import models
+from backend.runtime import Runtime
+from backend.services import jobs
+from tests.backend.conftest import make_settings
+from tests.backend.fakes import make_episode, upload
+
+
+@pytest.fixture
+def dataset_id(client) -> int:  # noqa: ANN001
+    upload(client, [make_episode([0, 0, 5], seed=1, name="e1"), make_episode([0, 1, 0, 0], seed=2, name="e2")])
+    r = client.post("/api/v1/datasets", json={"name": f"ds-{uuid.uuid4().hex[:6]}"})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def queue_job(client, dataset_id: int, **overrides) -> dict:  # noqa: ANN001, ANN003
+    r = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": dataset_id, "preset": "smoke",
+                                          "overrides": overrides, "seed": 1})
+    assert r.status_code == 202, r.text
+    assert r.json()["status"] == "queued"
+    return r.json()
+
+
+def wait(client, job_id: int, until, timeout: float = 30.0) -> dict:  # noqa: ANN001
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/api/v1/jobs/{job_id}").json()
+        if until(job):
+            return job
+        assert time.monotonic() < deadline, f"timed out; job is {job}"
+        time.sleep(0.1)
+
+
+def invocations(rt: Runtime, job_id: int) -> list[dict]:
+    path = rt.settings.resolved_work_dir / f"job-{job_id}" / "run" / "invocations.jsonl"
+    return [json.loads(ln) for ln in path.read_text().splitlines()] if path.exists() else []
+
+
+def done(job: dict) -> bool:
+    return job["status"] not in ("queued", "running")
+
+
+def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+    job = queue_job(client, dataset_id, steps=4, sleep=0.02)
+    assert client.get(f"/api/v1/datasets/{dataset_id}").json()["frozen_at"] is not None
+    assert client.delete(f"/api/v1/datasets/{dataset_id}").status_code == 409
+    runtime.queue.start_consumer()
+    job = wait(client, job["id"], done)
+    assert job["status"] == "succeeded", job
+    assert job["progress"] == 1.0 and job["current_step"] == 4 and job["error"] is None
+    assert [m["step"] for m in job["metrics"]] == [1, 2, 3, 4] and job["attempts"] == 1
+    model = client.get(f"/api/v1/models/{job['model_id']}").json()
+    assert (model["name"], model["version"], model["algorithm"], model["job_id"]) == ("casog", 1, "casog", job["id"])
+    [ev] = model["evaluations"]
+    assert ev["success_rate"] == 0.9 and ev["n_episodes"] == 3 and ev["training_hours"] > 0
+    ckpt = client.get(f"/api/v1/models/{model['id']}/checkpoint.safetensors")
+    assert ckpt.status_code == 200 and len(ckpt.content) > 0
+    ep_id = client.get("/api/v1/episodes").json()["items"][1]["id"]
+    steps = client.get(f"/api/v1/episodes/{ep_id}", params={"td_model_id": model["id"]}).json()["steps"]
+    assert [s["td_error"] for s in steps] == pytest.approx([0.1, 0.2, 0.3, 0.4, None])
+
+
+def test_failing_trainer_marks_the_job_failed(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+    job = queue_job(client, dataset_id, fail=True, sleep=0.01)
+    runtime.queue.start_consumer()
+    job = wait(client, job["id"], done)
+    assert job["status"] == "failed" and "exited with code 3" in job["error"]
+    assert "failing on purpose" in job["error"] and job["model_id"] is None
+
+
+def test_cancel_queued_job(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+    job = queue_job(client, dataset_id)
+    r = client.post(f"/api/v1/jobs/{job['id']}/cancel")
+    assert r.status_code == 200 and r.json()["status"] == "canceled"
+    assert runtime.queue.run_once()  # the dispatched task finds the job canceled and does nothing
+    assert invocations(runtime, job["id"]) == []
+    assert client.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 409
+
+
+def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+    job = queue_job(client, dataset_id, steps=1000, sleep=0.05)
+    runtime.queue.start_consumer()
+    wait(client, job["id"], lambda j: j["status"] == "running" and j["current_step"] >= 2)
+    assert client.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 200
+    job = wait(client, job["id"], done, timeout=15)
+    assert job["status"] == "canceled" and job["current_step"] < 1000
+    pid = invocations(runtime, job["id"])[0]["pid"]
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+
+
+def test_stale_heartbeat_requeues_and_resumes(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+    """A worker died mid-run (its heartbeat stopped); maintenance re-queues, the next run resumes."""
+    job = queue_job(client, dataset_id, steps=6, sleep=0.01)
+    job_id = job["id"]
+    runtime.queue.huey.flush()  # the dispatch died with the worker
+    with runtime.sessions() as db:
+        assert jobs.claim(db, job_id, "dead-host:1:1")
+        db.execute(update(models.TrainingJob).where(models.TrainingJob.id == job_id)
+                   .values(heartbeat_at=models.utcnow() - dt.timedelta(seconds=120), current_step=3))
+        db.commit()
+    run = runtime.settings.resolved_work_dir / f"job-{job_id}" / "run"
+    run.mkdir(parents=True)
+    (run / "checkpoint.json").write_text(json.dumps({"step": 3}))  # what the dead run left
+    runtime.queue.maintenance()
+    job = client.get(f"/api/v1/jobs/{job_id}").json()
+    assert job["status"] == "queued" and "stopped sending heartbeats" in job["error"]
+    runtime.queue.start_consumer()
+    job = wait(client, job_id, done)
+    assert job["status"] == "succeeded" and job["attempts"] == 2, job
+    [inv] = invocations(runtime, job_id)
+    assert inv["resume"] and "--resume" in inv["argv"]
+    assert [m["step"] for m in job["metrics"]] == [4, 5, 6]
+
+
+def test_stale_job_gives_up_after_max_attempts(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+    job_id = queue_job(client, dataset_id)["id"]
+    with runtime.sessions() as db:
+        db.execute(update(models.TrainingJob).where(models.TrainingJob.id == job_id)
+                   .values(status="running", worker="w", attempts=runtime.settings.max_attempts,
+                           heartbeat_at=models.utcnow() - dt.timedelta(hours=1)))
+        db.commit()
+        assert jobs.reap_stale(db, 30, runtime.settings.max_attempts) == []
+    job = client.get(f"/api/v1/jobs/{job_id}").json()
+    assert job["status"] == "failed" and "gave up" in job["error"]
+
+
+def test_redis_queue_dispatches_to_a_consumer(db_url: str, tmp_path: Path, redis_url: str) -> None:
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+
+    settings = make_settings(db_url, tmp_path, queue_url=redis_url, queue_name=f"casog-test-{uuid.uuid4().hex}")
+    api_rt, worker_rt = Runtime(settings), Runtime(settings)  # two processes' worth: API and worker
+    try:
+        assert api_rt.queue.kind == "redis"
+        with TestClient(create_app(runtime=api_rt)) as client:
+            assert client.get("/readyz").json()["checks"]["queue"] == "ok (redis)"
+            upload(client, [make_episode([0, 5, 0], seed=3)])
+            ds = client.post("/api/v1/datasets", json={"name": "r"}).json()["id"]
+            job = queue_job(client, ds, steps=3, sleep=0.01)
+            assert api_rt.queue.pending() == 1
+            worker_rt.queue.start_consumer()
+            job = wait(client, job["id"], done)
+            assert job["status"] == "succeeded" and job["model_id"] is not None
+            assert job["worker"].split(":")[1] == str(os.getpid())
+    finally:
+        api_rt.queue.huey.flush()
+        worker_rt.close()
+        api_rt.close()
+
+
+def test_job_rows_count(runtime: Runtime) -> None:
+    with runtime.sessions() as db:
+        assert db.scalar(select(func.count()).select_from(models.TrainingJob)) == 0  # each test owns its data

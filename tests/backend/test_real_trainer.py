@@ -1,0 +1,63 @@
+"""The real library trainer end to end: a job with the ``smoke`` preset → model registered, evaluated in
+the simulator, TD errors stored → deployed → the policy endpoint answers with it."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.runtime import Runtime
+from tests.backend.conftest import make_settings
+from tests.backend.fakes import upload
+
+
+@pytest.mark.parametrize("engine_kind", ["sqlite"])  # PostgreSQL runs the same path with the fake trainer
+def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from casog.demos.generate import volunteer_episodes
+    from casog.demos.volunteers import VOLUNTEERS
+
+    settings = make_settings(db_url, tmp_path, trainer_command=[], policy_loader="casog.train.policy:load_policy",
+                             eval_episodes=2, heartbeat_interval_s=0.5)
+    rt = Runtime(settings)
+    try:
+        with TestClient(create_app(runtime=rt)) as client:
+            eps = volunteer_episodes(seed=0, volunteers=VOLUNTEERS[:2], deliveries=1)
+            for ep in eps:
+                upload(client, [ep])
+            ds = client.post("/api/v1/datasets", json={"name": "smoke"}).json()["id"]
+            bad = client.post("/api/v1/jobs", json={"dataset_id": ds, "preset": "smoke", "overrides": {"nope": 1}})
+            assert bad.status_code == 422 and bad.json()["error"]["field"] == "overrides"
+            job = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": ds, "preset": "smoke"}).json()
+            rt.queue.start_consumer()
+            deadline = time.monotonic() + 240
+            while (job := client.get(f"/api/v1/jobs/{job['id']}").json())["status"] in ("queued", "running"):
+                assert time.monotonic() < deadline, job
+                time.sleep(0.5)
+            assert job["status"] == "succeeded" and job["error"] is None, job
+            assert job["total_steps"] == 12 and job["current_step"] == 12 and job["progress"] == 1.0
+            model = client.get(f"/api/v1/models/{job['model_id']}").json()
+            [ev] = model["evaluations"]
+            assert ev["n_episodes"] == 2 and 0 <= ev["success_rate"] <= 1
+            ep_id = client.get("/api/v1/episodes").json()["items"][0]["id"]
+            steps = client.get(f"/api/v1/episodes/{ep_id}", params={"td_model_id": model["id"]}).json()["steps"]
+            tds = [s["td_error"] for s in steps]
+            assert tds[-1] is None and all(np.isfinite(tds[:-1])) and len(tds) == eps[0].length + 1
+
+            assert client.post("/api/v1/deployments", json={"model_id": model["id"]}).status_code == 201
+            sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+            import base64
+
+            enc = lambda m: base64.b64encode(np.packbits(m.reshape(-1)).tobytes()).decode()  # noqa: E731
+            body = {"vessel_packed": enc(np.ones((140, 140), bool)), "wire_packed": enc(eps[0].wire[0]),
+                    "torque": 0.0}
+            r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
+            assert r.status_code == 200, r.text
+            assert 0 <= r.json()["action"] < 10 and sum(r.json()["probs"]) == pytest.approx(1, abs=1e-4)
+    finally:
+        rt.close()

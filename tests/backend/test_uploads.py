@@ -1,0 +1,178 @@
+"""Uploading sessions: happy path, idempotent re-upload, each malformed input refused leaving nothing."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from backend import models
+from backend.runtime import Runtime
+from backend.services import uploads
+from tests.backend.fakes import make_episode, npz_bytes
+
+META = {"operator": {"anon_id": "volunteer-1", "display_name": "V1"}, "phantom_id": "default",
+        "date": "2024-03-01", "robot": "bench", "device": "wire"}
+
+
+def post(client, files: list[tuple[str, bytes]], meta: dict | None = None, archive: bool = False):  # noqa: ANN001, ANN201
+    if archive:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as zf:
+            for name, data in files:
+                zf.writestr(name, data)
+        parts = [("archive", ("session.zip", buf.getvalue(), "application/zip"))]
+    else:
+        parts = [("files", (name, data, "application/octet-stream")) for name, data in files]
+    return client.post("/api/v1/sessions", data={"metadata": json.dumps(META if meta is None else meta)}, files=parts)
+
+
+def counts(rt: Runtime) -> dict:
+    with rt.sessions() as db:
+        out = {m.__tablename__: db.scalar(select(func.count()).select_from(m))
+               for m in (models.DemoSession, models.Episode, models.Step, models.Operator)}
+    out["blobs"] = len(list(rt.blobs.keys()))
+    return out
+
+
+def two_episodes() -> list[tuple[str, bytes]]:
+    return [("ep0.npz", npz_bytes(make_episode([0, 0, 5, 1, 0], seed=1))),
+            ("ep1.npz", npz_bytes(make_episode([0, 2, 0], outcome="torque", seed=2)))]
+
+
+def test_upload_then_idempotent_reupload(client, runtime: Runtime) -> None:  # noqa: ANN001
+    before = counts(runtime)
+    r = post(client, two_episodes())
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["created"] and len(body["episode_ids"]) == 2 and body["operator"]["anon_id"] == "volunteer-1"
+    after = counts(runtime)
+    assert after["episodes"] == 2 and after["steps"] == 6 + 4 and after["blobs"] == before["blobs"] + 2
+
+    ep = client.get(f"/api/v1/episodes/{body['episode_ids'][0]}").json()
+    assert ep["length"] == 5 and ep["backward_steps"] == 1 and ep["low_speed_rotations"] == 1
+    assert ep["steps"][2]["action_name"] == "backward" and ep["steps"][5]["action"] is None
+    assert ep["episode_reward"] == pytest.approx(5.0) and ep["outcome"] == "success"
+
+    again = post(client, two_episodes())
+    assert again.status_code == 200 and again.json()["episode_ids"] == body["episode_ids"]
+    assert not again.json()["created"] and counts(runtime) == after
+
+    same_as_archive = post(client, two_episodes(), archive=True)
+    assert same_as_archive.status_code == 200 and same_as_archive.json()["id"] == body["id"]
+
+    raw = client.get(f"/api/v1/episodes/{body['episode_ids'][1]}/arrays.npz").content
+    assert raw == two_episodes()[1][1]  # stored exactly as uploaded
+    png = client.get(f"/api/v1/episodes/{body['episode_ids'][1]}/frames/0.png")
+    assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_metadata_defaults_from_episodes(client) -> None:  # noqa: ANN001
+    r = post(client, two_episodes(), meta={})
+    assert r.status_code == 201, r.text
+    assert r.json()["operator"]["anon_id"] == "volunteer-1" and r.json()["phantom_id"] == "default"
+
+
+def _bad_cases() -> dict[str, tuple[list[tuple[str, bytes]], dict, int, str, str]]:
+    good = npz_bytes(make_episode([0, 1, 2], seed=3))
+    ep = make_episode([0, 1, 2], seed=4)
+    return {
+        "not an npz": ([("ep0.npz", good), ("bad.npz", b"this is not a zip")], META, 422, "bad.npz", "<file>"),
+        "wrong dtype": ([("ep0.npz", good), ("bad.npz", npz_bytes(ep, rewards=np.zeros(3, dtype=np.int32)))],
+                        META, 422, "bad.npz", "rewards"),
+        "wrong shape": ([("ep0.npz", good), ("bad.npz", npz_bytes(ep, tip=np.zeros((2, 2), np.float32)))],
+                        META, 422, "bad.npz", "tip"),
+        "missing field": ([("ep0.npz", good), ("bad.npz", npz_bytes(ep, torque=None))], META, 422, "bad.npz",
+                          "torque"),
+        "action out of range": ([("ep0.npz", good), ("bad.npz", npz_bytes(ep, actions=np.array([0, 12, 1],
+                                                                                            np.int8)))],
+                                META, 422, "bad.npz", "actions"),
+        "wrong phantom": ([("ep0.npz", good), ("bad.npz", npz_bytes(make_episode([0], phantom="other", seed=5)))],
+                          META, 422, "bad.npz", "meta.phantom_id"),
+        "unknown phantom": ([("ep0.npz", npz_bytes(make_episode([0], phantom="nope", seed=6)))], {}, 422,
+                            "ep0.npz", "phantom_id"),
+        "wrong image size": ([("ep0.npz", good), ("bad.npz", npz_bytes(make_episode([0], shape=(64, 64), seed=7)))],
+                             META, 422, "bad.npz", "image_shape"),
+        "other operator": ([("ep0.npz", good), ("bad.npz", npz_bytes(make_episode([0], operator="x", seed=8)))],
+                           META, 422, "bad.npz", "meta.operator_id"),
+        "oversize file": ([("ep0.npz", good), ("big.npz", good + b"\0" * 1_100_000)], META, 413, "big.npz", None),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_cases()))
+def test_malformed_upload_leaves_nothing(client, runtime: Runtime, case: str) -> None:  # noqa: ANN001
+    files, meta, status, file, field = _bad_cases()[case]
+    before = counts(runtime)
+    r = post(client, files, meta)
+    assert r.status_code == status, r.text
+    err = r.json()["error"]
+    assert err["file"] == file and err.get("field") == field, err
+    assert counts(runtime) == before
+
+
+def test_oversize_body_refused_with_413(client, runtime: Runtime) -> None:  # noqa: ANN001
+    before = counts(runtime)
+    r = post(client, [(f"ep{i}.npz", np.random.default_rng(i).bytes(900_000)) for i in range(5)])
+    assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
+    assert counts(runtime) == before
+
+
+def test_bad_metadata(client) -> None:  # noqa: ANN001
+    r = post(client, two_episodes(), meta={"date": "not a date"})
+    assert r.status_code == 422 and r.json()["error"]["field"].startswith("metadata.date")
+
+
+def test_failure_during_store_leaves_nothing(client, runtime: Runtime, monkeypatch) -> None:  # noqa: ANN001
+    """The database work fails after the first episode's blob and rows were written: all rolled back."""
+    before = counts(runtime)
+    calls = []
+    real = uploads._insert_steps
+
+    def fail_on_second(db, episode_id, ep):  # noqa: ANN001
+        calls.append(episode_id)
+        if len(calls) == 2:
+            raise RuntimeError("disk on fire")
+        real(db, episode_id, ep)
+
+    monkeypatch.setattr(uploads, "_insert_steps", fail_on_second)
+    with pytest.raises(RuntimeError):
+        post(client, two_episodes())
+    assert len(calls) == 2 and counts(runtime) == before
+
+
+def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:  # noqa: ANN001
+    """A process killed between writing blobs and committing leaves a journal; recovery removes its blobs."""
+    import subprocess
+    import sys
+    import textwrap
+
+    before = counts(runtime)
+    script = textwrap.dedent(f"""
+        import os
+        from backend.runtime import Runtime
+        from backend.settings import Settings
+        from backend.services import uploads
+        rt = Runtime(Settings.model_validate_json({runtime.settings.model_dump_json()!r}))
+        real = uploads._insert_steps
+        def die(db, episode_id, ep):
+            real(db, episode_id, ep)
+            os._exit(9)  # killed mid-upload: blob written and rows flushed, nothing committed
+        uploads._insert_steps = die
+        from tests.backend.test_uploads import two_episodes
+        from backend.schemas import SessionCreate
+        from tests.backend.test_uploads import META
+        files = [uploads.UploadedFile(n, d) for n, d in two_episodes()]
+        limits = uploads.Limits(10**7, 100, 10**8)
+        with rt.sessions() as db:
+            uploads.ingest_session(db, rt.blobs, rt.journal_dir, SessionCreate(**META), files, limits)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 9, proc.stderr
+    left = counts(runtime)
+    assert left["episodes"] == before["episodes"] and left["blobs"] == before["blobs"] + 1  # the orphan
+    removed = runtime.recover()
+    assert len(removed) == 1 and counts(runtime) == before

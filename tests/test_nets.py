@@ -1,0 +1,167 @@
+"""Networks: A-LIX against the paper's four-term formula, ND against a hand computation, S's
+direction of learning, the ensemble head and its l2 projection, the on-device bit unpacking."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from casog.algos.losses import shift_loss
+from casog.nets import ALIX, CasogNet, EnsembleMLP, NetConfig, normalized_discontinuity, shift_bilinear
+from casog.train.data import unpack_bits
+
+torch.set_num_threads(1)
+
+
+def four_term(z: np.ndarray, dh: float, dw: float) -> np.ndarray:
+    """Eq. A-LIX written out: z (C, H, W), indices clamped to the map (replicate border)."""
+    c, h, w = z.shape
+    out = np.zeros_like(z)
+    at = lambda i, j: z[:, min(max(i, 0), h - 1), min(max(j, 0), w - 1)]  # noqa: E731
+    for i in range(h):
+        for j in range(w):
+            hh, ww = i + dh, j + dw
+            h0, w0 = math.floor(hh), math.floor(ww)
+            h1, w1 = h0 + 1, w0 + 1  # ⌈ĥ⌉ for a non-integer ĥ
+            out[:, i, j] = (at(h0, w0) * (h1 - hh) * (w1 - ww) + at(h0, w1) * (h1 - hh) * (ww - w0)
+                            + at(h1, w0) * (hh - h0) * (w1 - ww) + at(h1, w1) * (hh - h0) * (ww - w0))
+    return out
+
+
+@pytest.mark.parametrize("dh,dw", [(0.3, -0.6), (-1.7, 2.2), (0.0, 0.5)])
+def test_alix_equals_paper_four_term_formula(dh, dw):
+    z = torch.arange(2 * 5 * 6, dtype=torch.float64).reshape(1, 2, 5, 6) ** 1.5  # non-linear, so a
+    alix = ALIX(shift_init=1.0, shift_max=2.5).train()  # wrong weight would show
+    out = alix(z, shift=torch.tensor([dh, dw]))
+    np.testing.assert_allclose(out[0].numpy(), four_term(z[0].numpy(), dh, dw), rtol=1e-6, atol=1e-6)
+
+
+def test_alix_integer_shift_is_a_translation_and_eval_is_identity():
+    z = torch.randn(3, 4, 8, 8)
+    out = shift_bilinear(z, torch.tensor([1.0, -2.0]), pad=4)
+    torch.testing.assert_close(out[..., :-1, 2:], z[..., 1:, :-2], atol=1e-5, rtol=1e-5)
+    alix = ALIX().eval()
+    assert alix(z) is z
+
+
+def test_alix_shift_is_shared_across_batch_and_within_range():
+    torch.manual_seed(0)
+    alix = ALIX(shift_init=2.0, shift_max=2.5).train()
+    shifts = torch.stack([alix.sample_shift(torch.device("cpu")) for _ in range(2000)])
+    assert shifts.abs().max() <= 2.0 and shifts.abs().max() > 1.9
+    z = torch.randn(1, 2, 9, 9).expand(4, 2, 9, 9)
+    out = alix(z)  # identical inputs give identical outputs: one shift for the whole batch
+    assert torch.equal(out[0], out[3])
+
+
+def test_nd_matches_hand_computation():
+    g = torch.ones(2, 1, 3, 3)
+    g[:, :, 1, 1] = 2.0  # a spike in the middle; every other pixel is its neighbour
+    # centre: its 8 neighbours are 1 → D = 1, mean neighbour² = 1 → log 2.
+    # each other pixel: one neighbour is 2, seven are 1 (replicate border) → D = 1/8, mean² = 11/8.
+    expected = (math.log(2) + 8 * math.log(1 + 1 / 11)) / 9
+    assert normalized_discontinuity(g).item() == pytest.approx(expected, rel=1e-6)
+    centre = (math.log(1 + 1 / 4) + 8 * math.log(1 + 1 / 8)) / 9  # the printed ∇ẑ² denominator
+    assert normalized_discontinuity(g, "centre").item() == pytest.approx(centre, rel=1e-6)
+    assert normalized_discontinuity(torch.ones(1, 2, 4, 4)).item() == pytest.approx(0.0)
+
+
+def test_alix_hook_captures_nd_of_output_gradient_in_float32():
+    torch.manual_seed(0)
+    alix = ALIX().train()
+    z = torch.randn(4, 3, 6, 6, requires_grad=True)
+    out = alix(z, measure=True)
+    out.retain_grad()
+    (out.sin() * torch.randn_like(out)).sum().backward()
+    assert alix.nd.dtype == torch.float32
+    assert alix.nd.item() == pytest.approx(normalized_discontinuity(out.grad).item())
+
+
+@pytest.mark.parametrize("nd,direction", [(0.9, +1), (0.2, -1)])
+def test_shift_range_rises_above_target_nd_and_falls_below(nd, direction):
+    alix = ALIX(shift_init=1.0, shift_max=2.5)
+    opt = torch.optim.SGD([alix.shift_param], lr=0.1)
+    before = alix.shift_range.item()
+    shift_loss(alix.shift_range, torch.tensor(nd), 0.535).backward()
+    opt.step()
+    alix.project_()
+    assert (alix.shift_range.item() - before) * direction > 0
+
+
+def test_shift_range_is_clamped():
+    alix = ALIX(shift_init=2.4, shift_max=2.5)
+    with torch.no_grad():
+        alix.shift_param += 5.0
+    alix.project_()
+    assert alix.shift_range.item() == pytest.approx(2.5)
+    with torch.no_grad():
+        alix.shift_param -= 9.0
+    alix.project_()
+    assert alix.shift_range.item() == 0.0
+
+
+def test_ensemble_members_are_independent_mlps():
+    torch.manual_seed(0)
+    m = EnsembleMLP(7, 5, 2, 3, ensemble=2)
+    x = torch.randn(4, 7)
+    out = m(x)  # (E, B, out)
+    for e in range(2):
+        h = x
+        for i, (w, b) in enumerate(zip(m.weights, m.biases, strict=True)):
+            h = h @ w[e] + b[e]
+            h = F.relu(h) if i < 2 else h
+        torch.testing.assert_close(out[e], h)
+
+
+def test_l2_projection_bounds_every_weight_matrix():
+    m = EnsembleMLP(50, 40, 2, 10, ensemble=2)
+    with torch.no_grad():
+        m.weights[0][1] *= 100  # only member 1 of layer 0 is outside the ball
+    small = m.weights[1].detach().clone()
+    m.project_l2_(5.0)
+    for w in m.weights:
+        assert (w.flatten(1).norm(dim=1) <= 5.0 + 1e-4).all()
+    assert m.weights[0][1].norm().item() == pytest.approx(5.0, rel=1e-5)
+    if small.flatten(1).norm(dim=1).max() < 5.0:
+        assert torch.equal(m.weights[1], small)  # inside the ball: untouched
+
+
+def test_network_shapes_at_paper_size():
+    cfg = NetConfig()
+    assert cfg.conv_out_shape == (32, 30, 30)  # 140 → 69 → 34 → 32 → 30
+    net = CasogNet(NetConfig(downsample=4, hidden=32))
+    obs = torch.randint(0, 2, (3, 2, 140, 140), dtype=torch.uint8)
+    feat = net.features(net.preprocess(obs, obs), torch.tensor([10, 0, 9]))
+    assert feat.shape == (3, net.cfg.feature_dim)
+    assert net.policy_logits(feat).shape == (3, 10)
+    assert net.q_values(feat).shape == (2, 3, 10)
+
+
+def test_max_pool_keeps_thin_wire():
+    net = CasogNet(NetConfig(downsample=2, hidden=8))
+    obs = torch.zeros(1, 2, 140, 140)
+    obs[0, 1, 71, 10:100] = 1  # a 1-pixel line
+    x = net.preprocess(obs, obs)
+    assert x.shape == (1, 4, 70, 70) and x[0, 1].sum() == 45 and set(x.unique().tolist()) == {0.0, 1.0}
+
+
+def test_unpack_bits_inverts_numpy_packbits():
+    rng = np.random.default_rng(0)
+    bits = rng.random((5, 140 * 140 + 3)) < 0.4  # length not a multiple of 8
+    packed = np.packbits(bits, axis=1)
+    out = unpack_bits(torch.from_numpy(packed), bits.shape[1]).numpy()
+    np.testing.assert_array_equal(out, bits.astype(np.uint8))
+
+
+def test_bf16_conv_path_close_to_float32():
+    torch.manual_seed(0)
+    net32 = CasogNet(NetConfig(downsample=2, hidden=16, alix=False))
+    net16 = CasogNet(NetConfig(downsample=2, hidden=16, alix=False, bf16=True, channels_last=True))
+    net16.load_state_dict(net32.state_dict())
+    x = (torch.rand(4, 4, 140, 140) > 0.8).float()
+    pa = torch.tensor([10, 1, 2, 3])
+    f32, f16 = net32.features(net32.prepare(x), pa), net16.features(net16.prepare(x), pa)
+    assert f16.dtype == torch.float32
+    torch.testing.assert_close(f16, f32, atol=0.05, rtol=0.05)

@@ -1,0 +1,276 @@
+"""The trainer, checkpoints, policy object, TD errors and CLI: one harness for every algorithm, plus
+the properties that matter — gradient routing, the l2 bound, frozen weights in pretraining, a
+save/load round trip with the same actions, exact resume, and learning a toy task."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from casog.algos import loss_dict
+from casog.train import ALGOS, load_policy, make_config, td_errors, train
+from casog.train.data import DeviceData
+from casog.train.toy import right_actions, toy_transitions
+from casog.train.trainer import build_algorithm
+
+torch.set_num_threads(1)
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return toy_transitions(n_episodes=8, steps=20, seed=0)
+
+
+def _batch(cfg, toy, n=16, seed=0):
+    torch.manual_seed(seed)
+    algo = build_algorithm(cfg, CPU)
+    data = DeviceData(toy, CPU, algo.net.prepare)
+    return algo, data.batch(torch.randint(len(data), (n,)))
+
+
+def _grads(params):
+    return [p.grad for p in params]
+
+
+def test_policy_gradient_reaches_encoder_only_in_pretraining(toy):
+    cfg = make_config("casog", "smoke")
+    algo, b = _batch(cfg, toy)
+    enc = list(algo.net.encoder.convs.parameters())
+
+    loss, _, _ = algo.compute(b, "rl")
+    loss.actor.backward(retain_graph=True)
+    assert all(g is None or g.abs().max() == 0 for g in _grads(enc))  # J(π) never reaches the encoder
+    assert any(g is not None and g.abs().max() > 0 for g in _grads(algo.net.policy.parameters()))
+    algo.net.zero_grad(set_to_none=True)
+    loss.critic.backward()
+    assert all(g is not None and g.abs().max() > 0 for g in _grads(enc))  # J(Q) does
+    assert all(g is None for g in _grads(algo.net.policy.parameters()))  # J(Q) leaves π alone
+
+    algo.net.zero_grad(set_to_none=True)
+    loss, _, _ = algo.compute(b, "pretrain")
+    loss.imitation.backward()
+    assert all(g is not None and g.abs().max() > 0 for g in _grads(enc))  # J_im trains the encoder
+
+
+def test_l2_bound_holds_after_every_critic_step(toy):
+    cfg = make_config("casog", "smoke", q_l2_bound=0.5)
+    algo, b = _batch(cfg, toy)
+    for phase in ("pretrain", "rl"):
+        algo.update(b, phase)
+        for w in algo.net.q.weights:
+            assert (w.flatten(1).norm(dim=1) <= 0.5 + 1e-5).all()
+
+
+def test_target_is_ema_of_encoder_and_q(toy):
+    cfg = make_config("casog", "smoke")
+    algo, b = _batch(cfg, toy)
+    before = {k: v.clone() for k, v in algo.target.state_dict().items()}
+    algo.update(b, "rl")
+    online = algo.net.state_dict()
+    for k, v in algo.target.state_dict().items():
+        if k.startswith("policy.") or "shift_param" in k:
+            assert torch.equal(v, before[k])
+        else:
+            torch.testing.assert_close(v, 0.95 * before[k] + 0.05 * online[k])
+
+
+def test_alpha_and_shift_frozen_in_pretraining_and_learned_in_rl(toy):
+    cfg = make_config("casog", "smoke")
+    algo, b = _batch(cfg, toy)
+    a0, s0 = algo.alpha.item(), algo.net.alix.shift_range.item()
+    loss, td = algo.update(b, "pretrain")
+    assert td is None and loss.shift_loss is None and loss.actor is None
+    assert algo.alpha.item() == a0 and algo.net.alix.shift_range.item() == s0
+    loss, td = algo.update(b, "rl")
+    assert td.shape == (16,) and loss.imitation is None
+    assert algo.alpha.item() != a0 and algo.net.alix.shift_range.item() != s0
+    assert set(loss_dict(loss)) >= {"critic", "actor", "alpha_loss", "entropy", "nd", "shift", "shift_loss"}
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_algorithm_trains_saves_and_acts(algo, toy, tmp_path):
+    cfg = make_config(algo, "smoke")
+    r = train(cfg, toy, tmp_path, progress=False)
+    assert r.step == cfg.total_steps
+    for f in ("model.safetensors", "config.json", "metrics.jsonl", "checkpoint/state.json"):
+        assert (tmp_path / f).exists()
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert lines == r.metrics
+    train_lines = [m for m in lines if m["kind"] == "train"]
+    assert {m["phase"] for m in train_lines} == ({"pretrain", "rl"} if cfg.pretrain_steps and cfg.rl_steps
+                                                 else {"pretrain"} if cfg.pretrain_steps else {"rl"})
+    assert all(np.isfinite(v) for m in lines for v in m.values() if isinstance(v, float))
+    evals = [m for m in lines if m["kind"] == "eval"]
+    assert evals and (("td_train" in evals[-1]) == (algo != "bc"))
+    policy = load_policy(tmp_path)
+    obs = np.zeros((3, 2, 140, 140), dtype=np.uint8)
+    a, p = policy.act_batch(obs)
+    assert a.shape == (3,) and p.shape == (3, 10) and np.allclose(p.sum(1), 1, atol=1e-5)
+
+
+def test_per_weights_frozen_in_pretraining_and_updated_in_rl(toy, tmp_path):
+    cfg = make_config("casog", "smoke", rl_steps=0, checkpoint_every=2)
+    train(cfg, toy, tmp_path / "pre", progress=False)
+    w = load_file(str(tmp_path / "pre" / "checkpoint" / "state.safetensors"))["sampler.weights"]
+    assert torch.equal(w, torch.full_like(w, 20.0))
+    train(make_config("casog", "smoke"), toy, tmp_path / "rl", progress=False)
+    w = load_file(str(tmp_path / "rl" / "checkpoint" / "state.safetensors"))["sampler.weights"]
+    assert (w < 20.0).any() and (w >= 1.0).all()
+
+
+def test_save_load_round_trip_gives_same_actions(toy, tmp_path):
+    cfg = make_config("casog", "smoke")
+    train(cfg, toy, tmp_path, progress=False)
+    rng = np.random.default_rng(1)
+    obs = (rng.random((5, 2, 140, 140)) < 0.2).astype(np.uint8)
+    prev = (rng.random((5, 2, 140, 140)) < 0.2).astype(np.uint8)
+    pa = np.array([10, 0, 3, 9, 5])
+    p1, p2 = load_policy(tmp_path), load_policy(tmp_path)
+    a1, q1 = p1.act_batch(obs, prev, pa)
+    a2, q2 = p2.act_batch(obs, prev, pa)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(q1, q2)
+    # the policy is the trained net in eval mode, and single-env acting agrees with the batch
+    algo = build_algorithm(dataclasses.replace(cfg), CPU)
+    algo.net.load_state_dict(load_file(str(tmp_path / "model.safetensors")))
+    algo.net.eval()
+    with torch.no_grad():
+        feat = algo.net.features(algo.net.preprocess(torch.from_numpy(obs), torch.from_numpy(prev)),
+                                 torch.from_numpy(pa))
+        ref = algo.action_probs(algo.net, feat).numpy()
+    np.testing.assert_allclose(q1, ref, rtol=1e-5, atol=1e-6)
+    a, p = p1.act(obs[2], prev[2], 3)
+    assert a == a1[2] and np.allclose(p, q1[2], atol=1e-6)
+    a0, _ = p1.act(obs[0])  # first step: o_0 = o_1, a_0 = start token
+    assert a0 == p1.act_batch(obs[:1], obs[:1], [10])[0][0]
+    sampler = load_policy(tmp_path, sample=True, seed=0)
+    draws = np.stack([sampler.act_batch(obs, prev, pa)[0] for _ in range(30)])
+    assert draws.min() >= 0 and draws.max() < 10
+
+
+def test_resume_continues_to_the_same_result(toy, tmp_path):
+    cfg = make_config("casog", "smoke", pretrain_steps=6, rl_steps=10, checkpoint_every=4)
+    train(cfg, toy, tmp_path / "full", progress=False)
+    part = train(cfg, toy, tmp_path / "part", progress=False, stop_at=8)
+    assert part.step == 8
+    resumed = train(cfg, toy, tmp_path / "part", resume=True, progress=False)
+    assert resumed.step == 16
+    a = load_file(str(tmp_path / "full" / "checkpoint" / "state.safetensors"))
+    b = load_file(str(tmp_path / "part" / "checkpoint" / "state.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    full_lines = (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
+    part_lines = (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()
+    assert len(full_lines) == len(part_lines)
+    for x, y in zip(full_lines, part_lines, strict=True):
+        x, y = json.loads(x), json.loads(y)
+        assert x.keys() == y.keys() and x["step"] == y["step"]
+        for k in x:
+            if isinstance(x[k], float):
+                assert x[k] == pytest.approx(y[k], rel=1e-4, abs=1e-6), k
+
+
+def _accuracy(model_dir, t):
+    policy = load_policy(model_dir)
+    data = DeviceData(t, CPU)
+    b = data.batch(torch.arange(len(t)))
+    obs, prev = b.x[:, :2].to(torch.uint8), b.x[:, 2:].to(torch.uint8)
+    a, _ = policy.act_batch(obs, prev, b.prev_action)
+    return float((a == right_actions(t)).mean())
+
+
+def test_bc_learns_the_toy_task(tmp_path):
+    t = toy_transitions(n_episodes=12, steps=25, seed=3, p_correct=0.7)
+    cfg = make_config("bc", "smoke", pretrain_steps=200, batch_size=32, lr_actor=3e-3, lr_encoder=1e-3,
+                      eval_every=50, log_every=50, checkpoint_every=200)
+    train(cfg, t, tmp_path, progress=False)
+    test = toy_transitions(n_episodes=4, steps=25, seed=99)
+    assert _accuracy(tmp_path, test) > 0.8  # chance: 0.1
+
+
+def test_casog_learns_the_toy_task(tmp_path):
+    t = toy_transitions(n_episodes=12, steps=25, seed=4, p_correct=0.5)
+    # A small initial A-LIX shift: at the smoke preset's 35×35 input the last feature map is 4×4, and
+    # the default 1.25-pixel shifts there hide the quadrant for a few hundred steps.
+    cfg = make_config("casog", "smoke", pretrain_steps=200, rl_steps=50, batch_size=32, lr_actor=3e-3,
+                      lr_encoder=1e-3, lr_critic=1e-3, eval_every=250, log_every=50, checkpoint_every=250,
+                      **{"net.shift_init": 0.3})
+    train(cfg, t, tmp_path, progress=False)
+    test = toy_transitions(n_episodes=4, steps=25, seed=98)
+    assert _accuracy(tmp_path, test) > 0.7
+
+
+def test_td_errors_match_the_trainer(toy, tmp_path):
+    cfg = make_config("casog", "smoke")
+    r = train(cfg, toy, tmp_path, progress=False)
+    td = td_errors(tmp_path, toy, device="cpu")
+    assert td.shape == (len(toy),) and td.dtype == np.float32 and (td >= 0).all()
+    assert td.mean() == pytest.approx(r.metrics[-1]["td_train"], rel=1e-4)
+    signed = td_errors(tmp_path, toy, device="cpu", absolute=False)
+    np.testing.assert_allclose(np.abs(signed), td, rtol=1e-6)
+    train(make_config("bc", "smoke"), toy, tmp_path / "bc", progress=False)
+    with pytest.raises(ValueError, match="no Q-function"):
+        td_errors(tmp_path / "bc", toy)
+
+
+def test_bc_uses_successful_episodes_and_keeps_best_validation_model(toy, tmp_path):
+    cfg = make_config("bc", "smoke", pretrain_steps=8, eval_every=2, log_every=2, checkpoint_every=8)
+    r = train(cfg, toy, tmp_path, progress=False)
+    evals = [m for m in r.metrics if m["kind"] == "eval"]
+    assert [m["best_valid_nll"] for m in evals] == list(np.minimum.accumulate([m["valid_nll"] for m in evals]))
+    with pytest.raises(ValueError, match="successful_only"):
+        train(cfg, dataclasses.replace(toy), tmp_path / "x", progress=False)
+
+
+def test_config_overrides_and_presets():
+    cfg = make_config("casog-no-pretrain", "paper")
+    assert (cfg.pretrain_steps, cfg.rl_steps) == (0, 90_000)
+    cfg = make_config("casog", "paper")
+    assert (cfg.pretrain_steps, cfg.rl_steps, cfg.batch_size, cfg.lr_actor) == (40_000, 50_000, 128, 1e-5)
+    assert make_config("bcq", "paper").rl_steps == 90_000 and not make_config("bcq").net.alix
+    assert make_config("cql", "paper").pretrain_steps == 40_000
+    assert not make_config("casog-no-per").per and not make_config("casog-no-alix").net.alix
+    cfg = make_config("casog", "cpu", {"net.downsample": "4", "per": "false", "gamma": "0.95"})
+    assert cfg.net.downsample == 4 and cfg.per is False and cfg.gamma == 0.95
+    with pytest.raises(ValueError, match="unknown"):
+        make_config("casog", "smoke", {"discount": "0.9"})
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    from casog.data.dataset import write_dataset
+    from casog.demos.generate import volunteer_episodes
+    from casog.demos.volunteers import VOLUNTEERS
+    from casog.sim.phantom import Phantom
+
+    root = tmp_path_factory.mktemp("ds")
+    ph = Phantom.default()
+    write_dataset(root, volunteer_episodes(0, ph, volunteers=VOLUNTEERS[:1], deliveries=2), [ph])
+    return root
+
+
+def test_cli_train_resume_and_td(dataset_dir, tmp_path):
+    from casog.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "run"
+    args = ["train", "--algo", "casog", "--data", str(dataset_dir), "--preset", "smoke", "--seed", "1",
+            "--out", str(out), "--set", "rl_steps=4", "--quiet"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "config.json").read_text())["seed"] == 1
+    res = runner.invoke(app, [*args, "--resume"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["td", "--model", str(out), "--data", str(dataset_dir), "--out", str(tmp_path / "td.npz")])
+    assert res.exit_code == 0, res.output
+    z = np.load(tmp_path / "td.npz")
+    assert z["td"].shape == z["episode"].shape and z["tip"].shape == (len(z["td"]), 2)
+    res = runner.invoke(app, ["train", "--algo", "nope", "--data", str(dataset_dir), "--out", str(out)])
+    assert res.exit_code != 0
+    assert runner.invoke(app, ["train", "--help"]).exit_code == 0
