@@ -274,3 +274,26 @@ def test_cli_train_resume_and_td(dataset_dir, tmp_path):
     res = runner.invoke(app, ["train", "--algo", "nope", "--data", str(dataset_dir), "--out", str(out)])
     assert res.exit_code != 0
     assert runner.invoke(app, ["train", "--help"]).exit_code == 0
+
+
+@pytest.mark.slow
+def test_compiled_update_gives_the_same_losses(toy):
+    """torch.compile around the loss computation (opt-in) must not change the numbers (~40 s to compile)."""
+    from casog.algos import loss_dict
+
+    results = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        cfg = make_config("casog", "smoke", compile=compiled, **{"net.alix": False})
+        algo = build_algorithm(cfg, CPU)
+        data = DeviceData(toy, CPU, algo.net.prepare)
+        out = []
+        for i, phase in enumerate(("pretrain", "rl", "rl")):
+            torch.manual_seed(i)
+            loss, _ = algo.update(data.batch(torch.randint(len(data), (16,))), phase)
+            out.append({k: v.item() for k, v in loss_dict(loss).items()})
+        results.append(out)
+    for eager, comp in zip(*results, strict=True):
+        assert eager.keys() == comp.keys()
+        for k in eager:
+            assert comp[k] == pytest.approx(eager[k], rel=1e-3, abs=1e-4), k
