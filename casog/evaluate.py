@@ -20,8 +20,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from casog.data.episode import Episode
-from casog.data.stats import episode_stats
-from casog.sim.actions import ACTIONS
+from casog.data.stats import BACKWARD, episode_stats
 from casog.sim.env import GuidewireDeliveryEnv
 from casog.sim.phantom import Phantom
 from casog.sim.physics import SimParams
@@ -29,7 +28,6 @@ from casog.sim.physics import SimParams
 BatchPolicy = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray]
 """(obs (N,2,H,W), prev_obs (N,2,H,W) | None, prev_action (N,) | None) -> actions (N,)."""
 
-_BACK = np.array([a.translation < 0 for a in ACTIONS])
 
 
 @dataclass(frozen=True)
@@ -77,7 +75,7 @@ def run_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | None 
             prev_obs[i], obs[i], prev_action[i] = obs[i], o, a[j]
             rewards[i] += r
             steps[i] += 1
-            backward[i] += int(_BACK[a[j]])
+            backward[i] += int(BACKWARD[a[j]])
             if term or trunc:
                 active[i] = False
                 outcome[i] = info["outcome"]

@@ -10,9 +10,9 @@ import numpy as np
 from casog.data.episode import Episode
 from casog.sim.actions import ACTIONS
 
-_FAST = np.array([a.fast for a in ACTIONS])
-_SLOW = np.array([a.slow for a in ACTIONS])
-_BACK = np.array([a.translation < 0 for a in ACTIONS])
+FAST = np.array([a.fast for a in ACTIONS])
+SLOW = np.array([a.slow for a in ACTIONS])
+BACKWARD = np.array([a.translation < 0 for a in ACTIONS])
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class EpisodeStats:
 def episode_stats(ep: Episode) -> EpisodeStats:
     a = ep.actions
     return EpisodeStats(
-        ep.success, ep.length, int(_BACK[a].sum()), ep.total_reward, int(_FAST[a].sum()), int(_SLOW[a].sum())
+        ep.success, ep.length, int(BACKWARD[a].sum()), ep.total_reward, int(FAST[a].sum()), int(SLOW[a].sum())
     )
 
 
