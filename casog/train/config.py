@@ -143,7 +143,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # ≤ 10 minutes for one CASOG run on a 2-core CPU (docs/algorithms.md has the measurements):
     # 70×70 input (max-pooled on the device), bf16 autocast + channels_last convs, batch 64.
     "cpu": {
-        "pretrain_steps": 1200, "rl_steps": 1800, "batch_size": 64, "threads": 2,
+        "pretrain_steps": 800, "rl_steps": 1200, "batch_size": 64, "threads": 2,
         "log_every": 50, "eval_every": 500, "checkpoint_every": 500,
         "net.downsample": 2, "net.bf16": True, "net.channels_last": True,
     },
