@@ -161,3 +161,15 @@ def test_volunteers_never_read_the_hidden_roll():
     eps_a = volunteer_episodes(seed=3, deliveries=1)
     eps_b = volunteer_episodes(seed=3, deliveries=1)
     assert all((a.actions == b.actions).all() for a, b in zip(eps_a, eps_b, strict=True))
+
+
+def test_split_of_a_subset_holds_out_a_fifth_of_the_present_episodes():
+    from casog.sim.phantom import Phantom
+
+    eps = [small_episode(3, terminated=bool(i % 2)) for i in range(12)]
+    tr = Transitions.from_episodes(eps, {"default": Phantom.default()})
+    assert tr.episode_success.tolist() == [bool(i % 2) for i in range(12)]
+    ok = tr.select_episodes(np.flatnonzero(tr.episode_success))  # ids 1, 3, ..., 11
+    train, valid = ok.split(0.2, seed=0)
+    assert len(set(valid.episode)) == 1 and len(set(train.episode)) == 5
+    assert set(train.episode) | set(valid.episode) == {1, 3, 5, 7, 9, 11}

@@ -35,6 +35,7 @@ class Transitions:
     episode: np.ndarray  # (N,) int64 episode index
     step: np.ndarray  # (N,) int64 t within the episode (0-based)
     tip: np.ndarray  # (N, 2) float32 tip pixel (x, y) at o_t
+    episode_success: np.ndarray | None = None  # (n_episodes,) bool outcome == "success", by episode index
 
     PER_TRANSITION = (
         "prev_frame",
@@ -91,7 +92,9 @@ class Transitions:
             arrays[k] = arrays[k].astype(np.int64)
         arrays["reward"] = arrays["reward"].astype(np.float32)
         arrays["tip"] = arrays["tip"].astype(np.float32)
-        return cls(frames=np.concatenate(frames), vessels=vessels, image_shape=shape, **arrays)
+        success = np.array([e.success for e in episodes], dtype=bool)
+        return cls(frames=np.concatenate(frames), vessels=vessels, image_shape=shape, episode_success=success,
+                   **arrays)
 
     def select_episodes(self, keep: np.ndarray) -> Transitions:
         """The transitions of the episodes whose index is in ``keep`` (frames are shared, not copied)."""
@@ -102,8 +105,12 @@ class Transitions:
         return Transitions(**kw)
 
     def split(self, valid_fraction: float = 0.2, seed: int = 0) -> tuple[Transitions, Transitions]:
-        """Split by episode (never inside one) into train and validation, e.g. the paper's 4:1."""
-        rng = np.random.default_rng(seed)
-        ids = rng.permutation(self.n_episodes)
-        n_valid = max(1, round(valid_fraction * len(ids)))
+        """Split the episodes present (never inside one) into train and validation, e.g. the paper's 4:1.
+
+        Over the episode ids actually present, so a subset (BC's successful episodes) splits 4:1 too.
+        """
+        ids = np.random.default_rng(seed).permutation(np.unique(self.episode))
+        if len(ids) < 2:
+            raise ValueError("need at least 2 episodes to hold some out")
+        n_valid = min(len(ids) - 1, max(1, round(valid_fraction * len(ids))))
         return self.select_episodes(ids[n_valid:]), self.select_episodes(ids[:n_valid])

@@ -82,17 +82,10 @@ def load_transitions(data: Any, successful_only: bool = False) -> Transitions:
 
 
 def split_episodes(t: Transitions, valid_fraction: float, seed: int) -> tuple[Transitions, Transitions | None]:
-    """Hold out ``valid_fraction`` of the episodes present (never splitting one); 0 → (t, None).
-
-    Over the episode ids actually present, so a subset (e.g. BC's successful episodes) splits 4:1 too.
-    """
+    """Hold out ``valid_fraction`` of the episodes (``Transitions.split``); 0 → (t, None)."""
     if valid_fraction <= 0:
         return t, None
-    ids = np.random.default_rng(seed).permutation(np.unique(t.episode))
-    n_valid = min(len(ids) - 1, max(1, round(valid_fraction * len(ids))))
-    if n_valid < 1:
-        raise ValueError("need at least 2 episodes to hold some out")
-    return t.select_episodes(ids[n_valid:]), t.select_episodes(ids[:n_valid])
+    return t.split(valid_fraction, seed)
 
 
 def build_algorithm(cfg: TrainConfig, device: torch.device) -> Algorithm:

@@ -1,0 +1,203 @@
+"""Reproduce the paper's table "Performance of CASOG and baselines" and its TD-error figures.
+
+Every method and ablation is trained for each seed and evaluated with the paper's protocol
+(``casog.evaluate``: N deliveries per seed). Resumable: each (method, seed) result is saved in
+``OUT/results/`` when it finishes and skipped on a rerun, and an interrupted training run resumes from
+its checkpoint, so a long reproduction can be spread over several invocations.
+
+Outputs in ``OUT/``: ``table.md`` and ``table.csv`` (the paper's layout, plus the "Human" row from the
+dataset), ``td_curves.png`` (TD error over all transitions during training, per method: the paper's
+Fig. "TD error during training"), ``td_by_tip.png`` (mean TD error by tip position over the phantom:
+Fig. "TD error with different distal tip positions"), ``td_train_valid.png`` (TD error on the training
+and the held-out fifth, with and without A-LIX: Fig. "TD error on the training set and the valid set").
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from casog.evaluate import (
+    Delivery,
+    SeedResult,
+    TableRow,
+    evaluate_model,
+    format_results,
+    human_row,
+    results_csv,
+    table_row,
+)
+
+METHODS: tuple[tuple[str, str], ...] = (
+    ("CASOG (ours)", "casog"),
+    ("BC", "bc"),
+    ("BCQ", "bcq"),
+    ("CQL", "cql"),
+    ("CASOG w/o PER", "casog-no-per"),
+    ("CASOG w/o A-LIX", "casog-no-alix"),
+    ("CASOG w/o pretraining", "casog-no-pretrain"),
+)
+VALID_RUNS = ("casog", "casog-no-alix")  # trained on 4/5 with the TD error of the other fifth tracked
+VALID_FRACTION = 0.2
+
+
+def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, device: str,
+                 overrides: dict | None = None, progress: bool = True) -> float:
+    """Train (resuming an interrupted run); returns the total training wall time in hours."""
+    from casog.train import make_config, train
+
+    clock = run / "train_seconds.json"
+    spent = json.loads(clock.read_text())["seconds"] if clock.exists() else 0.0
+    if (run / "done").exists():
+        return spent / 3600
+    cfg = make_config(algo, preset, {"seed": seed, "device": device, **(overrides or {})})
+    t0 = time.perf_counter()
+    train(cfg, data, run, resume=(run / "checkpoint").exists(), progress=progress)
+    spent += time.perf_counter() - t0
+    run.mkdir(parents=True, exist_ok=True)
+    clock.write_text(json.dumps({"seconds": spent}))
+    (run / "done").write_text("")
+    return spent / 3600
+
+
+def _save_result(path: Path, result: SeedResult, hours: float) -> None:
+    d = asdict(result) | {"hours": hours}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(d, indent=1))
+    tmp.replace(path)
+
+
+def _load_result(path: Path) -> tuple[SeedResult, float]:
+    d = json.loads(path.read_text())
+    hours = d.pop("hours")
+    d["deliveries"] = [Delivery(**x) for x in d["deliveries"]]
+    return SeedResult(**d), hours
+
+
+def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2), n: int = 50,
+              algos: tuple[str, ...] | None = None, device: str = "auto", figures: bool = True,
+              progress: bool = True) -> list[TableRow]:
+    """Train, evaluate and tabulate; returns the table rows (Human row included)."""
+    from casog.data import load_dataset
+
+    data, out = Path(data), Path(out)
+    (out / "results").mkdir(parents=True, exist_ok=True)
+    dataset = load_dataset(data)
+    methods = [(label, a) for label, a in METHODS if algos is None or a in algos]
+    rows: list[TableRow] = []
+    for label, algo in methods:
+        per_seed, hours = [], []
+        for seed in seeds:
+            res_path = out / "results" / f"{algo}-s{seed}.json"
+            if not res_path.exists():
+                run = out / "runs" / f"{algo}-s{seed}"
+                h = _train_timed(algo, preset, data, run, seed, device, progress=progress)
+                dev = "cpu" if device == "auto" else device
+                [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(dataset))
+                _save_result(res_path, result, h)
+            result, h = _load_result(res_path)
+            per_seed.append(result)
+            hours.append(h)
+        rows.append(table_row(label, per_seed, hours))
+    # the paper's order: CASOG and the baselines, then Human, then the ablations
+    n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
+    rows.insert(n_main, human_row(dataset.episodes))
+    (out / "table.md").write_text(format_results(rows) + "\n")
+    (out / "table.csv").write_text(results_csv(rows))
+    if figures:
+        for algo in VALID_RUNS:
+            if algos is None or algo in algos:
+                _train_timed(algo, preset, data, out / "runs" / f"{algo}-valid-s{seeds[0]}", seeds[0], device,
+                             {"valid_fraction": VALID_FRACTION}, progress=progress)
+        make_figures(out, dataset, seeds[0], [a for _, a in methods])
+    return rows
+
+
+def _phantom(dataset):
+    return next(iter(dataset.phantoms.values()))
+
+
+def _metrics(run: Path) -> list[dict]:
+    p = run / "metrics.jsonl"
+    return [json.loads(ln) for ln in p.read_text().splitlines() if ln] if p.exists() else []
+
+
+def make_figures(out: Path, dataset, seed: int, algos: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = dict((a, label) for label, a in METHODS)
+    # TD error over all transitions during training, per method
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for algo in algos:
+        ev = [m for m in _metrics(out / "runs" / f"{algo}-s{seed}") if m.get("kind") == "eval" and "td_train" in m]
+        if ev:
+            ax.plot([m["step"] for m in ev], [m["td_train"] for m in ev], label=labels[algo], marker=".")
+    ax.set_xlabel("training step (pretraining + offline RL)")
+    ax.set_ylabel("mean |TD error| over all transitions")
+    ax.set_title("TD error during training")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "td_curves.png", dpi=120)
+    plt.close(fig)
+
+    # training vs validation TD error, with and without A-LIX
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for algo, colour in zip(VALID_RUNS, ("tab:blue", "tab:orange"), strict=True):
+        ev = [m for m in _metrics(out / "runs" / f"{algo}-valid-s{seed}") if m.get("kind") == "eval" and "td_valid" in m]
+        if ev:
+            steps = [m["step"] for m in ev]
+            ax.plot(steps, [m["td_train"] for m in ev], color=colour, label=f"{labels[algo]}: training set")
+            ax.plot(steps, [m["td_valid"] for m in ev], color=colour, ls="--", label=f"{labels[algo]}: validation set")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean |TD error|")
+    ax.set_title(f"TD error on the training set and the valid set (4:1 split, seed {seed})")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "td_train_valid.png", dpi=120)
+    plt.close(fig)
+
+    # mean TD error by tip position over the phantom (CASOG)
+    run = out / "runs" / f"casog-s{seed}"
+    if (run / "model.safetensors").exists():
+        td_by_tip_figure(run, dataset, out / "td_by_tip.png")
+
+
+def td_by_tip_figure(run: Path, dataset, path: Path, cell: int = 4) -> np.ndarray:
+    """Mean |TD error| of the dataset's transitions binned by tip position (``cell`` px squares)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from casog.data import Transitions
+    from casog.train.td import td_errors
+
+    t = Transitions.from_episodes(dataset.episodes, dataset.phantoms)
+    td = td_errors(run, t, device="cpu")
+    h, w = t.image_shape
+    gh, gw = math.ceil(h / cell), math.ceil(w / cell)
+    total, count = np.zeros((gh, gw)), np.zeros((gh, gw))
+    gx = np.clip((t.tip[:, 0] // cell).astype(int), 0, gw - 1)
+    gy = np.clip((t.tip[:, 1] // cell).astype(int), 0, gh - 1)
+    np.add.at(total, (gy, gx), td)
+    np.add.at(count, (gy, gx), 1)
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    rl_steps = json.loads((run / "config.json").read_text()).get("rl_steps")
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.imshow(_phantom(dataset).vessel_mask, cmap="gray_r", alpha=0.35, extent=(0, w, h, 0))
+    im = ax.imshow(mean, cmap="inferno", extent=(0, gw * cell, gh * cell, 0), alpha=0.9)
+    fig.colorbar(im, ax=ax, fraction=0.046, label="mean |TD error|")
+    ax.set_title(f"TD error by distal tip position (CASOG after {rl_steps} RL steps)", fontsize=9)
+    ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return mean
