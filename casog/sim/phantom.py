@@ -171,25 +171,17 @@ class Phantom:
             raise PhantomError(f"outset {outset} and target {target} are not connected by vessels")
         comp = lab == lab[round(outset[1]), round(outset[0])]
         skel = _prune_spurs(skeletonize(comp), 4)
-        ys, xs = np.nonzero(skel)
+        graph, _, xs, ys = _pixel_graph(skel)  # skeleton pixels as nodes, 8-neighbours as edges
         nodes = np.stack([xs, ys], axis=1).astype(np.float32)
-        idx = -np.ones(mask.shape, dtype=np.int64)
-        idx[ys, xs] = np.arange(len(xs))
-        edges = []
-        for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
-            y2, x2 = ys + dy, xs + dx
-            ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
-            j = np.full(len(xs), -1)
-            j[ok] = idx[y2[ok], x2[ok]]
-            sel = j >= 0
-            edges.append(np.stack([np.arange(len(xs))[sel], j[sel]], axis=1))
+        coo = graph.tocoo()
+        edges = np.stack([coo.row, coo.col], axis=1)
         edt = ndimage.distance_transform_edt(comp)
         radius = np.maximum(edt[ys, xs] - 0.5, 1.0).astype(np.float32)
         stem = Path(png_path).stem
         return cls(
             pid or f"mask-{stem}",
             nodes,
-            np.concatenate(edges).astype(np.int64),
+            edges.astype(np.int64),
             radius,
             _nearest_node(nodes, outset),
             _nearest_node(nodes, target),
