@@ -143,8 +143,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # ≤ 10 minutes for one CASOG run on a 2-core CPU (docs/algorithms.md has the measurements):
     # 70×70 input (max-pooled on the device), bf16 autocast + channels_last convs, batch 64.
     "cpu": {
-        "pretrain_steps": 800, "rl_steps": 1200, "batch_size": 64, "threads": 2,
-        "log_every": 50, "eval_every": 500, "checkpoint_every": 500,
+        # 45x fewer steps than the paper: at the paper's actor lr (1e-5) the policy head barely moves in
+        # 2000 steps (measured: a near-uniform forward policy, 0/50 deliveries), so the cpu preset uses
+        # the critic's lr for the actor too — for every method alike (docs/algorithms.md).
+        "pretrain_steps": 800, "rl_steps": 1200, "batch_size": 64, "threads": 2, "lr_actor": 2e-4,
+        "log_every": 50, "eval_every": 200, "checkpoint_every": 500,
         "net.downsample": 2, "net.bf16": True, "net.channels_last": True,
     },
     # Seconds, for tests: still runs pretraining, offline RL, transition-weight updates, the dataset
