@@ -12,7 +12,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 
 def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets foreign keys on, a busy timeout and WAL (threads share it)."""
+    """An engine for ``url``; SQLite gets foreign keys on, a busy timeout and WAL (threads share it).
+
+    SQLite runs with ``synchronous=NORMAL``: in WAL mode that keeps the database consistent through any
+    crash and skips the fsync of every commit (4 ms here, most of a policy step's budget); a power loss
+    may lose the last commits — blobs are fsynced before the rows that name them, so it never leaves a
+    row without its blob. PostgreSQL, the production engine, keeps its own durability settings."""
     u = make_url(url)
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
@@ -24,6 +29,7 @@ def make_engine(url: str) -> Engine:
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA foreign_keys=ON")
             cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=NORMAL")
             cur.close()
 
         return engine

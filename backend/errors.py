@@ -51,6 +51,11 @@ class Unauthorized(ServiceError):
     code = "unauthorized"
 
 
+class Forbidden(ServiceError):
+    status = 403
+    code = "forbidden"
+
+
 class Unavailable(ServiceError):
     status = 503
     code = "unavailable"

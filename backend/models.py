@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import (
@@ -10,6 +11,7 @@ from sqlalchemy import (
     Boolean,
     Date,
     DateTime,
+    Engine,
     Float,
     ForeignKey,
     Index,
@@ -20,8 +22,9 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    select,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -66,6 +69,8 @@ class ApiToken(Base):
     name: Mapped[str] = mapped_column(String(100))
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     prefix: Mapped[str] = mapped_column(String(12))
+    scopes: Mapped[list[Any]]
+    """What the token may do: ``read``, ``upload``, ``train``, ``deploy``, ``robot``, ``admin`` (all of them)."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     last_used_at: Mapped[dt.datetime | None]
     revoked: Mapped[bool] = mapped_column(Boolean, default=False)
@@ -318,3 +323,20 @@ class PolicyStep(Base):
     tip_y: Mapped[float | None] = mapped_column(Float)
     server_ms: Mapped[float] = mapped_column(Float)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+BLOB_COLUMNS = (Episode.blob_key, Phantom.mask_blob, Model.checkpoint_blob, Model.config_blob)
+"""Every column that holds a blob-store key: a blob is garbage only when none of them names it."""
+
+
+def blob_referenced(db: Session, key: str) -> bool:
+    return any(db.scalar(select(col).where(col == key).limit(1)) is not None for col in BLOB_COLUMNS)
+
+
+def committed_reference_check(bind: Engine) -> Callable[[str], bool]:
+    """``is_referenced`` for a blob batch: asks a fresh session, so only committed rows count."""
+    def check(key: str) -> bool:
+        with Session(bind) as db:
+            return blob_referenced(db, key)
+
+    return check

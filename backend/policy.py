@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -38,6 +39,13 @@ def resolve(spec: str):  # noqa: ANN201
 def _config_shape(config: dict) -> tuple[int, int] | None:
     shape = config.get("image_shape") or (config.get("net") or {}).get("image_shape")
     return (int(shape[0]), int(shape[1])) if shape else None
+
+
+def _limit_torch_threads(n: int) -> None:
+    """``CASOG_POLICY_THREADS`` for the loaded policy, if it runs on torch (this process only infers)."""
+    torch = sys.modules.get("torch")
+    if n > 0 and torch is not None and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
 
 
 @dataclass(frozen=True)
@@ -78,6 +86,7 @@ class PolicyServer:
         folder = registry.materialise(self.rt.blobs, row, self.rt.models_dir)
         try:
             policy = resolve(self.rt.settings.policy_loader)(folder)
+            _limit_torch_threads(self.rt.settings.policy_threads)
             shape = tuple(getattr(policy, "image_shape", None) or _config_shape(row.config) or (140, 140))
             obs = np.zeros((2, *shape), dtype=np.uint8)
             check_answer(*policy.act(obs, obs, START_ACTION))

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend import models
@@ -52,11 +52,7 @@ class Runtime:
 
     def blob_referenced(self, key: str) -> bool:
         with self.sessions() as db:
-            for col in (models.Episode.blob_key, models.Phantom.mask_blob, models.Model.checkpoint_blob,
-                        models.Model.config_blob):
-                if db.scalar(select(col).where(col == key).limit(1)) is not None:
-                    return True
-        return False
+            return models.blob_referenced(db, key)
 
     def recover(self, min_age_s: float = 0.0) -> list[str]:
         """Delete blobs of uploads and registrations that were killed before their commit."""

@@ -328,14 +328,20 @@ class PolicySessionClose(BaseModel):
     outcome: Literal["success", "torque", "exit", "truncated", "stopped"] = "stopped"
 
 
+Scope = Literal["read", "upload", "train", "deploy", "robot", "admin"]
+
+
 class TokenCreate(BaseModel):
     name: str = Field(min_length=1, max_length=100, examples=["bridge-lab-2"])
+    scopes: list[Scope] = Field(["read"], min_length=1, examples=[["robot"], ["read", "upload"]],
+                                description="read, upload, train, deploy, robot; admin = all and token management")
 
 
 class TokenPublic(BaseModel):
     id: int
     name: str
     prefix: str
+    scopes: list[str]
     created_at: dt.datetime
     token: str | None = Field(None, description="the secret, shown only in the answer that creates it")
 

@@ -66,6 +66,10 @@ class Settings(BaseSettings):
     policy_loader: str = "casog.train.policy:load_policy"
     """``module:function`` taking a model folder and returning an object with
     ``act(obs, prev_obs, prev_action) -> (action, probs)``."""
+    policy_threads: int = 1
+    """torch threads for inference in an API process (0: torch's default, one per core). One answers a
+    single request about as fast on a small network, and concurrent requests then share the cores
+    instead of oversubscribing them (2 threads per request on a busy 2-core CPU were 2-10x slower)."""
     torque_threshold: float = 0.8
     """Measured motor torque at or above which the endpoint answers a retract instead of the policy."""
     retract_action: int = 5

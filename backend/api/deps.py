@@ -1,4 +1,5 @@
-"""Dependencies as types: a route reads ``def f(db: SessionDep, rt: RuntimeDep, _: WriteAccess)``."""
+"""Dependencies as types: a route reads ``def f(db: SessionDep, rt: RuntimeDep)`` and declares the scope
+it needs with ``dependencies=[READ]`` (or UPLOAD, TRAIN, DEPLOY, ROBOT, ADMIN)."""
 
 from __future__ import annotations
 
@@ -51,7 +52,29 @@ def require_token(db: SessionDep, settings: SettingsDep,
     return tokens.authenticate(db, cred.credentials)
 
 
-WriteAccess = Annotated[models.ApiToken | None, Depends(require_token)]
+TokenDep = Annotated[models.ApiToken | None, Depends(require_token)]
+
+
+class Scope:
+    """The dependency a route declares: the caller's token must carry ``scope`` (or ``admin``) — 403
+    otherwise, 401 without a token when authentication is required. Without authentication and without
+    a token anything goes (development); a token that is presented is always checked."""
+
+    def __init__(self, scope: str):
+        if scope not in tokens.SCOPES:
+            raise ValueError(f"unknown scope {scope!r}")
+        self.scope = scope
+
+    async def __call__(self, token: TokenDep) -> None:  # async: no I/O, so no trip to the threadpool
+        if token is not None:
+            tokens.require(token, self.scope)
+
+    def __repr__(self) -> str:
+        return f"Scope({self.scope!r})"
+
+
+READ, UPLOAD, TRAIN, DEPLOY, ROBOT, ADMIN = (Depends(Scope(s)) for s in
+                                             ("read", "upload", "train", "deploy", "robot", "admin"))
 
 
 def get_limits(settings: SettingsDep) -> Limits:

@@ -33,7 +33,7 @@ def register(db: Session, blobs: BlobStore, journal_dir: Path, run_dir: Path, *,
         config = json.loads(config_bytes)
     except json.JSONDecodeError as e:
         raise InvalidInput(f"{cfg} is not JSON ({e})", field=CONFIG) from None
-    with blob_batch(blobs, journal_dir) as batch:
+    with blob_batch(blobs, journal_dir, models.committed_reference_check(db.get_bind())) as batch:
         version = (db.scalar(select(func.max(models.Model.version)).where(models.Model.name == name)) or 0) + 1
         row = models.Model(name=name, version=version, algorithm=algorithm, job_id=job_id,
                            dataset_id=dataset_id, checkpoint_blob=batch.put(ckpt.read_bytes()),

@@ -1,4 +1,5 @@
-"""API tokens: random secrets shown once; only their sha256 is stored."""
+"""API tokens: random secrets shown once; only their sha256 is stored. Each token carries scopes, and
+every route under ``/api/v1`` requires one (``backend.api.deps.Scope``)."""
 
 from __future__ import annotations
 
@@ -9,27 +10,58 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.errors import NotFound, Unauthorized
+from backend.errors import Forbidden, InvalidInput, NotFound, Unauthorized
 
 PREFIX = "casog_"
+
+SCOPES: dict[str, str] = {
+    "read": "every GET: episodes, sessions, datasets, jobs, models, phantoms, statistics",
+    "upload": "upload sessions, register phantoms, flag and annotate episodes",
+    "train": "create and delete datasets, queue and cancel training jobs",
+    "deploy": "choose the model the policy endpoint serves",
+    "robot": "the robot bridge: open, drive and close policy sessions",
+    "admin": "everything above, and managing tokens",
+}
+ADMIN = "admin"
+DEFAULT_SCOPES = ("read",)
+
+
+def check_scopes(scopes: list[str] | tuple[str, ...]) -> list[str]:
+    unknown = sorted(set(scopes) - set(SCOPES))
+    if unknown:
+        raise InvalidInput(f"unknown scopes {unknown}; known: {sorted(SCOPES)}", field="scopes")
+    if not scopes:
+        raise InvalidInput("a token needs at least one scope", field="scopes")
+    return sorted(set(scopes))
+
+
+def allows(row: models.ApiToken, scope: str) -> bool:
+    return scope in row.scopes or ADMIN in row.scopes
+
+
+def require(row: models.ApiToken, scope: str) -> None:
+    if not allows(row, scope):
+        raise Forbidden(f"token {row.prefix}... ({row.name}) lacks the {scope!r} scope; it has {row.scopes}",
+                        field="scopes")
 
 
 def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-def create(db: Session, name: str, token: str | None = None) -> tuple[models.ApiToken, str]:
+def create(db: Session, name: str, scopes: list[str] | tuple[str, ...] = DEFAULT_SCOPES,
+           token: str | None = None) -> tuple[models.ApiToken, str]:
     token = token or PREFIX + secrets.token_urlsafe(32)
-    row = models.ApiToken(name=name, token_hash=hash_token(token), prefix=token[:12])
+    row = models.ApiToken(name=name, token_hash=hash_token(token), prefix=token[:12], scopes=check_scopes(scopes))
     db.add(row)
     db.commit()
     return row, token
 
 
-def ensure(db: Session, name: str, token: str) -> models.ApiToken:
-    """Register ``token`` (e.g. ``CASOG_ADMIN_TOKEN``) unless it is registered."""
+def ensure(db: Session, name: str, token: str, scopes: tuple[str, ...] = (ADMIN,)) -> models.ApiToken:
+    """Register ``token`` (e.g. ``CASOG_ADMIN_TOKEN``, scope ``admin``) unless it is registered."""
     row = db.scalar(select(models.ApiToken).where(models.ApiToken.token_hash == hash_token(token)))
-    return row if row is not None else create(db, name, token)[0]
+    return row if row is not None else create(db, name, scopes, token)[0]
 
 
 def authenticate(db: Session, token: str) -> models.ApiToken:

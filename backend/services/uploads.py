@@ -14,6 +14,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 from sqlalchemy import insert, select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -105,12 +107,27 @@ def _resolve(meta_value: str | None, checked: list[_Checked], key: str) -> str:
 
 
 def _get_or_create_operator(db: Session, op: OperatorCreate) -> models.Operator:
-    row = db.scalar(select(models.Operator).where(models.Operator.anon_id == op.anon_id))
+    """The operator's row, inserted in this transaction if new. ``ON CONFLICT DO NOTHING``: two first
+    uploads of one operator at once must both succeed, not fail on the unique ``anon_id``."""
+    query = select(models.Operator).where(models.Operator.anon_id == op.anon_id)
+    row = db.scalar(query)
     if row is None:
-        row = models.Operator(anon_id=op.anon_id, display_name=op.display_name, experience=op.experience)
-        db.add(row)
-        db.flush()
+        dialect_insert = pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert
+        db.execute(dialect_insert(models.Operator)
+                   .values(anon_id=op.anon_id, display_name=op.display_name, experience=op.experience)
+                   .on_conflict_do_nothing(index_elements=["anon_id"]))
+        row = db.scalar(query)
+    assert row is not None
     return row
+
+
+def _clash(db: Session, checked: list[_Checked]) -> Conflict | None:
+    """A conflict if one of these episode files is stored already (in another session)."""
+    clash = db.scalars(select(models.Episode).where(models.Episode.blob_key.in_([c.sha for c in checked]))).first()
+    if clash is None:
+        return None
+    name = next(c.file.name for c in checked if c.sha == clash.blob_key)
+    return Conflict(f"this episode is already stored (episode {clash.id} of session {clash.session_id})", file=name)
 
 
 def _insert_steps(db: Session, episode_id: int, ep: Episode) -> None:
@@ -163,14 +180,11 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
     existing = db.scalar(select(models.DemoSession).where(models.DemoSession.content_hash == content_hash))
     if existing is not None:
         return existing, False
-    clash = db.scalars(select(models.Episode).where(models.Episode.blob_key.in_([c.sha for c in checked]))).first()
-    if clash is not None:
-        name = next(c.file.name for c in checked if c.sha == clash.blob_key)
-        raise Conflict(f"this episode is already stored (episode {clash.id} of session {clash.session_id})",
-                       file=name)
+    if (conflict := _clash(db, checked)) is not None:
+        raise conflict
 
     try:
-        with blob_batch(blobs, journal_dir) as batch:
+        with blob_batch(blobs, journal_dir, models.committed_reference_check(db.get_bind())) as batch:
             op_row = _get_or_create_operator(db, operator)
             session = models.DemoSession(content_hash=content_hash, kind=kind, operator_id=op_row.id,
                                          phantom_id=phantom_id, date=date, robot=meta.robot,
@@ -192,11 +206,14 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
             db.commit()
     except IntegrityError:
         db.rollback()
-        # A concurrent identical upload won the race: answer with its ids.
+        # A concurrent upload won the race: an identical one (answer with its ids), or another session
+        # with one of these episodes (the same 409 as if it had committed before we looked).
         existing = db.scalar(select(models.DemoSession).where(models.DemoSession.content_hash == content_hash))
-        if existing is None:
-            raise
-        return existing, False
+        if existing is not None:
+            return existing, False
+        if (conflict := _clash(db, checked)) is not None:
+            raise conflict from None
+        raise
     except BaseException:
         db.rollback()
         raise

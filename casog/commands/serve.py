@@ -37,10 +37,62 @@ def serve(
     from backend.settings import get_settings
 
     rt = Runtime(get_settings())
+    startup(rt)  # migrate and register the default phantom before anything else reads the database
     if seed_demo:
-        startup(rt)
         _seed_demo(rt)
+    new_token = _bootstrap_token(rt)
+    typer.echo(_banner(rt, host, port, new_token))
     uvicorn.run(create_app(runtime=rt), host=host, port=port, log_level=log_level)
+
+
+def _bootstrap_token(rt) -> str | None:  # noqa: ANN001
+    """With authentication on and no way in (no CASOG_ADMIN_TOKEN, no admin token stored), create an
+    admin token and return its secret, to be shown once."""
+    from sqlalchemy import select
+
+    from backend import models
+    from backend.services import tokens
+
+    if not rt.settings.require_auth or rt.settings.admin_token is not None:
+        return None
+    with rt.sessions() as db:
+        live = db.scalars(select(models.ApiToken).where(models.ApiToken.revoked.is_(False)))
+        if any(tokens.ADMIN in t.scopes for t in live):
+            return None
+        return tokens.create(db, "admin (created by casog serve)", (tokens.ADMIN,))[1]
+
+
+def _banner(rt, host: str, port: int, new_token: str | None) -> str:  # noqa: ANN001
+    """Where to open the service, and what it runs on."""
+    from sqlalchemy.engine import make_url
+
+    s = rt.settings
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+    url = f"http://{shown}:{port}"
+    db = make_url(s.database_url).render_as_string(hide_password=True)
+    if s.queue_url:
+        queue = f"{rt.queue.kind} queue {s.queue_url} — start `casog worker` processes to run jobs"
+    elif s.embedded_worker:
+        queue = f"embedded consumer on the SQLite queue {s.data_dir / 'queue.db'}"
+    else:
+        queue = "SQLite queue without a consumer (CASOG_EMBEDDED_WORKER=false): start `casog worker`"
+    if not s.require_auth:
+        auth = "off (development): anyone who can reach this port can use the API"
+        if shown not in ("127.0.0.1", "localhost", "::1"):
+            auth += " — set CASOG_REQUIRE_AUTH=true before exposing it"
+    elif new_token:
+        auth = f"on: admin token (shown once, keep it): {new_token}"
+    elif s.admin_token is not None:
+        auth = "on: send `Authorization: Bearer $CASOG_ADMIN_TOKEN`; make scoped tokens with POST /api/v1/tokens"
+    else:
+        auth = "on: use an admin token you created before (POST /api/v1/tokens makes scoped ones)"
+    return "\n".join([
+        f"casog serve: open {url}/docs (the API, with examples); health {url}/readyz",
+        f"  database: {db}",
+        f"  blobs:    {s.resolved_blob_dir}",
+        f"  jobs:     {queue}",
+        f"  auth:     {auth}",
+    ])
 
 
 def _seed_demo(rt) -> None:  # noqa: ANN001

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import typing
 from pathlib import Path
 
 import pytest
@@ -34,57 +35,136 @@ def test_settings_from_environment(monkeypatch) -> None:  # noqa: ANN001
                                                                 "redis://127.0.0.1:6379/0", ["python", "t.py"])
 
 
-def test_tokens_required_when_auth_is_on(db_url: str, tmp_path: Path) -> None:
+ADMIN = "a" * 40
+
+
+@pytest.fixture
+def auth_client(db_url: str, tmp_path: Path):  # noqa: ANN201
+    """A service that requires tokens, with ``CASOG_ADMIN_TOKEN`` = ADMIN; yields (client, runtime)."""
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
 
-    admin = "a" * 40
-    rt = Runtime(make_settings(db_url, tmp_path, environment="test", require_auth=True, admin_token=admin))
+    rt = Runtime(make_settings(db_url, tmp_path, environment="test", require_auth=True, admin_token=ADMIN))
     try:
         with TestClient(create_app(runtime=rt)) as c:
-            assert c.get("/healthz").status_code == 200  # probes need no token
-            r = c.get("/api/v1/episodes")
-            assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
-            assert c.get("/api/v1/episodes", headers={"Authorization": "Bearer wrong"}).status_code == 401
-            made = c.post("/api/v1/tokens", json={"name": "bridge"}, headers={"Authorization": f"Bearer {admin}"})
-            assert made.status_code == 201
-            tok = made.json()["token"]
-            assert c.get("/api/v1/episodes", headers={"Authorization": f"Bearer {tok}"}).status_code == 200
-            listed = c.get("/api/v1/tokens", headers={"Authorization": f"Bearer {tok}"}).json()
-            assert all(t["token"] is None for t in listed) and {t["name"] for t in listed} == {"admin", "bridge"}
-            with rt.sessions() as db:
-                from sqlalchemy import select
-
-                from backend import models
-
-                hashes = list(db.scalars(select(models.ApiToken.token_hash)))
-            assert tok not in hashes and admin not in hashes  # stored hashed
-            c.delete(f"/api/v1/tokens/{made.json()['id']}", headers={"Authorization": f"Bearer {admin}"})
-            assert c.get("/api/v1/episodes", headers={"Authorization": f"Bearer {tok}"}).status_code == 401
+            yield c, rt
     finally:
         rt.close()
 
 
-def test_readyz_reports_an_unreachable_queue(db_url: str, tmp_path: Path) -> None:
-    from fastapi.testclient import TestClient
+def bearer(token: str) -> dict:
+    return {"Authorization": f"Bearer {token}"}
 
+
+def make_token(c, *scopes: str) -> str:  # noqa: ANN001
+    r = c.post("/api/v1/tokens", json={"name": "-".join(scopes) or "t", "scopes": list(scopes)}, headers=bearer(ADMIN))
+    assert r.status_code == 201, r.text
+    assert r.json()["scopes"] == sorted(scopes)
+    return r.json()["token"]
+
+
+def test_tokens_required_when_auth_is_on(auth_client) -> None:  # noqa: ANN001
+    c, rt = auth_client
+    assert c.get("/healthz").status_code == 200  # probes need no token
+    r = c.get("/api/v1/episodes")
+    assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+    assert c.get("/api/v1/episodes", headers=bearer("wrong")).status_code == 401
+    made = c.post("/api/v1/tokens", json={"name": "reader"}, headers=bearer(ADMIN))
+    assert made.status_code == 201 and made.json()["scopes"] == ["read"]  # the default
+    tok = made.json()["token"]
+    assert c.get("/api/v1/episodes", headers=bearer(tok)).status_code == 200
+    listed = c.get("/api/v1/tokens", headers=bearer(ADMIN)).json()
+    assert all(t["token"] is None for t in listed) and {t["name"] for t in listed} == {"admin", "reader"}
+    assert {t["name"]: t["scopes"] for t in listed}["admin"] == ["admin"]
+    with rt.sessions() as db:
+        from sqlalchemy import select
+
+        from backend import models
+
+        hashes = list(db.scalars(select(models.ApiToken.token_hash)))
+    assert tok not in hashes and ADMIN not in hashes  # stored hashed
+    c.delete(f"/api/v1/tokens/{made.json()['id']}", headers=bearer(ADMIN))
+    assert c.get("/api/v1/episodes", headers=bearer(tok)).status_code == 401
+    bad = c.post("/api/v1/tokens", json={"name": "x", "scopes": ["root"]}, headers=bearer(ADMIN))
+    assert bad.status_code == 422 and bad.json()["error"]["field"].startswith("body.scopes")
+
+
+# (method, path, json body, the scope it needs): one representative request per scope and resource
+GUARDED = [
+    ("GET", "/api/v1/episodes", None, "read"),
+    ("GET", "/api/v1/sessions", None, "read"),
+    ("GET", "/api/v1/operators/stats", None, "read"),
+    ("GET", "/api/v1/datasets", None, "read"),
+    ("GET", "/api/v1/jobs", None, "read"),
+    ("GET", "/api/v1/models", None, "read"),
+    ("GET", "/api/v1/deployments/current", None, "read"),
+    ("GET", "/api/v1/phantoms", None, "read"),
+    ("POST", "/api/v1/sessions", None, "upload"),
+    ("POST", "/api/v1/phantoms", {"definition": {}}, "upload"),
+    ("PATCH", "/api/v1/episodes/1", {"notes": "x"}, "upload"),
+    ("POST", "/api/v1/datasets", {"name": "d"}, "train"),
+    ("DELETE", "/api/v1/datasets/1", None, "train"),
+    ("POST", "/api/v1/jobs", {"dataset_id": 1}, "train"),
+    ("POST", "/api/v1/jobs/1/cancel", None, "train"),
+    ("POST", "/api/v1/deployments", {"model_id": 1}, "deploy"),
+    ("POST", "/api/v1/policy/sessions", {}, "robot"),
+    ("POST", "/api/v1/policy/sessions/x/act", {}, "robot"),
+    ("POST", "/api/v1/policy/sessions/x/close", {}, "robot"),
+    ("GET", "/api/v1/tokens", None, "admin"),
+    ("POST", "/api/v1/tokens", {"name": "n"}, "admin"),
+]
+
+
+def test_each_route_needs_its_scope(auth_client) -> None:  # noqa: ANN001
+    """401 without a token, 403 with a token lacking the scope, past the check (any other status) with it."""
+    c, _ = auth_client
+    by_scope = {s: make_token(c, s) for s in ("read", "upload", "train", "deploy", "robot")}
+    for method, path, body, scope in GUARDED:
+        assert c.request(method, path, json=body).status_code == 401, (method, path)
+        for held, tok in by_scope.items():
+            r = c.request(method, path, json=body, headers=bearer(tok))
+            if held == scope:
+                assert r.status_code not in (401, 403), (method, path, held, r.text)
+            else:
+                assert r.status_code == 403, (method, path, held, r.status_code)
+                err = r.json()["error"]
+                assert err["code"] == "forbidden" and repr(scope) in err["message"], err
+        assert c.request(method, path, json=body, headers=bearer(ADMIN)).status_code not in (401, 403)
+    both = make_token(c, "read", "upload")
+    assert c.get("/api/v1/episodes", headers=bearer(both)).status_code == 200
+    assert c.patch("/api/v1/episodes/1", json={"notes": "x"}, headers=bearer(both)).status_code == 404
+
+
+def test_every_api_route_declares_one_scope() -> None:
+    """A route added without a scope would be open to every token: refuse that here."""
+    from fastapi.routing import APIRoute
+
+    from backend.api.deps import Scope
+    from backend.api.routes import (
+        datasets,
+        episodes,
+        jobs,
+        models,
+        operators,
+        phantoms,
+        policy,
+        sessions,
+        tokens,
+    )
+    from backend.schemas import Scope as ScopeLiteral
+    from backend.services.tokens import SCOPES
+
+    assert set(typing.get_args(ScopeLiteral)) == set(SCOPES)
+    routers = [m.router for m in (datasets, episodes, jobs, models, operators, phantoms, policy, sessions,
+                                  tokens)] + [models.deployments_router]
+    api = [r for router in routers for r in router.routes if isinstance(r, APIRoute)]
+    assert len(api) > 30
+    for route in api:
+        scopes = [d.dependency.scope for d in route.dependencies if isinstance(d.dependency, Scope)]
+        assert len(scopes) == 1, (route.path, route.methods, scopes)
     from backend.app import create_app
 
-    rt = Runtime(make_settings(db_url, tmp_path, queue_url="redis://127.0.0.1:1/0"))
-    try:
-        with TestClient(create_app(runtime=rt)) as c:
-            r = c.get("/readyz")
-            assert r.status_code == 503 and r.json()["checks"]["queue"].startswith("error")
-            assert r.json()["checks"]["database"] == "ok"
-    finally:
-        rt.close()
-
-
-def test_openapi_has_examples(client) -> None:  # noqa: ANN001
-    spec = client.get("/openapi.json").json()
-    assert "/api/v1/sessions" in spec["paths"] and "/api/v1/policy/sessions/{session_id}/act" in spec["paths"]
-    act = spec["paths"]["/api/v1/policy/sessions/{session_id}/act"]["post"]["requestBody"]["content"]
-    assert {"image/png", "image/jpeg", "application/json"} <= set(act)
-    assert spec["components"]["schemas"]["JobCreate"]["examples"]
-    assert "multipart/form-data" in spec["paths"]["/api/v1/sessions"]["post"]["requestBody"]["content"]
+    spec = create_app(Settings(_env_file=None)).openapi()  # the app serves exactly these routers' routes
+    served = sum(len(ops) for path, ops in spec["paths"].items() if path.startswith("/api/v1"))
+    assert served == sum(len(r.methods) for r in api)

@@ -151,3 +151,53 @@ def test_seed_demo_loads_the_synthetic_volunteers(tmp_path: Path) -> None:
         assert len(table.operators) == 7 and table.overall.episodes == 42
     finally:
         rt.close()
+
+
+def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
+    """`casog serve --seed-demo` in an empty folder with auth on: migrates, registers the default phantom,
+    loads the 42 synthetic episodes, prints the URL and a one-time admin token, and runs jobs itself."""
+    import re
+
+    port = free_port()
+    env = env_for(environment="test", require_auth="true", trainer_command=json.dumps(FAKE_TRAINER),
+                  policy_loader=FAKE_POLICY_LOADER, eval_episodes=2)
+    env = {k: v for k, v in env.items() if k not in ("CASOG_DATABASE_URL", "CASOG_DATA_DIR", "CASOG_ADMIN_TOKEN")}
+    log = tmp_path / "serve.log"
+    with log.open("wb") as out:
+        server = subprocess.Popen([sys.executable, "-m", "casog.cli", "serve", "--seed-demo", "--port", str(port),
+                                   "--log-level", "warning"], cwd=tmp_path, env=env, stdout=out,
+                                  stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 90
+        while "auth:" not in log.read_text():
+            assert server.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        text = log.read_text()
+        assert f"open {url}/docs" in text and "embedded consumer" in text, text
+        assert (tmp_path / "data" / "casog.db").is_file()  # the default: ./data/ of the working folder
+        token = re.search(r"admin token \(shown once, keep it\): (casog_\S+)", text).group(1)
+        auth = {"Authorization": f"Bearer {token}"}
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert server.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        assert httpx.get(f"{url}/api/v1/episodes").status_code == 401
+        page = httpx.get(f"{url}/api/v1/episodes", headers=auth).json()
+        assert page["total"] == 42
+        assert [p["id"] for p in httpx.get(f"{url}/api/v1/phantoms", headers=auth).json()] == ["default"]
+        ds = httpx.post(f"{url}/api/v1/datasets", json={"name": "demo"}, headers=auth).json()["id"]
+        job = httpx.post(f"{url}/api/v1/jobs", json={"dataset_id": ds, "overrides": {"steps": 2, "sleep": 0.01}},
+                         headers=auth).json()
+        while (job := httpx.get(f"{url}/api/v1/jobs/{job['id']}", headers=auth).json())["status"] in ("queued",
+                                                                                                       "running"):
+            assert time.monotonic() < deadline, job
+            time.sleep(0.2)
+        assert job["status"] == "succeeded", job  # the embedded consumer ran it
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(20)

@@ -149,3 +149,61 @@ def test_another_process_follows_the_deployment(client, runtime: Runtime, tmp_pa
         assert loaded.model_id == mid and loaded.label == "casog:v1"
     finally:
         other.close()
+
+
+def test_hot_swap_under_concurrent_requests_fails_none(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+    """Four bridges hammer /act while the deployment switches A → B → A: every request answers 200, each
+    bridge sees the versions change in deployment order, and a request sent after a switch returned never
+    gets the old model."""
+    first = add_model(runtime, tmp_path, action=1, sleep=0.005)
+    second = add_model(runtime, tmp_path, action=2, sleep=0.005)
+    assert client.post("/api/v1/deployments", json={"model_id": first}).status_code == 201
+    v, w = masks(2)
+    body = packed(v, w, 0.1)
+    stop = threading.Event()
+    failures: list[str] = []
+    seen: dict[int, list[tuple[float, int]]] = {}  # bridge -> (time the request was sent, model id)
+    import time
+
+    def bridge(i: int) -> None:
+        sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+        seen[i] = []
+        while not stop.is_set():
+            sent = time.monotonic()
+            r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
+            if r.status_code != 200:
+                failures.append(f"{r.status_code} {r.text}")
+                continue
+            a = r.json()
+            if a["action"] != {first: 1, second: 2}[a["model_id"]]:
+                failures.append(f"model {a['model_id']} answered action {a['action']}")
+            seen[i].append((sent, a["model_id"]))
+
+    threads = [threading.Thread(target=bridge, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+
+    def until_each_bridge_answered(n: int) -> None:
+        deadline = time.monotonic() + 30
+        counts = {i: len(seen.get(i, [])) for i in range(4)}
+        while any(len(seen.get(i, [])) < counts[i] + n for i in range(4)):
+            assert time.monotonic() < deadline and not failures, failures[:3]
+            time.sleep(0.01)
+
+    switched: list[float] = []
+    until_each_bridge_answered(5)
+    for model_id in (second, first):
+        assert client.post("/api/v1/deployments", json={"model_id": model_id}).status_code == 201
+        switched.append(time.monotonic())
+        until_each_bridge_answered(5)
+    stop.set()
+    for t in threads:
+        t.join()
+    assert failures == []
+    for answers in seen.values():
+        ids = [m for _, m in answers]
+        changes = [m for k, m in enumerate(ids) if k == 0 or ids[k - 1] != m]
+        assert changes == [first, second, first], changes
+        # a request in flight during a switch may finish on the old model; one sent after it may not
+        assert all(m == second for at, m in answers if switched[0] < at and at + 0.2 < switched[1])
+        assert all(m == first for at, m in answers if at > switched[1])

@@ -1,5 +1,6 @@
-"""The real library trainer end to end: a job with the ``smoke`` preset → model registered, evaluated in
-the simulator, TD errors stored → deployed → the policy endpoint answers with it."""
+"""The real library trainer end to end, on SQLite and PostgreSQL: a job with the ``smoke`` preset goes
+queued → running → succeeded, its model is registered, evaluated in the simulator, its TD errors stored
+→ deployed → the policy endpoint answers with it."""
 
 from __future__ import annotations
 
@@ -14,7 +15,6 @@ from tests.backend.conftest import make_settings
 from tests.backend.fakes import upload
 
 
-@pytest.mark.parametrize("engine_kind", ["sqlite"])  # PostgreSQL runs the same path with the fake trainer
 def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
     from fastapi.testclient import TestClient
 
@@ -34,12 +34,17 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             bad = client.post("/api/v1/jobs", json={"dataset_id": ds, "preset": "smoke", "overrides": {"nope": 1}})
             assert bad.status_code == 422 and bad.json()["error"]["field"] == "overrides"
             job = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": ds, "preset": "smoke"}).json()
+            statuses = [job["status"]]
             rt.queue.start_consumer()
             deadline = time.monotonic() + 240
             while (job := client.get(f"/api/v1/jobs/{job['id']}").json())["status"] in ("queued", "running"):
                 assert time.monotonic() < deadline, job
-                time.sleep(0.5)
-            assert job["status"] == "succeeded" and job["error"] is None, job
+                if job["status"] != statuses[-1]:
+                    statuses.append(job["status"])
+                time.sleep(0.2)
+            statuses.append(job["status"])
+            assert statuses == ["queued", "running", "succeeded"] and job["error"] is None, (statuses, job)
+            assert job["stage"] == "done" and job["attempts"] == 1 and job["heartbeat_at"] is not None
             assert job["total_steps"] == 12 and job["current_step"] == 12 and job["progress"] == 1.0
             model = client.get(f"/api/v1/models/{job['model_id']}").json()
             [ev] = model["evaluations"]

@@ -176,3 +176,104 @@ def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:
     assert left["episodes"] == before["episodes"] and left["blobs"] == before["blobs"] + 1  # the orphan
     removed = runtime.recover()
     assert len(removed) == 1 and counts(runtime) == before
+
+
+def test_duplicate_file_within_an_upload_is_refused(client, runtime: Runtime) -> None:  # noqa: ANN001
+    before = counts(runtime)
+    files = two_episodes()
+    r = post(client, [*files, ("copy.npz", files[0][1])])
+    assert r.status_code == 422 and r.json()["error"]["file"] == "copy.npz", r.text
+    assert "same content" in r.json()["error"]["message"] and counts(runtime) == before
+
+
+def test_episode_stored_in_another_session_is_a_conflict(client, runtime: Runtime) -> None:  # noqa: ANN001
+    """Other metadata (another session) with an episode that is already stored: 409, nothing added."""
+    first = post(client, two_episodes())
+    assert first.status_code == 201
+    before = counts(runtime)
+    new = ("ep2.npz", npz_bytes(make_episode([0, 0, 0], seed=9)))
+    r = post(client, [new, two_episodes()[1]], meta={**META, "notes": "another sitting"})
+    assert r.status_code == 409 and r.json()["error"]["file"] == "ep1.npz", r.text
+    assert counts(runtime) == before
+
+
+# Blobs are shared by content: a rolled-back upload must never delete a blob that another upload's
+# committed rows reference, or that another upload in flight is about to reference.
+
+def _batch(rt: Runtime):  # noqa: ANN202
+    from backend import models
+    from backend.blobs import blob_batch
+
+    return blob_batch(rt.blobs, rt.journal_dir, models.committed_reference_check(rt.engine))
+
+
+class _Abort(Exception):
+    pass
+
+
+def test_rollback_keeps_a_shared_blob_that_a_committed_upload_references(client, runtime: Runtime) -> None:  # noqa: ANN001
+    name, data = two_episodes()[0]
+    key = uploads.sha256_hex(data)
+    with pytest.raises(_Abort):
+        with _batch(runtime) as a:  # upload A writes the blob first ...
+            assert a.put(data) == key
+            r = post(client, [(name, data)])  # ... B stores a session with the same episode and commits ...
+            assert r.status_code == 201, r.text
+            raise _Abort  # ... then A fails
+    assert runtime.blobs.exists(key)
+    ep_id = r.json()["episode_ids"][0]
+    assert client.get(f"/api/v1/episodes/{ep_id}/arrays.npz").content == data
+    assert client.get(f"/api/v1/episodes/{ep_id}/frames/0.png").status_code == 200
+
+
+def test_rollback_keeps_a_blob_another_upload_is_storing(runtime: Runtime) -> None:
+    data = two_episodes()[0][1]
+    key = uploads.sha256_hex(data)
+    a, b = _batch(runtime).__enter__(), _batch(runtime).__enter__()
+    a.put(data)  # A writes the blob
+    b.put(data)  # B, in flight, will reference it
+    a.rollback()  # A fails while B still needs the blob
+    assert runtime.blobs.exists(key)
+    b.rollback()  # then B fails too: now nobody needs it
+    assert not runtime.blobs.exists(key) and list(runtime.journal_dir.glob("*.journal")) == []
+
+
+def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime, monkeypatch) -> None:  # noqa: ANN001
+    """Six sessions with the same episode files at once, half of them failing mid-store: the stored
+    session keeps its blobs and no blob is left that no row references."""
+    import threading
+
+    real = uploads._insert_steps
+
+    def flaky(db, episode_id, ep):  # noqa: ANN001
+        real(db, episode_id, ep)
+        if db.get(models.Episode, episode_id).session.notes == "fail":
+            raise RuntimeError("store failed")
+
+    monkeypatch.setattr(uploads, "_insert_steps", flaky)
+    statuses: dict[int, int] = {}
+    start = threading.Barrier(6)
+
+    def one(i: int) -> None:
+        start.wait()
+        try:
+            statuses[i] = post(client, two_episodes(), meta={**META, "notes": "fail" if i % 2 else f"ok {i}"}
+                               ).status_code
+        except RuntimeError:
+            statuses[i] = 500
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    ok = [statuses[i] for i in range(0, 6, 2)]
+    assert sorted(ok) == [201, 409, 409], statuses  # one of the good sessions stores, the others clash
+    assert all(statuses[i] in (409, 500) for i in range(1, 6, 2)), statuses
+    with runtime.sessions() as db:
+        keys = set(db.scalars(select(models.Episode.blob_key))) | set(db.scalars(select(models.Phantom.mask_blob)))
+        stored = list(db.scalars(select(models.Episode.id).order_by(models.Episode.id)))
+    assert set(runtime.blobs.keys()) == keys  # nothing lost, nothing left over
+    assert list(runtime.journal_dir.glob("*.journal")) == []
+    for ep_id, (_, data) in zip(stored, two_episodes(), strict=True):
+        assert client.get(f"/api/v1/episodes/{ep_id}/arrays.npz").content == data

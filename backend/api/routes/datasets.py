@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from backend import models
-from backend.api.deps import RuntimeDep, SessionDep
+from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
 from backend.schemas import DatasetCreate, DatasetPublic, ErrorBody
 from backend.services import datasets
 
@@ -18,32 +18,33 @@ def public(db, ds: models.Dataset) -> DatasetPublic:  # noqa: ANN001
                          frozen_at=ds.frozen_at, created_at=ds.created_at, n_episodes=len(ids), episode_ids=ids)
 
 
-@router.post("", response_model=DatasetPublic, status_code=201, responses={409: {"model": ErrorBody}})
+@router.post("", dependencies=[TRAIN], response_model=DatasetPublic, status_code=201,
+             responses={409: {"model": ErrorBody}})
 def create_dataset(db: SessionDep, body: DatasetCreate) -> DatasetPublic:
     """A named dataset of the episodes matching the filter (or the listed ids)."""
     return public(db, datasets.create(db, body))
 
 
-@router.get("", response_model=list[DatasetPublic])
+@router.get("", dependencies=[READ], response_model=list[DatasetPublic])
 def list_datasets(db: SessionDep) -> list[DatasetPublic]:
     """All datasets."""
     return [public(db, d) for d in datasets.list_all(db)]
 
 
-@router.get("/{dataset_id}", response_model=DatasetPublic)
+@router.get("/{dataset_id}", dependencies=[READ], response_model=DatasetPublic)
 def get_dataset(db: SessionDep, dataset_id: int) -> DatasetPublic:
     """One dataset."""
     return public(db, datasets.get(db, dataset_id))
 
 
-@router.delete("/{dataset_id}", status_code=204, responses={409: {"model": ErrorBody}})
+@router.delete("/{dataset_id}", dependencies=[TRAIN], status_code=204, responses={409: {"model": ErrorBody}})
 def delete_dataset(db: SessionDep, dataset_id: int) -> Response:
     """Delete a dataset that no job has used."""
     datasets.delete(db, dataset_id)
     return Response(status_code=204)
 
 
-@router.get("/{dataset_id}/export.zip", response_class=Response,
+@router.get("/{dataset_id}/export.zip", dependencies=[READ], response_class=Response,
             responses={200: {"content": {"application/zip": {}}}})
 def export_dataset(db: SessionDep, rt: RuntimeDep, dataset_id: int) -> Response:
     """The dataset as the ``.npz`` folder the library trains on (``casog train --data``), zipped."""

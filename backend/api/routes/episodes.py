@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Query, Response
 
 from backend import models
-from backend.api.deps import RuntimeDep, SessionDep
+from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
 from backend.schemas import EpisodeAnnotate, EpisodeDetail, EpisodeFilter, EpisodePublic, Page, StepPublic
 from backend.services import episodes
 from casog.sim.actions import ACTION_NAMES
@@ -34,7 +34,7 @@ def public(row: models.Episode) -> EpisodePublic:
     return EpisodePublic.model_validate(row, from_attributes=True)
 
 
-@router.get("", response_model=Page[EpisodePublic])
+@router.get("", dependencies=[READ], response_model=Page[EpisodePublic])
 def list_episodes(db: SessionDep, f: FilterDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50,
                   offset: Annotated[int, Query(ge=0)] = 0) -> Page[EpisodePublic]:
     """Episodes matching the filter, by id, one page at a time."""
@@ -42,7 +42,7 @@ def list_episodes(db: SessionDep, f: FilterDep, limit: Annotated[int, Query(ge=1
     return Page[EpisodePublic](items=[public(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{episode_id}", response_model=EpisodeDetail)
+@router.get("/{episode_id}", dependencies=[READ], response_model=EpisodeDetail)
 def get_episode(db: SessionDep, episode_id: int, td_model_id: int | None = None) -> EpisodeDetail:
     """One episode with its per-step rows (and the TD errors of ``td_model_id`` when given)."""
     row = episodes.get(db, episode_id)
@@ -52,20 +52,20 @@ def get_episode(db: SessionDep, episode_id: int, td_model_id: int | None = None)
     return EpisodeDetail(**public(row).model_dump(), steps=steps, meta=row.meta)
 
 
-@router.patch("/{episode_id}", response_model=EpisodePublic)
+@router.patch("/{episode_id}", dependencies=[UPLOAD], response_model=EpisodePublic)
 def annotate_episode(db: SessionDep, episode_id: int, body: EpisodeAnnotate) -> EpisodePublic:
     """Set an episode's flags and/or notes."""
     return public(episodes.annotate(db, episode_id, body.flags, body.notes))
 
 
-@router.get("/{episode_id}/frames/{t}.png", response_class=Response,
+@router.get("/{episode_id}/frames/{t}.png", dependencies=[READ], response_class=Response,
             responses={200: {"content": {"image/png": {}}}})
 def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: int, t: int) -> Response:
     """Observation o_t as a PNG (vessel grey, guidewire white, tip red)."""
     return Response(episodes.frame_png(db, rt.blobs, episodes.get(db, episode_id), t), media_type="image/png")
 
 
-@router.get("/{episode_id}/arrays.npz", response_class=Response,
+@router.get("/{episode_id}/arrays.npz", dependencies=[READ], response_class=Response,
             responses={200: {"content": {"application/octet-stream": {}}}})
 def get_arrays(db: SessionDep, rt: RuntimeDep, episode_id: int) -> Response:
     """The episode's ``.npz`` exactly as uploaded (library format)."""

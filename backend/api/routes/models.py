@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from backend import models
-from backend.api.deps import RuntimeDep, SessionDep
+from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep
 from backend.schemas import DeploymentCreate, DeploymentPublic, ErrorBody, ModelPublic
 from backend.services import registry
 
@@ -22,20 +22,20 @@ def _deployed_id(db) -> int | None:  # noqa: ANN001
     return dep.model_id if dep else None
 
 
-@router.get("", response_model=list[ModelPublic])
+@router.get("", dependencies=[READ], response_model=list[ModelPublic])
 def list_models(db: SessionDep) -> list[ModelPublic]:
     """Model versions with their evaluations (rows of the paper's results table)."""
     dep = _deployed_id(db)
     return [public(m, dep) for m in registry.list_all(db)]
 
 
-@router.get("/{model_id}", response_model=ModelPublic)
+@router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic)
 def get_model(db: SessionDep, model_id: int) -> ModelPublic:
     """One model version."""
     return public(registry.get(db, model_id), _deployed_id(db))
 
 
-@router.get("/{model_id}/checkpoint.safetensors", response_class=Response,
+@router.get("/{model_id}/checkpoint.safetensors", dependencies=[READ], response_class=Response,
             responses={200: {"content": {"application/octet-stream": {}}}})
 def get_checkpoint(db: SessionDep, rt: RuntimeDep, model_id: int) -> Response:
     """The weights (safetensors); the config is in the model's ``config``."""
@@ -48,7 +48,7 @@ def deployment_public(dep: models.Deployment, row: models.Model) -> DeploymentPu
                             created_at=dep.created_at)
 
 
-@deployments_router.post("", response_model=DeploymentPublic, status_code=201,
+@deployments_router.post("", dependencies=[DEPLOY], response_model=DeploymentPublic, status_code=201,
                          responses={404: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 def deploy(db: SessionDep, rt: RuntimeDep, body: DeploymentCreate) -> DeploymentPublic:
     """Serve this model: it is loaded and test-run first; on failure the serving model stays (422)."""
@@ -56,7 +56,7 @@ def deploy(db: SessionDep, rt: RuntimeDep, body: DeploymentCreate) -> Deployment
     return deployment_public(dep, registry.get(db, dep.model_id))
 
 
-@deployments_router.get("/current", response_model=DeploymentPublic | None)
+@deployments_router.get("/current", dependencies=[READ], response_model=DeploymentPublic | None)
 def current(db: SessionDep) -> DeploymentPublic | None:
     """The latest deployment (what the policy endpoint serves), or null."""
     dep = registry.current_deployment(db)

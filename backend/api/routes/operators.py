@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from backend.api.deps import SessionDep
+from backend.api.deps import READ, SessionDep
 from backend.api.routes.episodes import FilterDep
 from backend.schemas import OperatorPublic, OperatorStatsTable
 from backend.services import operators
@@ -12,13 +12,13 @@ from backend.services import operators
 router = APIRouter(prefix="/operators", tags=["operators"])
 
 
-@router.get("", response_model=list[OperatorPublic])
+@router.get("", dependencies=[READ], response_model=list[OperatorPublic])
 def list_operators(db: SessionDep) -> list:
     """All operators."""
     return operators.list_all(db)
 
 
-@router.get("/stats", response_model=OperatorStatsTable)
+@router.get("/stats", dependencies=[READ], response_model=OperatorStatsTable)
 def operator_stats(db: SessionDep, f: FilterDep) -> OperatorStatsTable:
     """Per-operator success, mean backward steps (over successes), reward and rotations, from SQL."""
     return operators.stats(db, f)

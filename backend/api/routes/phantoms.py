@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 from fastapi import APIRouter, Response
 
-from backend.api.deps import RuntimeDep, SessionDep
+from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
 from backend.errors import InvalidInput
 from backend.schemas import PhantomCreate, PhantomPublic
 from backend.services import phantoms
@@ -16,13 +16,13 @@ from backend.services import phantoms
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])
 
 
-@router.get("", response_model=list[PhantomPublic])
+@router.get("", dependencies=[READ], response_model=list[PhantomPublic])
 def list_phantoms(db: SessionDep) -> list:
     """All registered phantoms."""
     return phantoms.list_all(db)
 
 
-@router.post("", response_model=PhantomPublic, status_code=201)
+@router.post("", dependencies=[UPLOAD], response_model=PhantomPublic, status_code=201)
 def create_phantom(db: SessionDep, rt: RuntimeDep, body: PhantomCreate, response: Response):  # noqa: ANN201
     """Register a phantom from the library's JSON (idempotent by id: an existing one is returned)."""
     mask = None
@@ -39,19 +39,19 @@ def create_phantom(db: SessionDep, rt: RuntimeDep, body: PhantomCreate, response
     return row
 
 
-@router.get("/{phantom_id}", response_model=PhantomPublic)
+@router.get("/{phantom_id}", dependencies=[READ], response_model=PhantomPublic)
 def get_phantom(db: SessionDep, phantom_id: str):  # noqa: ANN201
     """One phantom."""
     return phantoms.get_row(db, phantom_id)
 
 
-@router.get("/{phantom_id}/definition")
+@router.get("/{phantom_id}/definition", dependencies=[READ])
 def get_definition(db: SessionDep, phantom_id: str) -> dict:
     """The library's phantom JSON (centerline graph with radii, outset and target nodes)."""
     return phantoms.get_row(db, phantom_id).definition
 
 
-@router.get("/{phantom_id}/mask.png", response_class=Response,
+@router.get("/{phantom_id}/mask.png", dependencies=[READ], response_class=Response,
             responses={200: {"content": {"image/png": {}}}})
 def get_mask(db: SessionDep, rt: RuntimeDep, phantom_id: str) -> Response:
     """The vessel mask as a PNG."""

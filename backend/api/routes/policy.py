@@ -8,7 +8,7 @@ from fastapi import APIRouter, Request
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from backend.api.deps import LimitsDep, RuntimeDep, SessionDep
+from backend.api.deps import ROBOT, LimitsDep, RuntimeDep, SessionDep
 from backend.errors import InvalidInput, TooLarge
 from backend.schemas import (
     ActPublic,
@@ -37,7 +37,7 @@ def _public(s, model_id: int | None) -> PolicySessionPublic:  # noqa: ANN001
                                created_at=s.created_at, episode_id=s.episode_id, outcome=s.outcome)
 
 
-@router.post("/sessions", response_model=PolicySessionPublic, status_code=201,
+@router.post("/sessions", dependencies=[ROBOT], response_model=PolicySessionPublic, status_code=201,
              responses={503: {"model": ErrorBody, "description": "no model deployed"}})
 def open_session(db: SessionDep, rt: RuntimeDep, body: PolicySessionCreate) -> PolicySessionPublic:
     """Open a delivery; the server keeps o_{t-1} and a_{t-1} for it."""
@@ -45,14 +45,14 @@ def open_session(db: SessionDep, rt: RuntimeDep, body: PolicySessionCreate) -> P
     return _public(policy_sessions.open_session(db, body), loaded.model_id)
 
 
-@router.get("/sessions/{session_id}", response_model=PolicySessionPublic)
+@router.get("/sessions/{session_id}", dependencies=[ROBOT], response_model=PolicySessionPublic)
 def get_session(db: SessionDep, rt: RuntimeDep, session_id: str) -> PolicySessionPublic:
     """A delivery's state."""
     cur = rt.policy.current
     return _public(policy_sessions.get(db, session_id), cur.model_id if cur else None)
 
 
-@router.post("/sessions/{session_id}/act", response_model=ActPublic, openapi_extra=ACT_BODY,
+@router.post("/sessions/{session_id}/act", dependencies=[ROBOT], response_model=ActPublic, openapi_extra=ACT_BODY,
              responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 413: {"model": ErrorBody},
                         503: {"model": ErrorBody, "description": "no model deployed"}})
 async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
@@ -91,7 +91,7 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
     return await run_in_threadpool(answer)
 
 
-@router.post("/sessions/{session_id}/close", response_model=PolicySessionPublic)
+@router.post("/sessions/{session_id}/close", dependencies=[ROBOT], response_model=PolicySessionPublic)
 def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id: str,
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""

@@ -11,7 +11,7 @@ from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException
 
 from backend import models
-from backend.api.deps import LimitsDep, RuntimeDep, SessionDep
+from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep
 from backend.errors import InvalidInput, TooLarge
 from backend.schemas import ErrorBody, SessionCreate, SessionPublic
 from backend.services import uploads
@@ -65,7 +65,7 @@ async def _read_form(request: Request, limits: uploads.Limits) -> tuple[SessionC
     return meta, files
 
 
-@router.post("", response_model=SessionPublic, status_code=201, openapi_extra=UPLOAD_BODY,
+@router.post("", dependencies=[UPLOAD], response_model=SessionPublic, status_code=201, openapi_extra=UPLOAD_BODY,
              responses={200: {"model": SessionPublic, "description": "already stored (same content)"},
                         409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 async def upload_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
@@ -83,13 +83,13 @@ async def upload_session(request: Request, response: Response, rt: RuntimeDep, l
     return out
 
 
-@router.get("", response_model=list[SessionPublic])
+@router.get("", dependencies=[READ], response_model=list[SessionPublic])
 def list_sessions(db: SessionDep, limit: int = 100, offset: int = 0) -> list[SessionPublic]:
     """Sessions, newest last."""
     return [_public(s, False) for s in uploads.list_sessions(db, min(limit, 1000), offset)]
 
 
-@router.get("/{session_id}", response_model=SessionPublic)
+@router.get("/{session_id}", dependencies=[READ], response_model=SessionPublic)
 def get_session(db: SessionDep, session_id: int) -> SessionPublic:
     """One session with its episode ids."""
     return _public(uploads.get_session(db, session_id), False)
