@@ -97,11 +97,12 @@ def evaluate(act: BatchPolicy, n: int = 50, seeds: Sequence[int] = (0, 1, 2), ph
 
 
 def evaluate_model(model_dir: str, n: int = 50, seeds: Sequence[int] = (0, 1, 2), device: str = "cpu",
-                   phantom: Phantom | None = None) -> list[SeedResult]:
-    """Evaluate a trained model folder (greedy actions, as in deterministic evaluation)."""
+                   phantom: Phantom | None = None, sample: bool = False) -> list[SeedResult]:
+    """Evaluate a trained model folder: greedy actions by default (the paper does not say whether it
+    sampled; the greedy action is the usual deterministic evaluation), ``sample=True`` draws from π."""
     from casog.train.policy import Policy
 
-    policy = Policy.load(model_dir, device=device)
+    policy = Policy.load(model_dir, device=device, sample=sample, seed=int(seeds[0]) if len(seeds) else 0)
     return evaluate(lambda o, po, pa: policy.act_batch(o, po, pa)[0], n, seeds, phantom)
 
 

@@ -81,8 +81,12 @@ def _load_result(path: Path) -> tuple[SeedResult, float]:
 
 def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2), n: int = 50,
               algos: tuple[str, ...] | None = None, device: str = "auto", figures: bool = True,
-              progress: bool = True) -> list[TableRow]:
-    """Train, evaluate and tabulate; returns the table rows (Human row included)."""
+              progress: bool = True, sample: bool = False) -> list[TableRow]:
+    """Train, evaluate and tabulate; returns the table rows (Human row included).
+
+    ``sample``: evaluate by sampling from π instead of the greedy action; the trained runs are shared,
+    the results and tables are kept apart (``results/*-sampled.json``, ``table-sampled.md``).
+    """
     from casog.data import load_dataset
 
     data, out = Path(data), Path(out)
@@ -93,12 +97,13 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
     for label, algo in methods:
         per_seed, hours = [], []
         for seed in seeds:
-            res_path = out / "results" / f"{algo}-s{seed}.json"
+            res_path = out / "results" / f"{algo}-s{seed}{'-sampled' if sample else ''}.json"
             if not res_path.exists():
                 run = out / "runs" / f"{algo}-s{seed}"
                 h = _train_timed(algo, preset, data, run, seed, device, progress=progress)
                 dev = "cpu" if device == "auto" else device
-                [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(dataset))
+                [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(dataset),
+                                          sample=sample)
                 _save_result(res_path, result, h)
             result, h = _load_result(res_path)
             per_seed.append(result)
@@ -107,8 +112,9 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
     # the paper's order: CASOG and the baselines, then Human, then the ablations
     n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
     rows.insert(n_main, human_row(dataset.episodes))
-    (out / "table.md").write_text(format_results(rows) + "\n")
-    (out / "table.csv").write_text(results_csv(rows))
+    stem = "table-sampled" if sample else "table"
+    (out / f"{stem}.md").write_text(format_results(rows) + "\n")
+    (out / f"{stem}.csv").write_text(results_csv(rows))
     if figures:
         for algo in VALID_RUNS:
             if algos is None or algo in algos:

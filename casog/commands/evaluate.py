@@ -13,12 +13,13 @@ def eval_command(
     seeds: str = typer.Option("0,1,2", "--seeds", help="Comma-separated evaluation seeds (paper: 3)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     out: Path | None = typer.Option(None, "--out", help="Also write the per-seed results as JSON here."),
+    sample: bool = typer.Option(False, "--sample", help="Sample actions from the policy instead of the greedy argmax."),
 ) -> None:
-    """Run N deliveries per seed with the model's greedy policy; print the results-table row."""
+    """Run N deliveries per seed with the model's policy (greedy by default); print the results-table row."""
     from casog.evaluate import evaluate_model, format_results, seed_results_json, table_row
 
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    results = evaluate_model(str(model), n=n, seeds=seed_list, device=device)
+    results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, sample=sample)
     typer.echo(format_results([table_row(model.name, results)]))
     if out is not None:
         out.write_text(seed_results_json(results))
@@ -35,6 +36,7 @@ def reproduce_command(
     methods: str = typer.Option("", "--methods", help="Comma-separated subset of algorithms (default: all)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda."),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="Also train the 4:1 runs and draw PNGs."),
+    sample: bool = typer.Option(False, "--sample", help="Evaluate by sampling from the policy (table-sampled.md)."),
 ) -> None:
     """Train every method and ablation over the seeds, evaluate them with the paper's protocol and write
     the results table (Markdown, CSV) and TD-error figures. Resumable: finished (method, seed) results
@@ -44,9 +46,10 @@ def reproduce_command(
 
     algos = tuple(m.strip() for m in methods.split(",") if m.strip()) or None
     rows = reproduce(preset, data, out, tuple(int(s) for s in seeds.split(",") if s.strip()), n, algos, device,
-                     figures)
+                     figures, sample=sample)
     typer.echo(format_results(rows))
-    typer.echo(f"wrote {out / 'table.md'}, {out / 'table.csv'}" + (" and figures" if figures else ""))
+    stem = "table-sampled" if sample else "table"
+    typer.echo(f"wrote {out / (stem + '.md')}, {out / (stem + '.csv')}" + (" and figures" if figures else ""))
 
 
 def register(app: typer.Typer) -> None:
