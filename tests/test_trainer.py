@@ -225,7 +225,7 @@ def test_bc_uses_successful_episodes_and_keeps_best_validation_model(toy, tmp_pa
     evals = [m for m in r.metrics if m["kind"] == "eval"]
     assert [m["best_valid_nll"] for m in evals] == list(np.minimum.accumulate([m["valid_nll"] for m in evals]))
     with pytest.raises(ValueError, match="successful_only"):
-        train(cfg, dataclasses.replace(toy), tmp_path / "x", progress=False)
+        train(cfg, dataclasses.replace(toy, episode_success=None), tmp_path / "x", progress=False)
 
 
 def test_config_overrides_and_presets():

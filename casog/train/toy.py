@@ -62,7 +62,7 @@ def toy_transitions(n_episodes: int = 8, steps: int = 20, image_shape: tuple[int
     for k in ("prev_frame", "frame", "next_frame", "phantom", "prev_action", "action", "episode", "step"):
         arrays[k] = arrays[k].astype(np.int64)
     t = Transitions(frames=np.stack(frames), vessels=vessels, image_shape=tuple(image_shape), **arrays)
-    t.episode_success = success  # read by successful_only (BC)
+    t.episode_success = success  # per-episode outcomes, read by successful_only (BC)
     return t
 
 
