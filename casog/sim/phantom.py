@@ -370,6 +370,13 @@ def pixel_shortest_path(mask: np.ndarray, a: tuple[float, float], b: tuple[float
     return np.stack([xs[path], ys[path]], axis=1)
 
 
+def _skeleton_neighbours(skel: np.ndarray, y: int, x: int) -> list[tuple[int, int]]:
+    """The 8-connected skeleton pixels around (y, x)."""
+    h, w = skel.shape
+    return [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+            if (dy or dx) and 0 <= y + dy < h and 0 <= x + dx < w and skel[y + dy, x + dx]]
+
+
 def _prune_spurs(skel: np.ndarray, min_len: int) -> np.ndarray:
     """Remove skeleton end branches shorter than ``min_len`` px (skeletonization noise)."""
     skel = skel.copy()
@@ -381,29 +388,12 @@ def _prune_spurs(skel: np.ndarray, min_len: int) -> np.ndarray:
             branch = [(y, x)]
             cy, cx = y, x
             while len(branch) <= min_len:
-                nbrs = [
-                    (cy + dy, cx + dx)
-                    for dy in (-1, 0, 1)
-                    for dx in (-1, 0, 1)
-                    if (dy or dx)
-                    and 0 <= cy + dy < skel.shape[0]
-                    and 0 <= cx + dx < skel.shape[1]
-                    and skel[cy + dy, cx + dx]
-                    and (cy + dy, cx + dx) not in branch
-                ]
+                nbrs = [p for p in _skeleton_neighbours(skel, cy, cx) if p not in branch]
                 if len(nbrs) != 1:
                     break
                 cy, cx = nbrs[0]
                 branch.append((cy, cx))
-            n_nb = sum(
-                1
-                for dy in (-1, 0, 1)
-                for dx in (-1, 0, 1)
-                if (dy or dx)
-                and 0 <= cy + dy < skel.shape[0]
-                and 0 <= cx + dx < skel.shape[1]
-                and skel[cy + dy, cx + dx]
-            )
+            n_nb = len(_skeleton_neighbours(skel, cy, cx))
             if len(branch) <= min_len and n_nb >= 3:  # a short spur off a junction
                 for by, bx in branch[:-1]:
                     skel[by, bx] = False
