@@ -1,0 +1,98 @@
+# The platform scaled out: PostgreSQL, Redis, the API (pages included), any number of workers, and the
+# replay viewer. Configuration comes from the environment (or a .env file beside this one; see
+# .env.example). Start:  CASOG_ADMIN_TOKEN=$(openssl rand -hex 32) docker compose up -d --scale worker=2
+# Check the file:        docker compose config
+x-casog: &casog
+  build: .
+  image: ${CASOG_IMAGE:-casog:latest}
+  restart: unless-stopped
+  environment: &casog-env
+    CASOG_ENVIRONMENT: ${CASOG_ENVIRONMENT:-production}
+    CASOG_REQUIRE_AUTH: "true"
+    CASOG_ADMIN_TOKEN: ${CASOG_ADMIN_TOKEN:?set CASOG_ADMIN_TOKEN to a secret of at least 32 characters}
+    CASOG_DATABASE_URL: postgresql+psycopg://${POSTGRES_USER:-casog}:${POSTGRES_PASSWORD:-casog}@postgres:5432/${POSTGRES_DB:-casog}
+    CASOG_QUEUE_URL: redis://redis:6379/0
+    CASOG_DATA_DIR: /data
+    CASOG_VIEWER_UPSTREAM: http://viewer:8081
+    CASOG_EVAL_EPISODES: ${CASOG_EVAL_EPISODES:-50}
+    CASOG_TORQUE_THRESHOLD: ${CASOG_TORQUE_THRESHOLD:-0.8}
+  volumes:
+    - casog-data:/data   # blobs and job folders, shared by the API, every worker and the viewer
+
+services:
+  postgres:
+    image: postgres:16
+    restart: unless-stopped
+    environment:
+      POSTGRES_USER: ${POSTGRES_USER:-casog}
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-casog}
+      POSTGRES_DB: ${POSTGRES_DB:-casog}
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U $${POSTGRES_USER} -d $${POSTGRES_DB}"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  redis:
+    image: redis:7
+    restart: unless-stopped
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redisdata:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  api:
+    <<: *casog
+    command: ["casog", "serve", "--host", "0.0.0.0", "--port", "8000", "--no-viewer"]
+    ports:
+      - "${CASOG_PORT:-8000}:8000"
+    depends_on:
+      postgres:
+        condition: service_healthy
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
+      retries: 6
+
+  worker:
+    # Scale with `docker compose up --scale worker=N`; on GPU hosts give each worker one device.
+    <<: *casog
+    command: ["casog", "worker"]
+    depends_on:
+      api:
+        condition: service_healthy   # the API migrates the database on start
+    healthcheck:
+      test: ["CMD", "python", "-c", "import redis; redis.Redis.from_url('redis://redis:6379/0').ping()"]
+      interval: 15s
+      timeout: 5s
+      retries: 3
+
+  viewer:
+    # The viser replay viewer. No published port: it has no authentication of its own and is reached
+    # only through the API's /viewer/ proxy, which checks the caller's ticket.
+    <<: *casog
+    command: ["casog", "viewer", "--host", "0.0.0.0", "--port", "8081"]
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8081/', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      start_period: 20s
+      retries: 6
+
+volumes:
+  casog-data:
+  pgdata:
+  redisdata:
