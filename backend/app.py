@@ -15,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from backend import __doc__ as backend_doc
 from backend.api.deps import require_token
 from backend.api.routes import (
+    auth,
     datasets,
     episodes,
     health,
@@ -24,12 +25,15 @@ from backend.api.routes import (
     phantoms,
     policy,
     sessions,
+    teleop,
     tokens,
+    viewer,
 )
 from backend.db import session_scope
 from backend.errors import ServiceError, TooLarge
 from backend.runtime import Runtime
 from backend.settings import Settings, get_settings
+from backend.viewer import proxy as viewer_proxy
 
 log = logging.getLogger("casog.app")
 
@@ -125,7 +129,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     app = FastAPI(title="casog", version="0.1.0", lifespan=lifespan,
                   description=(backend_doc or "").strip() + "\n\nThe robot-bridge contract: docs/bridge-contract.md.",
                   openapi_tags=[{"name": n} for n in ("sessions", "episodes", "operators", "datasets", "jobs",
-                                                       "models", "deployments", "policy", "phantoms", "tokens",
+                                                       "models", "deployments", "policy", "phantoms", "tokens", "auth", "viewer",
                                                        "health")])
 
     @app.exception_handler(ServiceError)
@@ -145,13 +149,32 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
                             status_code=exc.status_code, headers=getattr(exc, "headers", None))
 
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)])
-    for module in (sessions, episodes, operators, datasets, jobs, models, policy, phantoms, tokens):
+    for module in (auth, sessions, episodes, operators, datasets, jobs, models, policy, phantoms, tokens, teleop, viewer):
         api.include_router(module.router)
     api.include_router(models.deployments_router)
     app.include_router(api)
     app.include_router(health.router)
+    app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)
+    mount_pages(app, settings)
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)
     return app
+
+
+def mount_pages(app: FastAPI, settings: Settings) -> None:
+    """The browser pages (``frontend/``: static HTML, CSS and JS, no build step, nothing from a CDN) at ``/``."""
+    from fastapi.responses import RedirectResponse
+    from fastapi.staticfiles import StaticFiles
+
+    root = settings.resolved_frontend_dir
+    if not (root / "index.html").is_file():
+        log.warning("no pages: %s has no index.html", root)
+        return
+
+    @app.get("/", include_in_schema=False)
+    def index() -> RedirectResponse:
+        return RedirectResponse("/ui/episodes.html")
+
+    app.mount("/ui", StaticFiles(directory=root, html=True), name="ui")
 
 
 def jsonable(obj):  # noqa: ANN001, ANN201

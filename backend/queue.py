@@ -1,5 +1,6 @@
 """Job dispatch through Huey: ``SqliteHuey`` (consumer thread inside ``casog serve``) by default,
-``RedisHuey`` with ``casog worker`` processes in production. The queue carries only job ids."""
+``RedisHuey`` with ``casog worker`` processes in production. The queue carries only ids: training job
+ids, and the episode ids of closed autonomous deliveries whose TD errors are to be computed."""
 
 from __future__ import annotations
 
@@ -29,12 +30,20 @@ class JobQueue:
             self.huey = SqliteHuey(s.queue_name, filename=path, results=False, utc=True)
             self.kind = "sqlite"
         self._task = self.huey.task(name="casog.run_job")(self._run_job)
+        self._td_task = self.huey.task(name="casog.episode_td")(self._episode_td)
         self.stop_event = threading.Event()
         self._threads: list[threading.Thread] = []
 
     # ------------------------------------------------------------------ producer side
     def enqueue(self, job_id: int) -> None:
         self._task(job_id)
+
+    def enqueue_episode_td(self, episode_id: int) -> None:
+        """Queue the TD errors of an autonomous episode; a queue that is down only loses the heatmap."""
+        try:
+            self._td_task(episode_id)
+        except Exception:  # the delivery is stored either way; its close must not fail here
+            log.exception("episode %s: could not queue its TD errors", episode_id)
 
     def pending(self) -> int:
         return self.huey.pending_count()
@@ -51,6 +60,11 @@ class JobQueue:
         from backend.worker import run_job
 
         run_job(self.rt, job_id, self.stop_event)
+
+    def _episode_td(self, episode_id: int) -> None:
+        from backend.worker import run_episode_td
+
+        run_episode_td(self.rt, episode_id, self.stop_event)
 
     def maintenance(self) -> None:
         """Re-queue jobs with stale heartbeats (their worker died) and clean killed uploads' blobs."""

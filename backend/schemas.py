@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from casog.sim.actions import N_ACTIONS
 
 ALGORITHMS = ("casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain")
 Algorithm = Literal["casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain"]
@@ -143,6 +145,16 @@ class StepPublic(Public):
 class EpisodeDetail(EpisodePublic):
     steps: list[StepPublic]
     meta: dict[str, Any]
+
+
+class TDModelPublic(Public):
+    """A model version that has per-step TD errors stored for an episode (``?td_model_id=`` choices)."""
+
+    id: int
+    name: str
+    version: int
+    algorithm: str
+    n_steps: int = Field(description="how many of the episode's steps have a TD error of this model")
 
 
 class EpisodeAnnotate(BaseModel):
@@ -346,6 +358,100 @@ class TokenPublic(BaseModel):
     token: str | None = Field(None, description="the secret, shown only in the answer that creates it")
 
 
+class WhoAmI(BaseModel):
+    name: str
+    scopes: list[str]
+    auth_required: bool
+
+
+class ViewerLink(BaseModel):
+    url: str = Field(description="open it in the browser: /viewer/?ticket=...&episode=N[&model=M]; the ticket "
+                                 "is short-lived and signed, opening it sets the viewer cookie")
+    expires_in_s: float
+
+
 class Health(BaseModel):
     status: str
     checks: dict[str, Any] = {}
+
+
+# ----------------------------------------------------------------------------- browser teleoperation
+TELEOP_MAX_ACTIONS = 1000  # bounds one replay's cost; the simulator truncates at 200 steps anyway
+InputDevice = Literal["keyboard", "gamepad", "buttons"]
+ActionId = Annotated[int, Field(ge=0, lt=N_ACTIONS, strict=True, description="index into casog.sim.actions.ACTIONS")]
+
+
+class TeleopInput(BaseModel):
+    """One control sample of the page, mapped to an action by the server
+    (``backend.services.teleop.action_for_input``): held keys, or the gamepad's sticks and R2."""
+
+    device: Literal["keyboard", "gamepad"]
+    keys: list[str] = Field([], max_length=16, examples=[["ArrowUp", "ArrowLeft", "Shift"]],
+                            description="keyboard: the keys held (KeyboardEvent.key)")
+    left_y: float = Field(0.0, ge=-1, le=1, description="gamepad axes[1], the left stick's Y (up is negative)")
+    right_x: float = Field(0.0, ge=-1, le=1, description="gamepad axes[2], the right stick's X")
+    r2: bool = Field(False, description="gamepad buttons[7] (R2) held: fast rotation")
+
+
+class TeleopStep(BaseModel):
+    """A delivery as the page keeps it, optionally with one more action (an id, or a control sample)."""
+
+    phantom_id: str = Field(min_length=1, max_length=100, examples=["default"])
+    seed: int = Field(ge=0, le=2**31 - 1, strict=True, examples=[7])
+    actions: list[ActionId] = Field([], max_length=TELEOP_MAX_ACTIONS, examples=[[0, 0, 1]])
+    action: ActionId | None = Field(None, description="append this action (the page's action buttons)")
+    input: TeleopInput | None = Field(None, description="append the action this control sample maps to, if any")
+
+
+class TeleopState(BaseModel):
+    phantom_id: str
+    seed: int
+    actions: list[int] = Field(description="the delivery so far: keep it and send it with the next request")
+    appended: int | None = Field(description="the action this request added (null: none)")
+    note: str | None = Field(None, description="why a control sample added no action")
+    step: int
+    max_steps: int
+    last_action_name: str | None
+    reward: float | None = Field(description="r of the last step")
+    total_reward: float
+    torque: float
+    tip_x: float
+    tip_y: float
+    on_path: bool
+    terminated: bool
+    truncated: bool
+    done: bool
+    outcome: str | None = Field(description="success, torque, exit or truncated once done; null before")
+    frame: str = Field(description="the camera frame, data:image/png;base64,...")
+
+
+class TeleopSave(BaseModel):
+    phantom_id: str = Field(min_length=1, max_length=100, examples=["default"])
+    seed: int = Field(ge=0, le=2**31 - 1, strict=True, examples=[7])
+    actions: list[ActionId] = Field(min_length=1, max_length=TELEOP_MAX_ACTIONS, examples=[[0, 0, 1]])
+    devices: list[InputDevice] | None = Field(None, max_length=TELEOP_MAX_ACTIONS,
+                                              description="the input device of each action (same length)")
+    notes: str | None = Field(None, max_length=2000)
+    undos: int = Field(0, ge=0, description="how many steps the operator took back while delivering")
+    operator_id: str | None = Field(None, min_length=1, max_length=100,
+                                    description="only without a token (authentication off): who operated")
+
+
+class TeleopSaved(BaseModel):
+    session_id: int
+    episode_id: int
+    operator: str
+    kind: str
+    created: bool
+    outcome: str
+    length: int
+    total_reward: float
+
+
+class TeleopControls(BaseModel):
+    control_period_s: float
+    deadzone: float
+    max_steps: int
+    max_actions: int
+    actions: list[dict[str, Any]]
+    keys: dict[str, str]

@@ -75,6 +75,33 @@ class Settings(BaseSettings):
     retract_action: int = 5
     """The action answered on a torque alarm (5 = backward, no rotation)."""
 
+    frontend_dir: Path | None = None
+    """The browser pages' folder; default the ``frontend/`` beside ``backend/``."""
+
+    viewer_host: str = "127.0.0.1"
+    """Interface the replay viewer (``casog viewer``, viser) binds. It has no authentication of its own:
+    keep it on localhost and let people in through the service's ``/viewer/`` proxy."""
+    viewer_port: int = 8081
+    """TCP port of the replay viewer process (one per deployment, not one per API worker)."""
+    viewer_upstream: str | None = None
+    """Where the service's ``/viewer/`` proxy finds the viewer; default ``http://127.0.0.1:<viewer_port>``
+    (set it when API processes run on other machines than the viewer)."""
+    viewer_secret: SecretStr | None = None
+    """Key that signs viewer tickets and cookies; every API process must share it. Unset: a random key
+    kept in ``data_dir/viewer.key`` (shared storage, so API processes agree)."""
+    viewer_ticket_ttl_s: float = 120.0
+    """How long the link from ``GET /api/v1/viewer/link`` may be opened."""
+    viewer_cookie_ttl_s: float = 8 * 3600.0
+    """How long the viewer cookie (set when a ticket is opened) lets the browser back in."""
+
+    @property
+    def resolved_viewer_upstream(self) -> str:
+        return (self.viewer_upstream or f"http://127.0.0.1:{self.viewer_port}").rstrip("/")
+
+    @property
+    def resolved_frontend_dir(self) -> Path:
+        return self.frontend_dir or Path(__file__).resolve().parents[1] / "frontend"
+
     @property
     def resolved_blob_dir(self) -> Path:
         return self.blob_dir or self.data_dir / "blobs"

@@ -5,6 +5,9 @@ the trainer when the job is canceled, when another worker took the job over (our
 or when this worker shuts down (the job goes back to the queue and resumes with ``--resume``). After a
 successful run: register the model version, evaluate it in the simulator (``casog eval``) and store the
 per-step TD errors of the dataset's episodes (``casog td``).
+
+:func:`run_episode_td` is the second queue task: the TD errors of one closed autonomous delivery for
+each model that served it, so the delivery is reviewed with its heatmap like a demonstration.
 """
 
 from __future__ import annotations
@@ -12,22 +15,26 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from backend import models
 from backend.db import session_scope
-from backend.services import datasets, jobs, registry
+from backend.services import datasets, jobs, phantoms, registry
 
 log = logging.getLogger("casog.worker")
 
 METRICS_FILE = "metrics.jsonl"
 MAX_METRICS_HISTORY = 1000
 LOG_TAIL_CHARS = 4000
+EPISODE_TD_TIMEOUT_S = 600.0
 
 
 def worker_id() -> str:
@@ -266,3 +273,56 @@ def _post_training(rt, job_id: int, worker: str, model_id: int, model_dir: Path,
     else:
         warnings.append(f"TD errors failed (exit {rc}): {_tail(work / 'td.log')[-500:]}")
     return warnings
+
+
+def run_episode_td(rt, episode_id: int, stop: threading.Event) -> None:  # noqa: ANN001 - backend.runtime.Runtime
+    """The queue task after a policy session closed: per-step TD errors of the episode for each model
+    that served it (``meta["model_ids"]``), by the trainer's ``td`` command on a one-episode folder."""
+    work = rt.settings.resolved_work_dir / f"episode-{episode_id}-td-{uuid.uuid4().hex[:8]}"
+    data_dir = work / "data"
+    trainer = rt.settings.resolved_trainer_command
+    try:
+        with session_scope(rt.sessions) as db:
+            ep = db.get(models.Episode, episode_id)
+            if ep is None:
+                log.warning("episode %s: gone before its TD errors were computed", episode_id)
+                return
+            model_ids = [int(m) for m in (ep.meta or {}).get("model_ids", [])]
+            data_dir.mkdir(parents=True)
+            phantoms.load(db, rt.blobs, ep.phantom_id).save(data_dir / "phantoms")
+            (data_dir / datasets._file_name(ep)).write_bytes(rt.blobs.get(ep.blob_key))
+            model_dirs = {m: registry.materialise(rt.blobs, registry.get(db, m), rt.models_dir) for m in model_ids}
+        for model_id, model_dir in model_dirs.items():
+            out, log_path = work / f"td-{model_id}.json", work / f"td-{model_id}.log"
+            rc = _run_quietly(td_command(trainer, model_dir, data_dir, out), log_path, stop, EPISODE_TD_TIMEOUT_S)
+            if stop.is_set():
+                rt.queue.enqueue_episode_td(episode_id)  # shut down midway: do it again after the restart
+                return
+            if rc != 0 or not out.is_file():
+                log.warning("episode %s, model %s: TD errors failed (exit %s): %s", episode_id, model_id, rc,
+                            _tail(log_path)[-500:])
+                continue
+            per_file = json.loads(out.read_text())
+            with session_scope(rt.sessions) as db:
+                n = registry.store_td_errors(db, model_id, per_file.get("episodes", per_file))
+            log.info("episode %s: %d TD errors of model %s", episode_id, n, model_id)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_quietly(cmd: list[str], log_path: Path, stop: threading.Event, timeout_s: float) -> int | None:
+    """Run ``cmd`` with its output in ``log_path``; None when stopped or over ``timeout_s``."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("ab") as logf:
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                preexec_fn=_die_with_parent)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while proc.poll() is None:
+            if stop.is_set() or time.monotonic() > deadline:
+                return None
+            time.sleep(0.05)
+        return proc.returncode
+    finally:
+        _terminate(proc)

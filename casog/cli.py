@@ -15,6 +15,7 @@ app = typer.Typer(
 
 # Each module registers its commands; the order is the order of `casog --help`.
 COMMAND_MODULES = (
+    "casog.commands.bridge",
     "casog.commands.dataset",
     "casog.commands.evaluate",
     "casog.commands.serve",

@@ -79,6 +79,15 @@ def steps(db: Session, episode_id: int, td_model_id: int | None = None) -> list[
     return [(s, td) for s, td in db.execute(q)]
 
 
+def td_models(db: Session, episode_id: int) -> list[tuple[models.Model, int]]:
+    """The model versions with TD errors stored for this episode, and how many steps each covers."""
+    get(db, episode_id)
+    TD, M = models.TDError, models.Model
+    n = (select(TD.model_id, func.count().label("n")).where(TD.episode_id == episode_id)
+         .group_by(TD.model_id).subquery())
+    return [(m, k) for m, k in db.execute(select(M, n.c.n).join(n, n.c.model_id == M.id).order_by(M.id))]
+
+
 def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str | None) -> models.Episode:
     row = get(db, episode_id)
     if flags is not None:

@@ -19,9 +19,12 @@ from backend import models
 from backend.errors import Conflict, InvalidInput, NotFound
 from backend.policy import Loaded, check_answer
 from backend.schemas import OperatorCreate, PackedObservation, PolicySessionCreate, SessionCreate
+from backend.services import phantoms as phantoms_service
 from backend.services import uploads
 from casog.data.episode import Episode
 from casog.sim.actions import ACTION_NAMES, START_ACTION
+from casog.sim.phantom import Phantom
+from casog.sim.physics import Events, SimParams, reward, tip_distance
 
 
 @dataclass
@@ -141,8 +144,11 @@ def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noq
           limits: uploads.Limits) -> models.PolicySession:
     """Close the delivery; with a phantom and at least two steps it is stored as an autonomous episode.
 
-    The robot never sends the observation after the last action, so the episode holds observations
-    o_0..o_{T-1} and actions a_0..a_{T-2}. Rewards are unknown on a robot and stored as 0.
+    The episode holds the observations o_0..o_{T-1} that were sent and the actions a_0..a_{T-2}: the
+    answer to the last observation is not part of it (a bridge that posts the final state after its
+    last executed action makes the episode complete). Rewards and ``on_path`` are recomputed with the
+    simulator's reward rule when every step carried a tip position (:func:`track_rewards`); otherwise
+    they are unknown and stored as 0 / false.
     """
     sess = get(db, session_id)
     if sess.status != "open":
@@ -150,7 +156,7 @@ def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noq
     rows = steps(db, session_id)
     episode_id = None
     if sess.phantom_id is not None and len(rows) >= 2:
-        ep = _episode(rows, sess, outcome)
+        ep = _episode(rows, sess, outcome, phantoms_service.load(db, blobs, sess.phantom_id))
         buf = io.BytesIO()
         np.savez_compressed(buf, **ep.to_arrays())
         meta = SessionCreate(operator=OperatorCreate(anon_id=ep.meta["operator_id"], experience="policy"),
@@ -166,17 +172,58 @@ def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noq
     return sess
 
 
-def _episode(rows: list[models.PolicyStep], sess: models.PolicySession, outcome: str) -> Episode:
+def _episode(rows: list[models.PolicyStep], sess: models.PolicySession, outcome: str,
+             phantom: Phantom | None) -> Episode:
     h, w = rows[0].height, rows[0].width
     wire = np.stack([_unpacked(r.wire_packed, r.height, r.width) for r in rows])
     tip = np.array([[r.tip_x if r.tip_x is not None else -1.0, r.tip_y if r.tip_y is not None else -1.0]
                     for r in rows], dtype=np.float32)
+    torque = np.array([r.torque for r in rows], dtype=np.float32)
     models_used = sorted({r.model_id for r in rows if r.model_id is not None})
+    tracked = phantom is not None and (h, w) == phantom.shape and all(
+        r.tip_x is not None and r.tip_y is not None for r in rows)
+    if tracked:
+        rewards, on_path = track_rewards(phantom, tip, torque, outcome)
+    else:
+        rewards, on_path = np.zeros(len(rows) - 1, dtype=np.float32), np.zeros(len(rows), dtype=bool)
     meta = {"operator_id": f"policy-model-{models_used[-1] if models_used else 'none'}",
             "phantom_id": sess.phantom_id, "outcome": outcome, "policy_session": sess.id,
-            "model_ids": models_used, "safety_steps": [r.t for r in rows if r.safety], "image": [h, w]}
+            "model_ids": models_used, "safety_steps": [r.t for r in rows if r.safety], "image": [h, w],
+            "rewards": "tip track" if tracked else "unknown"}
     return Episode(wire=wire, actions=np.array([r.action for r in rows[:-1]], dtype=np.int64),
-                   rewards=np.zeros(len(rows) - 1, dtype=np.float32), tip=tip,
-                   torque=np.array([r.torque for r in rows], dtype=np.float32),
-                   on_path=np.zeros(len(rows), dtype=bool), terminated=outcome in ("success", "torque", "exit"),
-                   truncated=outcome == "truncated", meta=meta)
+                   rewards=rewards, tip=tip, torque=torque, on_path=on_path,
+                   terminated=outcome in ("success", "torque", "exit"), truncated=outcome == "truncated", meta=meta)
+
+
+def track_rewards(phantom: Phantom, tip: np.ndarray, torque: np.ndarray, outcome: str,
+                  params: SimParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """r_0..r_{T-2} and on_path_0..on_path_{T-1} of a delivery from its tip track (T, 2) and torque (T,).
+
+    The simulator's own rule (``casog.sim.physics.reward``) applied to the events the track shows: each
+    tip is put on the nearest centerline node; the progress telescopes from the last on-path distance;
+    −20/+20 for leaving/rejoining the correct path; −50 on the last transition of an ``exit`` delivery;
+    −100 where the torque after an action is over ``params.torque_limit``. For the simulator (which
+    reports its tip node's position) this gives its rewards exactly (``tests/test_bridge.py``).
+    """
+    params = params or SimParams()
+    tree = phantom.tree
+    d2 = ((tip[:, None, :].astype(np.float64) - phantom.nodes[None, :, :]) ** 2).sum(axis=2)  # (T, N)
+    nodes = d2.argmin(axis=1)
+    on_path = tree.on_path[nodes].astype(bool)
+    first = int(nodes[0])
+    while not tree.on_path[first] and tree.parent[first] >= 0:  # measured from where the tip left the path
+        first = int(tree.parent[first])
+    last = tip_distance(phantom, first)
+    rewards = np.zeros(len(nodes) - 1, dtype=np.float32)
+    for t in range(len(nodes) - 1):
+        dist = tip_distance(phantom, int(nodes[t + 1]))
+        progress = 0.0
+        if on_path[t + 1]:
+            progress, last = last - dist, dist
+        ev = Events(moved=0, blocked=False, left_path=bool(on_path[t] and not on_path[t + 1]),
+                    returned=bool(on_path[t + 1] and not on_path[t]),
+                    exited=outcome == "exit" and t == len(nodes) - 2, torque=float(torque[t + 1]),
+                    over_torque=bool(torque[t + 1] > params.torque_limit), success=False, distance=dist,
+                    progress=progress)
+        rewards[t] = sum(reward(params, ev).values())
+    return rewards, on_path

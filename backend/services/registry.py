@@ -9,7 +9,7 @@ import re
 import tempfile
 from pathlib import Path
 
-from sqlalchemy import func, insert, select
+from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session, selectinload
 
 from backend import models
@@ -99,13 +99,17 @@ _EPISODE_FILE = re.compile(r"^(\d{6})-")
 
 
 def store_td_errors(db: Session, model_id: int, per_file: dict[str, list[float]]) -> int:
-    """TD errors keyed by exported file name (``<episode id:06d>-<name>.npz``); returns rows stored."""
+    """TD errors keyed by exported file name (``<episode id:06d>-<name>.npz``); returns rows stored.
+
+    An episode's earlier TD errors of the same model are replaced (a task that ran twice stores once)."""
     rows = []
     for fname, values in per_file.items():
         m = _EPISODE_FILE.match(Path(fname).name)
         if not m:
             continue
         episode_id = int(m.group(1))
+        db.execute(delete(models.TDError).where(models.TDError.model_id == model_id,
+                                                models.TDError.episode_id == episode_id))
         rows.extend({"model_id": model_id, "episode_id": episode_id, "t": t, "td_error": float(v)}
                     for t, v in enumerate(values))
     if rows:

@@ -16,6 +16,7 @@ def register(app: typer.Typer) -> None:
     app.command("serve")(serve)
     app.command("worker")(worker)
     app.command("upload")(upload)
+    app.command("viewer")(viewer)
 
 
 def serve(
@@ -23,6 +24,8 @@ def serve(
     port: Annotated[int, typer.Option(help="TCP port")] = 8000,
     seed_demo: Annotated[bool, typer.Option("--seed-demo", help="also load the synthetic volunteer dataset")] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
+    with_viewer: Annotated[bool, typer.Option("--viewer/--no-viewer", help="also run the replay viewer process "
+                                              "(one per deployment: --no-viewer on further API processes)")] = True,
 ) -> None:
     """Run the platform service (API, embedded job queue consumer unless CASOG_QUEUE_URL is Redis).
 
@@ -41,8 +44,17 @@ def serve(
     if seed_demo:
         _seed_demo(rt)
     new_token = _bootstrap_token(rt)
-    typer.echo(_banner(rt, host, port, new_token))
-    uvicorn.run(create_app(runtime=rt), host=host, port=port, log_level=log_level)
+    viewer_proc = None
+    if with_viewer and rt.settings.viewer_upstream is None:  # an explicit upstream: it runs elsewhere
+        from backend.viewer import process
+
+        viewer_proc = process.start(rt.settings.viewer_host, rt.settings.viewer_port)
+    typer.echo(_banner(rt, host, port, new_token, viewer_proc is not None))
+    try:
+        uvicorn.run(create_app(runtime=rt), host=host, port=port, log_level=log_level)
+    finally:
+        if viewer_proc is not None:
+            process.stop(viewer_proc)
 
 
 def _bootstrap_token(rt) -> str | None:  # noqa: ANN001
@@ -62,7 +74,7 @@ def _bootstrap_token(rt) -> str | None:  # noqa: ANN001
         return tokens.create(db, "admin (created by casog serve)", (tokens.ADMIN,))[1]
 
 
-def _banner(rt, host: str, port: int, new_token: str | None) -> str:  # noqa: ANN001
+def _banner(rt, host: str, port: int, new_token: str | None, viewer: bool = False) -> str:  # noqa: ANN001
     """Where to open the service, and what it runs on."""
     from sqlalchemy.engine import make_url
 
@@ -86,12 +98,20 @@ def _banner(rt, host: str, port: int, new_token: str | None) -> str:  # noqa: AN
         auth = "on: send `Authorization: Bearer $CASOG_ADMIN_TOKEN`; make scoped tokens with POST /api/v1/tokens"
     else:
         auth = "on: use an admin token you created before (POST /api/v1/tokens makes scoped ones)"
+    if viewer:
+        shown_viewer = f"{url}/viewer/ (proxied; viser process on {s.viewer_host}:{s.viewer_port})"
+    elif s.viewer_upstream:
+        shown_viewer = f"{url}/viewer/ (proxied to {s.viewer_upstream})"
+    else:
+        shown_viewer = f"not started (--no-viewer); {url}/viewer/ proxies to {s.resolved_viewer_upstream}"
     return "\n".join([
-        f"casog serve: open {url}/docs (the API, with examples); health {url}/readyz",
+        f"casog serve: open {url}/ (the pages: review, train, deploy, teleoperate)",
+        f"  API:      {url}/docs (with examples); health {url}/readyz",
         f"  database: {db}",
         f"  blobs:    {s.resolved_blob_dir}",
         f"  jobs:     {queue}",
         f"  auth:     {auth}",
+        f"  viewer:   {shown_viewer}",
     ])
 
 
@@ -120,6 +140,35 @@ def _seed_demo(rt) -> None:  # noqa: ANN001
                                                        SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
                                                        files, limits)
                 typer.echo(f"{operator}: session {sess.id} ({len(files)} episodes{'' if created else ', existed'})")
+
+
+def viewer(
+    host: Annotated[str | None, typer.Option(help="interface to bind (default CASOG_VIEWER_HOST, 127.0.0.1)")] = None,
+    port: Annotated[int | None, typer.Option(help="TCP port (default CASOG_VIEWER_PORT, 8081)")] = None,
+) -> None:
+    """Run the replay viewer (viser) — one per deployment; `casog serve` starts one unless --no-viewer.
+
+    It has no authentication: keep it on localhost and open it through the service's /viewer/ (the episode
+    page's link), which lets in only callers with the `read` scope. Same CASOG_* settings as the service.
+    """
+    import logging
+
+    from backend.runtime import Runtime
+    from backend.settings import get_settings
+    from backend.viewer import app as viewer_app
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)  # one line per browser connection otherwise
+    settings = get_settings()
+    host, port = host or settings.viewer_host, settings.viewer_port if port is None else port
+    rt = Runtime(settings)
+    try:
+        viewer_app.run(rt, host, port)
+    except OSError as e:
+        typer.echo(f"error: casog viewer: {e}", err=True)
+        raise typer.Exit(1) from None
+    finally:
+        rt.close()
 
 
 def worker(

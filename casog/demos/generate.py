@@ -18,15 +18,21 @@ DELIVERIES_PER_VOLUNTEER = 6
 
 
 def record_episode(
-    env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int], seed: int, meta: dict
+    env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int | None], seed: int, meta: dict
 ) -> Episode:
-    """Run one delivery with ``act(obs) -> action`` and record it in the episode format."""
+    """Run one delivery with ``act(obs) -> action`` and record it in the episode format.
+
+    ``act`` may return ``None`` to stop before the env ends the delivery (an operator who stops, e.g.
+    browser teleoperation replaying its actions); the outcome is then ``"stopped"``.
+    """
     obs, info = env.reset(seed=seed)
     wires, tips, torques, on_path = [obs[1].astype(bool)], [info["tip"]], [0.0], [info["on_path"]]
     actions, rewards = [], []
     terminated = truncated = False
     while not (terminated or truncated):
         a = act(obs)
+        if a is None:
+            break
         obs, r, terminated, truncated, info = env.step(a)
         actions.append(a)
         rewards.append(r)
@@ -37,7 +43,7 @@ def record_episode(
     meta = {
         **meta,
         "seed": seed,
-        "outcome": info["outcome"],
+        "outcome": info["outcome"] or "stopped",
         "phantom_id": env.phantom.id,
         "software_version": casog.__version__,
     }

@@ -136,35 +136,63 @@ def test_each_route_needs_its_scope(auth_client) -> None:  # noqa: ANN001
     assert c.patch("/api/v1/episodes/1", json={"notes": "x"}, headers=bearer(both)).status_code == 404
 
 
+OPEN_TO_ANY_TOKEN = {("/api/v1/auth/whoami", "GET")}
+"""Routes that need only a valid token (when auth is on) and no scope: the sign-in check."""
+
+
 def test_every_api_route_declares_one_scope() -> None:
-    """A route added without a scope would be open to every token: refuse that here."""
+    """A route added without a scope would be open to every token: refuse that here, for every route
+    the app serves under /api/v1 (whichever router it comes from)."""
+    import importlib
+    import pkgutil
+
+    from fastapi import APIRouter
     from fastapi.routing import APIRoute
 
+    import backend.api.routes as routes_pkg
     from backend.api.deps import Scope
-    from backend.api.routes import (
-        datasets,
-        episodes,
-        jobs,
-        models,
-        operators,
-        phantoms,
-        policy,
-        sessions,
-        tokens,
-    )
+    from backend.app import create_app
     from backend.schemas import Scope as ScopeLiteral
     from backend.services.tokens import SCOPES
 
     assert set(typing.get_args(ScopeLiteral)) == set(SCOPES)
-    routers = [m.router for m in (datasets, episodes, jobs, models, operators, phantoms, policy, sessions,
-                                  tokens)] + [models.deployments_router]
+    modules = [importlib.import_module(f"{routes_pkg.__name__}.{m.name}") for m in pkgutil.iter_modules(routes_pkg.__path__)
+               if m.name != "health"]  # the probes live outside /api/v1 and need no token
+    routers = {id(r): r for m in modules for r in vars(m).values() if isinstance(r, APIRouter)}.values()
     api = [r for router in routers for r in router.routes if isinstance(r, APIRoute)]
-    assert len(api) > 30
+    spec = create_app(Settings(_env_file=None)).openapi()  # the app serves exactly these routers' routes
+    served = {(path, op.upper()) for path, ops in spec["paths"].items() if path.startswith("/api/v1") for op in ops}
+    assert len(served) > 30
+    assert len(served) == sum(len(r.methods) for r in api if r.include_in_schema)
     for route in api:
         scopes = [d.dependency.scope for d in route.dependencies if isinstance(d.dependency, Scope)]
+        if {("/api/v1" + route.path, m) for m in route.methods} <= OPEN_TO_ANY_TOKEN:
+            assert scopes == [], route.path
+            continue
         assert len(scopes) == 1, (route.path, route.methods, scopes)
-    from backend.app import create_app
 
-    spec = create_app(Settings(_env_file=None)).openapi()  # the app serves exactly these routers' routes
-    served = sum(len(ops) for path, ops in spec["paths"].items() if path.startswith("/api/v1"))
-    assert served == sum(len(r.methods) for r in api)
+
+def test_whoami_names_the_token_and_its_scopes(auth_client) -> None:  # noqa: ANN001
+    c, _ = auth_client
+    assert c.get("/api/v1/auth/whoami").status_code == 401
+    assert c.get("/api/v1/auth/whoami", headers=bearer("casog_not-a-token")).status_code == 401
+    tok = make_token(c, "read", "upload")
+    r = c.get("/api/v1/auth/whoami", headers=bearer(tok))
+    assert r.status_code == 200
+    assert r.json() == {"name": "read-upload", "scopes": ["read", "upload"], "auth_required": True}
+
+
+def test_whoami_without_auth_is_an_anonymous_caller_who_may_do_everything(client) -> None:  # noqa: ANN001
+    from backend.services.tokens import SCOPES
+
+    r = client.get("/api/v1/auth/whoami")
+    assert r.status_code == 200
+    assert r.json() == {"name": "anonymous", "scopes": sorted(SCOPES), "auth_required": False}
+
+
+def test_pages_are_served_from_the_frontend_folder(client) -> None:  # noqa: ANN001
+    r = client.get("/", follow_redirects=False)
+    assert r.status_code in (302, 307) and r.headers["location"] == "/ui/episodes.html"
+    r = client.get("/ui/assets/common.js")
+    assert r.status_code == 200 and "javascript" in r.headers["content-type"]
+    assert client.get("/ui/no-such-page.html").status_code == 404

@@ -50,8 +50,8 @@ def test_serve_then_upload_a_folder(tmp_path: Path) -> None:
                            make_episode([1, 0, 0, 0], operator="v2", seed=3, name="v2_01")], [Phantom.default()])
     port = free_port()
     env = env_for(data_dir=tmp_path / "data", database_url=f"sqlite:///{tmp_path / 'fresh.db'}")
-    server = subprocess.Popen([sys.executable, "-m", "casog.cli", "serve", "--port", str(port), "--log-level",
-                               "warning"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    server = subprocess.Popen([sys.executable, "-m", "casog.cli", "serve", "--no-viewer", "--port", str(port),
+                               "--log-level", "warning"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -160,7 +160,7 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
 
     port = free_port()
     env = env_for(environment="test", require_auth="true", trainer_command=json.dumps(FAKE_TRAINER),
-                  policy_loader=FAKE_POLICY_LOADER, eval_episodes=2)
+                  policy_loader=FAKE_POLICY_LOADER, eval_episodes=2, viewer_port=free_port())
     env = {k: v for k, v in env.items() if k not in ("CASOG_DATABASE_URL", "CASOG_DATA_DIR", "CASOG_ADMIN_TOKEN")}
     log = tmp_path / "serve.log"
     with log.open("wb") as out:
@@ -174,7 +174,8 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.2)
         text = log.read_text()
-        assert f"open {url}/docs" in text and "embedded consumer" in text, text
+        assert f"open {url}/ (the pages" in text and f"{url}/docs" in text and "embedded consumer" in text, text
+        assert f"viewer:   {url}/viewer/ (proxied; viser process" in text, text
         assert (tmp_path / "data" / "casog.db").is_file()  # the default: ./data/ of the working folder
         token = re.search(r"admin token \(shown once, keep it\): (casog_\S+)", text).group(1)
         auth = {"Authorization": f"Bearer {token}"}
@@ -187,6 +188,17 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.2)
         assert httpx.get(f"{url}/api/v1/episodes").status_code == 401
+        # the pages and the replay viewer come with it; the viewer only behind a ticket
+        assert "Sign in" in httpx.get(f"{url}/ui/signin.html").text
+        assert httpx.get(f"{url}/viewer/").status_code == 401
+        link = httpx.get(f"{url}/api/v1/viewer/link", params={"episode_id": 1}, headers=auth).json()["url"]
+        while True:  # the viewer process may still be starting: 502 until it listens
+            viewer = httpx.get(f"{url}{link}", follow_redirects=True)
+            if viewer.status_code != 502:
+                break
+            assert time.monotonic() < deadline, viewer.text
+            time.sleep(0.3)
+        assert viewer.status_code == 200 and "<html" in viewer.text.lower(), viewer.text[:300]
         page = httpx.get(f"{url}/api/v1/episodes", headers=auth).json()
         assert page["total"] == 42
         assert [p["id"] for p in httpx.get(f"{url}/api/v1/phantoms", headers=auth).json()] == ["default"]

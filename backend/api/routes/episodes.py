@@ -9,7 +9,15 @@ from fastapi import APIRouter, Depends, Query, Response
 
 from backend import models
 from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
-from backend.schemas import EpisodeAnnotate, EpisodeDetail, EpisodeFilter, EpisodePublic, Page, StepPublic
+from backend.schemas import (
+    EpisodeAnnotate,
+    EpisodeDetail,
+    EpisodeFilter,
+    EpisodePublic,
+    Page,
+    StepPublic,
+    TDModelPublic,
+)
 from backend.services import episodes
 from casog.sim.actions import ACTION_NAMES
 
@@ -50,6 +58,13 @@ def get_episode(db: SessionDep, episode_id: int, td_model_id: int | None = None)
                         reward=s.reward, tip_x=s.tip_x, tip_y=s.tip_y, torque=s.torque, on_path=s.on_path,
                         td_error=td) for s, td in episodes.steps(db, episode_id, td_model_id)]
     return EpisodeDetail(**public(row).model_dump(), steps=steps, meta=row.meta)
+
+
+@router.get("/{episode_id}/td-models", dependencies=[READ], response_model=list[TDModelPublic])
+def episode_td_models(db: SessionDep, episode_id: int) -> list[TDModelPublic]:
+    """The models with per-step TD errors for this episode (the choices for ``?td_model_id=``)."""
+    return [TDModelPublic(id=m.id, name=m.name, version=m.version, algorithm=m.algorithm, n_steps=n)
+            for m, n in episodes.td_models(db, episode_id)]
 
 
 @router.patch("/{episode_id}", dependencies=[UPLOAD], response_model=EpisodePublic)

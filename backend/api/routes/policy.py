@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 from fastapi import APIRouter, Request
@@ -29,7 +30,23 @@ ACT_BODY = {"requestBody": {"required": True, "content": {
 }}, "parameters": [
     {"name": "torque", "in": "query", "required": False, "schema": {"type": "number", "minimum": 0},
      "description": "measured motor torque; required with an image body (JSON bodies carry it inside)"},
+    *({"name": n, "in": "query", "required": False, "schema": {"type": "number"},
+       "description": "optional tip position (pixels) with an image body; recorded, and with it the closed "
+                      "delivery's rewards are recomputed (docs/bridge-contract.md)"} for n in ("tip_x", "tip_y")),
 ]}
+
+
+def _query_tip(request: Request) -> tuple[float, float] | None:
+    q = request.query_params
+    if "tip_x" not in q and "tip_y" not in q:
+        return None
+    try:
+        tip = (float(q["tip_x"]), float(q["tip_y"]))
+    except (KeyError, ValueError):
+        raise InvalidInput("tip_x and tip_y go together, as numbers (pixels)", field="tip_x") from None
+    if not all(math.isfinite(v) for v in tip):
+        raise InvalidInput("tip_x and tip_y must be finite", field="tip_x")
+    return tip
 
 
 def _public(s, model_id: int | None) -> PolicySessionPublic:  # noqa: ANN001
@@ -75,6 +92,7 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
                 if not torque >= 0:
                     raise InvalidInput("torque must be a non-negative number", field="torque")
                 obs = policy_sessions.decode_frame(body, torque, loaded.shape)
+                obs.tip = _query_tip(request)
             elif ctype == "application/json":
                 try:
                     packed = PackedObservation.model_validate_json(body)
@@ -96,5 +114,7 @@ def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id:
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""
     sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits)
+    if sess.episode_id is not None:
+        rt.queue.enqueue_episode_td(sess.episode_id)  # the serving models' TD errors, for review
     cur = rt.policy.current
     return _public(sess, cur.model_id if cur else None)

@@ -1,0 +1,215 @@
+"""Browser teleoperation: drive the simulator from a page and keep the delivery as a demonstration.
+
+Stateless by design: the page keeps the delivery as ``(phantom_id, seed, actions)`` and every request
+replays the env from the seed through the actions (the env is deterministic under a seed and runs far
+above 10k steps/s, so a 200-step replay costs milliseconds). Any API process can answer any request,
+and nothing is stored until the operator saves.
+
+The rollout and the episode are the library's (:func:`casog.demos.generate.record_episode`, the same
+path the synthetic volunteers' demonstrations take); a save goes through
+:func:`backend.services.uploads.ingest_session`, so it is validated and stored like an upload, all or
+nothing.
+
+Controls, as the paper's data collection ("Offline data collection"): the left stick's up/down is
+forward/backward translation, the right stick's left/right is clockwise/counterclockwise rotation, R2
+held makes the rotation fast. The keyboard emulates the sticks (:func:`sticks_for_keys`), and
+:func:`action_for_sticks` is the one mapping onto the library's action table.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import hashlib
+import io
+import json
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from sqlalchemy.orm import Session
+
+from backend import models
+from backend.blobs import BlobStore
+from backend.errors import Conflict, InvalidInput
+from backend.schemas import (
+    TELEOP_MAX_ACTIONS,
+    OperatorCreate,
+    SessionCreate,
+    TeleopInput,
+    TeleopSave,
+    TeleopStep,
+)
+from backend.services import phantoms, uploads
+from casog.data.episode import Episode
+from casog.demos.generate import record_episode
+from casog.sim.actions import ACTION_NAMES, ACTIONS, action_index
+from casog.sim.env import GuidewireDeliveryEnv
+from casog.sim.phantom import Phantom
+from casog.sim.physics import SimParams
+
+CONTROL_PERIOD_S = 0.5  # the paper's control period: the page polls the gamepad once per period
+DEADZONE = 0.35  # |stick| at or below this counts as centred (worn sticks rest up to ~0.2 off centre)
+SOURCE = "browser-teleop"  # episode meta "source" of teleoperated deliveries
+ROBOT = "simulator casog/GuidewireDelivery-v0"
+
+# KeyboardEvent.key values (lower-cased) that stand for a stick direction or R2
+FORWARD_KEYS = ("arrowup", "w")
+BACKWARD_KEYS = ("arrowdown", "s")
+LEFT_KEYS = ("arrowleft", "a")
+RIGHT_KEYS = ("arrowright", "d")
+FAST_KEYS = ("shift",)
+
+
+@dataclass(frozen=True)
+class Sticks:
+    left_y: float  # gamepad axes[1]: -1 up (forward) .. +1 down (backward)
+    right_x: float  # gamepad axes[2]: -1 left (clockwise) .. +1 right (counterclockwise)
+    r2: bool  # buttons[7] held: fast rotation
+
+
+def action_for_sticks(left_y: float, right_x: float, r2: bool, deadzone: float = DEADZONE) -> int | None:
+    """The action index for a gamepad sample, or ``None`` while the left stick rests in the deadzone.
+
+    Left stick up (``left_y < 0``) is forward, down backward; right stick left is clockwise (+), right
+    counterclockwise (−), as in the paper; R2 makes it fast. The action space has no rotation without
+    translation (rotation acts only while translating), so the left stick alone decides whether a step
+    is taken.
+    """
+    if abs(left_y) <= deadzone:
+        return None
+    translation = 1 if left_y < 0 else -1
+    rotation = 0 if abs(right_x) <= deadzone else (1 if right_x < 0 else -1) * (2 if r2 else 1)
+    return action_index(translation, rotation)
+
+
+def sticks_for_keys(keys: Iterable[str]) -> Sticks:
+    """The keyboard as a gamepad: ArrowUp/W push the left stick up, ArrowDown/S down, ArrowLeft/A and
+    ArrowRight/D the right stick left/right, Shift is R2. Opposite keys held together cancel."""
+    held = {k.lower() for k in keys}
+
+    def axis(negative: tuple[str, ...], positive: tuple[str, ...]) -> float:
+        return float(bool(held.intersection(positive))) - float(bool(held.intersection(negative)))
+
+    return Sticks(axis(FORWARD_KEYS, BACKWARD_KEYS), axis(LEFT_KEYS, RIGHT_KEYS), bool(held.intersection(FAST_KEYS)))
+
+
+def action_for_input(inp: TeleopInput, deadzone: float = DEADZONE) -> int | None:
+    """A control sample of the page (held keys, or the gamepad's sticks and R2) -> action index or None."""
+    s = sticks_for_keys(inp.keys) if inp.device == "keyboard" else Sticks(inp.left_y, inp.right_x, inp.r2)
+    return action_for_sticks(s.left_y, s.right_x, s.r2, deadzone)
+
+
+def controls() -> dict:
+    """What the page needs to know: the control period, the deadzone, the action table and the keys."""
+    keys = {k: role for role, ks in (("forward", FORWARD_KEYS), ("backward", BACKWARD_KEYS),
+                                     ("rotate clockwise", LEFT_KEYS), ("rotate counterclockwise", RIGHT_KEYS),
+                                     ("fast rotation (held)", FAST_KEYS)) for k in ks}
+    return {"control_period_s": CONTROL_PERIOD_S, "deadzone": DEADZONE,
+            "max_steps": SimParams().max_steps, "max_actions": TELEOP_MAX_ACTIONS,
+            "actions": [{"index": a.index, "name": a.name, "translation": a.translation, "rotation": a.rotation}
+                        for a in ACTIONS],
+            "keys": keys}
+
+
+# ----------------------------------------------------------------------------- replay
+def replay(phantom: Phantom, seed: int, actions: Sequence[int], meta: dict | None = None,
+           ) -> tuple[GuidewireDeliveryEnv, Episode]:
+    """The env after ``actions`` from ``reset(seed=seed)``, and the delivery recorded as an episode.
+
+    Raises :class:`Conflict` (naming the first action that cannot be applied) when the delivery ends
+    before the last action: an ended delivery takes no more actions.
+    """
+    env = GuidewireDeliveryEnv(phantom)
+    queue = iter(actions)
+    episode = record_episode(env, lambda _obs: next(queue, None), seed, meta or {})
+    if episode.length < len(actions):
+        t = episode.length
+        raise Conflict(f"the delivery ended at step {t} ({episode.meta['outcome']}): action {t} and later "
+                       "cannot be applied", field=f"actions.{t}")
+    return env, episode
+
+
+def frame_data_url(env: GuidewireDeliveryEnv) -> str:
+    """The env's camera frame as a PNG data URL (140×140; the page scales it up, pixelated)."""
+    rgb = env.render_frame()  # rendered after the last step, so it never changes the rollout
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    assert ok
+    return "data:image/png;base64," + base64.b64encode(png.tobytes()).decode()
+
+
+def _state(phantom_id: str, seed: int, env: GuidewireDeliveryEnv, ep: Episode, appended: int | None,
+           note: str | None) -> dict:
+    done = bool(ep.terminated or ep.truncated)
+    t = ep.length
+    return {"phantom_id": phantom_id, "seed": seed, "actions": [int(a) for a in ep.actions],
+            "appended": appended, "note": note, "step": t, "max_steps": env.params.max_steps,
+            "last_action_name": ACTION_NAMES[int(ep.actions[-1])] if t else None,
+            "reward": float(ep.rewards[-1]) if t else None, "total_reward": ep.total_reward,
+            "torque": float(ep.torque[-1]), "tip_x": float(ep.tip[-1, 0]), "tip_y": float(ep.tip[-1, 1]),
+            "on_path": bool(ep.on_path[-1]), "terminated": bool(ep.terminated), "truncated": bool(ep.truncated),
+            "done": done, "outcome": ep.meta["outcome"] if done else None, "frame": frame_data_url(env)}
+
+
+def step(db: Session, blobs: BlobStore, body: TeleopStep) -> dict:
+    """Replay the delivery (plus the requested action, if any) and describe where it stands."""
+    if body.action is not None and body.input is not None:
+        raise InvalidInput("send either an action or a control input, not both", field="input")
+    appended, note = body.action, None
+    if body.input is not None:
+        appended = action_for_input(body.input)
+        if appended is None:
+            note = ("no step: push the left stick (or press ArrowUp/ArrowDown) — rotation acts only while "
+                    "translating")
+    actions = [*body.actions, *([] if appended is None else [appended])]
+    phantom = phantoms.load(db, blobs, body.phantom_id)
+    env, ep = replay(phantom, body.seed, actions)
+    return _state(body.phantom_id, body.seed, env, ep, appended, note)
+
+
+# ----------------------------------------------------------------------------- save
+def operator_for(token: models.ApiToken | None, operator_id: str | None) -> str:
+    """Whose demonstration this is: the signed-in token's name; without a token (authentication off)
+    the ``operator_id`` of the body, which is then required."""
+    if token is not None:
+        if operator_id is not None and operator_id != token.name:
+            raise InvalidInput(f"signed in as {token.name!r}: leave operator_id out or give {token.name!r}",
+                               field="operator_id")
+        return token.name
+    if operator_id is None:
+        raise InvalidInput("authentication is off and no token was sent: give operator_id (who operated)",
+                           field="operator_id")
+    return operator_id
+
+
+def _input_device(devices: list[str] | None) -> str:
+    kinds = sorted(set(devices or []))
+    return kinds[0] if len(kinds) == 1 else "mixed" if kinds else "unknown"
+
+
+def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limits, body: TeleopSave,
+         operator: str) -> tuple[models.DemoSession, bool]:
+    """Replay the delivery and store it as a demonstration session of ``operator`` (one episode, with
+    the env's rewards, tip, torque and on-path flags); nothing is stored unless all of it is."""
+    if body.devices is not None and len(body.devices) != len(body.actions):
+        raise InvalidInput(f"{len(body.devices)} devices for {len(body.actions)} actions: give one per action",
+                           field="devices")
+    phantom = phantoms.load(db, blobs, body.phantom_id)
+    now = dt.datetime.now(dt.UTC)
+    # Named by content, not by the clock: a retried save stores nothing new and answers the same ids.
+    digest = hashlib.sha256(json.dumps([body.actions, body.devices, body.undos]).encode()).hexdigest()[:10]
+    name = re.sub(r"[^A-Za-z0-9_-]+", "-", f"teleop-{operator}-{body.phantom_id}-s{body.seed}-{digest}").strip("-")
+    meta = {"operator_id": operator, "name": name, "date": now.date().isoformat(), "source": SOURCE,
+            "input_device": _input_device(body.devices), "step_devices": body.devices,
+            "control_period_s": CONTROL_PERIOD_S, "undos": body.undos}
+    _, ep = replay(phantom, body.seed, body.actions, meta)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **ep.to_arrays())
+    session_meta = SessionCreate(operator=OperatorCreate(anon_id=operator), phantom_id=body.phantom_id,
+                                 date=now.date(), robot=ROBOT, notes=body.notes)
+    return uploads.ingest_session(db, blobs, journal_dir, session_meta,
+                                  [uploads.UploadedFile(f"{name}.npz", buf.getvalue())], limits,
+                                  kind="demonstration")

@@ -1,0 +1,77 @@
+"""``casog bridge``: run deliveries through the platform's policy endpoint (the simulator or a robot)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("bridge")(bridge)
+
+
+def bridge(
+    url: Annotated[str, typer.Option(help="the service's base URL")] = "http://127.0.0.1:8000",
+    token: Annotated[str | None, typer.Option(envvar="CASOG_TOKEN", help="API token with the `robot` scope")] = None,
+    n: Annotated[int, typer.Option("--n", min=1, help="deliveries to run, one after another")] = 1,
+    seed: Annotated[int, typer.Option(help="simulator: delivery k starts from seed + k")] = 0,
+    phantom: Annotated[str, typer.Option(help="phantom id sent to the server; simulator: 'default' or a "
+                                         "phantom .json file (its id is sent)")] = "default",
+    max_steps: Annotated[int, typer.Option(min=1, help="actions per delivery before it is closed as truncated")] = 200,
+    driver: Annotated[str | None, typer.Option(help="module:Class of a real robot's RobotDriver (see "
+                                               "docs/bridge-contract.md); default: the simulator")] = None,
+    robot: Annotated[str | None, typer.Option(help="robot name recorded with each delivery")] = None,
+    timeout: Annotated[float, typer.Option(help="seconds to wait for each HTTP answer")] = 10.0,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+) -> None:
+    """Run N deliveries through the deployed policy: every 0.5 s step posts the camera frame and the
+    motor torque to /api/v1/policy, executes the answered action, and stops on the server's safety flag.
+
+    By default the simulator stands in for the robot. Each delivery is stored on the platform as an
+    autonomous episode (GET /api/v1/episodes?kind=autonomous) with its TD errors once computed.
+    Ctrl-C stops the robot and closes the running delivery as `stopped`.
+    """
+    from casog.bridge import (
+        BridgeError,
+        Delivery,
+        SimulatedRobot,
+        Summary,
+        connect,
+        load_driver,
+        run_deliveries,
+    )
+
+    try:
+        if driver is None:
+            robot_driver = SimulatedRobot(phantom, seed=seed)
+            phantom_id = robot_driver.phantom_id
+            robot = robot or "casog simulator"
+        else:
+            robot_driver = load_driver(driver)
+            phantom_id = phantom
+    except (ValueError, TypeError, ImportError, OSError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    done: list[Delivery] = []
+    try:
+        with connect(url, token, timeout) as client:
+            run_deliveries(client, robot_driver, n, phantom_id, max_steps, robot, progress=not quiet, done=done)
+    except BridgeError as e:
+        typer.echo(f"error: {e}", err=True)
+        _partial(done)
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted: the robot was stopped and the delivery closed as `stopped`", err=True)
+        _partial(done)
+        raise typer.Exit(130) from None
+    finally:
+        robot_driver.close()
+    typer.echo(Summary(done).text())
+
+
+def _partial(done: list) -> None:
+    from casog.bridge import Summary
+
+    if done:
+        typer.echo(f"before that: {Summary(done).text()}", err=True)

@@ -1,0 +1,141 @@
+// datasets.html: compose a dataset from an episode filter (with the number of matching episodes shown
+// before creating it), list datasets with their frozen state, export, delete the ones not frozen.
+import {
+  api, clear, clearError, el, fmtDateTime, formValues, renderNav, requireSignIn, showError, showNotice,
+  enterSubmits,
+  pageReady,
+} from "./common.js";
+
+renderNav("datasets");
+await requireSignIn();
+
+const form = document.getElementById("compose");
+enterSubmits(form);
+const FILTER_KEYS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag", "kind", "unflagged"];
+const count = document.getElementById("match-count");
+
+function filterOf() {
+  const v = formValues(form);
+  const f = {};
+  for (const k of FILTER_KEYS) if (v[k] !== undefined) f[k] = v[k];
+  return f;
+}
+
+/** The filter as the API's EpisodeFilter body: kind "all" is null, unflagged a boolean. */
+function filterBody(f) {
+  const body = { ...f };
+  if (body.kind === "all") body.kind = null;
+  if (body.unflagged) body.unflagged = true;
+  return body;
+}
+
+let countSeq = 0;
+async function updateCount() {
+  const seq = ++countSeq;
+  count.textContent = "counting…";
+  try {
+    const page = await api("/episodes", { query: { ...filterOf(), limit: 1 } });
+    if (seq !== countSeq) return;
+    count.dataset.count = String(page.total);
+    count.textContent = `${page.total} episode${page.total === 1 ? "" : "s"} match this filter`;
+  } catch (err) {
+    if (seq !== countSeq) return;
+    count.textContent = "";
+    showError(err);
+  }
+}
+
+let timer = null;
+form.querySelector("#filter-fields").addEventListener("input", () => { clearTimeout(timer); timer = setTimeout(updateCount, 250); });
+form.querySelector("#filter-fields").addEventListener("change", () => { clearTimeout(timer); updateCount(); });
+
+function describe(filter) {
+  const parts = Object.entries(filter || {}).filter(([, v]) => v !== null && v !== undefined && v !== "")
+    .map(([k, v]) => `${k}=${v}`);
+  return parts.length ? parts.join(", ") : "all episodes";
+}
+
+async function exportZip(ds, btn) {
+  btn.disabled = true;
+  try {
+    const blob = await api(`/datasets/${ds.id}/export.zip`, { as: "blob" });
+    const a = el("a", { href: URL.createObjectURL(blob), download: `${ds.name}.zip` });
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(a.href), 10_000);
+  } catch (err) {
+    showError(err);
+  } finally {
+    btn.disabled = false;
+  }
+}
+
+async function remove(ds) {
+  if (!confirm(`Delete dataset “${ds.name}” (${ds.n_episodes} episodes)? The episodes stay.`)) return;
+  clearError();
+  try {
+    await api(`/datasets/${ds.id}`, { method: "DELETE" });
+    showNotice(`Dataset “${ds.name}” deleted.`);
+    await loadList();
+  } catch (err) {
+    showError(err);
+  }
+}
+
+async function loadList() {
+  const list = await api("/datasets");
+  const body = document.querySelector("#datasets tbody");
+  clear(body, list.length ? list.slice().reverse().map((ds) => {
+    const exportBtn = el("button", { type: "button", "aria-label": `Export dataset ${ds.name} as a zip` }, "Export .zip");
+    exportBtn.addEventListener("click", () => exportZip(ds, exportBtn));
+    return el("tr", { dataset: { datasetId: ds.id, name: ds.name } },
+      el("td", {}, ds.id),
+      el("td", {}, el("strong", {}, ds.name)),
+      el("td", { class: "muted" }, ds.description || ""),
+      el("td", { class: "num" }, ds.n_episodes),
+      el("td", { class: "small" }, describe(ds.filter)),
+      el("td", { class: "nowrap" }, fmtDateTime(ds.created_at)),
+      el("td", {}, ds.frozen_at
+        ? el("span", { class: "pill info", title: `used by a job since ${fmtDateTime(ds.frozen_at)}` }, "frozen")
+        : el("span", { class: "pill" }, "editable")),
+      el("td", { class: "row nowrap" },
+        el("a", { class: "button", href: `jobs.html?dataset_id=${ds.id}` }, "Train…"),
+        exportBtn,
+        ds.frozen_at ? null : el("button", { type: "button", class: "danger", "aria-label": `Delete dataset ${ds.name}`,
+          on: { click: () => remove(ds) } }, "Delete")),
+    );
+  }) : el("tr", {}, el("td", { colspan: 8, class: "empty-state" }, "No datasets yet: compose one above.")));
+}
+
+form.addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  clearError();
+  const v = formValues(form);
+  const btn = document.getElementById("create");
+  btn.disabled = true;
+  try {
+    // An empty name goes to the server too: its answer is the message the user sees.
+    const ds = await api("/datasets", { method: "POST", json: {
+      name: v.name ?? "", description: v.description ?? null, filter: filterBody(filterOf()) } });
+    showNotice(`Dataset “${ds.name}” created with ${ds.n_episodes} episodes.`);
+    form.elements.name.value = "";
+    form.elements.description.value = "";
+    await loadList();
+  } catch (err) {
+    showError(err);
+    if (err.field && /name/.test(err.field)) form.elements.name.focus();
+  } finally {
+    btn.disabled = false;
+  }
+});
+
+try {
+  const [ops, phantoms] = await Promise.all([api("/operators"), api("/phantoms")]);
+  for (const o of ops) form.elements.operator.append(el("option", { value: o.anon_id }, o.anon_id));
+  for (const p of phantoms) form.elements.phantom.append(el("option", { value: p.id }, p.id));
+  await Promise.all([loadList(), updateCount()]);
+} catch (err) {
+  showError(err, { retry: () => location.reload() });
+}
+pageReady();

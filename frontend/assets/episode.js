@@ -1,0 +1,234 @@
+// episode.html?id=N: frame scrubber, per-step charts (action, reward, torque, TD error), flags and notes,
+// and the link into the replay viewer.
+import {
+  api, blobUrl, clear, clearError, el, fmtDate, fmtInt, fmtNum, param, renderNav, requireSignIn, setParams,
+  showError, showNotice,
+  pageReady,
+} from "./common.js";
+import { lineChart } from "./chart.js";
+
+renderNav("episodes");
+await requireSignIn();
+
+const id = Number(param("id"));
+const $ = (sel) => document.querySelector(sel);
+const img = $("#frame"), range = $("#scrubber"), label = $("#step-label");
+const frames = new Map(); // t -> object URL (frames never change)
+let episode = null, t = 0, layer = "frame", maskUrl = null, charts = {}, playing = null, wanted = 0;
+
+if (!Number.isInteger(id) || id < 1) {
+  showError("No episode chosen: open this page as episode.html?id=N (from the episode list).");
+  throw new Error("no id");
+}
+
+// ----------------------------------------------------------------------------- frames
+async function frameUrl(tt) {
+  if (!frames.has(tt)) frames.set(tt, blobUrl(`/episodes/${id}/frames/${tt}.png`));
+  try {
+    return await frames.get(tt);
+  } catch (err) {
+    frames.delete(tt);
+    throw err;
+  }
+}
+
+async function showFrame() {
+  const tt = t;
+  wanted = tt;
+  try {
+    if (layer === "mask") {
+      if (!maskUrl) maskUrl = blobUrl(`/phantoms/${encodeURIComponent(episode.phantom_id)}/mask.png`);
+      img.src = await maskUrl;
+      img.alt = `vessel mask of phantom ${episode.phantom_id}`;
+      img.dataset.t = "mask";
+      return;
+    }
+    const url = await frameUrl(tt);
+    if (wanted !== tt) return; // the scrubber moved on meanwhile
+    img.src = url;
+    img.alt = `observation o_${tt}: vessel grey, guidewire white, tip red`;
+    img.dataset.t = String(tt);
+    for (const n of [tt + 1, tt + 2, tt - 1]) if (n >= 0 && n <= episode.length) frameUrl(n).catch(() => {});
+  } catch (err) {
+    showError(err);
+  }
+}
+
+function seek(next) {
+  if (!episode) return;
+  t = Math.max(0, Math.min(episode.length, Math.round(next)));
+  range.value = String(t);
+  label.textContent = `t = ${t} of ${episode.length}`;
+  label.dataset.t = String(t);
+  for (const c of Object.values(charts)) c.setMarker(t);
+  renderStep();
+  showFrame();
+}
+
+function renderStep() {
+  const s = episode.steps.find((x) => x.t === t);
+  const dl = $("#step-details");
+  if (!s) { clear(dl); return; }
+  clear(dl,
+    el("dt", {}, "action a_t"), el("dd", {}, s.action_name ? `${s.action_name} (${s.action})` : "— (last observation)"),
+    el("dt", {}, "reward r_t"), el("dd", {}, fmtNum(s.reward, 2)),
+    el("dt", {}, "torque"), el("dd", {}, fmtNum(s.torque, 3)),
+    el("dt", {}, "tip (x, y)"), el("dd", {}, `${fmtNum(s.tip_x, 1)}, ${fmtNum(s.tip_y, 1)} px`),
+    el("dt", {}, "on the path"), el("dd", {}, s.on_path ? "yes" : el("strong", {}, "no")),
+    el("dt", {}, "TD error"), el("dd", {}, fmtNum(s.td_error, 3)),
+  );
+}
+
+// ----------------------------------------------------------------------------- charts
+function renderCharts() {
+  const box = $("#charts");
+  for (const c of Object.values(charts)) c.destroy();
+  clear(box);
+  const rows = episode.steps;
+  const pts = (key) => rows.map((s) => [s.t, s[key] ?? null]);
+  const pick = (x) => seek(x);
+  const xDomain = [0, Math.max(episode.length, 1)];
+  const common = { height: 118, onPick: pick, xDomain, marker: t };
+  charts.action = lineChart(box, { ...common, title: "Action a_t (0–4 forward, 5–9 backward; rotation within)",
+    series: [{ name: "action", points: pts("action"), step: true }], yDomain: [-0.5, 9.5] });
+  charts.reward = lineChart(box, { ...common, title: "Reward r_t", series: [{ name: "reward", points: pts("reward"), color: "#5b8c2a" }] });
+  charts.torque = lineChart(box, { ...common, title: "Motor torque", series: [{ name: "torque", points: pts("torque"), color: "#c2571a" }] });
+  const tdName = $("#td-model").selectedOptions[0]?.textContent;
+  charts.td = lineChart(box, { ...common, height: 140, xLabel: "step t",
+    title: $("#td-model").value ? `TD error (${tdName})` : "TD error",
+    emptyText: $("#td-model").value ? "no TD errors for this episode" : "choose a model with TD errors above",
+    series: [{ name: "TD error", points: pts("td_error"), color: "#b3261e" }] });
+  box.querySelectorAll(".chart-wrap").forEach((w, i) => { w.dataset.chart = Object.keys(charts)[i]; });
+}
+
+// ----------------------------------------------------------------------------- data
+function renderInfo() {
+  const e = episode;
+  document.title = `${e.name} · casog`;
+  $("#title").textContent = `Episode ${e.name} (#${e.id})`;
+  clear($("#outcome"), el("span", { class: `pill ${e.outcome}` }, e.outcome));
+  clear($("#info"),
+    el("dt", {}, "session"), el("dd", {}, el("a", { href: `episodes.html?session_id=${e.session_id}` }, `#${e.session_id}`), ` · episode ${e.index}`),
+    el("dt", {}, "operator"), el("dd", { id: "info-operator" }, e.meta?.operator_id ?? `#${e.operator_id}`),
+    el("dt", {}, "phantom"), el("dd", {}, e.phantom_id),
+    el("dt", {}, "date"), el("dd", {}, fmtDate(e.date)),
+    el("dt", {}, "steps"), el("dd", {}, `${fmtInt(e.length)} (${e.terminated ? "terminated" : e.truncated ? "truncated" : "open"})`),
+    el("dt", {}, "episode reward"), el("dd", {}, fmtNum(e.episode_reward, 2)),
+    el("dt", {}, "backward steps"), el("dd", {}, fmtInt(e.backward_steps)),
+    el("dt", {}, "rotations high / low"), el("dd", {}, `${e.high_speed_rotations} / ${e.low_speed_rotations}`),
+  );
+  range.max = String(e.length);
+}
+
+function renderAnnotations() {
+  $("#flags").value = episode.flags.join(", ");
+  $("#notes").value = episode.notes ?? "";
+  clear($("#flag-chips"), episode.flags.length ? episode.flags.map((f) => el("span", { class: "flag" }, f))
+    : el("span", { class: "muted" }, "no flags"));
+}
+
+async function loadEpisode() {
+  const td = $("#td-model").value;
+  episode = await api(`/episodes/${id}`, { query: { td_model_id: td || null } });
+  renderInfo();
+  renderCharts();
+}
+
+async function loadTdModels() {
+  const list = await api(`/episodes/${id}/td-models`);
+  const sel = $("#td-model");
+  for (const m of list) sel.append(el("option", { value: m.id }, `${m.name}:v${m.version}`));
+  const want = param("td_model");
+  if (want && list.some((m) => String(m.id) === want)) sel.value = want;
+  else if (list.length) sel.value = String(list[list.length - 1].id); // the newest model
+  sel.disabled = list.length === 0;
+  if (!list.length) sel.title = "no model has TD errors for this episode yet (train a job on a dataset holding it)";
+}
+
+// ----------------------------------------------------------------------------- events
+range.addEventListener("input", () => seek(Number(range.value)));
+$("#step-prev").addEventListener("click", () => seek(t - 1));
+$("#step-next").addEventListener("click", () => seek(t + 1));
+document.addEventListener("keydown", (ev) => {
+  const tag = ev.target.tagName;
+  if (ev.target === range || tag === "TEXTAREA" || tag === "SELECT" || (tag === "INPUT" && ev.target.type !== "radio")) return;
+  if (ev.altKey || ev.ctrlKey || ev.metaKey) return;
+  const moves = { ArrowLeft: -1, ArrowRight: 1 };
+  if (ev.key in moves) { seek(t + moves[ev.key]); ev.preventDefault(); }
+  else if (ev.key === "Home") { seek(0); ev.preventDefault(); }
+  else if (ev.key === "End") { seek(episode.length); ev.preventDefault(); }
+});
+$("#play").addEventListener("click", () => {
+  const btn = $("#play");
+  if (playing) {
+    clearInterval(playing); playing = null;
+    btn.textContent = "Play"; btn.setAttribute("aria-pressed", "false");
+    return;
+  }
+  if (t >= episode.length) seek(0);
+  btn.textContent = "Pause"; btn.setAttribute("aria-pressed", "true");
+  playing = setInterval(() => {
+    if (t >= episode.length) { btn.click(); return; }
+    seek(t + 1);
+  }, 250);
+});
+document.querySelectorAll('input[name="layer"]').forEach((r) => r.addEventListener("change", () => {
+  layer = r.value;
+  showFrame();
+}));
+$("#td-model").addEventListener("change", async () => {
+  clearError();
+  setParams({ id, td_model: $("#td-model").value || null });
+  try { await loadEpisode(); seek(t); } catch (err) { showError(err); }
+});
+
+$("#annotate").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  clearError();
+  const flags = $("#flags").value.split(",").map((s) => s.trim()).filter(Boolean);
+  const btn = $("#save");
+  btn.disabled = true;
+  try {
+    const out = await api(`/episodes/${id}`, { method: "PATCH", json: { flags, notes: $("#notes").value } });
+    episode.flags = out.flags; episode.notes = out.notes;
+    renderAnnotations();
+    showNotice("Flags and notes saved.");
+  } catch (err) {
+    showError(err);
+  } finally {
+    btn.disabled = false;
+  }
+});
+
+$("#open-viewer").addEventListener("click", async () => {
+  clearError();
+  // Open the tab now, while the click still counts as a user gesture (popup blockers), and point it at
+  // the viewer once the server has answered; close it again if the server refuses.
+  const tab = window.open("", "_blank");
+  if (tab) {
+    tab.opener = null;
+    tab.document.title = "Opening the replay viewer…";
+    tab.document.body.textContent = "Opening the replay viewer…";
+  }
+  try {
+    const model = $("#td-model").value;
+    const link = await api("/viewer/link", { query: { episode_id: id, model_id: model || null } });
+    if (!link || !link.url) throw new Error("the server gave no viewer address");
+    const url = new URL(link.url, location.href).href; // the API may answer a path on this server
+    if (tab) tab.location.href = url; else window.open(url, "_blank", "noopener");
+  } catch (err) {
+    if (tab) tab.close();
+    showError(err);
+  }
+});
+
+try {
+  await loadTdModels().catch((err) => showError(err)); // the page works without TD errors
+  await loadEpisode();
+  renderAnnotations();
+  $("#back").href = "episodes.html";
+  seek(Number(param("t")) || 0);
+} catch (err) {
+  showError(err, { retry: () => location.reload() });
+}
+pageReady();

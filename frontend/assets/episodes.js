@@ -1,0 +1,150 @@
+// episodes.html: sessions and a filtered, paged episode list (GET /sessions, GET /episodes).
+import {
+  api, clear, el, fmtDate, fmtInt, fmtNum, formValues, param, renderNav, requireSignIn, setParams, showError, clearError,
+  enterSubmits,
+  pageReady,
+} from "./common.js";
+
+renderNav("episodes");
+await requireSignIn();
+
+const FILTERS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag", "kind", "session_id"];
+const form = document.getElementById("filters");
+enterSubmits(form);
+const state = { offset: Number(param("offset")) || 0, limit: Number(param("limit")) || 20 };
+let operators = new Map(); // id -> anon_id
+let sessions = [];
+
+function current() {
+  const v = formValues(form);
+  const f = {};
+  for (const k of FILTERS) if (v[k] !== undefined) f[k] = v[k];
+  return f;
+}
+
+function fillForm() {
+  for (const k of FILTERS) {
+    const input = form.elements[k];
+    const v = param(k);
+    if (input && v !== null) input.value = v;
+  }
+  form.elements.limit.value = String(state.limit);
+}
+
+async function loadChoices() {
+  const [ops, phantoms] = await Promise.all([api("/operators"), api("/phantoms")]);
+  operators = new Map(ops.map((o) => [o.id, o.anon_id]));
+  const opSel = form.elements.operator;
+  for (const o of ops) opSel.append(el("option", { value: o.anon_id }, o.display_name ? `${o.anon_id} (${o.display_name})` : o.anon_id));
+  const phSel = form.elements.phantom;
+  for (const p of phantoms) phSel.append(el("option", { value: p.id }, p.id));
+}
+
+function sessionMatches(s, f) {
+  if (f.operator && s.operator.anon_id !== f.operator) return false;
+  if (f.phantom && s.phantom_id !== f.phantom) return false;
+  if (f.kind && f.kind !== "all" && s.kind !== f.kind) return false;
+  if (f.date_from && s.date < f.date_from) return false;
+  if (f.date_to && s.date > f.date_to) return false;
+  return true;
+}
+
+function renderSessions() {
+  const f = current();
+  const body = document.querySelector("#sessions tbody");
+  const shown = sessions.filter((s) => sessionMatches(s, f));
+  clear(body, shown.length ? shown.map((s) => {
+    const on = String(s.id) === f.session_id;
+    return el("tr", { class: on ? "selected" : null, dataset: { sessionId: s.id } },
+      el("td", {}, el("button", { type: "button", class: "link", "aria-pressed": on ? "true" : "false",
+        title: on ? "Show all sessions again" : `Show only the episodes of session ${s.id}`,
+        on: { click: () => pickSession(on ? "" : String(s.id)) } }, `#${s.id}`)),
+      el("td", {}, s.operator.anon_id),
+      el("td", {}, s.phantom_id),
+      el("td", { class: "nowrap" }, fmtDate(s.date)),
+      el("td", { class: "num" }, s.episode_ids.length));
+  }) : el("tr", {}, el("td", { colspan: 5, class: "empty-state" }, "No sessions match.")));
+  const label = document.getElementById("session-filter");
+  clear(label, f.session_id ? ["Only session ", f.session_id, " — ",
+    el("button", { type: "button", class: "link", on: { click: () => pickSession("") } }, "show all sessions")] : []);
+}
+
+function pickSession(id) {
+  form.elements.session_id.value = id;
+  state.offset = 0;
+  refresh();
+}
+
+async function loadEpisodes() {
+  const f = current();
+  const page = await api("/episodes", { query: { ...f, limit: state.limit, offset: state.offset } });
+  if (page.items.length === 0 && page.total > 0 && state.offset > 0) { // the filter shrank below this page
+    state.offset = 0;
+    return loadEpisodes();
+  }
+  const body = document.querySelector("#episodes tbody");
+  clear(body, page.items.length ? page.items.map((e) => el("tr", { dataset: { episodeId: e.id, operator: operators.get(e.operator_id) ?? "" } },
+    el("td", {}, el("a", { href: `episode.html?id=${e.id}` }, e.id)),
+    el("td", {}, el("a", { href: `episode.html?id=${e.id}` }, e.name)),
+    el("td", { class: "operator" }, operators.get(e.operator_id) ?? `#${e.operator_id}`),
+    el("td", {}, e.phantom_id),
+    el("td", { class: "nowrap" }, fmtDate(e.date)),
+    el("td", {}, el("span", { class: `pill ${e.outcome}` }, e.outcome)),
+    el("td", { class: "num" }, fmtInt(e.length)),
+    el("td", { class: "num" }, fmtNum(e.episode_reward, 1)),
+    el("td", { class: "num" }, fmtInt(e.backward_steps)),
+    el("td", { class: "num" }, `${e.high_speed_rotations} / ${e.low_speed_rotations}`),
+    el("td", {}, e.flags.map((fl) => el("span", { class: "flag" }, fl))),
+  )) : el("tr", {}, el("td", { colspan: 11, class: "empty-state" }, "No episodes match these filters.")));
+
+  const total = document.getElementById("episode-total");
+  total.dataset.total = String(page.total);
+  total.textContent = `— ${page.total} ${page.total === 1 ? "episode matches" : "episodes match"}`;
+  const from = page.total ? page.offset + 1 : 0, to = page.offset + page.items.length;
+  document.getElementById("page-label").textContent = `${from}–${to} of ${page.total}`;
+  document.getElementById("prev").disabled = page.offset <= 0;
+  document.getElementById("next").disabled = to >= page.total;
+  document.getElementById("episode-summary").textContent = `${page.total} episode${page.total === 1 ? "" : "s"}`;
+  const flags = new Set(page.items.flatMap((e) => e.flags));
+  const dl = document.getElementById("known-flags");
+  for (const o of dl.options) flags.add(o.value);
+  clear(dl, [...flags].sort().map((fl) => el("option", { value: fl })));
+}
+
+async function refresh() {
+  clearError();
+  setParams({ ...current(), limit: state.limit === 20 ? null : state.limit, offset: state.offset || null });
+  renderSessions();
+  try {
+    await loadEpisodes();
+  } catch (err) {
+    showError(err, { retry: refresh });
+  }
+}
+
+form.addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  state.limit = Number(form.elements.limit.value) || 20;
+  state.offset = 0;
+  refresh();
+});
+form.addEventListener("reset", () => {
+  setTimeout(() => { // after the browser has reset the fields
+    form.elements.session_id.value = "";
+    form.elements.kind.value = "demonstration";
+    state.offset = 0;
+    state.limit = 20;
+    refresh();
+  });
+});
+document.getElementById("prev").addEventListener("click", () => { state.offset = Math.max(0, state.offset - state.limit); refresh(); });
+document.getElementById("next").addEventListener("click", () => { state.offset += state.limit; refresh(); });
+
+try {
+  await loadChoices();
+  fillForm();
+  sessions = await api("/sessions", { query: { limit: 1000 } });
+} catch (err) {
+  showError(err);
+}
+refresh().finally(pageReady);

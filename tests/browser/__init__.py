@@ -1,0 +1,1 @@
+"""Browser tests of the pages in ``frontend/`` (Playwright driving Debian's chromium)."""

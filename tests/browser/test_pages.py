@@ -1,0 +1,327 @@
+"""The pages in a real browser against a real server (``live_server``): sign-in, the episode list and its
+filters, the episode review page, the operators table, datasets, a real ``smoke`` training job followed to
+its end, deploying its model, and failing requests shown as the server's readable message.
+
+Each test also saves a screenshot of its page (``shot``); they are the README's screenshots.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+import uuid
+from collections.abc import Iterator
+
+import pytest
+from playwright.sync_api import Page, expect
+
+JOB_TIMEOUT_MS = 240_000  # the real smoke preset trains, evaluates and scores TD errors in well under a minute
+
+
+@pytest.fixture(autouse=True)
+def no_script_errors(page: Page) -> Iterator[None]:
+    """Every test also fails when a page script threw (an uncaught exception or rejection)."""
+    yield
+    thrown = [e for e in page.casog_errors if e.startswith("page error")]
+    assert not thrown, thrown
+
+
+def api_json(live_server, method: str, path: str, **kw):  # noqa: ANN001, ANN201
+    r = live_server.api(method, path, **kw)
+    assert r.status_code < 400, r.text
+    return r.json()
+
+
+def error_message(live_server, method: str, path: str, **kw) -> str:  # noqa: ANN001
+    r = live_server.api(method, path, **kw)
+    assert r.status_code >= 400, r.text
+    return r.json()["error"]["message"]
+
+
+def goto(page: Page, url: str) -> None:
+    """Open a page and wait until its script has attached its handlers and loaded its first data."""
+    page.goto(url)
+    page.locator("html[data-ready=true]").wait_for(state="attached")
+
+
+def banner(page: Page):  # noqa: ANN201
+    return page.get_by_role("alert")
+
+
+# ----------------------------------------------------------------------------- sign-in
+def test_sign_in_shows_name_and_scopes_and_a_bad_token_is_refused(page: Page, live_server, shot) -> None:  # noqa: ANN001
+    goto(page, "/ui/signin.html")
+    page.get_by_label("API token").fill("casog_not-a-real-token")
+    page.get_by_label("API token").press("Enter")  # the form submits on Enter
+    expected = error_message(live_server, "GET", "/auth/whoami", headers={"Authorization": "Bearer casog_nope"})
+    expect(banner(page)).to_contain_text(expected)
+    expect(page.locator("#result")).to_be_hidden()
+    assert page.evaluate("sessionStorage.getItem('casog.token')") is None
+
+    page.get_by_label("API token").fill(live_server.token)
+    page.get_by_role("button", name="Sign in").click()
+    expect(page.locator("#who-name")).to_have_text("admin")
+    expect(page.locator("#who-scopes")).to_contain_text("admin")
+    expect(banner(page)).to_have_count(0)
+    expect(page.locator(".nav-user")).to_contain_text("admin")
+    shot(page, "signin")
+    page.get_by_role("link", name="Continue").click()
+    expect(page).to_have_url(re.compile(r"/ui/episodes\.html"))
+
+
+def test_a_page_without_a_token_sends_to_sign_in_and_back(page: Page, live_server) -> None:  # noqa: ANN001
+    goto(page, "/ui/operators.html")
+    expect(page).to_have_url(re.compile(r"/ui/signin\.html\?next=operators\.html"))
+    page.get_by_label("API token").fill(live_server.token)
+    page.get_by_label("API token").press("Enter")
+    page.get_by_role("link", name="Continue").click()
+    expect(page).to_have_url(re.compile(r"/ui/operators\.html"))
+    expect(page.locator("#stats tbody tr")).to_have_count(5)
+
+
+# ----------------------------------------------------------------------------- episodes
+def test_filter_episodes_by_operator_and_page_through(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+    page = signed_in_page
+    goto(page, "/ui/episodes.html")
+    everything = api_json(live_server, "GET", "/episodes", params={"limit": 1})["total"]
+    expect(page.locator("#episode-total")).to_have_attribute("data-total", str(everything))
+    expect(page.locator("#episodes tbody tr")).to_have_count(min(everything, 20))
+    expect(page.locator("#sessions tbody tr")).to_have_count(len(api_json(live_server, "GET", "/sessions")))
+    shot(page, "episodes")
+
+    page.get_by_role("button", name="Next →").click()
+    expect(page.locator("#page-label")).to_have_text(f"21–{min(40, everything)} of {everything}")
+
+    page.get_by_label("Operator").select_option("V3")
+    page.get_by_role("button", name="Apply filters").click()
+    v3 = api_json(live_server, "GET", "/episodes", params={"operator": "V3", "limit": 1000})
+    assert 0 < v3["total"] < everything
+    expect(page.locator("#episode-total")).to_have_attribute("data-total", str(v3["total"]))
+    rows = page.locator("#episodes tbody tr")
+    expect(rows).to_have_count(v3["total"])
+    assert set(rows.locator("td.operator").all_inner_texts()) == {"V3"}
+    assert [int(x) for x in rows.evaluate_all("rs => rs.map(r => r.dataset.episodeId)")] == [e["id"] for e in v3["items"]]
+    expect(page.locator("#sessions tbody tr")).to_have_count(1)  # the sessions follow the operator filter
+    assert "operator=V3" in page.url  # the filter is in the address, to share or reload
+
+    page.get_by_label("Outcome").select_option("torque")
+    page.get_by_label("Outcome").press("Enter")
+    none = api_json(live_server, "GET", "/episodes", params={"operator": "V3", "outcome": "torque"})["total"]
+    expect(page.locator("#episode-total")).to_have_attribute("data-total", str(none))
+
+
+def test_episode_page_scrubs_frames_and_saves_flags(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+    page = signed_in_page
+    ep = api_json(live_server, "GET", "/episodes", params={"operator": "V5", "limit": 1})["items"][0]
+    goto(page, f"/ui/episode.html?id={ep['id']}")
+    expect(page.locator("#title")).to_contain_text(ep["name"])
+    frame, label = page.locator("#frame"), page.locator("#step-label")
+    expect(frame).to_have_attribute("data-t", "0")
+    expect(label).to_have_text(f"t = 0 of {ep['length']}")
+    first_src = frame.get_attribute("src")
+    assert first_src and first_src.startswith("blob:")
+    expect(page.locator("#charts svg.chart")).to_have_count(4)  # action, reward, torque, TD error
+    expect(page.locator('[data-chart="reward"] path[data-series="reward"]')).to_have_attribute("d", re.compile(r"^M.*L"))
+
+    page.locator("#title").click()  # focus on the page, not in a field: ← / → move the step
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("ArrowRight")
+    expect(label).to_have_text(f"t = 2 of {ep['length']}")
+    expect(frame).to_have_attribute("data-t", "2")
+    assert frame.get_attribute("src") != first_src
+    page.keyboard.press("ArrowLeft")
+    expect(frame).to_have_attribute("data-t", "1")
+    page.get_by_label("Step t").focus()
+    page.keyboard.press("End")
+    expect(frame).to_have_attribute("data-t", str(ep["length"]))
+    page.get_by_role("button", name="Previous step").click()
+    expect(label).to_have_text(f"t = {ep['length'] - 1} of {ep['length']}")
+    step = api_json(live_server, "GET", f"/episodes/{ep['id']}")["steps"][ep["length"] - 1]
+    expect(page.locator("#step-details")).to_contain_text(step["action_name"])
+
+    page.get_by_label("Vessel mask").check()
+    expect(frame).to_have_attribute("data-t", "mask")
+    page.get_by_label("Observation").check()
+    expect(frame).to_have_attribute("data-t", str(ep["length"] - 1))
+
+    page.get_by_label("Flags (comma-separated)").fill("needs-review, wire-slipped")
+    page.get_by_role("textbox", name="Notes").fill("checked in the browser test")
+    page.get_by_role("button", name="Save flags and notes").click()
+    expect(page.get_by_role("status")).to_contain_text("saved")
+    saved = api_json(live_server, "GET", f"/episodes/{ep['id']}")
+    assert saved["flags"] == ["needs-review", "wire-slipped"] and saved["notes"] == "checked in the browser test"
+    expect(page.locator("#flag-chips .flag")).to_have_count(2)
+
+    goto(page, "/ui/episodes.html?flag=needs-review")  # the flag filter finds it
+    expect(page.locator("#episodes tbody tr")).to_have_count(1)
+    expect(page.locator("#episodes tbody tr")).to_have_attribute("data-episode-id", str(ep["id"]))
+
+
+def test_replay_viewer_button_opens_the_link_or_shows_why_not(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
+    page = signed_in_page
+    ep = api_json(live_server, "GET", "/episodes", params={"limit": 1})["items"][0]
+    asked: list[str] = []
+
+    def refuse(route) -> None:  # noqa: ANN001
+        asked.append(route.request.url)
+        route.fulfill(status=503, content_type="application/json",
+                      body=json.dumps({"error": {"code": "unavailable", "message": "the replay viewer is not running"}}))
+
+    page.route("**/api/v1/viewer/link*", refuse)
+    goto(page, f"/ui/episode.html?id={ep['id']}")
+    expect(page.locator("#frame")).to_have_attribute("data-t", "0")
+    page.get_by_role("button", name=re.compile("Open in replay viewer")).click()
+    expect(banner(page)).to_contain_text("the replay viewer is not running")
+    assert f"episode_id={ep['id']}" in asked[0]
+    deadline = time.monotonic() + 10
+    while len(page.context.pages) > 1 and time.monotonic() < deadline:  # the tab opened for it is closed again
+        page.wait_for_timeout(100)
+    assert len(page.context.pages) == 1
+
+    page.unroute("**/api/v1/viewer/link*")
+    page.route("**/api/v1/viewer/link*", lambda route: route.fulfill(
+        status=200, content_type="application/json", body=json.dumps({"url": "/healthz?viewer=1"})))
+    with page.context.expect_page() as new_tab:
+        page.get_by_role("button", name=re.compile("Open in replay viewer")).click()
+    tab = new_tab.value
+    tab.wait_for_url(re.compile(r"/healthz\?viewer=1$"))
+    expect(banner(page)).to_have_count(0)
+
+
+def test_operators_table_matches_the_api(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+    page = signed_in_page
+    goto(page, "/ui/operators.html")
+    stats = api_json(live_server, "GET", "/operators/stats")
+    heads = page.locator("#stats thead th")
+    expect(heads).to_have_count(1 + len(stats["operators"]) + 1)
+    assert heads.all_inner_texts()[1:] == [o["operator"] for o in stats["operators"]] + ["Mean"]
+    success = page.locator('#stats tr[data-row="success"] td')
+    assert success.all_inner_texts() == [f"{o['successes']}/{o['episodes']}" for o in stats["operators"]] + [
+        f"{stats['overall']['successes']}/{stats['overall']['episodes']}"]
+    reward = page.locator('#stats tr[data-row="reward"] td').all_inner_texts()
+    assert reward[0] == f"{stats['operators'][0]['mean_episode_reward']:.2f}"
+    shot(page, "operators")
+
+
+# ----------------------------------------------------------------------------- datasets
+def test_compose_a_dataset_from_a_filter_and_delete_it(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+    page = signed_in_page
+    goto(page, "/ui/datasets.html")
+    everything = api_json(live_server, "GET", "/episodes", params={"limit": 1})["total"]
+    expect(page.locator("#match-count")).to_have_attribute("data-count", str(everything))
+    page.get_by_label("Operator").select_option("V2")
+    v2 = api_json(live_server, "GET", "/episodes", params={"operator": "V2", "limit": 1})["total"]
+    expect(page.locator("#match-count")).to_have_attribute("data-count", str(v2))  # shown before creating
+
+    name = f"v2-only-{uuid.uuid4().hex[:6]}"
+    page.get_by_label("Name").fill(name)
+    page.get_by_label("Description (optional)").fill("the second volunteer")
+    page.get_by_label("Name").press("Enter")
+    row = page.locator(f'#datasets tbody tr[data-name="{name}"]')
+    expect(row).to_be_visible()
+    expect(row.locator("td").nth(3)).to_have_text(str(v2))
+    expect(row).to_contain_text("editable")
+    [ds] = [d for d in api_json(live_server, "GET", "/datasets") if d["name"] == name]
+    assert ds["n_episodes"] == v2 and ds["filter"]["operator"] == "V2" and ds["frozen_at"] is None
+    shot(page, "datasets")
+
+    page.once("dialog", lambda d: d.accept())
+    row.get_by_role("button", name=f"Delete dataset {name}").click()
+    expect(row).to_have_count(0)
+    assert live_server.api("GET", f"/datasets/{ds['id']}").status_code == 404
+
+
+def test_failing_requests_show_the_servers_message(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
+    page = signed_in_page
+    goto(page, "/ui/datasets.html")
+    expect(page.locator("#match-count")).to_have_attribute("data-count", re.compile(r"\d+"))
+    page.get_by_role("button", name="Create dataset").click()  # no name
+    expected = error_message(live_server, "POST", "/datasets", json={"name": ""})
+    expect(banner(page)).to_contain_text(expected)
+    expect(banner(page)).to_contain_text("field name")
+    page.get_by_role("button", name="Dismiss the error").click()
+    expect(banner(page)).to_have_count(0)
+
+    goto(page, "/ui/jobs.html")
+    page.locator("#j-dataset").evaluate("s => s.add(new Option('a dataset that is gone', '987654'))")
+    page.get_by_label("Dataset").select_option("987654")
+    page.get_by_role("button", name="Start job").click()
+    expected = error_message(live_server, "POST", "/jobs", json={"dataset_id": 987654})
+    expect(banner(page)).to_contain_text(expected)
+
+    page.get_by_label("Overrides (JSON, optional)").fill("{not json")
+    page.get_by_role("button", name="Start job").click()
+    expect(banner(page)).to_contain_text("Overrides must be a JSON object")
+
+
+# ----------------------------------------------------------------------------- jobs → models → deploy
+def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+    page = signed_in_page
+    name = f"smoke-{uuid.uuid4().hex[:6]}"
+    ds = api_json(live_server, "POST", "/datasets", json={"name": name, "filter": {"operator": "V1"}})
+
+    goto(page, f"/ui/jobs.html?dataset_id={ds['id']}")
+    expect(page.get_by_label("Dataset")).to_have_value(str(ds["id"]))
+    page.get_by_label("Algorithm").select_option("casog")
+    page.get_by_label("Preset").select_option("smoke")
+    page.get_by_label("Seed").fill("3")
+    page.get_by_role("button", name="Start job").click()
+    expect(page.get_by_role("status")).to_contain_text("queued")
+    [job] = [j for j in api_json(live_server, "GET", "/jobs")["items"] if j["dataset_id"] == ds["id"]]
+    assert (job["algorithm"], job["preset"], job["seed"]) == ("casog", "smoke", 3)
+    expect(page.locator("#detail-h")).to_contain_text(f"Job #{job['id']}")
+
+    # The page follows the job by itself (polling): no reload from here on.
+    expect(page.locator("#detail-status [data-status]")).to_have_attribute("data-status", "succeeded",
+                                                                            timeout=JOB_TIMEOUT_MS)
+    expect(page.locator(f'#jobs tr[data-job-id="{job["id"]}"]')).to_have_attribute("data-status", "succeeded")
+    expect(page.locator("#loss-chart path[data-series]").first).to_have_attribute("d", re.compile(r"^M.*L"))
+    expect(page.locator('#td-chart path[data-series="td_train"]')).to_have_attribute("d", re.compile(r"^M"))
+    expect(page.locator("#poll-state")).to_have_text("")  # nothing live any more: polling stopped
+    job = api_json(live_server, "GET", f"/jobs/{job['id']}")
+    assert job["status"] == "succeeded" and job["model_id"] is not None, job
+    shot(page, "jobs")
+
+    page.get_by_role("link", name=re.compile(f"model {job['model_id']} \\(deploy")).click()
+    expect(page).to_have_url(re.compile(r"/ui/models\.html"))
+    row = page.locator(f"#model-{job['model_id']}")
+    expect(row).to_contain_text(ds["name"])
+    model = api_json(live_server, "GET", f"/models/{job['model_id']}")
+    [ev] = model["evaluations"]
+    expect(row.locator("td").nth(1)).to_have_text(f"{100 * ev['success_rate']:.2f} %")
+    expect(row.locator("td").nth(4)).to_have_text(f"{ev['episode_reward_mean']:.2f}")
+    row.get_by_role("button", name=re.compile("Deploy")).click()
+    expect(row).to_have_attribute("data-deployed", "true", timeout=60_000)
+    expect(row.locator(".pill.deployed")).to_have_text("deployed")
+    expect(page.locator("#serving")).to_have_text(f"{model['name']}:v{model['version']}")
+    assert api_json(live_server, "GET", "/deployments/current")["model_id"] == job["model_id"]
+    expect(page.locator('#models tr[data-deployed="true"]')).to_have_count(1)
+    shot(page, "models")
+
+    # The model's TD errors on the dataset's episodes show on the episode page.
+    ep_id = ds["episode_ids"][0]
+    goto(page, f"/ui/episode.html?id={ep_id}")
+    expect(page.get_by_label("TD error of")).to_have_value(str(job["model_id"]))
+    expect(page.locator('[data-chart="td"] path[data-series="TD error"]')).to_have_attribute("d", re.compile(r"^M.*L"))
+    page.locator("#title").click()
+    for _ in range(5):
+        page.keyboard.press("ArrowRight")
+    expect(page.locator("#frame")).to_have_attribute("data-t", "5")
+    shot(page, "episode")
+
+
+def test_cancel_a_running_job(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
+    page = signed_in_page
+    ds = api_json(live_server, "POST", "/datasets", json={"name": f"cancel-{uuid.uuid4().hex[:6]}",
+                                                           "filter": {"operator": "V4"}})
+    goto(page, f"/ui/jobs.html?dataset_id={ds['id']}")
+    page.get_by_label("Preset").select_option("cpu")  # long enough to be still running when canceled
+    page.get_by_label("Preset").press("Enter")  # Enter in a select submits the form too
+    expect(page.get_by_role("status")).to_contain_text("queued")
+    [job] = [j for j in api_json(live_server, "GET", "/jobs")["items"] if j["dataset_id"] == ds["id"]]
+    row = page.locator(f'#jobs tr[data-job-id="{job["id"]}"]')
+    row.get_by_role("button", name=f"Cancel job {job['id']}").click()
+    expect(row).to_have_attribute("data-status", "canceled", timeout=60_000)
+    expect(row.get_by_role("button", name=f"Cancel job {job['id']}")).to_have_count(0)
+    assert api_json(live_server, "GET", f"/jobs/{job['id']}")["status"] == "canceled"
