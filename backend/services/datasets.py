@@ -69,15 +69,23 @@ def list_all(db: Session) -> list[models.Dataset]:
 
 
 def freeze(db: Session, ds: models.Dataset) -> None:
-    """Mark as frozen (episodes can no longer change); called when a job is queued on it."""
+    """Mark as frozen (its episodes and the dataset itself can no longer change or go); done when a job is
+    queued on it, or by hand (``freeze_now``) to fix a dataset before training. Idempotent."""
     if ds.frozen_at is None:
         ds.frozen_at = models.utcnow()
+
+
+def freeze_now(db: Session, dataset_id: int) -> models.Dataset:
+    ds = get(db, dataset_id)
+    freeze(db, ds)
+    db.commit()
+    return ds
 
 
 def delete(db: Session, dataset_id: int) -> None:
     ds = get(db, dataset_id)
     if ds.frozen_at is not None:
-        raise Conflict(f"dataset {dataset_id} is frozen (a training job used it)")
+        raise Conflict(f"dataset {dataset_id} is frozen (since {ds.frozen_at:%Y-%m-%d %H:%M} UTC): it stays")
     db.delete(ds)
     db.commit()
 

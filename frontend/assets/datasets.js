@@ -83,6 +83,18 @@ async function remove(ds) {
   }
 }
 
+async function freeze(ds) {
+  if (!confirm(`Freeze dataset “${ds.name}”? Its ${ds.n_episodes} episodes are then fixed and it can no longer be deleted.`)) return;
+  clearError();
+  try {
+    await api(`/datasets/${ds.id}/freeze`, { method: "POST" });
+    showNotice(`Dataset “${ds.name}” frozen.`);
+    await loadList();
+  } catch (err) {
+    showError(err);
+  }
+}
+
 async function loadList() {
   const list = await api("/datasets");
   const body = document.querySelector("#datasets tbody");
@@ -97,11 +109,13 @@ async function loadList() {
       el("td", { class: "small" }, describe(ds.filter)),
       el("td", { class: "nowrap" }, fmtDateTime(ds.created_at)),
       el("td", {}, ds.frozen_at
-        ? el("span", { class: "pill info", title: `used by a job since ${fmtDateTime(ds.frozen_at)}` }, "frozen")
+        ? el("span", { class: "pill info", title: `frozen since ${fmtDateTime(ds.frozen_at)}` }, "frozen")
         : el("span", { class: "pill" }, "editable")),
       el("td", { class: "row nowrap" },
         el("a", { class: "button", href: `jobs.html?dataset_id=${ds.id}` }, "Train…"),
         exportBtn,
+        ds.frozen_at ? null : el("button", { type: "button", "aria-label": `Freeze dataset ${ds.name}`,
+          on: { click: () => freeze(ds) } }, "Freeze"),
         ds.frozen_at ? null : el("button", { type: "button", class: "danger", "aria-label": `Delete dataset ${ds.name}`,
           on: { click: () => remove(ds) } }, "Delete")),
     );

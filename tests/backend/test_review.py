@@ -87,3 +87,16 @@ def test_dataset_from_filter_and_export(client, seeded) -> None:  # noqa: ANN001
         loaded = load_dataset(tmp)  # the library's own loader accepts the export
     assert len(loaded) == 2 and set(loaded.phantoms) == {"default"}
     assert sorted(e.length for e in loaded.episodes) == [4, 5]
+
+
+def test_freeze_a_dataset_by_hand(client, seeded) -> None:  # noqa: ANN001
+    a_ids, _ = seeded
+    ds = client.post("/api/v1/datasets", json={"name": "to-freeze", "filter": {"operator": "A"}}).json()
+    r = client.post(f"/api/v1/datasets/{ds['id']}/freeze")
+    assert r.status_code == 200 and r.json()["frozen_at"] is not None, r.text
+    first = r.json()["frozen_at"]
+    assert client.post(f"/api/v1/datasets/{ds['id']}/freeze").json()["frozen_at"] == first  # idempotent
+    r = client.delete(f"/api/v1/datasets/{ds['id']}")
+    assert r.status_code == 409 and "frozen" in r.json()["error"]["message"]
+    assert client.get(f"/api/v1/datasets/{ds['id']}").json()["episode_ids"] == a_ids
+    assert client.post("/api/v1/datasets/999999/freeze").status_code == 404

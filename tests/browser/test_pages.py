@@ -205,7 +205,7 @@ def test_operators_table_matches_the_api(signed_in_page: Page, live_server, shot
 
 
 # ----------------------------------------------------------------------------- datasets
-def test_compose_a_dataset_from_a_filter_and_delete_it(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_compose_a_dataset_from_a_filter_delete_and_freeze(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
     page = signed_in_page
     goto(page, "/ui/datasets.html")
     everything = api_json(live_server, "GET", "/episodes", params={"limit": 1})["total"]
@@ -230,6 +230,18 @@ def test_compose_a_dataset_from_a_filter_and_delete_it(signed_in_page: Page, liv
     row.get_by_role("button", name=f"Delete dataset {name}").click()
     expect(row).to_have_count(0)
     assert live_server.api("GET", f"/datasets/{ds['id']}").status_code == 404
+
+    # freeze one by hand: it is marked frozen and can no longer be deleted
+    frozen = f"frozen-{uuid.uuid4().hex[:6]}"
+    page.get_by_label("Name").fill(frozen)
+    page.get_by_label("Name").press("Enter")
+    row = page.locator(f'#datasets tbody tr[data-name="{frozen}"]')
+    page.once("dialog", lambda d: d.accept())
+    row.get_by_role("button", name=f"Freeze dataset {frozen}").click()
+    expect(row).to_contain_text("frozen")
+    expect(row.get_by_role("button", name=f"Delete dataset {frozen}")).to_have_count(0)
+    [ds] = [d for d in api_json(live_server, "GET", "/datasets") if d["name"] == frozen]
+    assert ds["frozen_at"] is not None
 
 
 def test_failing_requests_show_the_servers_message(signed_in_page: Page, live_server) -> None:  # noqa: ANN001

@@ -37,6 +37,12 @@ def get_dataset(db: SessionDep, dataset_id: int) -> DatasetPublic:
     return public(db, datasets.get(db, dataset_id))
 
 
+@router.post("/{dataset_id}/freeze", dependencies=[TRAIN], response_model=DatasetPublic)
+def freeze_dataset(db: SessionDep, dataset_id: int) -> DatasetPublic:
+    """Freeze the dataset now (a job queued on it freezes it too): it can no longer be deleted."""
+    return public(db, datasets.freeze_now(db, dataset_id))
+
+
 @router.delete("/{dataset_id}", dependencies=[TRAIN], status_code=204, responses={409: {"model": ErrorBody}})
 def delete_dataset(db: SessionDep, dataset_id: int) -> Response:
     """Delete a dataset that no job has used."""
