@@ -310,6 +310,8 @@ class Session:
 
     def _set_plot_data(self) -> None:
         for key, arrays in self._plot_data().items():
+            # an explicit x range: viser's chart keeps the placeholder's 0..1 when data come after it mounted
+            self.plots[key].scales = {"x": {"time": False, "range": (0.0, float(max(self.last, 1)))}}
             self.plots[key].series = self._plot_series(key, 0)
             self.plots[key].data = arrays
 

@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass
 from urllib.parse import urlencode, urlsplit
 
-from fastapi import APIRouter, Request, WebSocket
+from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
@@ -308,5 +308,5 @@ async def viewer_socket(websocket: WebSocket, path: str = "") -> None:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         await upstream.close()
-        with contextlib.suppress(RuntimeError):
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect):  # the browser may be gone already
             await websocket.close()

@@ -1,10 +1,10 @@
 """Fixtures for the browser tests: a real server, a real browser, screenshots.
 
-Reuse them from any module under ``tests/browser/`` (they are session-scoped where that is what makes the
+Reuse them from any module under ``tests/browser/`` (they are package-scoped — one server and one browser for all of tests/browser/ — where that makes the
 suite fast; a test must not assume a pristine server beyond the seeded demonstrations — name what it creates
 uniquely and look it up by that name).
 
-``live_server`` (session)
+``live_server`` (package)
     A real uvicorn server in a background thread on a free ``127.0.0.1`` port, built by
     ``backend.app.create_app``: SQLite database and data folder in a temporary directory,
     ``CASOG_REQUIRE_AUTH=true`` with a random admin token, the embedded queue consumer ON with the REAL
@@ -16,7 +16,7 @@ uniquely and look it up by that name).
     ``.runtime`` (the :class:`backend.runtime.Runtime` the server runs on, for direct database looks),
     ``.settings`` and ``.api(method, path, **httpx_kwargs)`` → ``httpx.Response`` (``/api/v1`` prefixed,
     admin token sent).
-``browser`` (session)
+``browser`` (package)
     A Playwright chromium :class:`~playwright.sync_api.Browser` (``/usr/bin/chromium``; nothing is
     downloaded).
 ``page`` (function)
@@ -84,7 +84,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     import uvicorn
 
@@ -125,7 +125,7 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         rt.close()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")  # ended with this package: Playwright's sync API holds an event loop
 def browser() -> Iterator:
     from playwright.sync_api import sync_playwright
 
