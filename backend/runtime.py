@@ -50,6 +50,13 @@ class Runtime:
 
         return PolicyServer(self)
 
+    @cached_property
+    def step_cache(self):  # -> backend.services.policy_sessions.StepCache
+        """o_{t-1}, a_{t-1} of the policy sessions this process answered last (validated against the database)."""
+        from backend.services.policy_sessions import StepCache
+
+        return StepCache()
+
     def blob_referenced(self, key: str) -> bool:
         with self.sessions() as db:
             return models.blob_referenced(db, key)

@@ -1,13 +1,19 @@
 """Policy endpoint latency over real HTTP: prints figures, asserts nothing.
 
-    .venv/bin/python bench/policy.py [--requests 300] [--clients 1,8] [--threads 1]
+    .venv/bin/python bench/policy.py [--requests 300] [--clients 1,8] [--threads 1] [--rounds 5]
 
 A CASOG model with the full 140×140 network (``smoke`` preset, ``net.downsample=1``, ``net.hidden=256``)
 is trained for a few steps on the default synthetic dataset, registered and deployed on a service
 started with uvicorn on a free port (SQLite, as ``casog serve``). Then, per number of concurrent clients
 (each its own delivery and keep-alive connection, sending packed masks as a bridge does): p50/p99
 latency seen by the client, requests/s, and the server's own ``server_ms``/``inference_ms``; one client
-also with a PNG camera frame. Beside it: in-process ``policy.act`` for the same network.
+also with a PNG camera frame. Beside it: in-process ``policy.act`` for the same network (a hot loop).
+
+The one-client packed-mask run and the in-process loop alternate in ``--rounds`` rounds (each a share
+of ``--requests``), so that both see the same state of the machine: on a shared 2-core VM the speed of
+the CPU drifts by tens of percent from one minute to the next, which made a ratio of two runs minutes
+apart mean little. The last line also gives the endpoint's overhead, HTTP p50 minus the server's own
+inference p50.
 
 Targets on a 2-core CPU: p99 ≤ 25 ms with one client; HTTP p50 ≤ 2× in-process p50. The clients run
 in this process and share the CPU with the server.
@@ -97,29 +103,46 @@ def http_run(url: str, clients: int, n: int, bodies: list[dict] | None = None, p
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
-    lat = [x for v in out.values() for x in v[0]]
+    return summary(clients, [x for v in out.values() for x in v[0]], [x for v in out.values() for x in v[1]],
+                   [x for v in out.values() for x in v[2]], sum(v[3] for v in out.values()), wall)
+
+
+def summary(clients: int, lat: list[float], server_ms: list[float], inf_ms: list[float], errors: int,
+            wall: float) -> dict:
     return {"clients": clients, "n": len(lat), "p50": percentile(lat, 50), "p99": percentile(lat, 99),
-            "rps": len(lat) / wall, "server_p50": percentile([x for v in out.values() for x in v[1]], 50),
-            "inference_p50": percentile([x for v in out.values() for x in v[2]], 50),
-            "errors": sum(v[3] for v in out.values())}
+            "rps": len(lat) / wall, "server_p50": percentile(server_ms, 50), "inference_p50": percentile(inf_ms, 50),
+            "errors": errors, "raw": (lat, server_ms, inf_ms, wall)}
 
 
-def in_process(model_dir: Path, obs: list[tuple[np.ndarray, np.ndarray]], n: int) -> dict:
-    from casog.train import load_policy
+def merged(runs: list[dict]) -> dict:
+    """One client's rounds as one run."""
+    lat, server_ms, inf_ms = ([x for r in runs for x in r["raw"][k]] for k in range(3))
+    return summary(runs[0]["clients"], lat, server_ms, inf_ms, sum(r["errors"] for r in runs),
+                   sum(r["raw"][3] for r in runs))
 
-    policy = load_policy(model_dir)
-    xs = [np.stack([v, w]).astype(np.uint8) for v, w in obs]
-    prev, prev_a = xs[0], None
-    for x in xs[:10]:  # warm-up
-        policy.act(x, prev, prev_a)
-    lat = []
-    for i in range(n):
-        x = xs[i % len(xs)]
-        t0 = time.perf_counter()
-        a, _ = policy.act(x, prev, prev_a)
-        lat.append((time.perf_counter() - t0) * 1000)
-        prev, prev_a = x, a
-    return {"p50": percentile(lat, 50), "p99": percentile(lat, 99)}
+
+class InProcess:
+    """``policy.act`` in a hot loop over the same observations, with o_{t-1}, a_{t-1} carried along."""
+
+    def __init__(self, model_dir: Path, obs: list[tuple[np.ndarray, np.ndarray]]):
+        from casog.train import load_policy
+
+        self.policy = load_policy(model_dir)
+        self.xs = [np.stack([v, w]).astype(np.uint8) for v, w in obs]
+        self.prev, self.prev_a, self.i = self.xs[0], None, 0
+        self.lat: list[float] = []
+
+    def run(self, n: int, record: bool = True) -> None:
+        for _ in range(n):
+            x = self.xs[self.i % len(self.xs)]
+            t0 = time.perf_counter()
+            a, _ = self.policy.act(x, self.prev, self.prev_a)
+            if record:
+                self.lat.append((time.perf_counter() - t0) * 1000)
+            self.prev, self.prev_a, self.i = x, a, self.i + 1
+
+    def summary(self) -> dict:
+        return {"p50": percentile(self.lat, 50), "p99": percentile(self.lat, 99)}
 
 
 def main() -> None:
@@ -128,6 +151,8 @@ def main() -> None:
     p.add_argument("--clients", default="1,8", help="comma-separated numbers of concurrent clients")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for inference, server and in-process (CASOG_POLICY_THREADS; 0: torch's default)")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="alternating rounds of the one-client HTTP run and the in-process loop")
     a = p.parse_args()
 
     import torch
@@ -180,21 +205,36 @@ def main() -> None:
             print(f"\nact endpoint over HTTP ({url}, SQLite, uvicorn), {a.requests} requests per client:")
             print(f"{'body':<14}{'clients':>8}{'p50 ms':>9}{'p99 ms':>9}{'req/s':>9}{'server p50':>12}"
                   f"{'infer p50':>11}{'errors':>8}")
+            torch.set_num_threads(server_threads)  # as the server infers (CASOG_POLICY_THREADS)
+            local = InProcess(run, obs)
+            local.run(10, record=False)  # warm-up
             results = []
             for c in [int(x) for x in a.clients.split(",")]:
-                results.append(("packed masks", http_run(url, c, a.requests, bodies)))
+                if c != 1:
+                    results.append(("packed masks", http_run(url, c, a.requests, bodies)))
+                    continue
+                rounds, share = [], [a.requests // a.rounds + (k < a.requests % a.rounds) for k in range(a.rounds)]
+                for n in share:  # the same machine state for both (see the module's docstring)
+                    rounds.append(http_run(url, 1, n, bodies))
+                    local.run(n)
+                results.append(("packed masks", merged(rounds)))
             results.append(("PNG frame", http_run(url, 1, a.requests, png=png)))
             for body, res in results:
                 print(f"{body:<14}{res['clients']:>8}{res['p50']:>9.2f}{res['p99']:>9.2f}{res['rps']:>9.1f}"
                       f"{res['server_p50']:>12.2f}{res['inference_p50']:>11.2f}{res['errors']:>8}")
 
-        torch.set_num_threads(server_threads)  # as the server infers (CASOG_POLICY_THREADS)
-        local = in_process(run, obs, a.requests)
-        one = results[0][1]
-        print(f"\nin-process policy.act, same network: p50 {local['p50']:.2f} ms, p99 {local['p99']:.2f} ms "
+        if not local.lat:
+            local.run(a.requests)
+        loc = local.summary()
+        print(f"\nin-process policy.act, same network: p50 {loc['p50']:.2f} ms, p99 {loc['p99']:.2f} ms "
               f"(torch threads {torch.get_num_threads()})")
-        print(f"HTTP / in-process, one client: p50 {one['p50'] / local['p50']:.2f}x, p99 {one['p99'] / local['p99']:.2f}x"
-              f"   (targets: p99 <= 25 ms with one client; <= 2x)")
+        one = next((r for body, r in results if body == "packed masks" and r["clients"] == 1), None)
+        if one is not None:
+            print(f"HTTP / in-process, one client: p50 {one['p50'] / loc['p50']:.2f}x, p99 {one['p99'] / loc['p99']:.2f}x"
+                  f"   (targets: p99 <= 25 ms with one client; <= 2x)")
+            print(f"overhead of the endpoint, one client: HTTP p50 - server inference p50 = "
+                  f"{one['p50'] - one['inference_p50']:.2f} ms; server_ms p50 - inference p50 = "
+                  f"{one['server_p50'] - one['inference_p50']:.2f} ms")
 
 
 if __name__ == "__main__":

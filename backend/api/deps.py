@@ -18,14 +18,14 @@ from backend.services.uploads import Limits
 from backend.settings import Settings
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:  # async: no I/O, so no trip to the threadpool
     return request.app.state.runtime
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def get_settings_dep(rt: RuntimeDep) -> Settings:
+async def get_settings_dep(rt: RuntimeDep) -> Settings:
     return rt.settings
 
 

@@ -6,13 +6,15 @@ from __future__ import annotations
 import base64
 import binascii
 import io
+import threading
 import time
 import uuid
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from sqlalchemy import select, update
+from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from backend import models
@@ -90,25 +92,90 @@ def _unpacked(raw: bytes, h: int, w: int) -> np.ndarray:
     return np.unpackbits(np.frombuffer(raw, np.uint8), count=h * w).reshape(h, w).astype(bool)
 
 
+class StepCache:
+    """This process's (t, o_{t-1}, a_{t-1}) of the sessions it answered last: a bounded LRU map that saves
+    a step the SELECT of its previous step. Only a hint: an entry is used when the session row read at the
+    start of the request still says ``n_steps == t`` (steps are only added, one claim per t), so another
+    process (or request) that answered a step in between makes it a miss and the step is read from the
+    database as without a cache."""
+
+    def __init__(self, size: int = 256):
+        self.size = size
+        self._entries: OrderedDict[str, tuple[int, np.ndarray, int]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, session_id: str, t: int) -> tuple[np.ndarray, int] | None:
+        with self._lock:
+            hit = self._entries.get(session_id)
+            if hit is None or hit[0] != t:
+                return None
+            self._entries.move_to_end(session_id)
+            return hit[1], hit[2]
+
+    def put(self, session_id: str, t: int, prev_obs: np.ndarray, prev_action: int) -> None:
+        """Record that o_{t-1}, a_{t-1} were committed as step t-1 (an older entry never replaces a newer)."""
+        with self._lock:
+            cur = self._entries.get(session_id)
+            if cur is not None and cur[0] > t:
+                return
+            self._entries[session_id] = (t, prev_obs, prev_action)
+            self._entries.move_to_end(session_id)
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)
+
+    def drop(self, session_id: str) -> None:
+        with self._lock:
+            self._entries.pop(session_id, None)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+# Core statements of a step, built once (the ORM's unit of work and statement building cost more than
+# the SQL itself at 2 Hz per robot).
+_SESSIONS = models.PolicySession.__table__
+_STEPS = models.PolicyStep.__table__
+_READ_SESSION = select(_SESSIONS.c.n_steps, _SESSIONS.c.status).where(_SESSIONS.c.id == bindparam("sid"))
+_READ_STEP = select(_STEPS.c.action, _STEPS.c.height, _STEPS.c.width, _STEPS.c.vessel_packed,
+                    _STEPS.c.wire_packed).where(_STEPS.c.session_id == bindparam("sid"), _STEPS.c.t == bindparam("t"))
+_CLAIM = (update(_SESSIONS).where(_SESSIONS.c.id == bindparam("sid"), _SESSIONS.c.n_steps == bindparam("t"))
+          .values(n_steps=bindparam("next_t")))
+_RECORD = insert(_STEPS)
+
+
+def _previous(db: Session, session_id: str, t: int) -> tuple[np.ndarray, int] | None:
+    row = db.connection().execute(_READ_STEP, {"sid": session_id, "t": t - 1}).first()
+    if row is None:
+        return None
+    action, h, w, vessel, wire = row
+    return np.stack([_unpacked(vessel, h, w), _unpacked(wire, h, w)]).astype(np.uint8), action
+
+
 def act(db: Session, loaded: Loaded, session_id: str, obs: Observation, torque_threshold: float,
-        retract_action: int, started: float) -> dict:
-    """One control step: the policy's action (or a retract on a torque alarm), recorded."""
-    sess = get(db, session_id)
-    if sess.status != "open":
-        raise Conflict(f"policy session {session_id} is {sess.status}")
+        retract_action: int, started: float, cache: StepCache | None = None) -> dict:
+    """One control step: the policy's action (or a retract on a torque alarm), recorded.
+
+    The session row is read first (``n_steps`` is this step's t), the step is claimed with a
+    compare-and-set on ``n_steps`` (a concurrent request for the session loses it: 409) and recorded in
+    the same transaction, committed before the answer is returned. ``cache`` spares the read of o_{t-1},
+    a_{t-1} when this process answered step t-1 (see :class:`StepCache`)."""
+    conn = db.connection()
+    row = conn.execute(_READ_SESSION, {"sid": session_id}).first()
+    if row is None:
+        raise NotFound(f"policy session {session_id} not found")
+    t, status = row
+    if status != "open":
+        raise Conflict(f"policy session {session_id} is {status}")
     if obs.vessel.shape != loaded.shape:
         raise InvalidInput(f"observation {obs.vessel.shape} does not match the model's {loaded.shape}",
                            field="observation")
-    t = sess.n_steps
-    prev = db.scalar(select(models.PolicyStep).where(models.PolicyStep.session_id == session_id,
-                                                     models.PolicyStep.t == t - 1)) if t else None
     x = obs.stacked()
-    if prev is None:
-        prev_obs, prev_action = x, START_ACTION  # a first step: o_{t-1} = o_t, a_{t-1} = start
-    else:
-        prev_obs = np.stack([_unpacked(prev.vessel_packed, prev.height, prev.width),
-                             _unpacked(prev.wire_packed, prev.height, prev.width)]).astype(np.uint8)
-        prev_action = prev.action
+    prev = None
+    if t:
+        prev = cache.get(session_id, t) if cache is not None else None
+        if prev is None:
+            prev = _previous(db, session_id, t)
+    prev_obs, prev_action = prev if prev is not None else (x, START_ACTION)  # a first step: o_{t-1} = o_t
     t_inf = time.perf_counter()
     action, probs = check_answer(*loaded.policy.act(x, prev_obs, prev_action))
     inference_ms = (time.perf_counter() - t_inf) * 1000
@@ -118,18 +185,20 @@ def act(db: Session, loaded: Loaded, session_id: str, obs: Observation, torque_t
         action = retract_action
         reason = f"torque {obs.torque:.3f} >= threshold {torque_threshold:.3f}: retract"
     # Claim step t; a concurrent request for the same session loses and gets 409.
-    if not db.execute(update(models.PolicySession)
-                      .where(models.PolicySession.id == session_id, models.PolicySession.n_steps == t)
-                      .values(n_steps=t + 1)).rowcount:
+    if not conn.execute(_CLAIM, {"sid": session_id, "t": t, "next_t": t + 1}).rowcount:
         db.rollback()
         raise Conflict("another step of this session was answered concurrently; send steps one at a time")
     server_ms = (time.perf_counter() - started) * 1000
-    db.add(models.PolicyStep(session_id=session_id, t=t, model_id=loaded.model_id, action=action, probs=probs,
-                             torque=obs.torque, safety=safety, height=x.shape[1], width=x.shape[2],
-                             vessel_packed=_packed(obs.vessel), wire_packed=_packed(obs.wire),
-                             tip_x=obs.tip[0] if obs.tip else None, tip_y=obs.tip[1] if obs.tip else None,
-                             server_ms=server_ms))
+    conn.execute(_RECORD, {
+        "session_id": session_id, "t": t, "model_id": loaded.model_id, "action": action, "probs": probs,
+        "torque": obs.torque, "safety": safety, "height": x.shape[1], "width": x.shape[2],
+        "vessel_packed": _packed(obs.vessel), "wire_packed": _packed(obs.wire),
+        "tip_x": obs.tip[0] if obs.tip else None, "tip_y": obs.tip[1] if obs.tip else None,
+        "server_ms": server_ms, "created_at": models.utcnow()})
     db.commit()
+    if cache is not None:  # as a read of step t gives it: 0/1 masks
+        binary = obs.vessel.dtype == bool and obs.wire.dtype == bool
+        cache.put(session_id, t + 1, x if binary else (x != 0).astype(np.uint8), action)
     return {"session_id": session_id, "t": t, "action": action, "action_name": ACTION_NAMES[action],
             "probs": probs, "model_id": loaded.model_id, "model_version": loaded.label, "safety": safety,
             "safety_reason": reason, "server_ms": server_ms, "inference_ms": inference_ms}
@@ -141,7 +210,7 @@ def steps(db: Session, session_id: str) -> list[models.PolicyStep]:
 
 
 def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noqa: ANN001
-          limits: uploads.Limits) -> models.PolicySession:
+          limits: uploads.Limits, cache: StepCache | None = None) -> models.PolicySession:
     """Close the delivery; with a phantom and at least two steps it is stored as an autonomous episode.
 
     The episode holds the observations o_0..o_{T-1} that were sent and the actions a_0..a_{T-2}: the
@@ -169,6 +238,8 @@ def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noq
         sess = get(db, session_id)
     sess.status, sess.outcome, sess.closed_at, sess.episode_id = "closed", outcome, models.utcnow(), episode_id
     db.commit()
+    if cache is not None:
+        cache.drop(session_id)
     return sess
 
 

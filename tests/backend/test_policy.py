@@ -207,3 +207,158 @@ def test_hot_swap_under_concurrent_requests_fails_none(client, runtime: Runtime,
         # a request in flight during a switch may finish on the old model; one sent after it may not
         assert all(m == second for at, m in answers if switched[0] < at and at + 0.2 < switched[1])
         assert all(m == first for at, m in answers if at > switched[1])
+
+
+def _recording(loaded) -> list[tuple[np.ndarray, np.ndarray, int]]:  # noqa: ANN001
+    """Wrap a loaded fake policy so that each inference's (obs, prev_obs, prev_action) is kept."""
+    seen: list[tuple[np.ndarray, np.ndarray, int]] = []
+    inner = loaded.policy.act
+
+    def act(obs, prev_obs, prev_action):  # noqa: ANN001, ANN202
+        seen.append((obs.copy(), prev_obs.copy(), prev_action))
+        return inner(obs, prev_obs, prev_action)
+
+    loaded.policy.act = act
+    return seen
+
+
+def _obs(seed: int, torque: float = 0.1):  # noqa: ANN202
+    from backend.services.policy_sessions import Observation
+
+    v, w = masks(seed)
+    return Observation(v, w, torque)
+
+
+def test_step_cache_is_used_and_follows_another_process(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+    """Two API processes on one database take turns on a delivery: each answers with the o_{t-1}, a_{t-1}
+    the database holds, from its cache only when no other process answered in between."""
+    import time
+
+    from backend.services import policy_sessions as ps
+
+    client.post("/api/v1/deployments", json={"model_id": add_model(runtime, tmp_path, action=3)})
+    sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+    other = Runtime(runtime.settings)  # a second API worker process
+    try:
+        with runtime.sessions() as db:
+            mine = runtime.policy.require(db)
+        with other.sessions() as db:
+            theirs = other.policy.require(db)
+        seen_mine, seen_theirs = _recording(mine), _recording(theirs)
+        s = runtime.settings
+
+        def step(rt: Runtime, loaded, obs) -> dict:  # noqa: ANN001
+            with rt.sessions() as db:
+                return ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
+                              rt.step_cache)
+
+        o = [_obs(k, torque=0.95 if k == 2 else 0.1) for k in range(5)]
+        assert step(runtime, mine, o[0])["t"] == 0
+        assert step(runtime, mine, o[1])["t"] == 1  # from the cache
+        assert runtime.step_cache.get(sid, 2) is not None
+        assert step(other, theirs, o[2])["action"] == s.retract_action  # t = 2, elsewhere
+        r3 = step(runtime, mine, o[3])  # this cache says t = 2, the database 3: a miss
+        assert r3["t"] == 3
+        r4 = step(runtime, mine, o[4])
+        assert r4["t"] == 4
+        expected = {1: (o[0], 3), 3: (o[2], s.retract_action), 4: (o[3], 3)}
+        for k, (prev, prev_action) in expected.items():
+            _, prev_obs, a = seen_mine[[0, 1, 3, 4].index(k)]
+            assert np.array_equal(prev_obs, prev.stacked()) and a == prev_action, k
+        _, prev_obs, a = seen_theirs[0]
+        assert np.array_equal(prev_obs, o[1].stacked()) and a == 3
+
+        with runtime.sessions() as db:  # the recorded steps chain as without any cache
+            rows = ps.steps(db, sid)
+        assert [r.t for r in rows] == [0, 1, 2, 3, 4]
+        assert [r.action for r in rows] == [3, 3, s.retract_action, 3, 3]
+    finally:
+        other.close()
+
+
+def test_step_cache_misses_when_the_database_moved_on(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+    """A step written by another process straight into the database (n_steps advanced) is what the next
+    request gets as o_{t-1}, a_{t-1}; a closed session is 409 whatever the cache holds."""
+    from sqlalchemy import update
+
+    from backend import models
+
+    client.post("/api/v1/deployments", json={"model_id": add_model(runtime, tmp_path, action=1)})
+    sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+    seen = _recording(runtime.policy.current)
+    v0, w0 = masks(0)
+    assert client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(v0, w0, 0.1)).json()["t"] == 0
+    v1, w1 = masks(1)
+    with runtime.sessions() as db:  # another process answers step 1 (action 7)
+        db.execute(update(models.PolicySession).where(models.PolicySession.id == sid).values(n_steps=2))
+        db.add(models.PolicyStep(session_id=sid, t=1, model_id=None, action=7, probs=[0.1] * N_ACTIONS,
+                                 torque=0.1, safety=False, height=140, width=140,
+                                 vessel_packed=np.packbits(v1.reshape(-1)).tobytes(),
+                                 wire_packed=np.packbits(w1.reshape(-1)).tobytes(), server_ms=1.0))
+        db.commit()
+    r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(*masks(2), 0.1)).json()
+    assert r["t"] == 2
+    _, prev_obs, prev_action = seen[-1]
+    assert prev_action == 7 and np.array_equal(prev_obs, np.stack([v1, w1]).astype(np.uint8))
+    assert runtime.step_cache.get(sid, 3) is not None
+    with runtime.sessions() as db:  # closed elsewhere
+        db.execute(update(models.PolicySession).where(models.PolicySession.id == sid).values(status="closed"))
+        db.commit()
+    r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(*masks(3), 0.1))
+    assert r.status_code == 409 and "closed" in r.json()["error"]["message"]
+
+
+def test_a_step_claimed_meanwhile_is_409_and_leaves_the_cache_right(client, runtime: Runtime,  # noqa: ANN001
+                                                                   tmp_path: Path) -> None:
+    """A request that loses the claim on n_steps (another request answered step t during its inference)
+    gets 409, records nothing and does not touch the cache; the next step chains on the winner's."""
+    import time
+
+    from backend import models
+    from backend.errors import Conflict
+    from backend.services import policy_sessions as ps
+
+    client.post("/api/v1/deployments", json={"model_id": add_model(runtime, tmp_path, action=2)})
+    sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+    loaded = runtime.policy.current
+    s = runtime.settings
+    o = [_obs(k) for k in range(3)]
+
+    def step(obs) -> dict:  # noqa: ANN001
+        with runtime.sessions() as db:
+            return ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
+                          runtime.step_cache)
+
+    step(o[0])
+    inner = loaded.policy.act
+
+    def racing(obs, prev_obs, prev_action):  # noqa: ANN001, ANN202
+        loaded.policy.act = inner
+        step(o[1])  # the concurrent request: claims and records t = 1 first
+        return inner(obs, prev_obs, prev_action)
+
+    loaded.policy.act = racing
+    with pytest.raises(Conflict):
+        step(o[2])
+    seen = _recording(loaded)
+    assert step(o[2])["t"] == 2
+    assert np.array_equal(seen[0][1], o[1].stacked())
+    with runtime.sessions() as db:
+        assert [r.t for r in ps.steps(db, sid)] == [0, 1, 2]
+        assert db.get(models.PolicySession, sid).n_steps == 3
+
+
+def test_step_cache_is_bounded() -> None:
+    from backend.services.policy_sessions import StepCache
+
+    cache = StepCache(size=2)
+    x = np.zeros((2, 4, 4), np.uint8)
+    for k in range(3):
+        cache.put(f"s{k}", 1, x, 0)
+    assert len(cache) == 2 and cache.get("s0", 1) is None and cache.get("s2", 1) is not None
+    cache.put("s2", 5, x, 1)
+    cache.put("s2", 4, x, 2)  # an older step never replaces a newer one
+    assert cache.get("s2", 5)[1] == 1
+    assert cache.get("s2", 4) is None
+    cache.drop("s2")
+    assert cache.get("s2", 5) is None

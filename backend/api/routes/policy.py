@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
@@ -72,7 +72,7 @@ def get_session(db: SessionDep, rt: RuntimeDep, session_id: str) -> PolicySessio
 @router.post("/sessions/{session_id}/act", dependencies=[ROBOT], response_model=ActPublic, openapi_extra=ACT_BODY,
              responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 413: {"model": ErrorBody},
                         503: {"model": ErrorBody, "description": "no model deployed"}})
-async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
+async def act(request: Request, rt: RuntimeDep, session_id: str) -> Response:
     """The action for the current observation (camera frame or packed masks) and measured torque."""
     started = time.perf_counter()
     s = rt.settings
@@ -81,7 +81,7 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
     if len(body) > s.max_frame_bytes:
         raise TooLarge(f"{len(body)} bytes, more than the limit of {s.max_frame_bytes}", field="body")
 
-    def answer() -> ActPublic:
+    def answer() -> Response:
         with rt.sessions() as db:
             loaded = rt.policy.require(db)  # the reference this request keeps, whatever swaps meanwhile
             if ctype in ("image/png", "image/jpeg"):
@@ -103,8 +103,10 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
             else:
                 raise InvalidInput(f"unsupported content type {ctype!r}: send image/png, image/jpeg or "
                                    "application/json (packed masks)", field="content-type")
-            return ActPublic(**policy_sessions.act(db, loaded, session_id, obs, s.torque_threshold,
-                                                   s.retract_action, started))
+            out = ActPublic(**policy_sessions.act(db, loaded, session_id, obs, s.torque_threshold,
+                                                  s.retract_action, started, rt.step_cache))
+            # serialised here, in the same trip to the threadpool, instead of validated again on the loop
+            return Response(out.model_dump_json(), media_type="application/json")
 
     return await run_in_threadpool(answer)
 
@@ -113,7 +115,8 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> ActPublic:
 def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id: str,
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""
-    sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits)
+    sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits,
+                                 rt.step_cache)
     if sess.episode_id is not None:
         rt.queue.enqueue_episode_td(sess.episode_id)  # the serving models' TD errors, for review
     cur = rt.policy.current
