@@ -9,15 +9,14 @@ import io
 
 import numpy as np
 import pytest
-from sqlalchemy import func, select
 
-from backend import models
 from backend.runtime import Runtime
 from backend.schemas import TeleopInput
 from backend.services import phantoms, teleop, tokens, uploads
 from casog.data.episode import episode_from_npz
 from casog.sim.actions import ACTION_NAMES
 from casog.sim.env import GuidewireDeliveryEnv
+from tests.backend.test_uploads import counts
 
 STEP, SAVE = "/api/v1/teleop/step", "/api/v1/teleop/save"
 ACTIONS = [0, 0, 1, 0, 2, 0, 0, 3, 0, 5, 0, 0]  # a short delivery that stays inside the model
@@ -25,14 +24,6 @@ ACTIONS = [0, 0, 1, 0, 2, 0, 0, 3, 0, 5, 0, 0]  # a short delivery that stays in
 
 def body(actions: list[int], seed: int = 7, **extra) -> dict:
     return {"phantom_id": "default", "seed": seed, "actions": actions, **extra}
-
-
-def counts(rt: Runtime) -> dict:
-    with rt.sessions() as db:
-        out = {m.__tablename__: db.scalar(select(func.count()).select_from(m))
-               for m in (models.DemoSession, models.Episode, models.Step, models.Operator)}
-    out["blobs"] = len(list(rt.blobs.keys()))
-    return out
 
 
 def rollout(rt: Runtime, seed: int, actions: list[int]) -> dict[str, np.ndarray]:
