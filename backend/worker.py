@@ -290,7 +290,7 @@ def run_episode_td(rt, episode_id: int, stop: threading.Event) -> None:  # noqa:
             model_ids = [int(m) for m in (ep.meta or {}).get("model_ids", [])]
             data_dir.mkdir(parents=True)
             phantoms.load(db, rt.blobs, ep.phantom_id).save(data_dir / "phantoms")
-            (data_dir / datasets._file_name(ep)).write_bytes(rt.blobs.get(ep.blob_key))
+            (data_dir / datasets.file_name(ep)).write_bytes(rt.blobs.get(ep.blob_key))
             model_dirs = {m: registry.materialise(rt.blobs, registry.get(db, m), rt.models_dir) for m in model_ids}
         for model_id, model_dir in model_dirs.items():
             out, log_path = work / f"td-{model_id}.json", work / f"td-{model_id}.log"

@@ -96,7 +96,7 @@ def _members(db: Session, dataset_id: int) -> list[models.Episode]:
                            .order_by(E.id)))
 
 
-def _file_name(ep: models.Episode) -> str:
+def file_name(ep: models.Episode) -> str:
     return f"{ep.id:06d}-{ep.name}.npz"
 
 
@@ -107,7 +107,7 @@ def export_folder(db: Session, blobs: BlobStore, dataset_id: int, folder: Path) 
     for pid in sorted({e.phantom_id for e in eps}):
         phantoms_service.load(db, blobs, pid).save(folder / "phantoms")
     for ep in eps:
-        target = folder / _file_name(ep)
+        target = folder / file_name(ep)
         if not target.exists():
             fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
             with os.fdopen(fd, "wb") as f:
