@@ -42,14 +42,18 @@ SessionDep = Annotated[Session, Depends(get_db)]
 _bearer = HTTPBearer(auto_error=False, description="an API token: `Authorization: Bearer casog_...`")
 
 
-def require_token(db: SessionDep, settings: SettingsDep,
+def require_token(rt: RuntimeDep,
                   cred: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> models.ApiToken | None:
-    """The caller's token; required when ``CASOG_REQUIRE_AUTH`` (always outside development)."""
+    """The caller's token; required when ``CASOG_REQUIRE_AUTH`` (always outside development).
+
+    It looks the token up in a database session of its own, opened only when a token is sent: a route
+    that needs no other database work (the policy endpoint) then holds no request-wide session."""
     if cred is None:
-        if settings.require_auth:
+        if rt.settings.require_auth:
             raise Unauthorized("this endpoint needs an API token (Authorization: Bearer ...)")
         return None
-    return tokens.authenticate(db, cred.credentials)
+    with rt.sessions() as db:
+        return tokens.authenticate(db, cred.credentials)  # its loaded columns stay readable after close
 
 
 TokenDep = Annotated[models.ApiToken | None, Depends(require_token)]
