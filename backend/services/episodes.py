@@ -107,18 +107,32 @@ def load_arrays(blobs: BlobStore, row: models.Episode) -> Episode:
         return episode_from_npz(z, row.name)
 
 
-def frame_png(db: Session, blobs: BlobStore, row: models.Episode, t: int) -> bytes:
-    """Observation o_t as a PNG: vessel mask grey, guidewire white, tip red."""
+FRAME_VIEWS = ("masks", "camera")
+CAMERA_SCALE = 3  # the camera view is drawn at 3x the observation's pixels, as a top camera sees more
+
+
+def frame_png(db: Session, blobs: BlobStore, row: models.Episode, t: int, view: str = "masks") -> bytes:
+    """Observation o_t as a PNG. ``masks``: vessel mask grey, guidewire white, tip red. ``camera``: the
+    top camera's view drawn from the same masks by the library's camera model
+    (``casog.sim.render.camera_frame``) — episodes store masks, not the camera's frames."""
     ep = load_arrays(blobs, row)
     if not 0 <= t <= ep.length:
         raise NotFound(f"episode {row.id} has observations 0..{ep.length}, not {t}", field="t")
     vessel = phantoms.vessel_mask(blobs, phantoms.get_row(db, row.phantom_id))
-    img = np.zeros((*ep.image_shape, 3), dtype=np.uint8)
-    img[vessel] = (90, 90, 90)
-    img[ep.wire[t]] = (255, 255, 255)
-    x, y = ep.tip[t]
-    if 0 <= x < img.shape[1] and 0 <= y < img.shape[0]:
-        img[int(y), int(x)] = (0, 0, 255)  # BGR
+    if view == "camera":
+        from casog.sim.render import camera_frame
+
+        rgb = camera_frame(vessel, ep.wire[t], rng=np.random.default_rng(t), scale=CAMERA_SCALE)
+        img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    elif view == "masks":
+        img = np.zeros((*ep.image_shape, 3), dtype=np.uint8)
+        img[vessel] = (90, 90, 90)
+        img[ep.wire[t]] = (255, 255, 255)
+        x, y = ep.tip[t]
+        if 0 <= x < img.shape[1] and 0 <= y < img.shape[0]:
+            img[int(y), int(x)] = (0, 0, 255)  # BGR
+    else:
+        raise InvalidInput(f"unknown view {view!r}; known: {list(FRAME_VIEWS)}", field="view")
     ok, buf = cv2.imencode(".png", img)
     assert ok
     return buf.tobytes()

@@ -13,7 +13,7 @@ await requireSignIn();
 const id = Number(param("id"));
 const $ = (sel) => document.querySelector(sel);
 const img = $("#frame"), range = $("#scrubber"), label = $("#step-label");
-const frames = new Map(); // t -> object URL (frames never change)
+const frames = new Map(); // "view:t" -> object URL (frames never change)
 let episode = null, t = 0, layer = "frame", maskUrl = null, charts = {}, playing = null, wanted = 0;
 
 if (!Number.isInteger(id) || id < 1) {
@@ -22,12 +22,13 @@ if (!Number.isInteger(id) || id < 1) {
 }
 
 // ----------------------------------------------------------------------------- frames
-async function frameUrl(tt) {
-  if (!frames.has(tt)) frames.set(tt, blobUrl(`/episodes/${id}/frames/${tt}.png`));
+async function frameUrl(tt, view = layer === "camera" ? "camera" : "masks") {
+  const key = `${view}:${tt}`;
+  if (!frames.has(key)) frames.set(key, blobUrl(`/episodes/${id}/frames/${tt}.png?view=${view}`));
   try {
-    return await frames.get(tt);
+    return await frames.get(key);
   } catch (err) {
-    frames.delete(tt);
+    frames.delete(key);
     throw err;
   }
 }
@@ -46,8 +47,10 @@ async function showFrame() {
     const url = await frameUrl(tt);
     if (wanted !== tt) return; // the scrubber moved on meanwhile
     img.src = url;
-    img.alt = `observation o_${tt}: vessel grey, guidewire white, tip red`;
+    img.alt = layer === "camera" ? `camera view at step ${tt} (drawn from the masks)`
+      : `observation o_${tt}: vessel grey, guidewire white, tip red`;
     img.dataset.t = String(tt);
+    img.dataset.view = layer === "camera" ? "camera" : "masks";
     for (const n of [tt + 1, tt + 2, tt - 1]) if (n >= 0 && n <= episode.length) frameUrl(n).catch(() => {});
   } catch (err) {
     showError(err);

@@ -277,3 +277,34 @@ def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime,
     assert list(runtime.journal_dir.glob("*.journal")) == []
     for ep_id, (_, data) in zip(stored, two_episodes(), strict=True):
         assert client.get(f"/api/v1/episodes/{ep_id}/arrays.npz").content == data
+
+
+def test_frames_as_masks_or_as_the_camera_view_drawn_from_them(client) -> None:  # noqa: ANN001
+    """The camera view is the library's camera model over the stored masks: the library's preprocessing
+    takes it back to those masks."""
+    import cv2
+
+    from casog.demos.generate import record_episode
+    from casog.sim.env import GuidewireDeliveryEnv
+    from casog.sim.phantom import Phantom
+    from casog.sim.preprocess import preprocess
+
+    steps = iter([0] * 8)  # a simulated delivery: the wire is a real wire in the vessel
+    ep = record_episode(GuidewireDeliveryEnv(), lambda _obs: next(steps, None), seed=1,
+                        meta={"operator_id": "volunteer-1", "name": "sim"})
+    ep_id = post(client, [("sim.npz", npz_bytes(ep))]).json()["episode_ids"][0]
+    vessel = Phantom.default().vessel_mask
+    for t in (0, 3):
+        masks = cv2.imdecode(np.frombuffer(client.get(f"/api/v1/episodes/{ep_id}/frames/{t}.png").content,
+                                           np.uint8), cv2.IMREAD_COLOR)
+        assert masks.shape == (140, 140, 3)
+        assert ((masks == (255, 255, 255)).all(-1) == ep.wire[t]).mean() > 0.999  # wire white (tip red)
+        r = client.get(f"/api/v1/episodes/{ep_id}/frames/{t}.png", params={"view": "camera"})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        bgr = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+        assert bgr.shape == (420, 420, 3)  # drawn at 3x
+        v, w = preprocess(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), (140, 140))
+        iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)  # noqa: E731
+        assert iou(v, vessel) > 0.95 and iou(w, ep.wire[t]) > 0.8, (iou(v, vessel), iou(w, ep.wire[t]))
+    r = client.get(f"/api/v1/episodes/{ep_id}/frames/0.png", params={"view": "xray"})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "query.view"

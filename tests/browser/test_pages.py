@@ -144,6 +144,15 @@ def test_episode_page_scrubs_frames_and_saves_flags(signed_in_page: Page, live_s
     expect(frame).to_have_attribute("data-t", "mask")
     page.get_by_label("Observation").check()
     expect(frame).to_have_attribute("data-t", str(ep["length"] - 1))
+    masks_src = frame.get_attribute("src")
+    page.get_by_label("Camera view").check()
+    expect(frame).to_have_attribute("data-view", "camera")
+    expect(frame).to_have_attribute("data-t", str(ep["length"] - 1))
+    assert frame.get_attribute("src") != masks_src
+    assert page.evaluate("document.getElementById('frame').naturalWidth") == 3 * 140  # drawn at 3x
+    page.keyboard.press("ArrowLeft")  # the scrubber steps the camera view too
+    expect(frame).to_have_attribute("data-t", str(ep["length"] - 2))
+    page.get_by_label("Observation").check()
 
     page.get_by_label("Flags (comma-separated)").fill("needs-review, wire-slipped")
     page.get_by_role("textbox", name="Notes").fill("checked in the browser test")

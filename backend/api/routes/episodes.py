@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Response
 
@@ -75,9 +75,12 @@ def annotate_episode(db: SessionDep, episode_id: int, body: EpisodeAnnotate) -> 
 
 @router.get("/{episode_id}/frames/{t}.png", dependencies=[READ], response_class=Response,
             responses={200: {"content": {"image/png": {}}}})
-def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: int, t: int) -> Response:
-    """Observation o_t as a PNG (vessel grey, guidewire white, tip red)."""
-    return Response(episodes.frame_png(db, rt.blobs, episodes.get(db, episode_id), t), media_type="image/png")
+def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: int, t: int,
+              view: Annotated[Literal["masks", "camera"], Query(description="masks: vessel grey, guidewire white, "
+                              "tip red; camera: the top camera's view drawn from them")] = "masks") -> Response:
+    """Observation o_t as a PNG: the masks, or the camera view drawn from them."""
+    png = episodes.frame_png(db, rt.blobs, episodes.get(db, episode_id), t, view)
+    return Response(png, media_type="image/png")
 
 
 @router.get("/{episode_id}/arrays.npz", dependencies=[READ], response_class=Response,
