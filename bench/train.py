@@ -1,14 +1,21 @@
 """Training throughput: prints figures, asserts nothing.
 
-    .venv/bin/python bench/train.py [--data data/demos] [--steps 20] [--skip-d3rlpy]
+    .venv/bin/python bench/train.py [--data data/demos] [--steps 30] [--device auto] [--baseline REF]
 
-1. CASOG update steps/s (sampling + unpacking + one full update) at the ``cpu`` and ``paper`` presets,
-   both loops, and the time of one TD pass over the dataset;
-2. our discrete CQL vs d3rlpy's ``DiscreteCQL`` on the same conv encoder + 2×256 MLP, the same twin
-   critics and batch (d3rlpy: ``pip install --no-deps d3rlpy`` and its light dependencies; it is not a
-   project dependency). d3rlpy samples host-side numpy observations stored unpacked at the network's
-   input size; ours samples on the device from the bit-packed frames;
-3. FLOP/s of our CASOG step (``torch.utils.flop_counter``) beside a large matmul's.
+Everything issue #9's part B asks for, in one run and one process (so the ratios compare like with like
+on a shared machine):
+
+1. update steps/s (sampling + unpacking + one full update, best of 3) of every method at the ``cpu``
+   preset, both loops, with the minutes one run of the preset takes at those rates; CASOG at the
+   ``paper`` preset;
+2. FLOP/s of one CASOG offline-RL update at the paper's shape (140×140, batch 128), counted by
+   ``torch.utils.flop_counter`` (convolutions and matmuls: the model's FLOPs; A-LIX's gathers count
+   none), as a fraction of a bf16 matmul's FLOP/s timed in the same process;
+3. our discrete CQL against d3rlpy's ``DiscreteCQL`` with the same conv encoder + 2×256 MLP, twin
+   critics, batch and input, alternated in the same process (d3rlpy: ``pip install --no-deps d3rlpy``
+   plus gym, h5py, structlog, colorama, dataclasses-json, scikit-learn; not a project dependency);
+4. ``--baseline REF``: the same cpu-preset CASOG figures of the commit REF (its own bench/train.py
+   in a temporary ``git worktree``), run in this invocation, and the speed-up over it.
 
 Without a dataset folder a synthetic one (``casog.train.toy``) of the paper's size is used.
 """
@@ -17,30 +24,42 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from casog.train import make_config  # noqa: E402
 from casog.train.data import DeviceData  # noqa: E402
 from casog.train.per import TransitionSampler  # noqa: E402
+from casog.train.runtime import keep_freed_memory, resolve_device, resolve_precision  # noqa: E402
 from casog.train.toy import toy_transitions  # noqa: E402
-from casog.train.trainer import build_algorithm, load_transitions, mean_abs_td, resolve_device  # noqa: E402
+from casog.train.trainer import build_algorithm, load_transitions, mean_abs_td  # noqa: E402
+
+REPEATS = 3  # best of: this machine is shared
 
 
-def timed_steps(cfg, t, device, steps: int, phase: str, warmup: int = 3) -> float:
-    """steps/s of the trainer's inner loop (sample, unpack, update, transition-weight update)."""
+def config(algo: str, preset: str, device: torch.device, **kw):
+    return resolve_precision(make_config(algo, preset, {"device": str(device), **kw}), device)
+
+
+def stepper(cfg, t, device, phase: str):
+    """A closure running n trainer steps (sample, unpack, update, transition-weight update)."""
     torch.manual_seed(0)
     algo = build_algorithm(cfg, device)
-    data = DeviceData(t, device, algo.net.prepare)
+    algo.train_mode()
+    data = DeviceData(t, device, algo.net.cfg)
     sampler = TransitionSampler(len(data), device, prioritised=cfg.per and algo.uses_transition_weights)
 
-    def run(n):
+    def run(n: int) -> None:
         for _ in range(n):
             idx = sampler.sample(cfg.batch_size)
             _, td = algo.update(data.batch(idx), phase)
@@ -49,50 +68,98 @@ def timed_steps(cfg, t, device, steps: int, phase: str, warmup: int = 3) -> floa
         if device.type == "cuda":
             torch.cuda.synchronize()
 
+    return algo, data, run
+
+
+def rate(run, steps: int, warmup: int = 3) -> float:
     run(warmup)
     best = 0.0
-    for _ in range(2):  # best of two: this machine is shared
+    for _ in range(REPEATS):
         t0 = time.perf_counter()
         run(steps)
         best = max(best, steps / (time.perf_counter() - t0))
     return best
 
 
-def casog_rates(t, device, steps: int) -> None:
-    print("\n## CASOG update steps/s (best of 2)")
-    for preset, n in (("cpu", steps), ("paper", max(3, steps // 5))):
-        cfg = make_config("casog", preset, device=str(device))
-        rates = {ph: timed_steps(cfg, t, device, n, ph) for ph in ("pretrain", "rl")}
-        algo = build_algorithm(cfg, device)
-        data = DeviceData(t, device, algo.net.prepare)
+def preset_rates(t, device, steps: int) -> dict[str, float]:
+    print("\n## 1. Update steps/s at the cpu preset (best of 3), and one run's training time")
+    out = {}
+    for algo_name in ("casog", "casog-no-alix", "bc", "bcq", "cql"):
+        cfg = config(algo_name, "cpu", device)
+        phases = [ph for ph, n in (("pretrain", cfg.pretrain_steps), ("rl", cfg.rl_steps)) if n]
+        r = {ph: rate(stepper(cfg, t, device, ph)[2], steps) for ph in phases}
+        minutes = (cfg.pretrain_steps / r.get("pretrain", 1) + cfg.rl_steps / r.get("rl", 1)) / 60
+        out.update({f"{algo_name}/{ph}": v for ph, v in r.items()})
+        print(f"{algo_name:14s} " + ", ".join(f"{ph} {v:6.2f}/s" for ph, v in r.items())
+              + f"   {cfg.pretrain_steps} + {cfg.rl_steps} steps ≈ {minutes:5.1f} min + evaluations")
+    cfg = config("casog", "cpu", device)
+    algo, data, _ = stepper(cfg, t, device, "rl")
+    t0 = time.perf_counter()
+    mean_abs_td(algo, data, cfg.eval_batch)
+    print(f"one TD evaluation over {len(t)} transitions: {time.perf_counter() - t0:.1f} s "
+          f"(every {cfg.eval_every} steps); batch {cfg.batch_size}, input {cfg.net.input_shape}, "
+          f"bf16 {cfg.net.bf16}, channels_last {cfg.net.channels_last}")
+    return out
+
+
+def matmul_flops(device, dtype, n: int) -> float:
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    a @ a
+    best = 0.0
+    for _ in range(REPEATS):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
-        mean_abs_td(algo, data, cfg.eval_batch)
-        td_s = time.perf_counter() - t0
-        total = cfg.pretrain_steps / rates["pretrain"] + cfg.rl_steps / rates["rl"]
-        print(f"{preset:6s} batch {cfg.batch_size:3d} input {cfg.net.input_shape}: pretrain {rates['pretrain']:.2f}/s, "
-              f"rl {rates['rl']:.2f}/s; TD pass over {len(t)} transitions {td_s:.1f} s; "
-              f"{cfg.total_steps} steps ≈ {total / 60:.1f} min + evaluations")
+        for _ in range(5):
+            a @ a
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        best = max(best, 2 * n**3 * 5 / (time.perf_counter() - t0))
+    return best
+
+
+def paper_shape(t, device, steps: int) -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    print("\n## 2. One CASOG offline-RL update at the paper's shape vs a bf16 matmul, same process")
+    cfg = config("casog", "paper", device)
+    algo, data, run = stepper(cfg, t, device, "rl")
+    b = data.batch(torch.randint(len(data), (cfg.batch_size,), device=device))
+    with FlopCounterMode(display=False) as fc:
+        algo.update(b, "rl")
+    per_step = fc.get_total_flops()
+    n_steps = max(3, steps // 3) if device.type == "cpu" else steps
+    r_rl = rate(run, n_steps, warmup=2)
+    r_pre = rate(stepper(cfg, t, device, "pretrain")[2], n_steps, warmup=2)
+    sizes = (2048, 4096) if device.type == "cpu" else (8192,)
+    mm16 = max(matmul_flops(device, torch.bfloat16, s) for s in sizes)
+    mm32 = max(matmul_flops(device, torch.float32, s) for s in sizes)
+    ours = per_step * r_rl
+    print(f"paper preset (140×140, batch {cfg.batch_size}, bf16 {cfg.net.bf16}): pretrain {r_pre:.2f}/s, rl {r_rl:.2f}/s; "
+          f"40k + 50k steps ≈ {(cfg.pretrain_steps / r_pre + cfg.rl_steps / r_rl) / 3600:.1f} h")
+    print(f"CASOG rl update: {per_step / 1e9:.1f} GFLOP × {r_rl:.2f} steps/s = {ours / 1e9:.0f} GFLOP/s")
+    print(f"matmul: bf16 {mm16 / 1e9:.0f} GFLOP/s, float32 {mm32 / 1e9:.0f} GFLOP/s")
+    print(f"ratio: the update reaches {100 * ours / mm16:.1f} % of the bf16 matmul's FLOP/s")
 
 
 def cql_vs_d3rlpy(t, device, steps: int) -> None:
-    print("\n## discrete CQL: ours vs d3rlpy (same encoder, twin critics, batch, input)")
-    cfg = make_config("cql", "cpu", pretrain_steps=0, rl_steps=10, device=str(device))
-    ours = timed_steps(cfg, t, device, steps, "rl")
+    print("\n## 3. Discrete CQL: ours vs d3rlpy's DiscreteCQL (same encoder, twin critics, batch, input)")
     try:
-        import d3rlpy  # noqa: F401
         from d3rlpy.algos import DiscreteCQLConfig
         from d3rlpy.dataset import MDPDataset
         from d3rlpy.models.encoders import EncoderFactory
     except Exception as e:  # noqa: BLE001 - any import failure means "not available"
-        print(f"ours {ours:.2f} steps/s; d3rlpy not importable ({type(e).__name__}: {e})")
+        print(f"d3rlpy not importable ({type(e).__name__}: {e}); skipped")
         return
     from torch import nn
 
     from casog.nets import Encoder, EnsembleMLP
 
+    cfg = config("cql", "cpu", device, pretrain_steps=0, rl_steps=10)
+    _, _, ours_run = stepper(cfg, t, device, "rl")
     # The network input d3rlpy sees: our 4 channels, already max-pooled to the cpu preset's size.
     net_cfg = dataclasses.replace(cfg.net, image_shape=cfg.net.input_shape, downsample=1)
-    probe = DeviceData(t, torch.device("cpu"), lambda x: torch.nn.functional.max_pool2d(x.float(), cfg.net.downsample))
+    probe = DeviceData(t, torch.device("cpu"), dataclasses.replace(cfg.net, bf16=False, channels_last=False))
     obs = torch.cat([probe.batch(torch.arange(i, min(i + 256, len(t)))).x for i in range(0, len(t), 256)])
     obs = obs.to(torch.uint8).numpy()  # (N, 4, H', W')
 
@@ -101,10 +168,11 @@ def cql_vs_d3rlpy(t, device, steps: int) -> None:
             super().__init__()
             self.conv = Encoder(net_cfg)
             c, h, w = net_cfg.conv_out_shape
-            self.mlp = EnsembleMLP(c * h * w, net_cfg.hidden, net_cfg.hidden_layers - 1, net_cfg.hidden, 1)
+            self.mlp = EnsembleMLP(c * h * w, net_cfg.hidden, net_cfg.hidden_layers - 1, net_cfg.hidden, 1,
+                                   bf16_hidden=net_cfg.bf16)
 
         def forward(self, x):
-            return torch.relu(self.mlp(self.conv(x.float()))[0])  # (B, 256); d3rlpy adds the last linear
+            return torch.relu(self.mlp(self.conv(x))[0])  # (B, 256); d3rlpy adds the last linear
 
     @dataclasses.dataclass()
     class CasogEncoderFactory(EncoderFactory):
@@ -120,75 +188,109 @@ def cql_vs_d3rlpy(t, device, steps: int) -> None:
     timeouts[ends & ~t.done] = True
     ds = MDPDataset(obs, t.action.astype(np.int64), t.reward.astype(np.float32), t.done.astype(np.float32),
                     timeouts.astype(np.float32))
-    algo = DiscreteCQLConfig(batch_size=cfg.batch_size, learning_rate=cfg.lr_critic, gamma=cfg.gamma,
-                             n_critics=2, alpha=cfg.cql_alpha, encoder_factory=CasogEncoderFactory()
-                             ).create(device="cuda:0" if device.type == "cuda" else "cpu:0")
-    algo.build_with_dataset(ds)
+    d3 = DiscreteCQLConfig(batch_size=cfg.batch_size, learning_rate=cfg.lr_critic, gamma=cfg.gamma,
+                           n_critics=2, alpha=cfg.cql_alpha, encoder_factory=CasogEncoderFactory()
+                           ).create(device="cuda:0" if device.type == "cuda" else "cpu:0")
+    d3.build_with_dataset(ds)
 
+    def theirs_run(n):
+        for _ in range(n):
+            d3.update(ds.sample_transition_batch(cfg.batch_size))
+
+    ours_run(3)
+    theirs_run(3)
+    ours = theirs = 0.0
+    for _ in range(REPEATS):  # alternated, so a change in the machine's load hits both
+        ours = max(ours, rate(ours_run, steps, warmup=0))
+        theirs = max(theirs, rate(theirs_run, steps, warmup=0))
+    print(f"ours {ours:.2f} steps/s, d3rlpy {theirs:.2f} steps/s: ratio {ours / theirs:.2f}× "
+          f"(batch {cfg.batch_size}, input {net_cfg.image_shape}, bf16 {net_cfg.bf16} in both)")
+
+
+def baseline(ref: str, data: str, steps: int, now: dict[str, float]) -> None:
+    print(f"\n## 4. Against {ref}: its own bench/train.py, cpu-preset CASOG, in this run")
+    with tempfile.TemporaryDirectory() as tmp:
+        wt = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), ref], check=True,
+                       capture_output=True)
+        try:
+            out = subprocess.run([sys.executable, "-c", _BASELINE, str(wt), str(Path(data).resolve()), str(steps)],
+                                 capture_output=True, text=True, check=True).stdout
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], check=False,
+                           capture_output=True)
+    rates = dict(re.findall(r"(pretrain|rl) ([\d.]+)", out))
+    for ph in ("pretrain", "rl"):
+        old = float(rates[ph])
+        print(f"casog {ph}: {ref} {old:.2f}/s → now {now[f'casog/{ph}']:.2f}/s: {now[f'casog/{ph}'] / old:.2f}×")
+
+
+# Runs in the baseline worktree: the old code's cpu-preset CASOG step rates, timed as above (its own
+# DeviceData and config; the old preset's bf16 + channels_last flags).
+_BASELINE = r"""
+import sys, time, torch
+sys.path.insert(0, sys.argv[1])
+from casog.train import make_config
+from casog.train.data import DeviceData
+from casog.train.per import TransitionSampler
+from casog.train.trainer import build_algorithm, load_transitions
+torch.set_num_threads(2)
+t = load_transitions(sys.argv[2])
+steps = int(sys.argv[3])
+for ph in ("pretrain", "rl"):
+    cfg = make_config("casog", "cpu", device="cpu")
+    torch.manual_seed(0)
+    algo = build_algorithm(cfg, torch.device("cpu"))
+    algo.train_mode()
+    data = DeviceData(t, torch.device("cpu"), algo.net.prepare)
+    s = TransitionSampler(len(data), torch.device("cpu"), prioritised=True)
     def run(n):
         for _ in range(n):
-            algo.update(ds.sample_transition_batch(cfg.batch_size))
-
+            idx = s.sample(cfg.batch_size)
+            _, td = algo.update(data.batch(idx), ph)
+            if td is not None:
+                s.update(idx, td)
     run(3)
-    theirs = 0.0
-    for _ in range(2):
-        t0 = time.perf_counter()
-        run(steps)
-        theirs = max(theirs, steps / (time.perf_counter() - t0))
-    print(f"ours {ours:.2f} steps/s, d3rlpy {theirs:.2f} steps/s: ratio {ours / theirs:.2f}× "
-          f"(batch {cfg.batch_size}, input {net_cfg.image_shape}, bf16 convs in both)")
-
-
-def flops(t, device, steps: int) -> None:
-    from torch.utils.flop_counter import FlopCounterMode
-
-    print("\n## FLOP/s")
-    cfg = make_config("casog", "cpu", device=str(device))
-    algo = build_algorithm(cfg, device)
-    data = DeviceData(t, device, algo.net.prepare)
-    b = data.batch(torch.randint(len(data), (cfg.batch_size,), device=device))
-    with FlopCounterMode(display=False) as fc:
-        algo.update(b, "rl")
-    per_step = fc.get_total_flops()
-    rate = timed_steps(cfg, t, device, steps, "rl")
-    print(f"CASOG rl step (cpu preset): {per_step / 1e9:.2f} GFLOP/step × {rate:.2f} steps/s = "
-          f"{per_step * rate / 1e9:.1f} GFLOP/s")
-    n = 2048 if device.type == "cpu" else 8192
-    for dt in (torch.float32, torch.bfloat16):
-        a = torch.randn(n, n, device=device, dtype=dt)
-        a @ a
-        t0 = time.perf_counter()
-        reps = 5
-        for _ in range(reps):
-            a @ a
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        print(f"{n}×{n} {str(dt)[6:]} matmul: {2 * n**3 * reps / (time.perf_counter() - t0) / 1e9:.1f} GFLOP/s")
+    best = 0.0
+    for _ in range(3):
+        t0 = time.perf_counter(); run(steps); best = max(best, steps / (time.perf_counter() - t0))
+    print(ph, best)
+"""
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="data/demos", help="dataset folder (synthetic data when absent)")
-    ap.add_argument("--steps", type=int, default=20, help="timed steps per measurement")
+    ap.add_argument("--steps", type=int, default=30, help="timed steps per measurement")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-d3rlpy", action="store_true")
+    ap.add_argument("--skip-paper", action="store_true", help="skip the paper-shape figures (section 2)")
+    ap.add_argument("--baseline", metavar="REF", help="also time the cpu preset of this commit (section 4)")
     args = ap.parse_args()
     device = resolve_device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
+        keep_freed_memory()
     if Path(args.data).is_dir():
         t = load_transitions(args.data)
         src = args.data
     else:
         t = toy_transitions(n_episodes=42, steps=60)
         src = "synthetic (casog.train.toy)"
-    print(f"# bench/train.py — {len(t)} transitions from {src}; device {device}, "
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    print(f"# bench/train.py — {len(t)} transitions from {src}; device {device} ({name}), "
           f"{torch.get_num_threads()} threads, torch {torch.__version__}")
-    casog_rates(t, device, args.steps)
+    now = preset_rates(t, device, args.steps)
+    if not args.skip_paper:
+        paper_shape(t, device, args.steps)
     if not args.skip_d3rlpy:
         cql_vs_d3rlpy(t, device, args.steps)
-    flops(t, device, args.steps)
+    if args.baseline:
+        if not Path(args.data).is_dir():
+            print("\n## 4. --baseline needs a dataset folder; skipped")
+        else:
+            baseline(args.baseline, args.data, args.steps, now)
 
 
 if __name__ == "__main__":

@@ -55,7 +55,8 @@ class NetConfig:
     """ND's normaliser: "neighbourhood" (official A-LIX: mean squared gradient of the 8 neighbours,
     the scale the target 0.535 was tuned on) or "centre" (the paper's printed ∇ẑ(c,h,w)²)."""
     bf16: bool = False
-    """Run the conv part under bf16 autocast (CPU or CUDA); heads, ND and losses stay float32."""
+    """bf16 for the conv part (autocast) and the heads' hidden layers (CPU with AMX, or CUDA); the
+    heads' output layers, ND, the losses and the transition weights stay float32."""
     channels_last: bool = False
     """Feed the conv part in channels_last memory format."""
 
@@ -143,7 +144,6 @@ class ALIX(nn.Module):
         self.nd_denominator = nd_denominator
         # S is stored normalised to [0, 1] as official A-LIX; projected back after each step.
         self.shift_param = nn.Parameter(torch.tensor(shift_init / shift_max))
-        self.pad = math.ceil(shift_max) + 1  # +1: a shift of shift_max still reads padded pixels
         self.nd: torch.Tensor | None = None  # ND of the last measured backward (float32 scalar)
 
     @property
@@ -166,7 +166,7 @@ class ALIX(nn.Module):
             return z
         if shift is None:
             shift = self.sample_shift(z.device)
-        out = shift_bilinear(z, shift, self.pad)
+        out = shift_bilinear(z, shift, self.shift_max)
         if measure and out.requires_grad:
             out.register_hook(self._capture_nd)
         return out
@@ -178,26 +178,69 @@ class ALIX(nn.Module):
         return f"shift_max={self.shift_max}, nd_denominator={self.nd_denominator!r}"
 
 
-def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, pad: int) -> torch.Tensor:
-    """ẑ(c, h, w) = bilinear z(c, h + δ_h, w + δ_w), replicate border; (B, C, H, W) → same.
+def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5) -> torch.Tensor:
+    """ẑ(c, h, w) = bilinear z(c, h + δ_h, w + δ_w), replicate border; (B, C, H, W) → same dtype and
+    memory format. ``shift`` = (δ_h, δ_w), one offset for the whole batch, |δ| ≤ ``max_shift``.
 
-    Needs |δ| < pad. Implemented with ``grid_sample`` on the replicate-padded map (as official
-    A-LIX): the sampling point of output pixel (h, w) is padded pixel (h + pad + δ_h, w + pad + δ_w),
-    whose normalised coordinate under ``align_corners=False`` is (2·x + 1)/size − 1. Returns float32
-    (float64 for float64 input); the next conv casts back under autocast.
+    Bilinear weights are separable, so the four-term formula is two one-axis lerps: along H,
+    ẑ[h] = (1 − f)·z[clamp(h + k)] + f·z[clamp(h + k + 1)] with k = ⌊δ_h⌋, f = δ_h − k, then the same
+    along W (clamping the index to the map is the replicate border). No ``grid_sample``, no padded
+    copy, no scatter in the backward (``_AxisShift``), and the indices are built on the device from
+    the shift tensor, so nothing synchronises with the host. The integer part is exact; only f is
+    rounded to z's dtype (bf16: ≤ 0.002 px).
     """
-    b, _, h, w = z.shape
-    # Sampling coordinates and weights in float32 (float64 for float64 input): a bf16 grid would place
-    # the samples up to ~0.15 pixel off. Under autocast grid_sample runs in float32 anyway.
-    gdt = torch.float64 if z.dtype == torch.float64 else torch.float32
-    zp = F.pad(z.to(gdt), (pad, pad, pad, pad), mode="replicate")
-    hp, wp = h + 2 * pad, w + 2 * pad
-    shift = shift.to(gdt)
-    ys = (2 * (torch.arange(h, device=z.device, dtype=gdt) + pad + shift[0]) + 1) / hp - 1
-    xs = (2 * (torch.arange(w, device=z.device, dtype=gdt) + pad + shift[1]) + 1) / wp - 1
-    grid = torch.stack(torch.broadcast_tensors(xs[None, :], ys[:, None]), dim=-1)  # (H, W, 2) as (x, y)
-    grid = grid.unsqueeze(0).expand(b, h, w, 2)
-    return F.grid_sample(zp, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    if z.dim() == 4 and not z.is_contiguous() and z.is_contiguous(memory_format=torch.channels_last):
+        # Work on the NHWC view so that every gather copies contiguous rows of W·C values.
+        nhwc = z.permute(0, 2, 3, 1)
+        out = _AxisShift.apply(_AxisShift.apply(nhwc, shift[0], 1, max_shift), shift[1], 2, max_shift)
+        return out.permute(0, 3, 1, 2)
+    d = z.dim()
+    return _AxisShift.apply(_AxisShift.apply(z, shift[0], d - 2, max_shift), shift[1], d - 1, max_shift)
+
+
+class _AxisShift(torch.autograd.Function):
+    """z shifted by δ (a 0-dim tensor, pixels; no gradient) along ``dim``, linear interpolation,
+    clamped border: out[i] = (1 − f)·z[c(i + k)] + f·z[c(i + k + 1)], c = clamp to [0, n − 1].
+
+    Forward: one gather of the n + 1 rows z[c(i + k)], i = 0..n, and a lerp of neighbouring rows.
+    Backward, the adjoint, also without a scatter: an interior row j receives
+    (1 − f)·g[j − k] + f·g[j − k − 1] (g read as 0 outside 0..n − 1) — one gather from the
+    zero-padded g and one lerp — and the border rows 0 and n − 1 sum every output the clamp sent
+    to them, which lie within ⌈max_shift⌉ + 2 rows of the border.
+    """
+
+    @staticmethod
+    def forward(ctx, z, delta, dim, max_shift):
+        n = z.shape[dim]
+        floor = torch.floor(delta.detach())
+        k = floor.to(torch.int64)
+        f = (delta.detach() - floor).to(z.dtype)
+        rows = z.index_select(dim, (torch.arange(n + 1, device=z.device) + k).clamp(0, n - 1))
+        ctx.save_for_backward(k, f)
+        ctx.dim, ctx.n, ctx.window = dim, n, min(n, math.ceil(max_shift) + 2)
+        return torch.lerp(rows.narrow(dim, 0, n), rows.narrow(dim, 1, n), f)
+
+    @staticmethod
+    def backward(ctx, g):
+        k, f = ctx.saved_tensors
+        dim, n, m = ctx.dim, ctx.n, ctx.window
+        if n == 1:  # every output reads row 0
+            return g.sum(dim, keepdim=True), None, None, None
+        pad = [0, 0] * (g.dim() - 1 - dim)
+        gp = F.pad(g, [*pad, 1, 1])  # gp[r] = g[r − 1], zero rows at g[−1] and g[n]
+        # q[r] = g[r − k − 1], r = 0..n (0 outside), so row j gets lerp(q[j + 1], q[j], f).
+        q = gp.index_select(dim, (torch.arange(n + 1, device=g.device) - k).clamp(0, n + 1))
+        gz = torch.lerp(q.narrow(dim, 1, n), q.narrow(dim, 0, n), f)
+        # Border rows: the gather's source rows i (0..n) clamped onto row 0 (i + k ≤ 0) or row n − 1
+        # (i + k ≥ n − 1) pass on ∂/∂rows[i] = (1 − f)·g[i] + f·g[i − 1].
+        shape = [1] * g.dim()
+        shape[dim] = m + 1
+        i = torch.arange(m + 1, device=g.device)
+        head = torch.lerp(gp.narrow(dim, 1, m + 1), gp.narrow(dim, 0, m + 1), f)  # i = 0..m
+        tail = torch.lerp(gp.narrow(dim, n - m + 1, m + 1), gp.narrow(dim, n - m, m + 1), f)  # i = n − m..n
+        gz.narrow(dim, 0, 1).copy_((head * (i + k <= 0).view(shape).to(g.dtype)).sum(dim, keepdim=True))
+        gz.narrow(dim, n - 1, 1).copy_((tail * (i + n - m + k >= n - 1).view(shape).to(g.dtype)).sum(dim, keepdim=True))
+        return gz, None, None, None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -216,27 +259,40 @@ class Encoder(nn.Module):
                                    for i in range(len(cfg.channels)))
         self.alix = ALIX(cfg.shift_init, cfg.shift_max, cfg.nd_denominator) if cfg.alix else None
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the conv activations and of the features: bf16 when ``cfg.bf16``."""
+        return torch.bfloat16 if self.cfg.bf16 else torch.float32
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: (B, 4, H, W) float in {0, 1}
+        # x: (B, 4, H, W) in {0, 1}. Training batches arrive already in the compute dtype and memory
+        # format (casog/train/data.py), so these conversions are no-ops there.
+        if x.dtype != torch.float64:
+            x = x.to(self.dtype)
         if self.cfg.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        device_type = x.device.type
-        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
+        # Under autocast only the conv weights are cast (once per forward: 28k parameters); the
+        # activations stay bf16 from layer to layer, A-LIX included.
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
             last = len(self.convs) - 1
             for i, conv in enumerate(self.convs):
                 x = F.relu(conv(x))
                 if self.alix is not None:
                     x = self.alix(x, measure=i == last)
-        return x.float().flatten(1)
+        return x.flatten(1)  # logical (C, H, W) order whatever the memory format
 
 
 class EnsembleMLP(nn.Module):
     """E independent MLPs evaluated as one: weights (E, in, out), so twin critics are one module.
 
-    (B, in) or (E, B, in) → (E, B, out). Each member is initialised like ``nn.Linear``.
+    (B, in) or (E, B, in) → (E, B, out). Each member is initialised like ``nn.Linear``. With
+    ``bf16_hidden`` the hidden layers multiply in bf16 (float32 accumulation; the first layer is
+    most of a step's FLOPs at 140×140), and the output layer — the values the losses read — always
+    in float32.
     """
 
-    def __init__(self, in_dim: int, hidden: int, hidden_layers: int, out_dim: int, ensemble: int = 1):
+    def __init__(self, in_dim: int, hidden: int, hidden_layers: int, out_dim: int, ensemble: int = 1,
+                 bf16_hidden: bool = False):
         super().__init__()
         dims = [in_dim] + [hidden] * hidden_layers + [out_dim]
         self.weights = nn.ParameterList()
@@ -246,12 +302,23 @@ class EnsembleMLP(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(ensemble, d_in, d_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(ensemble, 1, d_out).uniform_(-bound, bound)))
         self.ensemble = ensemble
+        self.bf16_hidden = bf16_hidden
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = len(self.weights)
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            # (B, in) @ (E, in, out) broadcasts to (E, B, out) without copying x per member.
-            x = torch.baddbmm(b, x, w) if x.dim() == 3 else torch.matmul(x, w) + b
+            if x.dtype == torch.float64:
+                dt = torch.float64
+            else:
+                dt = torch.bfloat16 if self.bf16_hidden and i < n - 1 else torch.float32
+            x, w, b = x.to(dt), w.to(dt), b.to(dt)
+            if x.dim() == 2:
+                # A shared input (B, in): all members in one GEMM, x @ [W_1 | ... | W_E] — one large
+                # matmul instead of E small ones, and no copy of x per member.
+                e, d_in, d_out = w.shape
+                x = (x @ w.permute(1, 0, 2).reshape(d_in, e * d_out)).view(-1, e, d_out).transpose(0, 1) + b
+            else:
+                x = torch.baddbmm(b, x, w)  # (E, B, in) @ (E, in, out)
             if i < n - 1:
                 x = F.relu(x)
         return x
@@ -278,8 +345,8 @@ class CasogNet(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or NetConfig()
         self.encoder = Encoder(cfg)
-        self.policy = EnsembleMLP(cfg.feature_dim, cfg.hidden, cfg.hidden_layers, N_ACTIONS, 1)
-        self.q = EnsembleMLP(cfg.feature_dim, cfg.hidden, cfg.hidden_layers, N_ACTIONS, cfg.n_critics)
+        self.policy = EnsembleMLP(cfg.feature_dim, cfg.hidden, cfg.hidden_layers, N_ACTIONS, 1, cfg.bf16)
+        self.q = EnsembleMLP(cfg.feature_dim, cfg.hidden, cfg.hidden_layers, N_ACTIONS, cfg.n_critics, cfg.bf16)
 
     @property
     def alix(self) -> ALIX | None:
@@ -297,8 +364,10 @@ class CasogNet(nn.Module):
         return x
 
     def features(self, x: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
-        """Preprocessed input (B, 4, H, W) and a_{t−1} (B,) → features (B, feature_dim)."""
-        return torch.cat([self.encoder(x), one_hot_action(prev_action)], dim=1)
+        """Preprocessed input (B, 4, H, W) and a_{t−1} (B,) → features (B, feature_dim), in the
+        encoder's dtype (bf16 with ``cfg.bf16``: the heads' hidden layers take them as they are)."""
+        z = self.encoder(x)
+        return torch.cat([z, one_hot_action(prev_action).to(z.dtype)], dim=1)
 
     def policy_logits(self, feat: torch.Tensor) -> torch.Tensor:
         return self.policy(feat)[0]  # (B, 10)

@@ -45,6 +45,41 @@ def test_critic_loss_on_hand_values():
     assert j.item() == pytest.approx(7.5)
 
 
+def test_critic_loss_atac_relative_term_on_each_critic():
+    # Two critics, one state, three actions; the data took action 0; π = (0.5, 0.5, 0).
+    q = torch.tensor([[[1.0, 3.0, 9.0]], [[2.0, 0.0, -9.0]]], requires_grad=True)  # (E=2, B=1, A=3)
+    pi = torch.tensor([[0.5, 0.5, 0.0]])
+    q_data = L.gather_actions(q, torch.tensor([0]))  # (2, 1): 1, 2
+    v_o = L.expected_q(pi, q)  # (2, 1): 2, 1
+    y = torch.tensor([2.0])
+    j, bell, pess = L.critic_loss(q_data, y, v_o, beta=2.5)
+    # Σ_i E[π^T Q_i − Q_i(a)] = (2 − 1) + (1 − 2) = 0; Bellman (2−1)² + (2−2)² = 1
+    assert (bell.item(), pess.item(), j.item()) == pytest.approx((1.0, 0.0, 2.5))
+    L.pessimism(q_data, v_o).backward()
+    # each critic: ∂/∂Q_i(a_data) = π(a_data) − 1 = −0.5 (pushed up), ∂/∂Q_i(a_1) = +0.5 (pushed down)
+    # with equal weight — not the half-relative 1 vs 0.5 of a V^π that mixes in Q̄.
+    assert q.grad[:, 0].tolist() == [[-0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]]
+
+
+def test_mixed_pessimism_is_half_relative():
+    # The paper's V^π(o) = w·π^TQ̄ + (1 − w)·π^TQ: Q̄ carries no gradient, so at π = the data action
+    # the term still lifts Q(o, a_data) by w (the reason "online" is the default).
+    q = torch.tensor([[1.0, 5.0]], requires_grad=True)
+    pi = torch.tensor([[1.0, 0.0]])
+    q_data = L.gather_actions(q, torch.tensor([0]))
+    v = L.v_pi(pi, torch.tensor([[1.0, 5.0]]), q, w=0.5)
+    L.pessimism(q_data, v).backward()
+    assert q.grad.tolist() == [[-0.5, 0.0]]
+
+
+def test_double_q_target_online_chooses_target_values():
+    online = torch.tensor([[[0.0, 5.0, 1.0]], [[0.0, 1.0, 3.0]]])  # mean (0, 3, 2): a* = 1
+    target = torch.tensor([[[9.0, 4.0, 9.0]], [[9.0, 2.0, 9.0]]])  # min at a* = 2 (max would be 9)
+    y = L.double_q_target(torch.tensor([1.0]), torch.tensor([False]), 0.9, online, target)
+    assert y.item() == pytest.approx(1.0 + 0.9 * 2.0)
+    assert L.double_q_target(torch.tensor([1.0]), torch.tensor([True]), 0.9, online, target).item() == 1.0
+
+
 def test_pessimism_signs_push_unseen_actions_opposite_ways():
     # One state, two actions: the data took action 0; π prefers the unseen action 1.
     pi = torch.tensor([[0.2, 0.8]])
@@ -90,6 +125,28 @@ def test_alpha_falls_when_entropy_above_target(h, direction):
     log_alpha = torch.zeros((), requires_grad=True)
     L.alpha_loss(log_alpha.exp(), torch.tensor([h]), 1.0).backward()
     assert math.copysign(1, -log_alpha.grad.item()) == direction
+    # ∂J(α)/∂log α = α·(H − H̄), here α = 1
+    assert log_alpha.grad.item() == pytest.approx(h - 1.0)
+
+
+def test_alpha_learning_rate_lets_alpha_move_within_the_cpu_budget():
+    """Adam moves log α by at most about lr per step: while H stays above H̄, the paper's 2e-4 leaves α
+    above 0.25 after the cpu preset's RL steps, its lr_alpha takes it below 0.05."""
+    from casog.train import make_config
+
+    cfg = make_config("casog", "cpu")
+
+    def alpha_after(lr: float) -> float:
+        log_alpha = torch.zeros((), requires_grad=True)
+        opt = torch.optim.Adam([log_alpha], lr=lr)
+        for _ in range(cfg.rl_steps):
+            opt.zero_grad()
+            L.alpha_loss(log_alpha.exp(), torch.tensor([2.0]), cfg.target_entropy).backward()
+            opt.step()
+        return log_alpha.exp().item()
+
+    assert alpha_after(2e-4) > 0.25
+    assert alpha_after(cfg.lr_alpha) < 0.05
 
 
 def test_shift_loss_value():

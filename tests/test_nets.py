@@ -40,10 +40,32 @@ def test_alix_equals_paper_four_term_formula(dh, dw):
 
 def test_alix_integer_shift_is_a_translation_and_eval_is_identity():
     z = torch.randn(3, 4, 8, 8)
-    out = shift_bilinear(z, torch.tensor([1.0, -2.0]), pad=4)
+    out = shift_bilinear(z, torch.tensor([1.0, -2.0]))
     torch.testing.assert_close(out[..., :-1, 2:], z[..., 1:, :-2], atol=1e-5, rtol=1e-5)
     alix = ALIX().eval()
     assert alix(z) is z
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 7, 6), (1, 2, 2, 5), (1, 1, 1, 4)])
+@pytest.mark.parametrize("dh,dw", [(0.3, -0.6), (-2.5, 2.2), (1.0, -2.0), (2.4999, 0.0)])
+def test_alix_shift_backward_is_the_adjoint(shape, dh, dw):
+    """The hand-written backward (gathers, border sums) against autograd's numerical Jacobian, in
+    both memory formats, including maps smaller than the shift (every row clamped)."""
+    z = torch.randn(*shape, dtype=torch.float64)
+    s = torch.tensor([dh, dw], dtype=torch.float64)
+    for zz in (z, z.contiguous(memory_format=torch.channels_last)):
+        zz = zz.detach().requires_grad_()
+        assert torch.autograd.gradcheck(lambda t: shift_bilinear(t, s), (zz,))
+
+
+def test_alix_keeps_channels_last_and_bf16():
+    torch.manual_seed(0)
+    z = torch.randn(2, 3, 9, 9)
+    zc = z.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    out = shift_bilinear(zc, torch.tensor([0.4, -1.3]))
+    assert out.dtype == torch.bfloat16 and out.is_contiguous(memory_format=torch.channels_last)
+    ref = torch.from_numpy(np.stack([four_term(z[i].double().numpy(), 0.4, -1.3) for i in range(2)]))
+    torch.testing.assert_close(out.double(), ref, atol=0.05, rtol=0.02)
 
 
 def test_alix_shift_is_shared_across_batch_and_within_range():
@@ -163,5 +185,9 @@ def test_bf16_conv_path_close_to_float32():
     x = (torch.rand(4, 4, 140, 140) > 0.8).float()
     pa = torch.tensor([10, 1, 2, 3])
     f32, f16 = net32.features(net32.prepare(x), pa), net16.features(net16.prepare(x), pa)
-    assert f16.dtype == torch.float32
-    torch.testing.assert_close(f16, f32, atol=0.05, rtol=0.05)
+    assert f16.dtype == torch.bfloat16  # the heads' hidden layers take bf16 features as they are
+    torch.testing.assert_close(f16.float(), f32, atol=0.05, rtol=0.05)
+    # The heads' output layers compute in float32: Q and the logits the losses read are float32.
+    q32, q16 = net32.q_values(f32), net16.q_values(f16)
+    assert q16.dtype == torch.float32 and net16.policy_logits(f16).dtype == torch.float32
+    torch.testing.assert_close(q16, q32, atol=0.02, rtol=0.05)

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from casog.algos import loss_dict
 from casog.train import ALGOS, load_policy, make_config, td_errors, train
 from casog.train.data import DeviceData
+from casog.train.runtime import resolve_precision
 from casog.train.toy import right_actions, toy_transitions
 from casog.train.trainer import build_algorithm
 
@@ -29,7 +30,7 @@ def toy():
 def _batch(cfg, toy, n=16, seed=0):
     torch.manual_seed(seed)
     algo = build_algorithm(cfg, CPU)
-    data = DeviceData(toy, CPU, algo.net.prepare)
+    data = DeviceData(toy, CPU, algo.net.cfg)
     return algo, data.batch(torch.randint(len(data), (n,)))
 
 
@@ -136,7 +137,7 @@ def test_save_load_round_trip_gives_same_actions(toy, tmp_path):
     np.testing.assert_array_equal(a1, a2)
     np.testing.assert_array_equal(q1, q2)
     # the policy is the trained net in eval mode, and single-env acting agrees with the batch
-    algo = build_algorithm(dataclasses.replace(cfg), CPU)
+    algo = build_algorithm(resolve_precision(cfg, CPU), CPU)  # the precision the run trained with
     algo.net.load_state_dict(load_file(str(tmp_path / "model.safetensors")))
     algo.net.eval()
     with torch.no_grad():
@@ -187,7 +188,7 @@ def _accuracy(model_dir, t):
 
 def test_bc_learns_the_toy_task(tmp_path):
     t = toy_transitions(n_episodes=12, steps=25, seed=3, p_correct=0.7)
-    cfg = make_config("bc", "smoke", pretrain_steps=200, batch_size=32, lr_actor=3e-3, lr_encoder=1e-3,
+    cfg = make_config("bc", "smoke", pretrain_steps=200, batch_size=32, lr_imitation=3e-3, lr_encoder=1e-3,
                       eval_every=50, log_every=50, checkpoint_every=200)
     train(cfg, t, tmp_path, progress=False)
     test = toy_transitions(n_episodes=4, steps=25, seed=99)
@@ -198,12 +199,26 @@ def test_casog_learns_the_toy_task(tmp_path):
     t = toy_transitions(n_episodes=12, steps=25, seed=4, p_correct=0.5)
     # A small initial A-LIX shift: at the smoke preset's 35×35 input the last feature map is 4×4, and
     # the default 1.25-pixel shifts there hide the quadrant for a few hundred steps.
-    cfg = make_config("casog", "smoke", pretrain_steps=200, rl_steps=50, batch_size=32, lr_actor=3e-3,
-                      lr_encoder=1e-3, lr_critic=1e-3, eval_every=250, log_every=50, checkpoint_every=250,
-                      **{"net.shift_init": 0.3})
+    cfg = make_config("casog", "smoke", pretrain_steps=200, rl_steps=50, batch_size=32, lr_imitation=3e-3,
+                      lr_actor=3e-3, lr_encoder=1e-3, lr_critic=1e-3, eval_every=250, log_every=50,
+                      checkpoint_every=250, **{"net.shift_init": 0.3})
     train(cfg, t, tmp_path, progress=False)
     test = toy_transitions(n_episodes=4, steps=25, seed=98)
     assert _accuracy(tmp_path, test) > 0.7
+
+
+def test_casog_beats_its_behaviour_from_the_reward(tmp_path):
+    """The behaviour's mode is a wrong habit (50 %, the right action 30 %): imitation alone learns the
+    habit, so a greedy accuracy well above the behaviour's (0.30 + 0.2·0.1 = 0.32) needs the critic,
+    the pessimism that keeps both data actions in play and the actor following Q — a regression in
+    any of them fails here."""
+    t = toy_transitions(n_episodes=16, steps=25, seed=5, p_correct=0.3, p_habit=0.5)
+    cfg = make_config("casog", "smoke", pretrain_steps=100, rl_steps=600, batch_size=32, lr_imitation=3e-3,
+                      lr_actor=3e-3, lr_encoder=1e-3, lr_critic=1e-3, eval_every=700, log_every=100,
+                      checkpoint_every=700, **{"net.shift_init": 0.3})
+    train(cfg, t, tmp_path, progress=False)
+    test = toy_transitions(n_episodes=4, steps=25, seed=97)
+    assert _accuracy(tmp_path, test) > 0.8  # imitation alone: 0.0 (it learns the habit)
 
 
 def test_td_errors_match_the_trainer(toy, tmp_path):
@@ -286,7 +301,7 @@ def test_compiled_update_gives_the_same_losses(toy):
         torch.manual_seed(0)
         cfg = make_config("casog", "smoke", compile=compiled, **{"net.alix": False})
         algo = build_algorithm(cfg, CPU)
-        data = DeviceData(toy, CPU, algo.net.prepare)
+        data = DeviceData(toy, CPU, algo.net.cfg)
         out = []
         for i, phase in enumerate(("pretrain", "rl", "rl")):
             torch.manual_seed(i)

@@ -26,16 +26,25 @@ PHASES = ("pretrain", "rl")
 class Batch:
     """One sampled batch, already on the device and unpacked (see casog/train/data.py)."""
 
-    x: torch.Tensor  # (B, 4, H, W) float: [o_t, o_{t−1}], each [vessel, wire]
+    obs: torch.Tensor  # (2B, 4, H, W) network input: rows [:B] o_t = [o_t, o_{t−1}], rows [B:] o_{t+1} = [o_{t+1}, o_t]
     prev_action: torch.Tensor  # (B,) int64 a_{t−1}, 10 = start
     action: torch.Tensor  # (B,) int64 a_t
     reward: torch.Tensor  # (B,) float32 r_t
     done: torch.Tensor  # (B,) bool: o_{t+1} terminal
-    next_x: torch.Tensor  # (B, 4, H, W) float: [o_{t+1}, o_t]
     idx: torch.Tensor  # (B,) int64 transition indices (for the transition weights)
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
+
+    @property
+    def x(self) -> torch.Tensor:
+        """(B, 4, H, W) the input at o_t (a view)."""
+        return self.obs[: len(self)]
+
+    @property
+    def next_x(self) -> torch.Tensor:
+        """(B, 4, H, W) the input at o_{t+1} (a view)."""
+        return self.obs[len(self):]
 
 
 def loss_dict(loss: Any) -> dict[str, torch.Tensor]:
@@ -65,6 +74,7 @@ class Algorithm:
     has_q = True
     uses_transition_weights = False
     uses_pretraining = False  # has an imitation pretraining loop besides its main loss
+    actor_lr = "lr_actor"  # the config field that sets the policy head's rate in the main Adam
 
     def __init__(self, cfg: Any, net_cfg: NetConfig, device: torch.device):
         self.cfg = cfg
@@ -76,19 +86,22 @@ class Algorithm:
         self.optimizer = make_adam([
             {"params": g.encoder, "lr": cfg.lr_encoder, "name": "encoder"},
             {"params": g.critic, "lr": cfg.lr_critic, "name": "critic"},
-            {"params": g.actor, "lr": cfg.lr_actor, "name": "actor"},
+            {"params": g.actor, "lr": getattr(cfg, self.actor_lr), "name": "actor"},
             *({"params": [p], "lr": cfg.lr_alpha, "name": k} for k, p in self.extra.items()),
         ], device)
         self.optimizers: dict[str, torch.optim.Optimizer] = {"main": self.optimizer}
-        # Algorithm 1 steps "the policy and the encoder" by J_im and then "the Q-function and the
-        # encoder" by J(Q): two optimisers, so the encoder keeps one Adam state per loss. With one
-        # Adam over the summed gradient, J(Q)'s larger gradients set the encoder's step size and the
-        # imitation signal hardly moves it (observed on the toy task: no learning in 200 steps).
-        self._imitation_params = g.encoder + g.actor
+        # Pretraining (Algorithm 1, lines 3–8): J_im steps the policy head with its own Adam at
+        # lr_imitation, so the RL loop keeps the paper's actor/critic rates. The encoder takes one Adam
+        # step on ∇J_im + ∇J(Q) ("the gradient from policy is used to update the encoder together
+        # with the gradient from Q-function", pretrain_encoder="summed"), or, with "separate", a step of
+        # each loss with one Adam state per loss (Algorithm 1's two lines read literally).
+        self._actor_params = g.actor
+        self._separate = getattr(cfg, "pretrain_encoder", "summed") == "separate"
+        self._imitation_params = (g.encoder + g.actor) if self._separate else g.actor
         if self.uses_pretraining:
             self.imitation_optimizer = make_adam([
-                {"params": g.encoder, "lr": cfg.lr_encoder, "name": "encoder"},
-                {"params": g.actor, "lr": cfg.lr_actor, "name": "actor"},
+                *([{"params": g.encoder, "lr": cfg.lr_encoder, "name": "encoder"}] if self._separate else []),
+                {"params": g.actor, "lr": cfg.lr_imitation, "name": "actor"},
             ], device)
             self.optimizers["imitation"] = self.imitation_optimizer
         self._target_params = [p for n, p in self.target.named_parameters() if _averaged(n)]
@@ -124,14 +137,25 @@ class Algorithm:
         total.backward()
         self.optimizer.step()
 
-    def step_imitation_and_rest(self, j_im: torch.Tensor, rest: torch.Tensor) -> None:
-        """Pretraining step: J_im → encoder + policy with the imitation Adam, ``rest`` (J(Q)...) →
-        its parameters with the main Adam; both gradients taken at the same parameters."""
-        grads = torch.autograd.grad(j_im, self._imitation_params, retain_graph=True, allow_unused=True)
-        self.step(rest)
-        for p, g in zip(self._imitation_params, grads, strict=True):
-            p.grad = g
-        self.imitation_optimizer.step()
+    def step_pretrain(self, j_im: torch.Tensor, rest: torch.Tensor) -> None:
+        """Pretraining step: J_im → policy head (imitation Adam) and encoder; ``rest`` (J(Q)...) →
+        its parameters with the main Adam; both gradients taken at the same parameters. The encoder
+        gets the summed gradient in one main-Adam step ("summed"), or J_im's in the imitation Adam
+        and J(Q)'s in the main one ("separate")."""
+        if self._separate:
+            grads = torch.autograd.grad(j_im, self._imitation_params, retain_graph=True, allow_unused=True)
+            self.step(rest)
+            for p, g in zip(self._imitation_params, grads, strict=True):
+                p.grad = g
+            self.imitation_optimizer.step()
+        else:
+            self.optimizer.zero_grad(set_to_none=True)
+            self.imitation_optimizer.zero_grad(set_to_none=True)
+            (j_im + rest).backward()
+            self.imitation_optimizer.step()
+            for p in self._actor_params:  # the main Adam must not step the policy head again
+                p.grad = None
+            self.optimizer.step()
         self.imitation_optimizer.zero_grad(set_to_none=True)
 
     def update_target(self) -> None:

@@ -24,6 +24,7 @@ class BCLoss:
 class BC(Algorithm):
     name = "bc"
     has_q = False
+    actor_lr = "lr_imitation"  # BC is imitation: its policy head learns at the imitation rate
 
     def compute(self, b: Batch, phase: str) -> tuple[BCLoss, torch.Tensor, None]:
         logits = self.net.policy_logits(self.net.features(b.x, b.prev_action))  # (B, A)

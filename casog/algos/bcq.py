@@ -36,6 +36,9 @@ class BCQLoss:
 
 class BCQ(Algorithm):
     name = "bcq"
+    # G is an imitation model (Fujimoto et al. train it with the Q network's optimiser): it learns at
+    # the imitation rate, not the RL actor's.
+    actor_lr = "lr_imitation"
 
     def next_value(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Q̄(o', a*) (B,) and the filter's mean allowed-action count, without gradient."""

@@ -9,6 +9,9 @@ Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target n
 * offline RL:   J(π) on detached features → policy only;  J(Q) → encoder, Q;  J(α) → α;
   then J(S) → S from the ND the critic's backward left at the last A-LIX layer.
 
+J(Q)'s pessimism is ATAC's relative term on each online critic, Σ_i E[π(o)ᵀQ_i(o) − Q_i(o, a)]
+(``pessimism_value="online"``); ``"mixed"`` keeps the paper's V^π(o) of Eq. V (docs/algorithms.md).
+
 In offline RL the three losses share one backward: their parameter sets are disjoint (π sees
 detached features and detached Q values, J(Q) sees a detached π), so this equals the sequential
 updates of Algorithm 1 from the same sampled batch. After every critic step the Q head is projected
@@ -71,12 +74,15 @@ class Casog(Algorithm):
         cfg, net = self.cfg, self.net
         n = len(b)
         pretrain = phase == "pretrain"
-        x = torch.cat([b.x, b.next_x])  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
+        x = b.obs  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
         pa = torch.cat([b.prev_action, b.action])
         feat = net.features(x, pa)  # (2B, F)
         q = net.q_values(feat)  # (E, 2B, A)
+        # Q̄ at o_{t+1} is always needed (the TD target); at o_t only by J(π) and the "mixed" pessimism.
+        start = n if pretrain and cfg.pessimism_value == "online" else 0
         with torch.no_grad():
-            q_bar = self.target.q_values(self.target.features(x, pa)).min(0).values  # (2B, A)
+            q_bar = self.target.q_values(self.target.features(x[start:], pa[start:])).min(0).values
+        q_bar_next, q_bar_o = q_bar[-n:], (q_bar[:n] if start == 0 else None)  # (B, A) each
         # Pretraining trains the encoder with the imitation gradient too; in offline RL the policy
         # gradient is kept out of the encoder (SAC-AE) by detaching its input.
         logits = net.policy_logits(feat if pretrain else feat.detach())  # (2B, A)
@@ -86,9 +92,12 @@ class Casog(Algorithm):
         # J(Q). With residual_gradient (ATAC's double-Q residual), the online half of V^π(o') keeps
         # its gradient; otherwise V^π(o') is a fixed target.
         q_next = q_min[n:] if cfg.residual_gradient else q_min[n:].detach()
-        y = L.td_target(b.reward, b.done, cfg.gamma, L.v_pi(pi[n:], q_bar[n:], q_next, cfg.w))  # (B,)
+        y = L.td_target(b.reward, b.done, cfg.gamma, L.v_pi(pi[n:], q_bar_next, q_next, cfg.w))  # (B,)
         q_data = L.gather_actions(q[:, :n], b.action)  # (E, B)
-        v_o = L.v_pi(pi[:n], q_bar[:n], q_min[:n], cfg.w)  # (B,)
+        if cfg.pessimism_value == "online":  # ATAC: each critic's π(o)ᵀQ_i(o) against its Q_i(o, a)
+            v_o = L.expected_q(pi[:n], q[:, :n])  # (E, B)
+        else:  # "mixed": the paper's V^π(o) of Eq. V, whose Q̄ half carries no gradient
+            v_o = L.v_pi(pi[:n], q_bar_o, q_min[:n], cfg.w)  # (B,)
         j_q, bell, pess = L.critic_loss(q_data, y, v_o, cfg.beta, cfg.pessimism_sign)
         td_rows = (y - q_data.min(0).values).detach().abs()
 
@@ -101,7 +110,7 @@ class Casog(Algorithm):
         else:
             j_im = None
             probs = F.softmax(logits[:n], -1)
-            v_pi_actor = L.v_pi(probs, q_bar[:n], q_min[:n].detach(), cfg.w)  # gradient to π only
+            v_pi_actor = L.v_pi(probs, q_bar_o, q_min[:n].detach(), cfg.w)  # gradient to π only
             j_pi = L.actor_loss(h, v_pi_actor, alpha.detach())
             j_alpha = L.alpha_loss(alpha, h.detach(), cfg.target_entropy)
             total = j_pi + j_q + j_alpha
@@ -113,7 +122,7 @@ class Casog(Algorithm):
     def update(self, b: Batch, phase: str):
         loss, total, td_rows = self.compute_fn(b, phase)
         if phase == "pretrain":
-            self.step_imitation_and_rest(loss.imitation, total)
+            self.step_pretrain(loss.imitation, total)
         else:
             self.step(total)
         self.net.q.project_l2_(self.cfg.q_l2_bound)  # ATAC: after every critic step
@@ -137,7 +146,7 @@ class Casog(Algorithm):
         was_training = net.training
         net.eval()
         n = len(b)
-        x = torch.cat([b.x, b.next_x])
+        x = b.obs
         pa = torch.cat([b.prev_action, b.action])
         feat = net.features(x, pa)
         q_min = net.q_values(feat).min(0).values

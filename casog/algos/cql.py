@@ -1,6 +1,6 @@
 """Discrete CQL (Kumar et al. 2020, CQL(H) on a DQN; as d3rlpy's ``DiscreteCQL``), on CASOG's encoder.
 
-    y = r + γ(1 − done)·max_a' Q̄(o', a')
+    y = r + γ(1 − done)·min_i Q̄_i(o', a*),  a* = argmax_a' mean_i Q_i(o', a')   (double DQN, as d3rlpy)
     loss = E[Σ_i Huber(y − Q_i(o, a))] + α_cql·Σ_i E[log Σ_a exp Q_i(o, a) − Q_i(o, a_data)]
 
 "CQL has the same imitation pretraining steps and offline RL training steps as CASOG" (paper): in
@@ -37,20 +37,24 @@ class CQL(Algorithm):
     name = "cql"
     uses_pretraining = True
 
-    def target_value(self, b: Batch) -> torch.Tensor:
+    def target_value(self, b: Batch, q_next_online: torch.Tensor) -> torch.Tensor:
+        """Double DQN's target (as d3rlpy): the online Q at o' chooses a*, Q̄ values it."""
         with torch.no_grad():
-            q_bar = self.target.q_values(self.target.features(b.next_x, b.action)).min(0).values
-            return L.td_target(b.reward, b.done, self.cfg.gamma, q_bar.max(-1).values)
+            q_next_target = self.target.q_values(self.target.features(b.next_x, b.action))
+            return L.double_q_target(b.reward, b.done, self.cfg.gamma, q_next_online.detach(), q_next_target)
 
     def compute(self, b: Batch, phase: str):
-        feat = self.net.features(b.x, b.prev_action)
-        q = self.net.q_values(feat)  # (E, B, A)
+        n = len(b)
+        # One online forward over [o_t; o_{t+1}]: rows [B:] only choose the target's action.
+        feat = self.net.features(b.obs, torch.cat([b.prev_action, b.action]))
+        q_all = self.net.q_values(feat)  # (E, 2B, A)
+        q = q_all[:, :n]
         q_data = L.gather_actions(q, b.action)  # (E, B)
-        y = self.target_value(b)
+        y = self.target_value(b, q_all[:, n:])
         td_loss = L.huber(y - q_data).sum(0).mean()
         cons = L.cql_conservative_term(q, b.action)
         critic = td_loss + self.cfg.cql_alpha * cons
-        j_im = L.imitation_loss(self.net.policy_logits(feat), b.action) if phase == "pretrain" else None
+        j_im = L.imitation_loss(self.net.policy_logits(feat[:n]), b.action) if phase == "pretrain" else None
         total = critic  # J_im, in pretraining, goes through the imitation optimiser (update)
         td_rows = (y - q_data.min(0).values).detach().abs()
         return CQLLoss(critic, td_loss, cons, j_im, q_data.min(0).values.mean(), td_rows.mean()), total, td_rows
@@ -58,7 +62,7 @@ class CQL(Algorithm):
     def update(self, b: Batch, phase: str):
         loss, total, _ = self.compute_fn(b, phase)
         if loss.imitation is not None:
-            self.step_imitation_and_rest(loss.imitation, total)
+            self.step_pretrain(loss.imitation, total)
         else:
             self.step(total)
         self.update_target()
@@ -68,9 +72,10 @@ class CQL(Algorithm):
     def td_error(self, b: Batch) -> torch.Tensor:
         was = self.net.training
         self.net.eval()
-        q = self.net.q_values(self.net.features(b.x, b.prev_action)).min(0).values
+        n = len(b)
+        q_all = self.net.q_values(self.net.features(b.obs, torch.cat([b.prev_action, b.action])))
         self.net.train(was)
-        return self.target_value(b) - L.gather_actions(q, b.action)
+        return self.target_value(b, q_all[:, n:]) - L.gather_actions(q_all[:, :n].min(0).values, b.action)
 
     @staticmethod
     def action_probs(net: CasogNet, feat: torch.Tensor, cfg: Any = None) -> torch.Tensor:

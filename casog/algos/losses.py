@@ -47,19 +47,21 @@ def gather_actions(q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------------
 
 PESSIMISM_SIGNS = ("conservative", "printed")
+PESSIMISM_VALUES = ("online", "mixed")
 
 
 def pessimism(q_data: torch.Tensor, v_o: torch.Tensor, sign: str = "conservative") -> torch.Tensor:
-    """The second term of J(Q), (B,), (B,) → scalar.
+    """The second term of J(Q): (..., B), (..., B) → scalar, the mean over B summed over leading
+    dims (critics).
 
-    "conservative" (default): E[V^π(o) − Q(o, a)] — minimising it lowers Q under the policy and raises
-    it at the data action, the pessimism ATAC's E[Q(s, π) − Q(s, a)] expresses. "printed": the
+    "conservative" (default): E[V(o) − Q(o, a)] — minimising it lowers Q under the policy and raises
+    it at the data action, the pessimism ATAC's E[f(s, π) − f(s, a)] expresses. "printed": the
     paper's E[Q(o, a) − V^π(o)], whose minimisation raises the values of actions the data never took.
     """
     if sign == "conservative":
-        return (v_o - q_data).mean()
+        return (v_o - q_data).mean(-1).sum()
     if sign == "printed":
-        return (q_data - v_o).mean()
+        return (q_data - v_o).mean(-1).sum()
     raise ValueError(f"pessimism_sign must be one of {PESSIMISM_SIGNS}, not {sign!r}")
 
 
@@ -72,12 +74,25 @@ def critic_loss(q_data: torch.Tensor, y: torch.Tensor, v_o: torch.Tensor, beta: 
                 sign: str = "conservative") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Eq. J(Q) = β·E[Σ_i (r + γV^π(o') − Q_i(o, a))²] + pessimism.
 
-    q_data (E, B); y (B,) the TD target; v_o (B,) V^π(o_t). Q(o, a) in the pessimism term is
-    min_i Q_i(o, a). Returns (J(Q), Bellman term without β, pessimism term).
+    q_data (E, B); y (B,) the TD target; v_o the value the pessimism compares Q(o, a) with:
+    * (E, B), one per critic — ATAC's relative term, Σ_i E[π(o)ᵀQ_i(o) − Q_i(o, a)], each critic
+      against itself (``pessimism_value="online"``, the default);
+    * (B,) — the paper's printed E[V^π(o) − Q(o, a)] with V^π of Eq. V (it mixes in Q̄, which carries
+      no gradient) and Q(o, a) = min_i Q_i(o, a) (``pessimism_value="mixed"``).
+    Returns (J(Q), Bellman term without β, pessimism term).
     """
     bell = bellman_loss(q_data, y)
-    pess = pessimism(q_data.min(0).values, v_o, sign)
+    pess = pessimism(q_data if v_o.dim() == 2 else q_data.min(0).values, v_o, sign)
     return beta * bell + pess, bell, pess
+
+
+def double_q_target(reward: torch.Tensor, done: torch.Tensor, gamma: float, q_next_online: torch.Tensor,
+                    q_next_target: torch.Tensor) -> torch.Tensor:
+    """Double DQN's y = r + γ(1 − done)·min_i Q̄_i(o', a*), a* = argmax_a mean_i Q_i(o', a) (as d3rlpy's
+    ``DiscreteCQL``: the online ensemble mean chooses, the target ensemble's minimum values).
+    q_next_online, q_next_target: (E, B, A) → (B,)."""
+    a_star = q_next_online.mean(0).argmax(-1)
+    return td_target(reward, done, gamma, gather_actions(q_next_target.min(0).values, a_star))
 
 
 def entropy(logits: torch.Tensor) -> torch.Tensor:

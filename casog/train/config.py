@@ -27,6 +27,10 @@ class TrainConfig:
     """"auto" (CUDA when present, else CPU), "cpu", "cuda", "cuda:1"..."""
     threads: int = 0
     """torch.set_num_threads on CPU (0 = leave torch's default)."""
+    precision: str = "auto"
+    """"auto": bf16 convs and hidden layers + channels_last where the device has a bf16 matrix unit
+    (CPU AMX, CUDA), float32 elsewhere; "bf16"; "fp32". Resolved into net.bf16/net.channels_last when
+    training starts (casog/train/runtime.py), so config.json records what ran."""
 
     pretrain_steps: int = 40_000
     """Imitation pretraining loop (Algorithm 1, lines 3–8)."""
@@ -36,9 +40,15 @@ class TrainConfig:
 
     lr_critic: float = 2e-4
     lr_actor: float = 1e-5
+    """The policy head's rate in offline RL (the paper's actor rate: two timescales with the critic)."""
+    lr_imitation: float = 1e-5
+    """The policy head's rate under imitation: CASOG's and CQL's pretraining, BC, BCQ's generative
+    model G. The paper gives one actor rate (1e-5), so the default is that; a shorter budget raises
+    this one alone and keeps the RL actor/critic ratio."""
     lr_encoder: float = 2e-4
     lr_alpha: float = 2e-4
-    """Not in the paper; ATAC uses the critic's learning rate for α, so do we."""
+    """Adam lr of log α (not in the paper). Adam moves log α by at most ~lr per step: 2e-4 lets α
+    cross e^±10 in the paper's 50k RL steps; a short budget needs a larger rate (the cpu preset)."""
     lr_shift: float = 2e-3
     """Adam lr of A-LIX's S (betas 0.5, 0.999), official A-LIX's values; the paper gives none."""
 
@@ -55,7 +65,15 @@ class TrainConfig:
     nd_target: float = 0.535
     """ND̄ of J(S)."""
     pessimism_sign: str = "conservative"
-    """"conservative": E[V^π(o) − Q(o,a)] (ATAC's sign); "printed": the paper's E[Q(o,a) − V^π(o)]."""
+    """"conservative": E[V(o) − Q(o,a)] (ATAC's sign); "printed": the paper's E[Q(o,a) − V^π(o)]."""
+    pessimism_value: str = "online"
+    """V(o) of the pessimism term. "online": ATAC's relative term on each online critic,
+    Σ_i E[π(o)ᵀQ_i(o) − Q_i(o,a)]; "mixed": the paper's V^π(o) of Eq. V (w·πᵀQ̄ + (1 − w)·πᵀQ, its Q̄
+    half without gradient) against min_i Q_i(o,a)."""
+    pretrain_encoder: str = "summed"
+    """How pretraining steps the encoder. "summed": one Adam step on ∇J_im + ∇J(Q) (the paper: "the
+    gradient from policy is used to update the encoder together with the gradient from Q-function");
+    "separate": a step of each loss, with one Adam state per loss."""
     residual_gradient: bool = True
     """Let J(Q)'s gradient flow through the online half of V^π(o') (ATAC's double-Q residual update)."""
     q_l2_bound: float = 100.0
@@ -128,8 +146,11 @@ class TrainConfig:
     def validate(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, not {self.algo!r}")
-        if self.pessimism_sign not in ("conservative", "printed"):
-            raise ValueError(f"pessimism_sign must be 'conservative' or 'printed', not {self.pessimism_sign!r}")
+        choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed"),
+                   "pretrain_encoder": ("summed", "separate"), "precision": ("auto", "bf16", "fp32")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
         if self.checkpoint_every % self.log_every:
             raise ValueError("checkpoint_every must be a multiple of log_every (exact resume)")
         if self.total_steps <= 0 or self.batch_size <= 0:
@@ -140,15 +161,16 @@ class TrainConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's table exactly: 40k + 50k steps, batch 128, full 140×140 input.
     "paper": {},
-    # ≤ 10 minutes for one CASOG run on a 2-core CPU (docs/algorithms.md has the measurements):
-    # 70×70 input (max-pooled on the device), bf16 autocast + channels_last convs, batch 64.
+    # ≤ 15 minutes for one CASOG run on this 2-core CPU (docs/algorithms.md has the measurements):
+    # 70×70 input (max-pooled once, on the device), batch 64, precision auto (bf16 + channels_last on
+    # AMX). 10k imitation steps: the smallest budget at which BC read the tip. The RL actor keeps the
+    # paper's rate (1e-5, two timescales with the critic's 2e-4); only imitation is faster (2e-4),
+    # and α's rate is raised so that α can reach its target entropy within the budget.
     "cpu": {
-        # 45x fewer steps than the paper: at the paper's actor lr (1e-5) the policy head barely moves in
-        # 2000 steps (measured: a near-uniform forward policy, 0/50 deliveries), so the cpu preset uses
-        # the critic's lr for the actor too — for every method alike (docs/algorithms.md).
-        "pretrain_steps": 800, "rl_steps": 1200, "batch_size": 64, "threads": 2, "lr_actor": 2e-4,
-        "log_every": 50, "eval_every": 200, "checkpoint_every": 500,
-        "net.downsample": 2, "net.bf16": True, "net.channels_last": True,
+        "pretrain_steps": 10_000, "rl_steps": 6_000, "batch_size": 64, "threads": 2,
+        "lr_imitation": 2e-4, "lr_alpha": 1e-3,
+        "log_every": 100, "eval_every": 1000, "checkpoint_every": 1000,
+        "net.downsample": 2,
     },
     # Seconds, for tests: still runs pretraining, offline RL, transition-weight updates, the dataset
     # TD evaluation and a mid-run checkpoint.

@@ -1,18 +1,22 @@
 """The dataset held on the training device, bit-packed, unpacked per batch with bit operations.
 
-Only the packed frames (ceil(H·W/8) bytes each) and the per-transition index arrays live on the
-device; a batch gathers 4 packed rows per transition (vessel, o_{t−1}, o_t, o_{t+1} wire masks),
-unpacks them with shifts and masks on uint8 tensors, and max-pools them to the network's input size.
-Nothing here synchronises with the host.
+Only the packed frames and the per-transition index arrays live on the device. The frames are
+max-pooled to the network's input size once, when the data is loaded (a max of binary masks is their
+OR, so pooling then packing again loses nothing), not per batch. A batch gathers 4 packed rows per
+observation — [vessel, wire_t, vessel, wire_{t−1}] for o_t and [vessel, wire_{t+1}, vessel, wire_t]
+for o_{t+1} — and unpacks them straight into the network's compute dtype and memory format, so the
+encoder converts nothing. Nothing here synchronises with the host.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from casog.algos.base import Batch
 from casog.data.transitions import Transitions
+from casog.nets import NetConfig
 
 
 def unpack_bits(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
@@ -22,16 +26,43 @@ def unpack_bits(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
     return bits.flatten(-2)[..., :n_bits]
 
 
-class DeviceData:
-    """``Transitions`` on a device; ``batch(idx)`` builds the network inputs of rows ``idx``."""
+def pack_bits(bits: torch.Tensor) -> torch.Tensor:
+    """``np.packbits`` (big bit order, zero-padded) on the device: (..., n_bits) {0,1} → (..., ⌈n/8⌉) uint8."""
+    n = bits.shape[-1]
+    bits = F.pad(bits.to(torch.uint8), (0, (-n) % 8)).unflatten(-1, (-1, 8))
+    shifts = torch.arange(7, -1, -1, device=bits.device, dtype=torch.uint8)
+    return (bits << shifts).sum(-1, dtype=torch.uint8)
 
-    def __init__(self, t: Transitions, device: torch.device, prepare=None):
+
+def pool_packed(packed: torch.Tensor, shape: tuple[int, int], k: int, chunk: int = 512) -> torch.Tensor:
+    """Max-pool bit-packed (N, n_bytes) masks of ``shape`` by ``k`` → bit-packed (N, n_bytes') masks."""
+    h, w = shape
+    out = []
+    for s in range(0, len(packed), chunk):
+        img = unpack_bits(packed[s:s + chunk], h * w).view(-1, 1, h, w).float()
+        out.append(pack_bits(F.max_pool2d(img, k).flatten(1)))
+    return torch.cat(out) if out else packed.new_zeros((0, -(-(h // k) * (w // k) // 8)))
+
+
+class DeviceData:
+    """``Transitions`` on a device; ``batch(idx)`` builds the network inputs of rows ``idx`` in the
+    format ``net`` (a ``NetConfig``: downsample, bf16, channels_last) computes in."""
+
+    def __init__(self, t: Transitions, device: torch.device, net: NetConfig | None = None):
+        net = net or NetConfig(image_shape=tuple(t.image_shape))
         self.device = device
-        self.image_shape = tuple(t.image_shape)
         self.n = len(t)
         as_t = lambda a, dt: torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
-        self.frames = as_t(t.frames, torch.uint8)  # (F, n_bytes)
-        self.vessels = as_t(t.vessels, torch.uint8)  # (P, n_bytes)
+        k = net.downsample
+        h, w = t.image_shape
+        self.image_shape = (h // k, w // k)  # the network's input size
+        frames, vessels = as_t(t.frames, torch.uint8), as_t(t.vessels, torch.uint8)
+        if k > 1:
+            frames, vessels = pool_packed(frames, (h, w), k), pool_packed(vessels, (h, w), k)
+        self.frames = frames  # (F, n_bytes) at the input size
+        self.vessels = vessels  # (P, n_bytes)
+        self.dtype = torch.bfloat16 if net.bf16 else torch.float32
+        self.memory_format = torch.channels_last if net.channels_last else torch.contiguous_format
         self.prev_frame = as_t(t.prev_frame, torch.int64)
         self.frame = as_t(t.frame, torch.int64)
         self.next_frame = as_t(t.next_frame, torch.int64)
@@ -40,22 +71,19 @@ class DeviceData:
         self.action = as_t(t.action, torch.int64)
         self.reward = as_t(t.reward, torch.float32)
         self.done = as_t(t.done, torch.bool)
-        # ``prepare`` (the network's float conversion + max-pool) runs on the unpacked masks.
-        self.prepare = prepare or (lambda x: x.float())
 
     def __len__(self) -> int:
         return self.n
 
     def batch(self, idx: torch.Tensor) -> Batch:
         h, w = self.image_shape
-        rows = torch.stack([self.vessels[self.phantom[idx]], self.frames[self.prev_frame[idx]],
-                            self.frames[self.frame[idx]], self.frames[self.next_frame[idx]]], 1)  # (B, 4, n_bytes)
-        img = self.prepare(unpack_bits(rows, h * w).view(-1, 4, h, w))  # (B, 4, H', W'): v, w_{t−1}, w_t, w_{t+1}
-        v, prev, cur, nxt = img.unbind(1)
-        x = torch.stack([v, cur, v, prev], 1)  # [o_t; o_{t−1}]
-        next_x = torch.stack([v, nxt, v, cur], 1)  # [o_{t+1}; o_t]
-        return Batch(x=x, prev_action=self.prev_action[idx], action=self.action[idx], reward=self.reward[idx],
-                     done=self.done[idx], next_x=next_x, idx=idx)
+        v = self.vessels[self.phantom[idx]]
+        prev, cur, nxt = (self.frames[f[idx]] for f in (self.prev_frame, self.frame, self.next_frame))
+        rows = torch.cat([torch.stack([v, cur, v, prev], 1),  # o_t = [vessel, wire_t; vessel, wire_{t−1}]
+                          torch.stack([v, nxt, v, cur], 1)])  # o_{t+1}
+        obs = unpack_bits(rows, h * w).view(-1, 4, h, w).to(self.dtype, memory_format=self.memory_format)
+        return Batch(obs=obs, prev_action=self.prev_action[idx], action=self.action[idx],
+                     reward=self.reward[idx], done=self.done[idx], idx=idx)
 
     def batches(self, batch_size: int):
         """All transitions in order, in batches (for the TD error over the dataset)."""

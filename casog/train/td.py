@@ -19,7 +19,8 @@ from casog.data.transitions import Transitions
 from casog.train.checkpoint import load_model_tensors
 from casog.train.config import TrainConfig
 from casog.train.data import DeviceData
-from casog.train.trainer import TARGET_FILE, build_algorithm, load_transitions, resolve_device
+from casog.train.runtime import resolve_device
+from casog.train.trainer import TARGET_FILE, build_algorithm, load_transitions
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,6 @@ def td_errors(model_dir: str | os.PathLike, transitions: Transitions | str | os.
     t = load_transitions(transitions)
     if tuple(t.image_shape) != tuple(cfg.net.image_shape):
         raise ValueError(f"data image shape {t.image_shape} differs from the model's {cfg.net.image_shape}")
-    data = DeviceData(t, dev, algo.net.prepare)
+    data = DeviceData(t, dev, algo.net.cfg)
     out = torch.cat([algo.td_error(b) for b in data.batches(batch_size)])
     return (out.abs() if absolute else out).float().cpu().numpy()

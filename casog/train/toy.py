@@ -1,9 +1,12 @@
 """A synthetic ``Transitions`` set for tests and benchmarks, with a task a policy can learn.
 
 Each frame's guidewire mask holds a square in one of four quadrants; the "right" action is
-``RULE[quadrant]``. The behaviour takes the right action with probability ``p_correct`` and a uniform
-random one otherwise; the reward is +1 for the right action and −1 for any other, so both imitation
-(the right action is the mode) and Q-learning can find the rule. Episodes end terminally (done) or
+``RULE[quadrant]``. The behaviour takes the right action with probability ``p_correct``, a fixed wrong
+"habit" action ``HABIT[quadrant]`` with probability ``p_habit``, and a uniform random one otherwise;
+the reward is +1 for the right action and −1 for any other. With ``p_habit = 0`` both imitation (the
+right action is the mode) and Q-learning find the rule; with a habit more frequent than the right
+action, imitation learns the habit and only the reward tells the rule — a policy that beats its
+behaviour there has learned from the reward. Episodes end terminally (done) or
 are truncated at random, the vessel mask is a random blob per phantom.
 """
 
@@ -15,6 +18,7 @@ from casog.data.transitions import Transitions
 from casog.sim.actions import START_ACTION
 
 RULE = (0, 3, 5, 8)  # quadrant (top-left, top-right, bottom-left, bottom-right) → right action
+HABIT = (1, 4, 6, 9)  # quadrant → the behaviour's habitual wrong action (with p_habit)
 
 
 def toy_frame(quadrant: int, shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
@@ -30,7 +34,7 @@ def toy_frame(quadrant: int, shape: tuple[int, int], rng: np.random.Generator) -
 
 
 def toy_transitions(n_episodes: int = 8, steps: int = 20, image_shape: tuple[int, int] = (140, 140),
-                    seed: int = 0, p_correct: float = 0.6, n_phantoms: int = 2) -> Transitions:
+                    seed: int = 0, p_correct: float = 0.6, n_phantoms: int = 2, p_habit: float = 0.0) -> Transitions:
     """``n_episodes`` × ``steps`` transitions on ``image_shape`` masks (see the module docstring)."""
     rng = np.random.default_rng(seed)
     h, w = image_shape
@@ -42,7 +46,10 @@ def toy_transitions(n_episodes: int = 8, steps: int = 20, image_shape: tuple[int
         quads = rng.integers(0, 4, steps + 1)
         frames += [np.packbits(toy_frame(int(q), image_shape, rng).reshape(-1)) for q in quads]
         right = np.asarray(RULE)[quads[:-1]]
-        actions = np.where(rng.random(steps) < p_correct, right, rng.integers(0, 10, steps))
+        u = rng.random(steps)
+        habit = np.asarray(HABIT)[quads[:-1]]
+        actions = np.where(u < p_correct, right,
+                           np.where(u < p_correct + p_habit, habit, rng.integers(0, 10, steps)))
         t = np.arange(steps)
         cols["frame"].append(offset + t)
         cols["prev_frame"].append(offset + np.maximum(t - 1, 0))

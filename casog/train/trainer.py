@@ -32,6 +32,7 @@ from casog.train import checkpoint as ck
 from casog.train.config import TrainConfig
 from casog.train.data import DeviceData
 from casog.train.per import TransitionSampler
+from casog.train.runtime import keep_freed_memory, resolve_device, resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -44,12 +45,6 @@ class TrainResult:
     out: Path
     step: int
     metrics: list[dict]  # the lines written to metrics.jsonl by this call
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def step_seed(seed: int, step: int) -> int:
@@ -133,16 +128,19 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
     gets (step, metrics line) at every log line — the service's progress/heartbeat hook.
     """
     out = Path(out)
+    cfg.validate()
+    cfg = resolve_precision(cfg, resolve_device(cfg.device))
     saved = load_saved_config(out) if resume else None
     if saved is not None:
         if saved.to_dict() != dataclasses.replace(cfg, net=dataclasses.replace(
                 cfg.net, image_shape=saved.net.image_shape)).to_dict():
             log.warning("resume: using the config saved in %s, not the one given", out)
         cfg = saved
-    cfg.validate()
     device = resolve_device(cfg.device)
-    if cfg.threads and device.type == "cpu":
-        torch.set_num_threads(cfg.threads)
+    if device.type == "cpu":
+        keep_freed_memory()
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
 
     transitions = load_transitions(data, cfg.successful_only)
     train_t, valid_t = split_episodes(transitions, cfg.valid_fraction, cfg.split_seed)
@@ -151,8 +149,8 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
     torch.manual_seed(cfg.seed)
     algo = build_algorithm(cfg, device)
     algo.train_mode()
-    train_data = DeviceData(train_t, device, algo.net.prepare)
-    valid_data = DeviceData(valid_t, device, algo.net.prepare) if valid_t is not None and len(valid_t) else None
+    train_data = DeviceData(train_t, device, algo.net.cfg)
+    valid_data = DeviceData(valid_t, device, algo.net.cfg) if valid_t is not None and len(valid_t) else None
     sampler = TransitionSampler(len(train_data), device, prioritised=cfg.per and algo.uses_transition_weights,
                                 eps1=cfg.per_eps1, eps2=cfg.per_eps2, tau=cfg.per_tau, k=cfg.per_k)
 
