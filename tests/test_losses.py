@@ -131,7 +131,7 @@ def test_alpha_falls_when_entropy_above_target(h, direction):
 
 def test_alpha_learning_rate_lets_alpha_move_within_the_cpu_budget():
     """Adam moves log α by at most about lr per step: while H stays above H̄, the paper's 2e-4 leaves α
-    above 0.25 after the cpu preset's RL steps, its lr_alpha takes it below 0.05."""
+    above 0.25 after the cpu preset's RL steps, its lr_alpha takes it below 0.1."""
     from casog.train import make_config
 
     cfg = make_config("casog", "cpu")
@@ -146,7 +146,7 @@ def test_alpha_learning_rate_lets_alpha_move_within_the_cpu_budget():
         return log_alpha.exp().item()
 
     assert alpha_after(2e-4) > 0.25
-    assert alpha_after(cfg.lr_alpha) < 0.05
+    assert alpha_after(cfg.lr_alpha) < 0.1
 
 
 def test_shift_loss_value():

@@ -161,14 +161,15 @@ class TrainConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's table exactly: 40k + 50k steps, batch 128, full 140×140 input.
     "paper": {},
-    # ≤ 15 minutes for one CASOG run on this 2-core CPU (docs/algorithms.md has the measurements):
+    # About 15 minutes for one CASOG run on this 2-core CPU (docs/algorithms.md has the measurements):
     # 70×70 input (max-pooled once, on the device), batch 64, precision auto (bf16 + channels_last on
-    # AMX). 10k imitation steps: the smallest budget at which BC read the tip. The RL actor keeps the
-    # paper's rate (1e-5, two timescales with the critic's 2e-4); only imitation is faster (2e-4),
-    # and α's rate is raised so that α can reach its target entropy within the budget.
+    # AMX), the update compiled (1.2× here, ~40 s of compiling per loop). 10k imitation steps: the
+    # smallest budget at which BC read the tip; what is left of the 15 minutes goes to offline RL. The
+    # RL actor keeps the paper's rate (1e-5, two timescales with the critic's 2e-4); only imitation
+    # is faster (2e-4), and α's rate is raised so that α can reach its range within the budget.
     "cpu": {
-        "pretrain_steps": 10_000, "rl_steps": 6_000, "batch_size": 64, "threads": 2,
-        "lr_imitation": 2e-4, "lr_alpha": 1e-3,
+        "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
+        "lr_imitation": 2e-4, "lr_alpha": 3e-3,
         "log_every": 100, "eval_every": 1000, "checkpoint_every": 1000,
         "net.downsample": 2,
     },
