@@ -79,13 +79,53 @@ def _load_result(path: Path) -> tuple[SeedResult, float]:
     return SeedResult(**d), hours
 
 
+def _result_path(out: Path, algo: str, seed: int, sample: bool) -> Path:
+    return out / "results" / f"{algo}-s{seed}{'-sampled' if sample else ''}.json"
+
+
+def _run_one(algo: str, seed: int, preset: str, data: Path, out: Path, n: int, device: str, sample: bool,
+             overrides: dict | None, progress: bool) -> None:
+    """Train (or resume) one (method, seed), evaluate it and save its result file."""
+    from casog.data import load_dataset
+
+    run = out / "runs" / f"{algo}-s{seed}"
+    h = _train_timed(algo, preset, data, run, seed, device, overrides, progress=progress)
+    dev = "cpu" if device == "auto" else device
+    [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(load_dataset(data)),
+                              sample=sample)
+    _save_result(_result_path(out, algo, seed, sample), result, h)
+
+
+def _run_pending(pending: list[tuple[str, int]], jobs: int, *args) -> None:
+    """Every pending (method, seed), in this process (``jobs`` = 1) or in ``jobs`` worker processes at
+    once — several runs sharing one GPU; on a CPU they share its cores instead. Each result file is
+    written when its run finishes, so an interruption loses only the runs in progress (they resume
+    from their checkpoints)."""
+    if jobs <= 1 or len(pending) <= 1:
+        for algo, seed in pending:
+            _run_one(algo, seed, *args)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    *rest, _progress = args
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_run_one, algo, seed, *rest, False): (algo, seed) for algo, seed in pending}
+        for fut in as_completed(futures):
+            fut.result()  # re-raise a failed run's error here
+            print(f"finished {futures[fut][0]} seed {futures[fut][1]}", flush=True)
+
+
 def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2), n: int = 50,
               algos: tuple[str, ...] | None = None, device: str = "auto", figures: bool = True,
-              progress: bool = True, sample: bool = False) -> list[TableRow]:
+              progress: bool = True, sample: bool = False, jobs: int = 1,
+              overrides: dict | None = None) -> list[TableRow]:
     """Train, evaluate and tabulate; returns the table rows (Human row included).
 
     ``sample``: evaluate by sampling from π instead of the greedy action; the trained runs are shared,
     the results and tables are kept apart (``results/*-sampled.json``, ``table-sampled.md``).
+    ``jobs``: how many (method, seed) runs train at once, each in its own process. ``overrides``
+    (``{"rl_steps": 1000, ...}``) apply to every run.
     """
     from casog.data import load_dataset
 
@@ -93,22 +133,12 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
     (out / "results").mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(data)
     methods = [(label, a) for label, a in METHODS if algos is None or a in algos]
+    pending = [(a, s) for _, a in methods for s in seeds if not _result_path(out, a, s, sample).exists()]
+    _run_pending(pending, jobs, preset, data, out, n, device, sample, overrides, progress)
     rows: list[TableRow] = []
     for label, algo in methods:
-        per_seed, hours = [], []
-        for seed in seeds:
-            res_path = out / "results" / f"{algo}-s{seed}{'-sampled' if sample else ''}.json"
-            if not res_path.exists():
-                run = out / "runs" / f"{algo}-s{seed}"
-                h = _train_timed(algo, preset, data, run, seed, device, progress=progress)
-                dev = "cpu" if device == "auto" else device
-                [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(dataset),
-                                          sample=sample)
-                _save_result(res_path, result, h)
-            result, h = _load_result(res_path)
-            per_seed.append(result)
-            hours.append(h)
-        rows.append(table_row(label, per_seed, hours))
+        loaded = [_load_result(_result_path(out, algo, seed, sample)) for seed in seeds]
+        rows.append(table_row(label, [r for r, _ in loaded], [h for _, h in loaded]))
     # the paper's order: CASOG and the baselines, then Human, then the ablations
     n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
     rows.insert(n_main, human_row(dataset.episodes))
@@ -119,7 +149,7 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
         for algo in VALID_RUNS:
             if algos is None or algo in algos:
                 _train_timed(algo, preset, data, out / "runs" / f"{algo}-valid-s{seeds[0]}", seeds[0], device,
-                             {"valid_fraction": VALID_FRACTION}, progress=progress)
+                             {**(overrides or {}), "valid_fraction": VALID_FRACTION}, progress=progress)
         make_figures(out, dataset, seeds[0], [a for _, a in methods])
     return rows
 

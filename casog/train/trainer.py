@@ -201,6 +201,8 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
             line = {"step": s, "phase": phase, "kind": "eval"}
             if algo.has_q:
                 line["td_train"] = mean_abs_td(algo, train_data, cfg.eval_batch)
+                # the largest ‖W‖_F of the Q head: whether ATAC's l2 bound (q_l2_bound) ever binds
+                line["q_weight_norm"] = max(float(w.detach().flatten(1).norm(dim=1).max()) for w in algo.net.q.weights)
                 if valid_data is not None:
                     line["td_valid"] = mean_abs_td(algo, valid_data, cfg.eval_batch)
             if cfg.family == "bc" and valid_data is not None:
