@@ -200,10 +200,11 @@ def make_figures(out: Path, dataset, seed: int, algos: list[str]) -> None:
     fig.savefig(out / "td_train_valid.png", dpi=120)
     plt.close(fig)
 
-    # mean TD error by tip position over the phantom (CASOG)
+    # mean TD error by tip position over the phantom (CASOG), and what A-LIX's S did
     run = out / "runs" / f"casog-s{seed}"
     if (run / "model.safetensors").exists():
         td_by_tip_figure(run, dataset, out / "td_by_tip.png")
+        alix_figure(run, dataset, out / "alix_shift.png")
 
 
 def td_by_tip_figure(run: Path, dataset, path: Path, cell: int = 4) -> np.ndarray:
@@ -237,3 +238,79 @@ def td_by_tip_figure(run: Path, dataset, path: Path, cell: int = 4) -> np.ndarra
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return mean
+
+
+def alix_figure(run: Path, dataset, path: Path, batch: int = 64) -> dict:
+    """What A-LIX's learned shift range S does on binary masks: S and ND over training (from
+    metrics.jsonl), and, for one batch through the trained model, the batch-mean gradient at the last
+    A-LIX layer and each position's term log(1 + D/mean neighbour²) of ND. Returns the batch's ND and
+    the fraction of positions whose gradient is exactly zero."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+    from safetensors.torch import load_file
+
+    from casog.data import Transitions
+    from casog.nets import neighbour_offsets, normalized_discontinuity
+    from casog.train.checkpoint import load_model_tensors
+    from casog.train.config import TrainConfig
+    from casog.train.data import DeviceData
+    from casog.train.trainer import TARGET_FILE, build_algorithm
+
+    tensors, d = load_model_tensors(run, torch.device("cpu"))
+    cfg = TrainConfig.from_dict(d)
+    algo = build_algorithm(cfg, torch.device("cpu"))
+    algo.net.load_state_dict(tensors)
+    algo.target.load_state_dict(load_file(str(run / TARGET_FILE)))
+    alix = algo.net.alix
+    captured: dict = {}
+    measure = alix._capture_nd
+
+    def capture(grad):
+        captured["g"] = grad.detach().float()
+        measure(grad)
+
+    alix._capture_nd = capture
+    t = Transitions.from_episodes(dataset.episodes, dataset.phantoms)
+    data = DeviceData(t, torch.device("cpu"), algo.net.cfg)
+    torch.manual_seed(0)
+    algo.train_mode()
+    _, total, _ = algo.compute(data.batch(torch.randint(len(data), (batch,))), "rl")
+    total.backward()
+    g = captured["g"].mean(0)  # (C, H, W): the batch-mean gradient ND scores
+    gp = torch.nn.functional.pad(g[None], (1, 1, 1, 1), mode="replicate")[0]
+    h, w = g.shape[1:]
+    nb = torch.stack([gp[:, 1 + dh:1 + dh + h, 1 + dw:1 + dw + w] for dh, dw in neighbour_offsets()])
+    term = torch.log1p((nb - g).square().mean(0) / (nb.square().mean(0) + 1e-20))  # (C, H, W)
+    nd = float(normalized_discontinuity(captured["g"]))
+    zero = float((g == 0).float().mean())
+
+    metrics = [m for m in _metrics(run) if m.get("kind") == "train" and "nd" in m]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    ax = axes[0]
+    steps = [m["step"] for m in metrics]
+    ax.plot(steps, [m["shift"] for m in metrics], color="tab:blue", label="S (pixels)")
+    ax.axvline(cfg.pretrain_steps, color="grey", ls=":", lw=1)
+    ax.set_xlabel("training step (S frozen in pretraining)")
+    ax.set_ylabel("S (pixels)", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(steps, [m["nd"] for m in metrics], color="tab:red", lw=0.8, label="ND")
+    ax2.axhline(cfg.nd_target, color="tab:red", ls="--", lw=1)
+    ax2.set_ylabel(f"ND (target {cfg.nd_target})", color="tab:red")
+    ax.set_title("A-LIX: S and the ND of the last layer's gradient", fontsize=9)
+    c = int(g.abs().flatten(1).mean(1).argmax())
+    im = axes[1].imshow(g[c].abs().numpy(), cmap="magma")
+    fig.colorbar(im, ax=axes[1], fraction=0.046)
+    axes[1].set_title(f"|batch-mean ∇ẑ|, last A-LIX layer, channel {c}", fontsize=9)
+    im = axes[2].imshow(term.mean(0).numpy(), cmap="viridis")
+    fig.colorbar(im, ax=axes[2], fraction=0.046)
+    axes[2].set_title(f"log(1 + D/mean nb²), mean over channels: ND = {nd:.3f}\n"
+                      f"{100 * zero:.0f} % of (c, h, w) have a zero gradient (term 0)", fontsize=9)
+    for a in axes[1:]:
+        a.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return {"nd": nd, "zero_fraction": zero}
