@@ -312,3 +312,45 @@ def test_compiled_update_gives_the_same_losses(toy):
         assert eager.keys() == comp.keys()
         for k in eager:
             assert comp[k] == pytest.approx(eager[k], rel=1e-3, abs=1e-4), k
+
+
+@pytest.mark.parametrize("mode", ["summed", "separate"])
+def test_pretraining_steps_the_encoder_once_on_the_summed_gradient(toy, mode):
+    """Adam's first step moves a parameter by lr·g/(|g| + ε) = lr·sign(g) (bias-corrected m/√v), so after
+    one pretraining step from the same start: "summed" moves the encoder by lr_encoder·sign(∇J_im +
+    ∇J(Q)) — one step; "separate" by lr_encoder·(sign ∇J_im + sign ∇J(Q)) — two. The policy head moves
+    by lr_imitation·sign(∇J_im), the Q head by lr_critic·sign(∇J(Q))."""
+    cfg = make_config("casog", "smoke", pretrain_encoder=mode, lr_encoder=1e-3, lr_imitation=3e-3,
+                      lr_actor=7e-5, lr_critic=2e-3, precision="fp32", **{"net.alix": False})
+    torch.manual_seed(0)
+    algo = build_algorithm(cfg, CPU)
+    algo.train_mode()
+    b = DeviceData(toy, CPU, algo.net.cfg).batch(torch.arange(16))
+    named = dict(algo.net.named_parameters())
+    loss, total, _ = algo.compute(b, "pretrain")
+    grads = lambda j: [torch.zeros_like(p) if g is None else g for p, g in zip(  # noqa: E731
+        named.values(), torch.autograd.grad(j, list(named.values()), retain_graph=True, allow_unused=True), strict=True)]
+    g_im, g_q = dict(zip(named, grads(loss.imitation), strict=True)), dict(zip(named, grads(total), strict=True))
+    before = {k: p.detach().clone() for k, p in named.items()}
+    algo.update(b, "pretrain")
+    step = lambda lr, g: -lr * g / (g.abs() + 1e-8)  # noqa: E731 - Adam's first step
+    for k, p in named.items():
+        if k.startswith("encoder."):
+            want = (step(cfg.lr_encoder, g_im[k] + g_q[k]) if mode == "summed"
+                    else step(cfg.lr_encoder, g_im[k]) + step(cfg.lr_encoder, g_q[k]))
+        elif k.startswith("policy."):
+            want = step(cfg.lr_imitation, g_im[k])
+        else:
+            want = step(cfg.lr_critic, g_q[k])
+        torch.testing.assert_close(p.detach() - before[k], want, atol=1e-5, rtol=1e-2)  # a sign error: 2e-3
+
+
+def test_imitation_learning_rate_drives_bc_and_bcq_policy_heads_only():
+    cfg = make_config("casog", "smoke", lr_imitation=3e-3, lr_actor=7e-5)
+    for algo_name, main_actor_lr in (("casog", 7e-5), ("cql", 7e-5), ("bc", 3e-3), ("bcq", 3e-3)):
+        algo = build_algorithm(make_config(algo_name, "smoke", lr_imitation=3e-3, lr_actor=7e-5), CPU)
+        lrs = {g["name"]: g["lr"] for g in algo.optimizer.param_groups}
+        assert lrs["actor"] == main_actor_lr, algo_name
+        if algo.uses_pretraining:
+            assert {g["name"]: g["lr"] for g in algo.imitation_optimizer.param_groups} == {"actor": 3e-3}
+    assert cfg.lr_imitation == 3e-3
