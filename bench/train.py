@@ -140,6 +140,12 @@ def paper_shape(t, device, steps: int) -> None:
     print(f"CASOG rl update: {per_step / 1e9:.1f} GFLOP × {r_rl:.2f} steps/s = {ours / 1e9:.0f} GFLOP/s")
     print(f"matmul: bf16 {mm16 / 1e9:.0f} GFLOP/s, float32 {mm32 / 1e9:.0f} GFLOP/s")
     print(f"ratio: the update reaches {100 * ours / mm16:.1f} % of the bf16 matmul's FLOP/s")
+    # The same update without the A-LIX layers (casog-no-alix): how much of the gap is A-LIX's
+    # memory-bound shifting, which adds no FLOPs.
+    cfg = config("casog-no-alix", "paper", device)
+    r_plain = rate(stepper(cfg, t, device, "rl")[2], n_steps, warmup=2)
+    print(f"without A-LIX (casog-no-alix): rl {r_plain:.2f}/s = {per_step * r_plain / 1e9:.0f} GFLOP/s, "
+          f"{100 * per_step * r_plain / mm16:.1f} % of the bf16 matmul")
 
 
 def cql_vs_d3rlpy(t, device, steps: int) -> None:

@@ -9,7 +9,9 @@ Outputs in ``OUT/``: ``table.md`` and ``table.csv`` (the paper's layout, plus th
 dataset), ``td_curves.png`` (TD error over all transitions during training, per method: the paper's
 Fig. "TD error during training"), ``td_by_tip.png`` (mean TD error by tip position over the phantom:
 Fig. "TD error with different distal tip positions"), ``td_train_valid.png`` (TD error on the training
-and the held-out fifth, with and without A-LIX: Fig. "TD error on the training set and the valid set").
+and the held-out fifth, with and without A-LIX: Fig. "TD error on the training set and the valid set"),
+``alix_shift.png`` (A-LIX's S and ND) and ``diagnosis.png`` (Q scale, entropy, α and the greedy actions
+at the bifurcations, per method).
 """
 
 from __future__ import annotations
@@ -205,6 +207,7 @@ def make_figures(out: Path, dataset, seed: int, algos: list[str]) -> None:
     if (run / "model.safetensors").exists():
         td_by_tip_figure(run, dataset, out / "td_by_tip.png")
         alix_figure(run, dataset, out / "alix_shift.png")
+    diagnosis_figure(out, dataset, seed, algos, out / "diagnosis.png")
 
 
 def td_by_tip_figure(run: Path, dataset, path: Path, cell: int = 4) -> np.ndarray:
@@ -314,3 +317,65 @@ def alix_figure(run: Path, dataset, path: Path, batch: int = 64) -> dict:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return {"nd": nd, "zero_fraction": zero}
+
+
+def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path, radius: float = 6.0,
+                     batch: int = 256) -> dict[str, np.ndarray]:
+    """Why a row came out as it did, from the runs of ``seed``: E[Q(o, a)], the policy's entropy and α
+    over training (metrics.jsonl), and each method's greedy action distribution on the dataset's
+    states whose tip lies within ``radius`` px of a bifurcation of the correct path, beside the
+    volunteers' actions there. Returns {method: (10,) action frequencies} (and "Human")."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from casog.data import Transitions
+    from casog.sim.actions import ACTION_NAMES, N_ACTIONS
+    from casog.train.policy import load_policy
+
+    labels = dict((a, label) for label, a in METHODS)
+    t = Transitions.from_episodes(dataset.episodes, dataset.phantoms)
+    phantom = _phantom(dataset)
+    nodes = phantom.nodes[phantom.bifurcations_on_path()]  # (K, 2) x, y
+    near = np.flatnonzero(np.linalg.norm(t.tip[:, None, :] - nodes[None], axis=-1).min(1) <= radius)
+    h, w = t.image_shape
+    unpack = lambda rows: np.unpackbits(rows, axis=1)[:, : h * w].reshape(-1, h, w)  # noqa: E731
+    vessel = unpack(t.vessels[t.phantom[near]])
+    obs = np.stack([vessel, unpack(t.frames[t.frame[near]])], 1)
+    prev = np.stack([vessel, unpack(t.frames[t.prev_frame[near]])], 1)
+    freq = {"Human": np.bincount(t.action[near], minlength=N_ACTIONS) / max(len(near), 1)}
+    for algo in algos:
+        run = out / "runs" / f"{algo}-s{seed}"
+        if not (run / "model.safetensors").exists():
+            continue
+        policy = load_policy(run)
+        acts = np.concatenate([policy.act_batch(obs[i:i + batch], prev[i:i + batch], t.prev_action[near][i:i + batch])[0]
+                               for i in range(0, len(near), batch)]) if len(near) else np.zeros(0, int)
+        freq[labels[algo]] = np.bincount(acts, minlength=N_ACTIONS) / max(len(near), 1)
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4), gridspec_kw={"width_ratios": [1, 1, 1, 2.2]})
+    for ax, key, title in ((axes[0], "q_data", "E[Q(o, a)] on the batch"),
+                           (axes[1], "entropy", "policy entropy H[π(o)] (nats)"),
+                           (axes[2], "alpha", "α (CASOG family)")):
+        for algo in algos:
+            m = [x for x in _metrics(out / "runs" / f"{algo}-s{seed}") if x.get("kind") == "train" and key in x]
+            if m:
+                ax.plot([x["step"] for x in m], [x[key] for x in m], label=labels[algo], lw=1)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("training step")
+    axes[0].legend(fontsize=6)
+    ax = axes[3]
+    width = 0.8 / max(len(freq), 1)
+    for i, (name, f) in enumerate(freq.items()):
+        ax.bar(np.arange(N_ACTIONS) + i * width, f, width, label=name, color="black" if name == "Human" else None)
+    ax.set_xticks(np.arange(N_ACTIONS) + 0.4 - width / 2, ACTION_NAMES[:N_ACTIONS], rotation=45, ha="right",
+                  fontsize=7)
+    ax.set_ylabel("fraction of states")
+    ax.set_title(f"greedy actions at the {len(near)} dataset states within {radius:g} px of a bifurcation",
+                 fontsize=9)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return freq
