@@ -59,10 +59,17 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
         return spent / 3600
     cfg = make_config(algo, preset, {"seed": seed, "device": device, **(overrides or {})})
     t0 = time.perf_counter()
-    train(cfg, data, run, resume=(run / "checkpoint").exists(), progress=progress)
+
+    def save_clock(*_: object) -> None:
+        # at every log line too, so a run killed mid-way keeps the time it had spent (atomic write)
+        run.mkdir(parents=True, exist_ok=True)
+        tmp = clock.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"seconds": spent + time.perf_counter() - t0}))
+        tmp.replace(clock)
+
+    train(cfg, data, run, resume=(run / "checkpoint").exists(), progress=progress, callback=save_clock)
+    save_clock()
     spent += time.perf_counter() - t0
-    run.mkdir(parents=True, exist_ok=True)
-    clock.write_text(json.dumps({"seconds": spent}))
     (run / "done").write_text("")
     return spent / 3600
 
