@@ -249,7 +249,7 @@ class _AxisShift(torch.autograd.Function):
 
 
 class Encoder(nn.Module):
-    """(o_t, o_{t−1}) as 4 binary channels → flattened conv features (B, C·H'·W'), float32."""
+    """(o_t, o_{t−1}) as 4 binary channels → flattened conv features (B, C·H′·W′) in ``dtype``."""
 
     def __init__(self, cfg: NetConfig):
         super().__init__()

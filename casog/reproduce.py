@@ -361,6 +361,7 @@ def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path
                                for i in range(0, len(near), batch)]) if len(near) else np.zeros(0, int)
         freq[labels[algo]] = np.bincount(acts, minlength=N_ACTIONS) / max(len(near), 1)
 
+    colour = {label: f"C{i}" for i, (label, _) in enumerate(METHODS)} | {"Human": "black"}  # one per method
     fig, axes = plt.subplots(1, 4, figsize=(18, 4), gridspec_kw={"width_ratios": [1, 1, 1, 2.2]})
     for ax, key, title in ((axes[0], "q_data", "E[Q(o, a)] on the batch"),
                            (axes[1], "entropy", "policy entropy H[π(o)] (nats)"),
@@ -368,14 +369,15 @@ def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path
         for algo in algos:
             m = [x for x in _metrics(out / "runs" / f"{algo}-s{seed}") if x.get("kind") == "train" and key in x]
             if m:
-                ax.plot([x["step"] for x in m], [x[key] for x in m], label=labels[algo], lw=1)
+                ax.plot([x["step"] for x in m], [x[key] for x in m], label=labels[algo], lw=1, color=colour[labels[algo]])
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("training step")
-    axes[0].legend(fontsize=6)
+    for ax in axes[:3]:
+        ax.legend(fontsize=6)
     ax = axes[3]
     width = 0.8 / max(len(freq), 1)
     for i, (name, f) in enumerate(freq.items()):
-        ax.bar(np.arange(N_ACTIONS) + i * width, f, width, label=name, color="black" if name == "Human" else None)
+        ax.bar(np.arange(N_ACTIONS) + i * width, f, width, label=name, color=colour[name])
     ax.set_xticks(np.arange(N_ACTIONS) + 0.4 - width / 2, ACTION_NAMES[:N_ACTIONS], rotation=45, ha="right",
                   fontsize=7)
     ax.set_ylabel("fraction of states")
