@@ -314,12 +314,13 @@ def test_compiled_update_gives_the_same_losses(toy):
             assert comp[k] == pytest.approx(eager[k], rel=1e-3, abs=1e-4), k
 
 
-@pytest.mark.parametrize("mode", ["summed", "separate"])
+@pytest.mark.parametrize("mode", ["summed", "separate", "imitation"])
 def test_pretraining_steps_the_encoder_once_on_the_summed_gradient(toy, mode):
     """Adam's first step moves a parameter by lr·g/(|g| + ε) = lr·sign(g) (bias-corrected m/√v), so after
     one pretraining step from the same start: "summed" moves the encoder by lr_encoder·sign(∇J_im +
-    ∇J(Q)) — one step; "separate" by lr_encoder·(sign ∇J_im + sign ∇J(Q)) — two. The policy head moves
-    by lr_imitation·sign(∇J_im), the Q head by lr_critic·sign(∇J(Q))."""
+    ∇J(Q)) — one step; "separate" by lr_encoder·(sign ∇J_im + sign ∇J(Q)) — two; "imitation" by
+    lr_encoder·sign(∇J_im) (J(Q) has no gradient there). The policy head moves by
+    lr_imitation·sign(∇J_im), the Q head by lr_critic·sign(∇J(Q))."""
     cfg = make_config("casog", "smoke", pretrain_encoder=mode, lr_encoder=1e-3, lr_imitation=3e-3,
                       lr_actor=7e-5, lr_critic=2e-3, precision="fp32", **{"net.alix": False})
     torch.manual_seed(0)
@@ -334,9 +335,12 @@ def test_pretraining_steps_the_encoder_once_on_the_summed_gradient(toy, mode):
     before = {k: p.detach().clone() for k, p in named.items()}
     algo.update(b, "pretrain")
     step = lambda lr, g: -lr * g / (g.abs() + 1e-8)  # noqa: E731 - Adam's first step
+    if mode == "imitation":
+        assert all(not g_q[k].any() for k in named if k.startswith("encoder."))
+        assert any(g_q[k].any() for k in named if k.startswith("q."))
     for k, p in named.items():
         if k.startswith("encoder."):
-            want = (step(cfg.lr_encoder, g_im[k] + g_q[k]) if mode == "summed"
+            want = (step(cfg.lr_encoder, g_im[k] + g_q[k]) if mode in ("summed", "imitation")
                     else step(cfg.lr_encoder, g_im[k]) + step(cfg.lr_encoder, g_q[k]))
         elif k.startswith("policy."):
             want = step(cfg.lr_imitation, g_im[k])

@@ -6,6 +6,7 @@ Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target n
 
 * pretraining:  J_im(π) → encoder, policy (imitation Adam);  J(Q) → encoder, Q (main Adam);
   α, S and the transition weights frozen. Both gradients are taken at the same parameters.
+  (``pretrain_encoder="imitation"``: J(Q) → Q only, on detached features.)
 * offline RL:   J(π) on detached features → policy only;  J(Q) → encoder, Q;  J(α) → α;
   then J(S) → S from the ND the critic's backward left at the last A-LIX layer.
 
@@ -77,7 +78,10 @@ class Casog(Algorithm):
         x = b.obs  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
         pa = torch.cat([b.prev_action, b.action])
         feat = net.features(x, pa)  # (2B, F)
-        q = net.q_values(feat)  # (E, 2B, A)
+        # pretrain_encoder="imitation": in pretraining the encoder learns from J_im alone (a departure
+        # from the paper's "together", docs/algorithms.md); the Q head still learns J(Q) on its features.
+        q_in = feat.detach() if pretrain and cfg.pretrain_encoder == "imitation" else feat
+        q = net.q_values(q_in)  # (E, 2B, A)
         # Q̄ at o_{t+1} is always needed (the TD target); at o_t only by J(π) and the "mixed" pessimism.
         start = n if pretrain and cfg.pessimism_value == "online" else 0
         with torch.no_grad():

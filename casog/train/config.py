@@ -73,7 +73,9 @@ class TrainConfig:
     pretrain_encoder: str = "summed"
     """How pretraining steps the encoder. "summed": one Adam step on ∇J_im + ∇J(Q) (the paper: "the
     gradient from policy is used to update the encoder together with the gradient from Q-function");
-    "separate": a step of each loss, with one Adam state per loss."""
+    "separate": a step of each loss, with one Adam state per loss; "imitation": the encoder learns from
+    ∇J_im alone and the Q head trains on detached features (a departure from the paper,
+    docs/algorithms.md). The offline-RL loop is the same for all three."""
     residual_gradient: bool = True
     """Let J(Q)'s gradient flow through the online half of V^π(o') (ATAC's double-Q residual update)."""
     q_l2_bound: float = 100.0
@@ -147,7 +149,7 @@ class TrainConfig:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, not {self.algo!r}")
         choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed"),
-                   "pretrain_encoder": ("summed", "separate"), "precision": ("auto", "bf16", "fp32")}
+                   "pretrain_encoder": ("summed", "separate", "imitation"), "precision": ("auto", "bf16", "fp32")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")

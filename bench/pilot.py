@@ -1,0 +1,69 @@
+"""Pilot a configuration choice on a seed disjoint from the reported ones (docs/results: 1, 2, 3).
+
+Trains one (method, preset, overrides) run at ``--seed`` and evaluates it with the paper's protocol
+at the end of imitation pretraining and at the end of training, greedy and sampled, on that same seed.
+Prints one JSON line per evaluation; the run folder keeps metrics.jsonl. Resumable (re-run the same
+command). Use it to choose hyperparameters, never on the reported seeds.
+
+    python bench/pilot.py --algo casog --preset cpu --seed 100 --set pretrain_encoder=imitation \\
+        --data data/demos --out runs/pilot/imitation
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False)
+
+
+def _evaluate(model_dir: Path, seed: int, n: int, label: str) -> None:
+    from casog.evaluate import evaluate_model
+
+    for sample in (False, True):
+        (r,) = evaluate_model(str(model_dir), n=n, seeds=(seed,), sample=sample)
+        print(json.dumps({"at": label, "sample": sample, "success": r.success_rate,
+                          "reward_mean": round(r.reward_mean, 2)}), flush=True)
+
+
+@app.command()
+def main(data: Path = typer.Option(..., help="dataset folder"),
+         out: Path = typer.Option(..., help="run folder"),
+         algo: str = typer.Option("casog"), preset: str = typer.Option("cpu"),
+         seed: int = typer.Option(100, help="training and evaluation seed (not 1, 2 or 3)"),
+         n: int = typer.Option(50, help="deliveries per evaluation"),
+         set_: list[str] = typer.Option([], "--set", help="config override k=v (JSON value), repeatable")) -> None:
+    from casog.train import make_config, train
+
+    if seed in (1, 2, 3):
+        raise typer.BadParameter("seeds 1, 2, 3 are the reported ones; pilot on another", param_hint="--seed")
+    overrides = {}
+    for kv in set_:
+        k, _, v = kv.partition("=")
+        try:
+            overrides[k] = json.loads(v)
+        except json.JSONDecodeError:
+            overrides[k] = v
+    cfg = make_config(algo, preset, {"seed": seed, **overrides})
+    resume = (out / "checkpoint").exists()
+    pre = out / "after-pretraining"
+    if cfg.pretrain_steps and cfg.family != "bc" and not pre.exists():
+        train(cfg, data, out, resume=resume, stop_at=cfg.pretrain_steps)
+        tmp = out / "after-pretraining.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        for f in ("config.json", "model.safetensors"):
+            shutil.copy2(out / f, tmp / f)
+        tmp.replace(pre)
+        resume = True
+    if pre.exists():
+        _evaluate(pre, seed, n, f"step {cfg.pretrain_steps} (end of pretraining)")
+    train(cfg, data, out, resume=resume)
+    _evaluate(out, seed, n, f"step {cfg.total_steps} (end)")
+
+
+if __name__ == "__main__":
+    app()
