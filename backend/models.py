@@ -259,6 +259,9 @@ class Evaluation(Base):
     episode_reward_mean: Mapped[float] = mapped_column(Float)
     episode_reward_std: Mapped[float] = mapped_column(Float)
     training_hours: Mapped[float | None] = mapped_column(Float)
+    torque_stop_rate: Mapped[float | None] = mapped_column(Float)
+    """Share of the deliveries that ended in a torque stop (−100, the safety event); None: an evaluation
+    from before it was recorded, which the deployment gate does not accept."""
     details: Mapped[dict[str, Any]]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
@@ -282,9 +285,32 @@ class Deployment(Base):
     __tablename__ = "deployments"
     id: Mapped[int] = mapped_column(primary_key=True)
     model_id: Mapped[int] = mapped_column(ForeignKey("models.id"))
+    gate: Mapped[str] = mapped_column(String(20), default="passed")
+    """How the deployment gate let it through: ``passed`` (its evaluation met the thresholds),
+    ``overridden`` (it did not, and someone deployed it anyway, saying why) or ``unchecked`` (deployed
+    before the gate existed)."""
+    evaluation_id: Mapped[int | None] = mapped_column(ForeignKey("evaluations.id", ondelete="SET NULL"))
+    """The evaluation the gate judged (None: the model had none)."""
+    gate_report: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    """The gate's verdict at deployment time, with the numbers and thresholds (``registry.GateVerdict``)."""
+    override_by: Mapped[str | None] = mapped_column(String(100))
+    """Who overrode: the name of the API token (``no token (authentication off)`` without one)."""
+    override_token_id: Mapped[int | None] = mapped_column(Integer)
+    """The id of that token (kept as a plain number: the record outlives the token)."""
+    override_reason: Mapped[str | None] = mapped_column(Text)
+    """Why: required for an override."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     model: Mapped[Model] = relationship()
+
+
+class UsedViewerTicket(Base):
+    """A viewer ticket that was opened once: tickets are single-use, in every API process (rows go once
+    their ticket has expired)."""
+
+    __tablename__ = "used_viewer_tickets"
+    nonce: Mapped[str] = mapped_column(String(64), primary_key=True)
+    expires_at: Mapped[dt.datetime] = mapped_column(index=True)
 
 
 class PolicySession(Base):
