@@ -30,7 +30,7 @@ from backend.api.routes import (
     viewer,
 )
 from backend.db import session_scope
-from backend.errors import ServiceError, TooLarge
+from backend.errors import OutOfMemory, ServiceError, TooLarge
 from backend.runtime import Runtime
 from backend.settings import Settings, get_settings
 from backend.viewer import proxy as viewer_proxy
@@ -135,6 +135,12 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     @app.exception_handler(ServiceError)
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse(exc.body(), status_code=exc.status)
+
+    @app.exception_handler(MemoryError)
+    async def memory_error(request: Request, _: MemoryError) -> JSONResponse:
+        log.error("out of memory answering %s %s", request.method, request.url.path)
+        err = OutOfMemory("the server has not the memory for this request now; retry later or send less")
+        return JSONResponse(err.body(), status_code=err.status)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -59,3 +59,12 @@ class Forbidden(ServiceError):
 class Unavailable(ServiceError):
     status = 503
     code = "unavailable"
+
+
+class OutOfMemory(Unavailable):
+    """A request the process had not the memory for right now (a ``MemoryError``): 503, retry later.
+
+    Sizes from the network are bounded before they are allocated, so this is the last line: the client
+    gets a clear answer instead of a 500 and the process goes on serving."""
+
+    code = "out_of_memory"

@@ -337,7 +337,8 @@ class ActPublic(BaseModel):
 
 
 class PolicySessionClose(BaseModel):
-    outcome: Literal["success", "torque", "exit", "truncated", "stopped"] = "stopped"
+    outcome: Literal["success", "torque", "exit", "truncated", "stopped", "aborted"] = "stopped"
+    """``stopped``: the operator ended it; ``aborted``: interrupted (an error, Ctrl-C, a lost connection)."""
 
 
 Scope = Literal["read", "upload", "train", "deploy", "robot", "admin"]

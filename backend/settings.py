@@ -50,6 +50,8 @@ class Settings(BaseSettings):
     max_episode_bytes: int = 64 * 1024 * 1024
     max_files_per_upload: int = 1000
     max_frame_bytes: int = 8 * 1024 * 1024
+    max_frame_pixels: int = 4096 * 4096
+    """Largest camera frame (width x height, read from the PNG/JPEG header) decoded on ``/act``."""
 
     trainer_command: list[str] = Field(default_factory=list)
     """The executable the worker runs with ``train``/``eval``/``td`` sub-commands (contract in

@@ -14,7 +14,7 @@ simulator standing in for it. One delivery::
 
 The last observation (after the last executed action) is posted too, its answer not executed, so the
 stored episode holds the delivery's final state. On Ctrl-C, an HTTP error or a driver error the robot
-is stopped first, then the session is closed as ``stopped`` (aborted) when the server can be reached.
+is stopped first, then the session is closed as ``aborted`` when the server can be reached.
 
 The library never imports the service: this module speaks HTTP only (``httpx``, from the ``server``
 extra, imported when a client is made).
@@ -37,8 +37,9 @@ if TYPE_CHECKING:
 API_PREFIX = "/api/v1"
 ROBOT_OUTCOMES = ("success", "exit", "torque", "truncated")
 """What a driver may report in ``Reading.ended``: the episode outcomes a robot can detect itself."""
-ABORTED = "stopped"
-"""The outcome a delivery interrupted by Ctrl-C or an error is closed with."""
+ABORTED = "aborted"
+"""The outcome a delivery interrupted by Ctrl-C or an error is closed with (``stopped`` is an
+operator's deliberate end)."""
 
 
 @dataclass
@@ -238,6 +239,7 @@ class Delivery:
     steps: int
     """Actions executed on the robot."""
     safety_stops: int
+    """1 when the server raised its safety flag on any answer of this delivery (the last one included)."""
     episode_id: int | None
     """The autonomous episode the server stored (None without a phantom or with under two steps)."""
     model_ids: list[int] = field(default_factory=list)
@@ -252,7 +254,7 @@ def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | No
                  max_steps: int = 200, robot: str | None = None, notes: str | None = None) -> Delivery:
     """One delivery through the policy endpoint; the robot is always stopped when this returns or raises.
 
-    Raises :class:`BridgeError` (after stopping the robot and closing the session as ``stopped``)
+    Raises :class:`BridgeError` (after stopping the robot and closing the session as ``aborted``)
     when the server answers with an error or cannot be reached; ``KeyboardInterrupt`` the same way.
     """
     if max_steps < 1:
@@ -260,7 +262,8 @@ def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | No
     opened = _call(client, "POST", "/policy/sessions", "open a delivery",
                    json={"phantom_id": phantom_id, "robot": robot, "notes": notes})
     sid = opened["id"]
-    steps = safety = 0
+    steps = 0
+    safety = False
     model_ids: set[int] = set()
     try:
         reading = driver.reset()
@@ -268,13 +271,15 @@ def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | No
         while True:
             answer = post_step(client, sid, reading)
             model_ids.add(int(answer["model_id"]))
+            # A flag on the last answer counts too (the robot's own stop or the step limit may come
+            # with it): the delivery had its safety stop even though that retract is not executed.
+            safety = safety or bool(answer["safety"])
             if reading.ended is not None or ending is not None or steps >= max_steps:
                 outcome = _robot_outcome(reading.ended) or ending or "truncated"
                 break  # o_T is recorded; its answer is not executed
             reading = driver.apply(int(answer["action"]))
             steps += 1
             if answer["safety"]:  # the answer was the retract: executed once, then the delivery stops
-                safety += 1
                 ending = "torque"
     except BaseException as e:
         _stop(driver)
@@ -284,7 +289,7 @@ def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | No
         raise
     _stop(driver)
     closed = _call(client, "POST", f"/policy/sessions/{sid}/close", "close the delivery", json={"outcome": outcome})
-    return Delivery(sid, outcome, steps, safety, closed.get("episode_id"), sorted(model_ids))
+    return Delivery(sid, outcome, steps, int(safety), closed.get("episode_id"), sorted(model_ids))
 
 
 def _robot_outcome(ended: str | None) -> str | None:
@@ -300,7 +305,7 @@ def _stop(driver: RobotDriver) -> None:
 
 
 def _close_quietly(client: httpx.Client, sid: str) -> str | None:
-    """Close an interrupted delivery as ``stopped``; returns the reason when that failed."""
+    """Close an interrupted delivery as ``aborted``; returns the reason when that failed."""
     try:
         _call(client, "POST", f"/policy/sessions/{sid}/close", "close the delivery", json={"outcome": ABORTED})
     except BridgeError as e:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import base64
 import binascii
 import io
+import logging
+import math
 import threading
 import time
 import uuid
@@ -18,7 +20,7 @@ from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.errors import Conflict, InvalidInput, NotFound
+from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.policy import Loaded, check_answer
 from backend.schemas import OperatorCreate, PackedObservation, PolicySessionCreate, SessionCreate
 from backend.services import phantoms as phantoms_service
@@ -27,6 +29,8 @@ from casog.data.episode import Episode
 from casog.sim.actions import ACTION_NAMES, START_ACTION
 from casog.sim.phantom import Phantom
 from casog.sim.physics import Events, SimParams, reward, tip_distance
+
+log = logging.getLogger("casog.policy")
 
 
 @dataclass
@@ -40,15 +44,85 @@ class Observation:
         return np.stack([self.vessel, self.wire]).astype(np.uint8)  # (2, H, W), as the env's obs
 
 
-def decode_frame(body: bytes, torque: float, size: tuple[int, int]) -> Observation:
-    """A PNG/JPEG camera frame -> masks with the library's ``casog.sim.preprocess``."""
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic...): every 0xC0-0xCF but
+# DHT (C4), JPG (C8) and DAC (CC), which are tables, not frame headers.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def image_size(body: bytes) -> tuple[str, int, int]:
+    """(format, width, height) of a PNG or JPEG from its header, without decoding it.
+
+    The format is taken from the first bytes, not from the content type: ``cv2.imdecode`` decodes
+    whatever it recognises (BMP, TIFF, HDR...), so only these two are let through to it."""
+    if body.startswith(PNG_SIGNATURE):
+        if len(body) < 24 or body[12:16] != b"IHDR":
+            raise InvalidInput("a PNG without its IHDR header", field="body")
+        return "png", int.from_bytes(body[16:20], "big"), int.from_bytes(body[20:24], "big")
+    if body.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 4 <= len(body):
+            if body[i] != 0xFF:
+                break
+            marker = body[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+                i += 2
+                continue
+            if marker == 0xDA:  # start of scan before any frame header
+                break
+            if marker in _JPEG_SOF:
+                if i + 9 > len(body):
+                    break
+                return "jpeg", int.from_bytes(body[i + 7:i + 9], "big"), int.from_bytes(body[i + 5:i + 7], "big")
+            i += 2 + int.from_bytes(body[i + 2:i + 4], "big")
+        raise InvalidInput("a JPEG without a readable frame header", field="body")
+    what = f"starts with {body[:8]!r}" if body else "is empty"
+    raise InvalidInput(f"the body is not a PNG or JPEG image (it {what})", field="body")
+
+
+def decode_frame(body: bytes, torque: float, size: tuple[int, int], max_pixels: int) -> Observation:
+    """A PNG/JPEG camera frame -> masks with the library's ``casog.sim.preprocess``.
+
+    The frame's pixels are bounded from its header before ``cv2.imdecode`` allocates them."""
     from casog.sim.preprocess import preprocess
 
-    bgr = cv2.imdecode(np.frombuffer(body, dtype=np.uint8), cv2.IMREAD_COLOR)
+    kind, w, h = image_size(body)
+    if w < 1 or h < 1:
+        raise InvalidInput(f"a {w}x{h} {kind.upper()} has no pixels", field="body")
+    if w * h > max_pixels:
+        raise TooLarge(f"a {w}x{h} {kind.upper()} frame: {w * h} pixels, more than the limit of {max_pixels}",
+                       field="body")
+    try:
+        bgr = cv2.imdecode(np.frombuffer(body, dtype=np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        bgr = None
     if bgr is None:
-        raise InvalidInput("the body is not a decodable PNG or JPEG image", field="body")
+        raise InvalidInput(f"the body is not a decodable {kind.upper()} image", field="body")
     vessel, wire = preprocess(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size)
     return Observation(vessel, wire, torque)
+
+
+MAX_TORQUE = 1e6
+"""A torque reading above this is no measurement (thresholds are ~1); it also keeps the stored float32 finite."""
+
+
+def check_reading(torque: float, tip: tuple[float, float] | None, shape: tuple[int, int]) -> None:
+    """Refuse, before anything is decoded, what a delivery could not store: a torque not finite or not in
+    [0, MAX_TORQUE], a tip not finite or outside the (H, W) frame (−1 is the format's "unknown").
+
+    An infinite torque would still be answered with a retract, but the episode format refuses it, and
+    the delivery — the one most worth reviewing — could then never be stored. 422 names the field."""
+    if not (math.isfinite(torque) and 0 <= torque <= MAX_TORQUE):
+        raise InvalidInput(f"torque must be a finite number in [0, {MAX_TORQUE:g}], got {torque!r}",
+                           field="torque")
+    if tip is not None:
+        h, w = shape
+        for name, v, side in (("tip_x", tip[0], w), ("tip_y", tip[1], h)):
+            if not (math.isfinite(v) and -1 <= v <= side):
+                raise InvalidInput(f"{name} must be a finite pixel position in [-1, {side}], got {v!r}", field=name)
 
 
 def decode_packed(obs: PackedObservation) -> Observation:
@@ -231,10 +305,16 @@ def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noq
         meta = SessionCreate(operator=OperatorCreate(anon_id=ep.meta["operator_id"], experience="policy"),
                              phantom_id=sess.phantom_id, date=sess.created_at.date(), robot=sess.robot,
                              notes=f"autonomous delivery, policy session {session_id}")
-        demo, _ = uploads.ingest_session(db, blobs, journal_dir, meta,
-                                         [uploads.UploadedFile(f"policy-{session_id}.npz", buf.getvalue())],
-                                         limits, kind="autonomous")
-        episode_id = demo.episodes[0].id
+        try:
+            demo, _ = uploads.ingest_session(db, blobs, journal_dir, meta,
+                                             [uploads.UploadedFile(f"policy-{session_id}.npz", buf.getvalue())],
+                                             limits, kind="autonomous")
+            episode_id = demo.episodes[0].id
+        except (InvalidInput, TooLarge) as e:
+            # The delivery still closes (its steps stay in policy_steps); a session that could never be
+            # closed would keep the robot's delivery open for ever.
+            log.error("policy session %s closed without an episode: %s (file %s, field %s)",
+                      session_id, e.message, e.file, e.field)
         sess = get(db, session_id)
     sess.status, sess.outcome, sess.closed_at, sess.episode_id = "closed", outcome, models.utcnow(), episode_id
     db.commit()
@@ -247,12 +327,17 @@ def _episode(rows: list[models.PolicyStep], sess: models.PolicySession, outcome:
              phantom: Phantom | None) -> Episode:
     h, w = rows[0].height, rows[0].width
     wire = np.stack([_unpacked(r.wire_packed, r.height, r.width) for r in rows])
-    tip = np.array([[r.tip_x if r.tip_x is not None else -1.0, r.tip_y if r.tip_y is not None else -1.0]
-                    for r in rows], dtype=np.float32)
-    torque = np.array([r.torque for r in rows], dtype=np.float32)
+
+    def known(r: models.PolicyStep) -> bool:  # a tip the format can store (steps are checked at the door)
+        return (r.tip_x is not None and r.tip_y is not None and math.isfinite(r.tip_x) and math.isfinite(r.tip_y)
+                and -1 <= r.tip_x <= w and -1 <= r.tip_y <= h)
+
+    tip = np.array([[r.tip_x, r.tip_y] if known(r) else [-1.0, -1.0] for r in rows], dtype=np.float32)
+    # A reading no measurement gives (only rows from before the door's check) is stored as the maximum.
+    torque = np.array([r.torque if math.isfinite(r.torque) and 0 <= r.torque <= MAX_TORQUE else MAX_TORQUE
+                       for r in rows], dtype=np.float32)
     models_used = sorted({r.model_id for r in rows if r.model_id is not None})
-    tracked = phantom is not None and (h, w) == phantom.shape and all(
-        r.tip_x is not None and r.tip_y is not None for r in rows)
+    tracked = phantom is not None and (h, w) == phantom.shape and all(known(r) for r in rows)
     if tracked:
         rewards, on_path = track_rewards(phantom, tip, torque, outcome)
     else:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 import io
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -72,8 +73,75 @@ def files_from_archive(archive: UploadedFile, limits: Limits) -> list[UploadedFi
     return out
 
 
-def parse_episode(f: UploadedFile) -> Episode:
-    """Validate one uploaded ``.npz`` with the library's loader; errors name the file and field."""
+ZIP_MAGIC = b"PK\x03\x04"
+NPY_HEADER_MAX = 10_000  # numpy's own bound on an .npy header
+
+
+def _member_field(member: str) -> str:
+    return member.removesuffix(".npy")
+
+
+def check_npz_members(f: UploadedFile, max_unpacked: int) -> None:
+    """Refuse an ``.npz`` whose arrays would not fit the limits, from the zip and ``.npy`` headers alone.
+
+    ``np.load`` allocates each array from the shape its ``.npy`` header declares and only then reads
+    the data, so a 3 MiB file can make it allocate gigabytes (or a declared 8 TiB raise a
+    ``MemoryError``). Here, before any array is read: the members' unpacked sizes (zip headers; the
+    zip reader never returns more than a member declares) sum to at most ``max_unpacked``, and each
+    member is an ``.npy`` of a plain dtype whose declared shape accounts for exactly its unpacked
+    bytes. After this, loading a member allocates at most its unpacked size.
+    """
+    if not f.data.startswith(ZIP_MAGIC):
+        head = f.data[:16]
+        raise InvalidInput(f"not an .npz archive: an episode file is a zip of .npy arrays (np.savez), "
+                           f"this one starts with {head!r}" if head else "the file is empty",
+                           file=f.name, field="<file>")
+    try:
+        zf = zipfile.ZipFile(io.BytesIO(f.data))
+    except (zipfile.BadZipFile, ValueError, EOFError) as e:
+        raise InvalidInput(f"not a readable .npz archive ({e})", file=f.name, field="<file>") from None
+    with zf:
+        total = 0
+        for info in zf.infolist():
+            member = info.filename
+            total += info.file_size
+            if total > max_unpacked:
+                raise TooLarge(f"member {member!r} unpacks to {info.file_size} bytes: the episode's arrays "
+                               f"would take more than the limit of {max_unpacked} bytes",
+                               file=f.name, field=_member_field(member))
+            try:
+                with zf.open(info) as m:
+                    version = np.lib.format.read_magic(m)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(m, max_header_size=NPY_HEADER_MAX)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(m, max_header_size=NPY_HEADER_MAX)
+                    else:
+                        raise ValueError(f".npy format version {version} not accepted")
+                    header_bytes = m.tell()
+            except (ValueError, OSError, EOFError, RuntimeError, NotImplementedError,
+                    zipfile.BadZipFile, SyntaxError) as e:
+                raise InvalidInput(f"member {member!r} is not a readable .npy array ({e})",
+                                   file=f.name, field=_member_field(member)) from None
+            if dtype.hasobject:
+                raise InvalidInput(f"member {member!r} holds Python objects (dtype {dtype}); episode arrays "
+                                   "are plain numbers", file=f.name, field=_member_field(member))
+            declared = math.prod(shape) * dtype.itemsize  # Python ints: no overflow
+            if declared > max_unpacked:
+                raise TooLarge(f"member {member!r} declares shape {shape} of {dtype}, {declared} bytes: more "
+                               f"than the limit of {max_unpacked}", file=f.name, field=_member_field(member))
+            if header_bytes + declared != info.file_size:
+                raise InvalidInput(f"member {member!r} declares shape {shape} of {dtype} ({declared} bytes) "
+                                   f"but holds {info.file_size - header_bytes}",
+                                   file=f.name, field=_member_field(member))
+
+
+def parse_episode(f: UploadedFile, max_unpacked: int) -> Episode:
+    """Validate one uploaded ``.npz`` with the library's loader; errors name the file and field.
+
+    Sizes are checked from the headers first (:func:`check_npz_members`), so what loading allocates is
+    bounded by ``max_unpacked`` plus the masks unpacked (8 bytes per packed byte)."""
+    check_npz_members(f, max_unpacked)
     try:
         with np.load(io.BytesIO(f.data), allow_pickle=False) as z:
             return episode_from_npz(z, f.name)
@@ -81,6 +149,8 @@ def parse_episode(f: UploadedFile) -> Episode:
         raise InvalidInput(e.problem, file=f.name, field=e.field) from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
         raise InvalidInput(f"not a readable .npz archive ({e})", file=f.name, field="<file>") from None
+    except MemoryError:
+        raise TooLarge("the server has not the memory to unpack this episode now", file=f.name) from None
 
 
 def episode_stats(ep: Episode) -> dict:
@@ -159,7 +229,10 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
         if sha in seen:
             raise InvalidInput(f"same content as {seen[sha]!r}", file=f.name, field="<file>")
         seen[sha] = f.name
-        checked.append(_Checked(f, sha, parse_episode(f)))
+        ep = parse_episode(f, limits.max_episode_bytes)
+        # The masks stay in the file's bytes (stored as they are): one decoded episode in memory at a time.
+        ep.wire = np.empty((0, *ep.image_shape), dtype=bool)
+        checked.append(_Checked(f, sha, ep))
 
     operator = meta.operator or OperatorCreate(anon_id=_resolve(None, checked, "operator_id"))
     _resolve(operator.anon_id, checked, "operator_id")

@@ -30,7 +30,7 @@ def bridge(
 
     By default the simulator stands in for the robot. Each delivery is stored on the platform as an
     autonomous episode (GET /api/v1/episodes?kind=autonomous) with its TD errors once computed.
-    Ctrl-C stops the robot and closes the running delivery as `stopped`.
+    Ctrl-C stops the robot and closes the running delivery as `aborted`.
     """
     from casog.bridge import (
         BridgeError,
@@ -62,7 +62,7 @@ def bridge(
         _partial(done)
         raise typer.Exit(1) from None
     except KeyboardInterrupt:
-        typer.echo("interrupted: the robot was stopped and the delivery closed as `stopped`", err=True)
+        typer.echo("interrupted: the robot was stopped and the delivery closed as `aborted`", err=True)
         _partial(done)
         raise typer.Exit(130) from None
     finally:

@@ -25,7 +25,8 @@ MAX_STEPS = 10_000  # a sanity bound on one episode's length, far above the simu
 MAX_SIDE = 2048  # largest image side accepted
 
 REQUIRED_META = ("operator_id", "phantom_id", "outcome")
-OUTCOMES = ("success", "torque", "exit", "truncated", "stopped")
+OUTCOMES = ("success", "torque", "exit", "truncated", "stopped", "aborted")
+"""``stopped``: ended by the operator; ``aborted``: interrupted (an error, Ctrl-C, a lost connection)."""
 
 
 class EpisodeFormatError(ValueError):
@@ -144,7 +145,8 @@ def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
         raise EpisodeFormatError(
             path, "wire_packed", f"expected uint8 {(t + 1, nbytes)}, got {packed.dtype} {packed.shape}"
         )
-    wire = np.unpackbits(packed, axis=1, count=h * w).reshape(t + 1, h, w).astype(bool)
+    # 0/1 bytes viewed as bool: no second copy of the largest array
+    wire = np.unpackbits(packed, axis=1, count=h * w).reshape(t + 1, h, w).view(bool)
 
     def floats(name: str, expected: tuple[int, ...]) -> np.ndarray:
         a = _get(z, path, name, "f", len(expected))

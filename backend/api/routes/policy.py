@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 
 from fastapi import APIRouter, Request, Response
@@ -41,12 +40,22 @@ def _query_tip(request: Request) -> tuple[float, float] | None:
     if "tip_x" not in q and "tip_y" not in q:
         return None
     try:
-        tip = (float(q["tip_x"]), float(q["tip_y"]))
+        return float(q["tip_x"]), float(q["tip_y"])  # finite and in the frame: policy_sessions.check_reading
     except (KeyError, ValueError):
         raise InvalidInput("tip_x and tip_y go together, as numbers (pixels)", field="tip_x") from None
-    if not all(math.isfinite(v) for v in tip):
-        raise InvalidInput("tip_x and tip_y must be finite", field="tip_x")
-    return tip
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The request body, read in chunks and refused (413) as soon as it passes ``limit`` bytes."""
+    length = request.headers.get("content-length", "")
+    if length.isdigit() and int(length) > limit:
+        raise TooLarge(f"{int(length)} bytes, more than the limit of {limit}", field="body")
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+        if len(buf) > limit:
+            raise TooLarge(f"more than the limit of {limit} bytes", field="body")
+    return bytes(buf)
 
 
 def _public(s, model_id: int | None) -> PolicySessionPublic:  # noqa: ANN001
@@ -77,9 +86,7 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> Response:
     started = time.perf_counter()
     s = rt.settings
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    body = await request.body()
-    if len(body) > s.max_frame_bytes:
-        raise TooLarge(f"{len(body)} bytes, more than the limit of {s.max_frame_bytes}", field="body")
+    body = await read_body(request, s.max_frame_bytes)
 
     def answer() -> Response:
         with rt.sessions() as db:
@@ -89,16 +96,19 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> Response:
                     torque = float(request.query_params["torque"])
                 except (KeyError, ValueError):
                     raise InvalidInput("an image body needs ?torque=<measured torque>", field="torque") from None
-                if not torque >= 0:
-                    raise InvalidInput("torque must be a non-negative number", field="torque")
-                obs = policy_sessions.decode_frame(body, torque, loaded.shape)
-                obs.tip = _query_tip(request)
+                tip = _query_tip(request)
+                policy_sessions.check_reading(torque, tip, loaded.shape)  # before the frame is decoded
+                obs = policy_sessions.decode_frame(body, torque, loaded.shape, s.max_frame_pixels)
+                obs.tip = tip
             elif ctype == "application/json":
                 try:
                     packed = PackedObservation.model_validate_json(body)
                 except ValidationError as e:
                     first = e.errors()[0]
-                    raise InvalidInput(first["msg"], field=".".join(str(p) for p in first["loc"])) from None
+                    raise InvalidInput(first["msg"] if body else "the body is empty",
+                                       field=".".join(str(p) for p in first["loc"]) or "body") from None
+                tip = (packed.tip_x, packed.tip_y) if packed.tip_x is not None and packed.tip_y is not None else None
+                policy_sessions.check_reading(packed.torque, tip, (packed.height, packed.width))
                 obs = policy_sessions.decode_packed(packed)
             else:
                 raise InvalidInput(f"unsupported content type {ctype!r}: send image/png, image/jpeg or "
