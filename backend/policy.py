@@ -95,11 +95,12 @@ class PolicyServer:
                                f"{type(e).__name__}: {e}", field="model_id") from None
         return Loaded(row.id, registry.label(row), deployment_id, policy, (int(shape[0]), int(shape[1])))
 
-    def deploy(self, db: Session, model_id: int):  # noqa: ANN201 - models.Deployment
-        """Load and test, record the deployment, then switch (the serving model is untouched on failure)."""
+    def deploy(self, db: Session, model_id: int, decision: registry.GateDecision):  # noqa: ANN201 - models.Deployment
+        """Load and test, record the deployment with how it passed the gate (``registry.decide``), then
+        switch (the serving model is untouched on failure)."""
         with self._swap_lock:
             loaded = self.load(db, model_id)
-            dep = registry.record_deployment(db, model_id)
+            dep = registry.record_deployment(db, model_id, decision)
             self._current = Loaded(loaded.model_id, loaded.label, dep.id, loaded.policy, loaded.shape)
             log.info("now serving %s (deployment %s)", loaded.label, dep.id)
             return dep

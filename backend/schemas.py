@@ -262,7 +262,36 @@ class EvaluationPublic(Public):
     episode_reward_mean: float
     episode_reward_std: float
     training_hours: float | None
+    torque_stop_rate: float | None = Field(None, description="share of deliveries ended by a torque stop")
     created_at: dt.datetime
+
+
+class GateOverridePublic(BaseModel):
+    """A deployment that overrode the gate: who (the token's name and id) and why."""
+
+    deployment_id: int
+    by: str
+    token_id: int | None
+    reason: str
+    at: dt.datetime
+
+
+class GatePublic(BaseModel):
+    """The deployment gate's verdict on a model's latest evaluation (docs/api.md, "Deployment gate").
+
+    ``status``: ``pass``; ``fail`` (``reasons`` name each threshold missed, with the numbers);
+    ``not_evaluated``; ``overridden`` (it fails, and was deployed anyway: ``override`` says by whom, why)."""
+
+    status: Literal["pass", "fail", "not_evaluated", "overridden"]
+    reasons: list[str]
+    evaluation_id: int | None
+    n_episodes: int | None
+    success_rate: float | None
+    torque_stop_rate: float | None
+    min_success: float
+    max_torque_stop_rate: float
+    min_episodes: int
+    override: GateOverridePublic | None = None
 
 
 class ModelPublic(Public):
@@ -279,10 +308,15 @@ class ModelPublic(Public):
     created_at: dt.datetime
     evaluations: list[EvaluationPublic]
     deployed: bool = False
+    gate: GatePublic | None = None
 
 
 class DeploymentCreate(BaseModel):
     model_id: int = Field(examples=[1])
+    override_reason: str | None = Field(
+        None, max_length=1000, pattern=r"^[^\x00]*$", examples=["bench test on the phantom, operator at the stop button"],
+        description="deploy a model that does not pass the deployment gate: why (required then; recorded with "
+                    "the token's name and shown on the models page)")
 
 
 class DeploymentPublic(BaseModel):
@@ -291,6 +325,9 @@ class DeploymentPublic(BaseModel):
     model_name: str
     model_version: int
     created_at: dt.datetime
+    gate: str = Field("passed", description="passed, overridden, or unchecked (deployed before the gate existed)")
+    override_by: str | None = None
+    override_reason: str | None = None
 
 
 # ----------------------------------------------------------------------------- policy endpoint

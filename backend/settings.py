@@ -65,6 +65,16 @@ class Settings(BaseSettings):
     eval_episodes: int = 50
     eval_seeds: list[int] = Field(default_factory=lambda: [0])
 
+    deploy_min_success: float = Field(0.9, ge=0.0, le=1.0)
+    """The deployment gate: the success rate a model's latest evaluation in the simulator must reach for
+    ``POST /deployments`` to serve it without an override (the paper's CASOG reached 0.94, its
+    volunteers 39/42 = 0.93)."""
+    deploy_max_torque_stop_rate: float = Field(0.02, ge=0.0, le=1.0)
+    """The gate: the largest share of evaluated deliveries that may end in a torque stop (the −100
+    safety event)."""
+    deploy_min_episodes: int = Field(20, ge=1)
+    """The gate: the fewest evaluated deliveries it takes as evidence (``CASOG_EVAL_EPISODES`` × seeds)."""
+
     policy_loader: str = "casog.train.policy:load_policy"
     """``module:function`` taking a model folder and returning an object with
     ``act(obs, prev_obs, prev_action) -> (action, probs)``."""
@@ -95,6 +105,10 @@ class Settings(BaseSettings):
     """How long the link from ``GET /api/v1/viewer/link`` may be opened."""
     viewer_cookie_ttl_s: float = 8 * 3600.0
     """How long the viewer cookie (set when a ticket is opened) lets the browser back in."""
+    viewer_instance_key: SecretStr | None = None
+    """What the viewer proves itself with to the ``/viewer/`` proxy (HMAC of a per-request challenge),
+    so a proxy never shows another deployment's viewer that happens to hold the port. Unset: derived
+    from the viewer secret and the database, which the viewer process and the API processes share."""
 
     @property
     def resolved_viewer_upstream(self) -> str:

@@ -45,7 +45,10 @@ def _eval(a: argparse.Namespace) -> int:
     device = "cuda" if torch.cuda.is_available() else "cpu"  # a GPU worker evaluates on its GPU
     results = evaluate_model(a.model, n=a.episodes, seeds=seeds, device=device)
     row = table_row(Path(a.model).name, results)
+    ends = [d.outcome for r in results for d in r.deliveries]
     out = {"n_episodes": a.episodes * len(seeds), "seeds": seeds, "success_rate": row.success[0],
+           "torque_stop_rate": ends.count("torque") / max(1, len(ends)),  # the deployment gate reads it
+           "outcomes": {o: ends.count(o) for o in sorted(set(ends))},
            "success_rate_std": _nan_to_none(row.success[1]),
            "backward_steps_mean": _nan_to_none(row.backward_mean[0]),
            "backward_steps_std": _nan_to_none(row.backward_std[0]),

@@ -191,7 +191,9 @@ def main() -> None:
         with running_service(env, tmp / "server.log") as url:
             import httpx
 
-            r = httpx.post(f"{url}/api/v1/deployments", json={"model_id": model_id}, timeout=60)
+            r = httpx.post(f"{url}/api/v1/deployments", json={"model_id": model_id,  # a smoke model: the gate
+                                                              "override_reason": "bench/policy.py latency run"},
+                           timeout=60)
             assert r.status_code == 201, r.text
             http_run(url, 1, 20, bodies)  # warm-up
             with httpx.Client(base_url=url) as http:

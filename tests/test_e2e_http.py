@@ -105,7 +105,10 @@ def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:  # n
                    not in ("queued", "running") and j, timeout=240, every=0.5)
     assert job["status"] == "succeeded" and job["error"] is None, job
     model_id = job["model_id"]
-    assert api.post("/deployments", json={"model_id": model_id}).status_code == 201
+    # a smoke model's evaluation is too small for the deployment gate: deployed by override (recorded)
+    assert api.post("/deployments", json={"model_id": model_id}).status_code == 409
+    assert api.post("/deployments", json={"model_id": model_id,
+                                          "override_reason": "end-to-end test"}).status_code == 201
 
     robot_token = api.post("/tokens", json={"name": "bridge", "scopes": ["robot"]}).json()["token"]
     bridge = run_cli(["bridge", "--url", url, "--token", robot_token, "--n", str(N_DELIVERIES), "--seed", "0",

@@ -1,20 +1,29 @@
 """The model registry: versions, checkpoints (safetensors + JSON config in the blob store), evaluations,
-per-step TD errors, deployments."""
+per-step TD errors, deployments — and the deployment gate in front of them.
+
+The gate (docs/api.md, "Deployment gate"): a model is deployed only if its latest evaluation in the
+simulator shows at least ``min_success`` success over at least ``min_episodes`` deliveries, with at
+most ``max_torque_stop_rate`` of them ending in a torque stop — or with an override that says why,
+recorded with the name and id of the token that gave it.
+"""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import tempfile
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session, selectinload
 
 from backend import models
 from backend.blobs import BlobStore, blob_batch
-from backend.errors import InvalidInput, NotFound
+from backend.errors import Conflict, InvalidInput, NotFound
 
 CHECKPOINT = "model.safetensors"
 CONFIG = "config.json"
@@ -89,6 +98,7 @@ def add_evaluation(db: Session, model_id: int, result: dict) -> models.Evaluatio
         success_rate=float(result["success_rate"]), backward_steps_mean=num("backward_steps_mean"),
         backward_steps_std=num("backward_steps_std"), episode_reward_mean=float(result["episode_reward_mean"]),
         episode_reward_std=float(result.get("episode_reward_std", 0.0)), training_hours=num("training_hours"),
+        torque_stop_rate=num("torque_stop_rate"),
         details={k: v for k, v in result.items() if isinstance(v, (int, float, str, list, dict, bool))})
     db.add(row)
     db.commit()
@@ -122,8 +132,134 @@ def current_deployment(db: Session) -> models.Deployment | None:
     return db.scalar(select(models.Deployment).order_by(models.Deployment.id.desc()).limit(1))
 
 
-def record_deployment(db: Session, model_id: int) -> models.Deployment:
-    row = models.Deployment(model_id=model_id)
+# ---- the deployment gate ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GateThresholds:
+    """``CASOG_DEPLOY_MIN_SUCCESS``, ``CASOG_DEPLOY_MAX_TORQUE_STOP_RATE``, ``CASOG_DEPLOY_MIN_EPISODES``."""
+
+    min_success: float
+    max_torque_stop_rate: float
+    min_episodes: int
+
+    @classmethod
+    def from_settings(cls, s) -> GateThresholds:  # noqa: ANN001 - backend.settings.Settings
+        return cls(s.deploy_min_success, s.deploy_max_torque_stop_rate, s.deploy_min_episodes)
+
+
+@dataclass(frozen=True)
+class GateVerdict:
+    """What the gate says of a model's latest evaluation: ``pass``, ``fail`` (``reasons`` say which
+    threshold, with the numbers) or ``not_evaluated``."""
+
+    status: str
+    reasons: list[str]
+    thresholds: GateThresholds
+    evaluation_id: int | None = None
+    n_episodes: int | None = None
+    success_rate: float | None = None
+    torque_stop_rate: float | None = None
+
+    @property
+    def passed(self) -> bool:
+        return self.status == "pass"
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    """How a deployment gets through the gate: the columns of its ``deployments`` row."""
+
+    gate: str  # passed | overridden
+    verdict: GateVerdict
+    override_by: str | None = None
+    override_token_id: int | None = None
+    override_reason: str | None = None
+    record: dict[str, Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "record", {
+            "gate": self.gate, "evaluation_id": self.verdict.evaluation_id, "gate_report": self.verdict.as_dict(),
+            "override_by": self.override_by, "override_token_id": self.override_token_id,
+            "override_reason": self.override_reason})
+
+
+class GateRefused(Conflict):
+    """409: the model does not pass the gate and no override reason was given; the body carries the verdict."""
+
+    code = "deployment_gate"
+
+    def __init__(self, message: str, verdict: GateVerdict):
+        super().__init__(message, field="override_reason")
+        self.verdict = verdict
+
+    def body(self) -> dict:
+        out = super().body()
+        out["error"]["gate"] = self.verdict.as_dict()
+        return out
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def latest_evaluation(row: models.Model) -> models.Evaluation | None:
+    return max(row.evaluations, key=lambda e: e.id, default=None)
+
+
+def judge(row: models.Model, limits: GateThresholds) -> GateVerdict:
+    """The gate's verdict on a model's latest evaluation (each training job stores one)."""
+    ev = latest_evaluation(row)
+    if ev is None:
+        return GateVerdict("not_evaluated", ["the model has no evaluation in the simulator"], limits)
+    reasons = []
+    if ev.n_episodes < limits.min_episodes:
+        reasons.append(f"{ev.n_episodes} evaluated deliveries < {limits.min_episodes} (CASOG_DEPLOY_MIN_EPISODES)")
+    if not ev.success_rate >= limits.min_success:  # NaN fails too
+        reasons.append(f"success rate {_pct(ev.success_rate)} < {_pct(limits.min_success)} (CASOG_DEPLOY_MIN_SUCCESS)")
+    torque = ev.torque_stop_rate
+    if torque is None or not math.isfinite(torque):
+        reasons.append("the evaluation recorded no torque-stop rate (evaluated before it was recorded)")
+    elif torque > limits.max_torque_stop_rate:
+        reasons.append(f"torque stops in {_pct(torque)} of deliveries > {_pct(limits.max_torque_stop_rate)} "
+                       "(CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)")
+    return GateVerdict("fail" if reasons else "pass", reasons, limits, ev.id, ev.n_episodes, ev.success_rate, torque)
+
+
+def decide(db: Session, model_id: int, limits: GateThresholds, token: models.ApiToken | None,
+           override_reason: str | None) -> GateDecision:
+    """Let a deployment through the gate, or raise :class:`GateRefused` (409) with the verdict.
+
+    A model that fails (or has no evaluation) goes through only with ``override_reason``; the decision
+    then names who gave it: the token's name and id (``no token`` when authentication is off)."""
+    row = get(db, model_id)
+    verdict = judge(row, limits)
+    if verdict.passed:
+        return GateDecision("passed", verdict)
+    reason = (override_reason or "").strip()
+    if not reason:
+        why = "; ".join(verdict.reasons)
+        raise GateRefused(f"{label(row)} does not pass the deployment gate: {why}. To deploy it anyway, send "
+                          "an override_reason (who overrides and why is recorded and shown).", verdict)
+    by = token.name if token is not None else "no token (authentication off)"
+    return GateDecision("overridden", verdict, override_by=by, override_token_id=None if token is None else token.id,
+                        override_reason=reason)
+
+
+def overrides(db: Session, model_ids: list[int] | None = None) -> dict[int, models.Deployment]:
+    """The latest overriding deployment of each model (of ``model_ids``, or of all)."""
+    q = select(models.Deployment).where(models.Deployment.gate == "overridden")
+    if model_ids is not None:
+        q = q.where(models.Deployment.model_id.in_(model_ids))
+    return {d.model_id: d for d in db.scalars(q.order_by(models.Deployment.id))}
+
+
+def record_deployment(db: Session, model_id: int, decision: GateDecision) -> models.Deployment:
+    """A deployments row, with how it got through the gate (:func:`decide`)."""
+    row = models.Deployment(model_id=model_id, **decision.record)
     db.add(row)
     db.commit()
     db.refresh(row)

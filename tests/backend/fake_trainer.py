@@ -55,7 +55,7 @@ def train(args: argparse.Namespace, sets: dict) -> int:
 
 def evaluate(args: argparse.Namespace) -> int:
     Path(args.json).write_text(json.dumps({
-        "n_episodes": args.episodes, "seeds": args.seed or [0], "success_rate": 0.9,
+        "n_episodes": args.episodes, "seeds": args.seed or [0], "success_rate": 0.9, "torque_stop_rate": 0.0,
         "backward_steps_mean": 14.0, "backward_steps_std": 2.0, "episode_reward_mean": 120.0,
         "episode_reward_std": 10.0}))
     return 0

@@ -54,7 +54,11 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             tds = [s["td_error"] for s in steps]
             assert tds[-1] is None and all(np.isfinite(tds[:-1])) and len(tds) == eps[0].length + 1
 
-            assert client.post("/api/v1/deployments", json={"model_id": model["id"]}).status_code == 201
+            # a smoke model evaluated on 2 deliveries fails the deployment gate: deployed by override
+            assert client.post("/api/v1/deployments", json={"model_id": model["id"]}).status_code == 409
+            r = client.post("/api/v1/deployments", json={"model_id": model["id"],
+                                                          "override_reason": "pipeline smoke test"})
+            assert r.status_code == 201 and r.json()["gate"] == "overridden", r.text
             sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
             import base64
 

@@ -5,16 +5,37 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from backend import models
-from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep
-from backend.schemas import DeploymentCreate, DeploymentPublic, ErrorBody, ModelPublic
+from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep, TokenDep
+from backend.schemas import (
+    DeploymentCreate,
+    DeploymentPublic,
+    ErrorBody,
+    GateOverridePublic,
+    GatePublic,
+    ModelPublic,
+)
 from backend.services import registry
 
 router = APIRouter(prefix="/models", tags=["models"])
 deployments_router = APIRouter(prefix="/deployments", tags=["deployments"])
 
 
-def public(row: models.Model, deployed_id: int | None) -> ModelPublic:
-    return ModelPublic.model_validate(row, from_attributes=True).model_copy(update={"deployed": row.id == deployed_id})
+def gate_public(verdict: registry.GateVerdict, override: models.Deployment | None) -> GatePublic:
+    t = verdict.thresholds
+    over = None if override is None else GateOverridePublic(
+        deployment_id=override.id, by=override.override_by or "?", token_id=override.override_token_id,
+        reason=override.override_reason or "", at=override.created_at)
+    status = "overridden" if over is not None and not verdict.passed else verdict.status
+    return GatePublic(status=status, reasons=verdict.reasons, evaluation_id=verdict.evaluation_id,
+                      n_episodes=verdict.n_episodes, success_rate=verdict.success_rate,
+                      torque_stop_rate=verdict.torque_stop_rate, min_success=t.min_success,
+                      max_torque_stop_rate=t.max_torque_stop_rate, min_episodes=t.min_episodes, override=over)
+
+
+def public(row: models.Model, deployed_id: int | None, limits: registry.GateThresholds,
+           override: models.Deployment | None) -> ModelPublic:
+    return ModelPublic.model_validate(row, from_attributes=True).model_copy(
+        update={"deployed": row.id == deployed_id, "gate": gate_public(registry.judge(row, limits), override)})
 
 
 def _deployed_id(db) -> int | None:  # noqa: ANN001
@@ -23,16 +44,18 @@ def _deployed_id(db) -> int | None:  # noqa: ANN001
 
 
 @router.get("", dependencies=[READ], response_model=list[ModelPublic])
-def list_models(db: SessionDep) -> list[ModelPublic]:
-    """Model versions with their evaluations (rows of the paper's results table)."""
-    dep = _deployed_id(db)
-    return [public(m, dep) for m in registry.list_all(db)]
+def list_models(db: SessionDep, rt: RuntimeDep) -> list[ModelPublic]:
+    """Model versions with their evaluations (rows of the paper's results table) and the gate's verdict."""
+    dep, limits, over = _deployed_id(db), registry.GateThresholds.from_settings(rt.settings), registry.overrides(db)
+    return [public(m, dep, limits, over.get(m.id)) for m in registry.list_all(db)]
 
 
 @router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic)
-def get_model(db: SessionDep, model_id: int) -> ModelPublic:
-    """One model version."""
-    return public(registry.get(db, model_id), _deployed_id(db))
+def get_model(db: SessionDep, rt: RuntimeDep, model_id: int) -> ModelPublic:
+    """One model version, with the deployment gate's verdict."""
+    row = registry.get(db, model_id)
+    return public(row, _deployed_id(db), registry.GateThresholds.from_settings(rt.settings),
+                  registry.overrides(db, [row.id]).get(row.id))
 
 
 @router.get("/{model_id}/checkpoint.safetensors", dependencies=[READ], response_class=Response,
@@ -45,14 +68,19 @@ def get_checkpoint(db: SessionDep, rt: RuntimeDep, model_id: int) -> Response:
 
 def deployment_public(dep: models.Deployment, row: models.Model) -> DeploymentPublic:
     return DeploymentPublic(id=dep.id, model_id=row.id, model_name=row.name, model_version=row.version,
-                            created_at=dep.created_at)
+                            created_at=dep.created_at, gate=dep.gate, override_by=dep.override_by,
+                            override_reason=dep.override_reason)
 
 
 @deployments_router.post("", dependencies=[DEPLOY], response_model=DeploymentPublic, status_code=201,
-                         responses={404: {"model": ErrorBody}, 422: {"model": ErrorBody}})
-def deploy(db: SessionDep, rt: RuntimeDep, body: DeploymentCreate) -> DeploymentPublic:
-    """Serve this model: it is loaded and test-run first; on failure the serving model stays (422)."""
-    dep = rt.policy.deploy(db, body.model_id)
+                         responses={404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+def deploy(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: DeploymentCreate) -> DeploymentPublic:
+    """Serve this model if it passes the deployment gate (409 with the numbers if not), or with an
+    ``override_reason`` (recorded with the token's name). It is loaded and test-run first; on failure
+    the serving model stays (422)."""
+    decision = registry.decide(db, body.model_id, registry.GateThresholds.from_settings(rt.settings), token,
+                               body.override_reason)
+    dep = rt.policy.deploy(db, body.model_id, decision)
     return deployment_public(dep, registry.get(db, dep.model_id))
 
 
