@@ -29,9 +29,10 @@ from backend.api.routes import (
     tokens,
     viewer,
 )
-from backend.db import session_scope
-from backend.errors import OutOfMemory, ServiceError, TooLarge
+from backend.db import check_reachable, session_scope
+from backend.errors import API_ROUTE, OutOfMemory, ServiceError, TooLarge, responses
 from backend.runtime import Runtime
+from backend.security import HostOriginGuard, SecurityHeaders, mount_docs
 from backend.settings import Settings, get_settings
 from backend.viewer import proxy as viewer_proxy
 
@@ -93,6 +94,7 @@ def startup(rt: Runtime) -> None:
     from backend.services import phantoms, tokens
 
     s = rt.settings
+    check_reachable(rt.engine)  # one line naming the database, not a driver traceback
     if s.migrate_on_start:
         migrate.upgrade(rt.engine)
     with session_scope(rt.sessions) as db:
@@ -116,6 +118,9 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
         rt = runtime or Runtime(settings)
         app.state.runtime = rt
         startup(rt)
+        if not settings.require_auth:
+            log.warning("AUTHENTICATION IS OFF (CASOG_REQUIRE_AUTH=false): anyone on this machine can use the API "
+                        "and steer the robot; allowed only because the service binds %s (loopback)", settings.host)
         if settings.embedded_worker and rt.queue.kind == "sqlite":
             rt.queue.start_consumer()
         try:
@@ -126,7 +131,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
             else:
                 rt.queue.close()
 
-    app = FastAPI(title="casog", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="casog", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description=(backend_doc or "").strip() + "\n\nThe robot-bridge contract: docs/bridge-contract.md.",
                   openapi_tags=[{"name": n} for n in ("sessions", "episodes", "operators", "datasets", "jobs",
                                                        "models", "deployments", "policy", "phantoms", "tokens", "auth", "viewer",
@@ -154,15 +159,18 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
         return JSONResponse({"error": {"code": "http_error", "message": str(exc.detail)}},
                             status_code=exc.status_code, headers=getattr(exc, "headers", None))
 
-    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)])
+    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
     for module in (auth, sessions, episodes, operators, datasets, jobs, models, policy, phantoms, tokens, teleop, viewer):
         api.include_router(module.router)
     api.include_router(models.deployments_router)
     app.include_router(api)
     app.include_router(health.router)
     app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)
+    mount_docs(app)  # Swagger UI from local files: the CDN is unreachable offline
     mount_pages(app, settings)
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)
+    app.add_middleware(HostOriginGuard, settings=settings)  # outer: before anything reads the body
+    app.add_middleware(SecurityHeaders)  # outermost: the guard's refusals carry the headers too
     return app
 
 

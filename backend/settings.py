@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_DATABASE_URL = "sqlite:///./data/casog.db"
 
@@ -41,8 +41,22 @@ class Settings(BaseSettings):
     migrate_on_start: bool = True
     register_default_phantom: bool = True
 
-    require_auth: bool = False
-    """Require an API token (``Authorization: Bearer ...``) on every write and on the policy endpoint."""
+    host: str = "127.0.0.1"
+    """The interface ``casog serve`` binds (``--host`` overrides it). Authentication may be off only on a
+    loopback address; the Host check below also starts from it."""
+    require_auth: bool = True
+    """Require an API token (``Authorization: Bearer ...``) on every route under ``/api/v1``. It may be
+    turned off (``CASOG_REQUIRE_AUTH=false``) only in development and only on a loopback ``host``: then
+    anyone on this machine may do everything, and the service says so at start (docs/api.md, Security)."""
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    """Names the ``Host`` header may carry (without port), besides the loopback names, which are always
+    allowed; ``["*"]``: any. Unset: the loopback names and ``host`` — or any name when ``host`` is a
+    wildcard (``0.0.0.0``, ``::``), where authentication is then always on. A request for another name is
+    refused with 400, so a DNS-rebinding page cannot reach the service."""
+    allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    """Further origins (``https://lab.example:8443``) whose pages may send state-changing requests
+    (POST/PUT/PATCH/DELETE). The service's own origin always may; a request without ``Origin`` (a robot
+    bridge, curl) passes; any other ``Origin`` gets 403."""
     admin_token: SecretStr | None = None
     """A token registered (hashed) at start-up, to create further tokens with."""
 
@@ -110,6 +124,26 @@ class Settings(BaseSettings):
     so a proxy never shows another deployment's viewer that happens to hold the port. Unset: derived
     from the viewer secret and the database, which the viewer process and the API processes share."""
 
+    @field_validator("allowed_hosts", "allowed_origins", mode="before")
+    @classmethod
+    def _comma_separated(cls, v):  # noqa: ANN001, ANN206 - CASOG_ALLOWED_HOSTS=a.example,b.example (or JSON)
+        if isinstance(v, str):
+            v = v.strip()
+            if v.startswith("["):
+                import json
+
+                return json.loads(v)
+            return [x.strip() for x in v.split(",") if x.strip()]
+        return v
+
+    @property
+    def resolved_allowed_hosts(self) -> frozenset[str] | None:
+        """Host names (lower case, no port, no brackets) the ``Host`` header may name; ``None``: any."""
+        names = [h.strip().strip("[]").lower() for h in self.allowed_hosts]
+        if "*" in names or (not names and self.host.strip("[]") in WILDCARD_HOSTS):
+            return None
+        return frozenset(LOOPBACK_NAMES).union(names or [self.host.strip("[]").lower()])
+
     @property
     def resolved_viewer_upstream(self) -> str:
         return (self.viewer_upstream or f"http://127.0.0.1:{self.viewer_port}").rstrip("/")
@@ -136,9 +170,14 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _refuse_unsafe_defaults(self) -> Settings:
-        if self.environment == "development":
-            return self
         problems = []
+        if not self.require_auth and not is_loopback(self.host):
+            problems.append(f"CASOG_REQUIRE_AUTH=false is allowed only on a loopback address, not on "
+                            f"{self.host!r}: anyone who reaches the port would steer the robot")
+        if self.environment == "development":
+            if problems:
+                raise ValueError("unsafe settings: " + "; ".join(problems))
+            return self
         if not self.require_auth:
             problems.append("CASOG_REQUIRE_AUTH must be true")
         if self.admin_token is not None and len(self.admin_token.get_secret_value()) < 32:
@@ -148,6 +187,23 @@ class Settings(BaseSettings):
         if problems:
             raise ValueError(f"unsafe settings for environment {self.environment!r}: " + "; ".join(problems))
         return self
+
+
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+def is_loopback(host: str) -> bool:
+    """``localhost``, 127.0.0.0/8 and ``::1`` (brackets allowed); a wildcard or any other address is not."""
+    import ipaddress
+
+    host = host.strip().strip("[]").lower()
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def get_settings(**overrides) -> Settings:

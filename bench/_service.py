@@ -27,7 +27,8 @@ def service_env(data_dir: Path, **values: str) -> dict[str, str]:
     """CASOG_* settings of a development service on SQLite in ``data_dir``, no job consumer."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("CASOG_")}
     env.update({"PYTHONPATH": str(ROOT), "CASOG_DATA_DIR": str(data_dir),
-                "CASOG_DATABASE_URL": f"sqlite:///{data_dir / 'casog.db'}", "CASOG_EMBEDDED_WORKER": "false"})
+                "CASOG_DATABASE_URL": f"sqlite:///{data_dir / 'casog.db'}", "CASOG_EMBEDDED_WORKER": "false",
+                "CASOG_REQUIRE_AUTH": "false"})  # off explicitly: the service binds 127.0.0.1
     env.update({f"CASOG_{k.upper()}": str(v) for k, v in values.items()})
     return env
 

@@ -58,6 +58,16 @@ def create(db: Session, name: str, scopes: list[str] | tuple[str, ...] = DEFAULT
     return row, token
 
 
+def mint(db: Session, name: str, scopes: list[str] | tuple[str, ...], *, require_auth: bool) -> tuple[models.ApiToken, str]:
+    """A token asked for over HTTP (``POST /tokens``). Refused while authentication is off: the caller is
+    then anyone who reaches the port, and the admin token they would mint would stay valid once
+    authentication is turned on (docs/api.md, Security). ``casog serve`` prints a sign-in link instead."""
+    if not require_auth:
+        raise Forbidden("tokens are not minted while authentication is off (CASOG_REQUIRE_AUTH=false): an anonymous "
+                        "caller's token would stay valid once it is on; turn authentication on first")
+    return create(db, name, scopes)
+
+
 def ensure(db: Session, name: str, token: str, scopes: tuple[str, ...] = (ADMIN,)) -> models.ApiToken:
     """Register ``token`` (e.g. ``CASOG_ADMIN_TOKEN``, scope ``admin``) unless it is registered."""
     row = db.scalar(select(models.ApiToken).where(models.ApiToken.token_hash == hash_token(token)))

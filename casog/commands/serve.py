@@ -20,7 +20,8 @@ def register(app: typer.Typer) -> None:
 
 
 def serve(
-    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    host: Annotated[str | None, typer.Option(help="interface to bind (default CASOG_HOST, 127.0.0.1); with "
+                                            "CASOG_REQUIRE_AUTH=false only a loopback one")] = None,
     port: Annotated[int, typer.Option(help="TCP port")] = 8000,
     seed_demo: Annotated[bool, typer.Option("--seed-demo", help="also load the synthetic volunteer dataset")] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
@@ -32,18 +33,30 @@ def serve(
     Settings come from CASOG_* variables and .env: CASOG_DATABASE_URL (default sqlite:///./data/casog.db),
     CASOG_QUEUE_URL (redis://... for separate `casog worker` processes), CASOG_DATA_DIR, ...
     On first start it migrates the database and registers the default phantom.
+
+    Authentication is on: it prints a sign-in link that carries an admin token (kept in
+    CASOG_DATA_DIR/signin.token), unless CASOG_ADMIN_TOKEN is set. CASOG_REQUIRE_AUTH=false is refused
+    unless the host is a loopback address.
     """
     import uvicorn
+    from pydantic import ValidationError
 
     from backend.app import create_app, startup
     from backend.runtime import Runtime
     from backend.settings import get_settings
 
-    rt = Runtime(get_settings())
+    try:
+        settings = get_settings(**({"host": host} if host is not None else {}))
+    except ValidationError as e:
+        reasons = "; ".join(str(err["msg"]).removeprefix("Value error, ") for err in e.errors())
+        typer.echo(f"error: casog serve refuses to start: {reasons}", err=True)
+        raise typer.Exit(2) from None
+    host = settings.host
+    rt = Runtime(settings)
     startup(rt)  # migrate and register the default phantom before anything else reads the database
     if seed_demo:
         _seed_demo(rt)
-    new_token = _bootstrap_token(rt)
+    new_token = _sign_in_token(rt)
     viewer_proc = None
     if with_viewer and rt.settings.viewer_upstream is None:  # an explicit upstream: it runs elsewhere
         from backend.viewer import process
@@ -57,30 +70,50 @@ def serve(
             process.stop(viewer_proc)
 
 
-def _bootstrap_token(rt) -> str | None:  # noqa: ANN001
-    """With authentication on and no way in (no CASOG_ADMIN_TOKEN, no admin token stored), create an
-    admin token and return its secret, to be shown once."""
-    from sqlalchemy import select
+SIGN_IN_TOKEN_NAME = "sign-in link (casog serve)"
 
-    from backend import models
+
+def _sign_in_token(rt) -> str | None:  # noqa: ANN001
+    """The admin token of the sign-in link, as Jupyter prints one: with authentication on and no
+    CASOG_ADMIN_TOKEN, the token kept in ``data_dir/signin.token`` (owner-only) while it is still valid,
+    else a new one written there. ``None`` when authentication is off or CASOG_ADMIN_TOKEN is the way in."""
+    import os
+
+    from backend.errors import Unauthorized
     from backend.services import tokens
 
-    if not rt.settings.require_auth or rt.settings.admin_token is not None:
+    s = rt.settings
+    if not s.require_auth or s.admin_token is not None:
         return None
+    path = s.data_dir / "signin.token"
     with rt.sessions() as db:
-        live = db.scalars(select(models.ApiToken).where(models.ApiToken.revoked.is_(False)))
-        if any(tokens.ADMIN in t.scopes for t in live):
-            return None
-        return tokens.create(db, "admin (created by casog serve)", (tokens.ADMIN,))[1]
+        if path.is_file():
+            kept = path.read_text().strip()
+            try:
+                if tokens.ADMIN in tokens.authenticate(db, kept).scopes:
+                    return kept
+            except Unauthorized:
+                pass  # revoked: make a new one
+        secret = tokens.create(db, SIGN_IN_TOKEN_NAME, (tokens.ADMIN,))[1]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(secret + "\n")
+    os.replace(tmp, path)
+    return secret
 
 
-def _banner(rt, host: str, port: int, new_token: str | None, viewer: bool = False) -> str:  # noqa: ANN001
-    """Where to open the service, and what it runs on."""
+def _banner(rt, host: str, port: int, sign_in_token: str | None, viewer: bool = False) -> str:  # noqa: ANN001
+    """Where to open the service, how to sign in, and what it runs on."""
     from sqlalchemy.engine import make_url
 
+    from backend.settings import WILDCARD_HOSTS
+
     s = rt.settings
-    shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
-    url = f"http://{shown}:{port}"
+    wildcard = host.strip("[]") in WILDCARD_HOSTS
+    shown = "127.0.0.1" if wildcard else host.strip("[]")  # on every interface: this machine's is one of them
+    url = f"http://{f'[{shown}]' if ':' in shown else shown}:{port}"
     db = make_url(s.database_url).render_as_string(hide_password=True)
     if s.queue_url:
         queue = f"{rt.queue.kind} queue {s.queue_url} — start `casog worker` processes to run jobs"
@@ -88,31 +121,42 @@ def _banner(rt, host: str, port: int, new_token: str | None, viewer: bool = Fals
         queue = f"embedded consumer on the SQLite queue {s.data_dir / 'queue.db'}"
     else:
         queue = "SQLite queue without a consumer (CASOG_EMBEDDED_WORKER=false): start `casog worker`"
-    if not s.require_auth:
-        auth = "off (development): anyone who can reach this port can use the API"
-        if shown not in ("127.0.0.1", "localhost", "::1"):
-            auth += " — set CASOG_REQUIRE_AUTH=true before exposing it"
-    elif new_token:
-        auth = f"on: admin token (shown once, keep it): {new_token}"
+    warning = []
+    if not s.require_auth:  # the settings allow this on a loopback host only
+        auth = (f"OFF (CASOG_REQUIRE_AUTH=false): anyone on this machine can use the API and steer the robot; "
+                f"allowed only because {host} is a loopback address")
+        warning = ["", "  " + "!" * 100, "  ! WARNING: authentication is OFF. Every local process and every page your "
+                   "browser opens that reaches", f"  ! {url} acts as an admin. Unset CASOG_REQUIRE_AUTH to turn it on.",
+                   "  " + "!" * 100, ""]
+    elif sign_in_token:
+        auth = (f"on — sign in: {url}/ui/signin.html#token={sign_in_token}\n"
+                f"            (an admin token, kept in {s.data_dir / 'signin.token'}; revoke it with DELETE "
+                "/api/v1/tokens/{id} and the next start makes a new one)")
     elif s.admin_token is not None:
-        auth = "on: send `Authorization: Bearer $CASOG_ADMIN_TOKEN`; make scoped tokens with POST /api/v1/tokens"
+        auth = (f"on — sign in at {url}/ui/signin.html with CASOG_ADMIN_TOKEN (or open "
+                f"{url}/ui/signin.html#token=<CASOG_ADMIN_TOKEN>); POST /api/v1/tokens makes scoped tokens")
     else:
-        auth = "on: use an admin token you created before (POST /api/v1/tokens makes scoped ones)"
+        auth = "on: send an admin token you created before (POST /api/v1/tokens makes scoped ones)"
+    hosts = s.resolved_allowed_hosts
+    listen = f"{host}:{port}" + (" (every interface)" if wildcard else "")
+    hosts_line = ("any Host name (bound to every interface; set CASOG_ALLOWED_HOSTS to the names clients use)"
+                  if hosts is None else ", ".join(sorted(hosts)))
     if viewer:
         shown_viewer = f"{url}/viewer/ (proxied; viser process on {s.viewer_host}:{s.viewer_port})"
     elif s.viewer_upstream:
         shown_viewer = f"{url}/viewer/ (proxied to {s.viewer_upstream})"
     else:
         shown_viewer = f"not started (--no-viewer); {url}/viewer/ proxies to {s.resolved_viewer_upstream}"
-    return "\n".join([
+    return "\n".join(warning + [
         f"casog serve: open {url}/ (the pages: review, train, deploy, teleoperate)",
+        f"  auth:     {auth}",
+        f"  listens:  {listen}; answers to Host {hosts_line}",
         f"  API:      {url}/docs (with examples); health {url}/readyz",
         f"  database: {db}",
         f"  blobs:    {s.resolved_blob_dir}",
         f"  jobs:     {queue}",
-        f"  auth:     {auth}",
         f"  viewer:   {shown_viewer}",
-    ])
+    ] + warning)
 
 
 def _seed_demo(rt) -> None:  # noqa: ANN001

@@ -12,6 +12,10 @@
  *                                    message is the server's readable `error.message` (+ field/file), or a
  *                                    "cannot reach the server" message on a network failure.
  *   ApiError                         Error with .status (0 = network), .code, .field, .file, .path
+ *   linkToken                        the token of a sign-in link (any page#token=casog_…, as `casog serve` prints
+ *                                    it), or null. On load the token is kept for this tab (as setToken(t)) and
+ *                                    taken out of the address bar and the history; the fragment never reaches
+ *                                    the server, so it is in no access log. A wrong one fails like any token.
  *   getToken() / setToken(t, {remember}) / signOut()
  *                                    The token lives in sessionStorage (this tab only, gone when it closes —
  *                                    the default on shared clinical workstations); setToken(t, {remember:true})
@@ -134,6 +138,18 @@ export function setToken(token, { remember = false } = {}) {
   localStorage.removeItem(TOKEN_KEY);
   if (token) (remember ? localStorage : sessionStorage).setItem(TOKEN_KEY, token);
   whoamiCache = null;
+}
+
+/** Take a sign-in link's token out of the URL (and the history entry) and keep it for this tab. */
+function takeLinkToken() {
+  const fragment = new URLSearchParams(location.hash.slice(1));
+  const token = fragment.get("token");
+  if (!token) return null;
+  fragment.delete("token");
+  const rest = fragment.toString();
+  history.replaceState(history.state, "", location.pathname + location.search + (rest ? "#" + rest : ""));
+  setToken(token.trim());
+  return token.trim();
 }
 
 export function signOut() {
@@ -367,3 +383,6 @@ export function fmtAgo(iso) {
   if (s < 3600) return `${Math.round(s / 60)} min ago`;
   return fmtDateTime(iso);
 }
+
+// Last, so that everything it uses is defined: a page's own module runs after this one.
+export const linkToken = takeLinkToken();

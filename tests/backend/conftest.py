@@ -104,8 +104,15 @@ def db_url(engine_kind: str, tmp_path: Path, request) -> Iterator[str]:  # noqa:
     drop()
 
 
+TEST_HOST = "testserver"
+"""The name TestClient puts in ``Host``; the service answers only to the names it is told."""
+
+
 def make_settings(db_url: str, tmp_path: Path, **overrides) -> Settings:
+    """Settings of a test service. Authentication is OFF, explicitly, on the loopback default host: the tests
+    that are not about authentication send no token; those that are pass ``require_auth=True`` (and a token)."""
     values = dict(database_url=db_url, data_dir=tmp_path / "data", environment="development",
+                  require_auth=False, allowed_hosts=[TEST_HOST],
                   embedded_worker=False, trainer_command=FAKE_TRAINER, policy_loader=FAKE_POLICY_LOADER,
                   heartbeat_interval_s=0.2, stale_after_s=30.0, eval_episodes=3, max_upload_bytes=4_000_000,
                   max_episode_bytes=1_000_000, _env_file=None)

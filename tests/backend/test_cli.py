@@ -49,7 +49,8 @@ def test_serve_then_upload_a_folder(tmp_path: Path) -> None:
                            make_episode([0, 0], operator="v1", seed=2, name="v1_02"),
                            make_episode([1, 0, 0, 0], operator="v2", seed=3, name="v2_01")], [Phantom.default()])
     port = free_port()
-    env = env_for(data_dir=tmp_path / "data", database_url=f"sqlite:///{tmp_path / 'fresh.db'}")
+    env = env_for(data_dir=tmp_path / "data", database_url=f"sqlite:///{tmp_path / 'fresh.db'}",
+                  require_auth="false")  # off explicitly: allowed on the loopback default host
     server = subprocess.Popen([sys.executable, "-m", "casog.cli", "serve", "--no-viewer", "--port", str(port),
                                "--log-level", "warning"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
@@ -177,7 +178,7 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
         assert f"open {url}/ (the pages" in text and f"{url}/docs" in text and "embedded consumer" in text, text
         assert f"viewer:   {url}/viewer/ (proxied; viser process" in text, text
         assert (tmp_path / "data" / "casog.db").is_file()  # the default: ./data/ of the working folder
-        token = re.search(r"admin token \(shown once, keep it\): (casog_\S+)", text).group(1)
+        token = re.search(rf"sign in: {url}/ui/signin\.html#token=(casog_\S+)", text).group(1)
         auth = {"Authorization": f"Bearer {token}"}
         while True:
             try:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from backend import models
-from backend.api.deps import ADMIN, SessionDep
+from backend.api.deps import ADMIN, SessionDep, SettingsDep
 from backend.schemas import TokenCreate, TokenPublic
 from backend.services import tokens
 
@@ -18,9 +18,10 @@ def public(row: models.ApiToken, secret: str | None = None) -> TokenPublic:
 
 
 @router.post("", dependencies=[ADMIN], response_model=TokenPublic, status_code=201)
-def create_token(db: SessionDep, body: TokenCreate) -> TokenPublic:
-    """A new token with the given scopes (default ``read``); the secret is in this answer only."""
-    row, secret = tokens.create(db, body.name, body.scopes)
+def create_token(db: SessionDep, settings: SettingsDep, body: TokenCreate) -> TokenPublic:
+    """A new token with the given scopes (default ``read``); the secret is in this answer only. 403 while
+    authentication is off: no token minted then may outlive it."""
+    row, secret = tokens.mint(db, body.name, body.scopes, require_auth=settings.require_auth)
     return public(row, secret)
 
 
