@@ -7,7 +7,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 
@@ -50,3 +51,37 @@ def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
         except BaseException:
             db.rollback()
             raise
+
+
+class DatabaseUnavailable(SystemExit):
+    """The database cannot be reached at start-up. Its message is one line: what is wrong and what to do.
+
+    A ``SystemExit``, so that ``casog serve`` (and any command) prints that line and exits with status 1
+    instead of a driver traceback; tests catch it by this type."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+def check_reachable(engine: Engine) -> None:
+    """Connect once, or raise :class:`DatabaseUnavailable` naming the database and how to fix it."""
+    try:
+        with engine.connect():
+            pass
+    except DBAPIError as e:
+        raise DatabaseUnavailable(unavailable_message(engine.url, e.orig or e)) from None
+
+
+def unavailable_message(url: URL, err: BaseException) -> str:
+    shown = url.render_as_string(hide_password=True)
+    reason = " ".join(str(err).split())  # the driver's text folded onto one line
+    if url.get_backend_name() == "postgresql":
+        host, port, user = url.host or "localhost", url.port or 5432, url.username or "postgres"
+        if getattr(err, "sqlstate", None) == "3D000" or f'database "{url.database}" does not exist' in reason:
+            return (f'error: the PostgreSQL database "{url.database}" does not exist on {host}:{port}; create it '
+                    f"with `createdb -h {host} -p {port} -U {user} {url.database}` (or `CREATE DATABASE "
+                    f'"{url.database}"` in psql), or point CASOG_DATABASE_URL at another one')
+        return (f"error: cannot connect to the database {shown} ({reason[:300]}); is PostgreSQL running "
+                "there, and is CASOG_DATABASE_URL right?")
+    return f"error: cannot open the database {shown} ({reason[:300]}); check CASOG_DATABASE_URL"

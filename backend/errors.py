@@ -68,3 +68,31 @@ class OutOfMemory(Unavailable):
     gets a clear answer instead of a 500 and the process goes on serving."""
 
     code = "out_of_memory"
+
+
+# ----------------------------------------------------------------------------- the OpenAPI side
+ERROR_DESCRIPTIONS = {
+    400: "the Host header names a site this service does not answer to (DNS-rebinding guard)",
+    401: "no API token, or an unknown or revoked one",
+    403: "the token lacks the scope, or a cross-site request (foreign Origin)",
+    404: "not found",
+    409: "conflicts with the resource's state",
+    413: "the request (or what it unpacks to) exceeds a size limit",
+    422: "invalid input: the body names the field (and the file) at fault",
+    503: "unavailable now (nothing deployed, or not the memory for this request): retry later",
+}
+
+EVERY_ROUTE = (400, 413, 503)
+"""What any route can answer, from the middleware (Host check, body limit) and the MemoryError handler."""
+API_ROUTE = (*EVERY_ROUTE, 401, 403, 422)
+"""What any route under ``/api/v1`` can answer besides: authentication, scopes, validation."""
+
+
+def responses(*codes: int, descriptions: dict[int, str] | None = None) -> dict[int | str, dict]:
+    """OpenAPI ``responses`` for error codes, each with the error body: ``responses(404, 409)``, with a
+    route's own wording where it helps (``descriptions={503: "no model deployed"}``). The app declares
+    :data:`API_ROUTE` once on the API router; each route adds the codes of its own."""
+    from backend.schemas import ErrorBody
+
+    descriptions = descriptions or {}
+    return {c: {"model": ErrorBody, "description": descriptions.get(c, ERROR_DESCRIPTIONS[c])} for c in codes}

@@ -16,6 +16,21 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 
 T = TypeVar("T")
 
+MAX_ID = 2**31 - 1
+"""Every integer id (and step index, seed, count) is stored in a 32-bit ``INTEGER`` column."""
+NO_CONTROL_CHARS = r"^[^\x00-\x1f\x7f-\x9f]*$"
+"""Names and filters that reach a header or a SQL comparison carry no control characters (CR, LF, NUL:
+PostgreSQL refuses NUL in text)."""
+RowId = Annotated[int, Field(ge=1, le=MAX_ID, description="a row id, 1 to 2^31-1")]
+Count = Annotated[int, Field(ge=0, le=MAX_ID)]
+Name = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_CONTROL_CHARS)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+NO_NUL = r"^[^\x00]*$"
+Note = Annotated[str, Field(max_length=10_000, pattern=NO_NUL, description="free text (no NUL)")]
+KEY_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+"""String ids that also name files (a phantom's ``phantoms/<id>.json`` in an export): no separators."""
+Key = Annotated[str, Field(min_length=1, max_length=100, pattern=KEY_PATTERN)]
+
 
 class Public(BaseModel):
     model_config = ConfigDict(from_attributes=True)
@@ -44,9 +59,9 @@ class ErrorBody(BaseModel):
 
 # ----------------------------------------------------------------------------- operators, phantoms
 class OperatorCreate(BaseModel):
-    anon_id: str = Field(min_length=1, max_length=100, examples=["volunteer-1"])
-    display_name: str | None = Field(None, max_length=200, examples=["V1"])
-    experience: str | None = Field(None, examples=["gamepad experience, no PCI experience"])
+    anon_id: str = Field(min_length=1, max_length=100, pattern=NO_CONTROL_CHARS, examples=["volunteer-1"])
+    display_name: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["V1"])
+    experience: Note | None = Field(None, examples=["gamepad experience, no PCI experience"])
 
 
 class OperatorPublic(Public):
@@ -67,11 +82,38 @@ class PhantomPublic(Public):
     created_at: dt.datetime
 
 
-class PhantomCreate(BaseModel):
-    """The library's ``Phantom.to_json()``; the vessel mask is rasterised from the graph if not given."""
+MAX_PHANTOM_SIDE = 1024
+"""The largest phantom image side (pixels); the simulator's is 140."""
+MAX_PHANTOM_NODES = 20_000
+"""Centerline nodes (about 1 px apart) of one phantom; the shipped one has 413."""
+MAX_VESSEL_RADIUS = 32.0
+Coordinate = Annotated[float, Field(ge=-4 * MAX_PHANTOM_SIDE, le=4 * MAX_PHANTOM_SIDE, allow_inf_nan=False)]
+Side = Annotated[int, Field(ge=1, le=MAX_PHANTOM_SIDE)]
+NodeIndex = Annotated[int, Field(ge=0, lt=MAX_PHANTOM_NODES)]
 
-    definition: dict[str, Any]
-    vessel_mask_png_base64: str | None = None
+
+class PhantomDefinition(BaseModel):
+    """The library's ``Phantom.to_json()``, bounded before anything is rasterised: at most
+    ``MAX_PHANTOM_SIDE`` pixels a side, ``MAX_PHANTOM_NODES`` nodes, radii up to ``MAX_VESSEL_RADIUS``."""
+
+    id: Key = Field(examples=["default"])
+    name: str = Field("", max_length=200, pattern=NO_CONTROL_CHARS)
+    shape: tuple[Side, Side] = Field(examples=[[140, 140]], description="(height, width) of the mask")
+    nodes: list[tuple[Coordinate, Coordinate]] = Field(min_length=1, max_length=MAX_PHANTOM_NODES,
+                                                       description="centerline points (x, y), pixels")
+    edges: list[tuple[NodeIndex, NodeIndex]] = Field(max_length=MAX_PHANTOM_NODES)
+    radius: list[Annotated[float, Field(gt=0, le=MAX_VESSEL_RADIUS, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=MAX_PHANTOM_NODES, description="vessel radius at each node (pixels)")
+    outset_node: NodeIndex
+    target_node: NodeIndex
+
+
+class PhantomCreate(BaseModel):
+    """A phantom; the vessel mask is rasterised from the graph if not given."""
+
+    definition: PhantomDefinition
+    vessel_mask_png_base64: str | None = Field(None, description="base64 of a grayscale PNG of the definition's "
+                                               "shape (pixels over 127 are vessel)")
 
 
 # ----------------------------------------------------------------------------- sessions and episodes
@@ -79,11 +121,11 @@ class SessionCreate(BaseModel):
     """Metadata of an uploaded demonstration session; operator and phantom default to the episodes'."""
 
     operator: OperatorCreate | None = None
-    phantom_id: str | None = Field(None, examples=["default"])
+    phantom_id: Key | None = Field(None, examples=["default"])
     date: dt.date | None = Field(None, examples=["2024-03-01"])
-    robot: str | None = Field(None, max_length=200, examples=["vascular robot v2"])
-    device: str | None = Field(None, max_length=200, examples=["Terumo RF*GA35153M"])
-    notes: str | None = None
+    robot: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["vascular robot v2"])
+    device: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["Terumo RF*GA35153M"])
+    notes: Note | None = None
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "operator": {"anon_id": "volunteer-1", "display_name": "V1"}, "phantom_id": "default",
         "date": "2024-03-01", "robot": "bench robot", "device": "0.035in guidewire"}]})
@@ -160,23 +202,27 @@ class TDModelPublic(Public):
 class EpisodeAnnotate(BaseModel):
     """Set flags (replacing them) and/or notes."""
 
-    flags: list[str] | None = Field(None, examples=[["tracking-lost"]])
-    notes: str | None = Field(None, examples=["wire slipped in the driver at t=40"])
+    flags: list[Annotated[str, Field(min_length=1, max_length=50, pattern=NO_CONTROL_CHARS)]] | None = Field(
+        None, max_length=50, examples=[["tracking-lost"]])
+    notes: Note | None = Field(None, examples=["wire slipped in the driver at t=40"])
+
+
+FilterText = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_CONTROL_CHARS)]
 
 
 class EpisodeFilter(BaseModel):
-    operator: str | None = Field(None, description="operator anon_id")
-    phantom: str | None = None
-    outcome: str | None = None
+    operator: FilterText | None = Field(None, description="operator anon_id")
+    phantom: FilterText | None = None
+    outcome: FilterText | None = None
     success: bool | None = None
     date_from: dt.date | None = None
     date_to: dt.date | None = None
-    flag: str | None = None
+    flag: FilterText | None = None
     unflagged: bool | None = Field(None, description="true: only episodes without any flag")
-    min_length: int | None = None
-    max_length: int | None = None
-    session_id: int | None = None
-    kind: str | None = Field("demonstration", description="demonstration, autonomous, or null for both")
+    min_length: Count | None = None
+    max_length: Count | None = None
+    session_id: RowId | None = None
+    kind: FilterText | None = Field("demonstration", description="demonstration, autonomous, or null for both")
 
 
 class OperatorStats(BaseModel):
@@ -198,11 +244,16 @@ class OperatorStatsTable(BaseModel):
 
 
 # ----------------------------------------------------------------------------- datasets
+MAX_DATASET_EPISODES = 100_000
+
+
 class DatasetCreate(BaseModel):
-    name: str = Field(min_length=1, max_length=200, examples=["volunteers-v1"])
-    description: str | None = None
+    name: Name = Field(examples=["volunteers-v1"], description="1 to 200 characters, no control characters "
+                       "(it names the export's file)")
+    description: Note | None = None
     filter: EpisodeFilter = Field(default_factory=EpisodeFilter)
-    episode_ids: list[int] | None = Field(None, description="explicit episodes (instead of the filter)")
+    episode_ids: list[RowId] | None = Field(None, max_length=MAX_DATASET_EPISODES,
+                                            description="explicit episodes (instead of the filter)")
 
 
 class DatasetPublic(Public):
@@ -219,10 +270,10 @@ class DatasetPublic(Public):
 # ----------------------------------------------------------------------------- jobs, models
 class JobCreate(BaseModel):
     algorithm: Algorithm = "casog"
-    dataset_id: int
+    dataset_id: RowId
     preset: Preset = "smoke"
     overrides: dict[str, Any] = Field(default_factory=dict, examples=[{"batch_size": 32}])
-    seed: int = 0
+    seed: Count = 0
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"algorithm": "casog", "dataset_id": 1, "preset": "smoke", "overrides": {}, "seed": 0}]})
 
@@ -312,7 +363,7 @@ class ModelPublic(Public):
 
 
 class DeploymentCreate(BaseModel):
-    model_id: int = Field(examples=[1])
+    model_id: RowId = Field(examples=[1])
     override_reason: str | None = Field(
         None, max_length=1000, pattern=r"^[^\x00]*$", examples=["bench test on the phantom, operator at the stop button"],
         description="deploy a model that does not pass the deployment gate: why (required then; recorded with "
@@ -332,9 +383,9 @@ class DeploymentPublic(BaseModel):
 
 # ----------------------------------------------------------------------------- policy endpoint
 class PolicySessionCreate(BaseModel):
-    phantom_id: str | None = Field(None, examples=["default"])
-    robot: str | None = Field(None, examples=["bench robot"])
-    notes: str | None = None
+    phantom_id: Key | None = Field(None, examples=["default"])
+    robot: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["bench robot"])
+    notes: Note | None = None
 
 
 class PolicySessionPublic(BaseModel):
@@ -382,7 +433,7 @@ Scope = Literal["read", "upload", "train", "deploy", "robot", "admin"]
 
 
 class TokenCreate(BaseModel):
-    name: str = Field(min_length=1, max_length=100, examples=["bridge-lab-2"])
+    name: str = Field(min_length=1, max_length=100, pattern=NO_CONTROL_CHARS, examples=["bridge-lab-2"])
     scopes: list[Scope] = Field(["read"], min_length=1, examples=[["robot"], ["read", "upload"]],
                                 description="read, upload, train, deploy, robot; admin = all and token management")
 

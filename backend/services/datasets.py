@@ -20,11 +20,15 @@ from backend.schemas import DatasetCreate
 from backend.services import episodes as episodes_service
 from backend.services import phantoms as phantoms_service
 
+IN_CHUNK = 1000
+
 
 def create(db: Session, body: DatasetCreate) -> models.Dataset:
     if body.episode_ids is not None:
         wanted = sorted(set(body.episode_ids))
-        found = set(db.scalars(select(models.Episode.id).where(models.Episode.id.in_(wanted))))
+        found: set[int] = set()
+        for i in range(0, len(wanted), IN_CHUNK):  # SQLite allows 32766 bound values a statement
+            found.update(db.scalars(select(models.Episode.id).where(models.Episode.id.in_(wanted[i:i + IN_CHUNK]))))
         missing = [i for i in wanted if i not in found]
         if missing:
             raise InvalidInput(f"episodes not found: {missing[:20]}", field="episode_ids")

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
+import struct
+
+import cv2
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -32,6 +37,29 @@ def from_definition(definition: dict, mask: np.ndarray | None = None) -> Phantom
         return Phantom.from_json(definition, mask)
     except (PhantomError, KeyError, TypeError, ValueError) as e:
         raise InvalidInput(f"not a valid phantom definition: {e}", field="definition") from None
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def mask_from_png_base64(text: str, shape: tuple[int, int], field: str = "vessel_mask_png_base64") -> np.ndarray:
+    """The vessel mask (pixels over 127) of a base64 grayscale PNG that must be ``shape`` (H, W); the size
+    is read from the PNG header and checked before anything is decoded, so no PNG can unpack to more
+    than the definition's (bounded) shape."""
+    try:
+        data = base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise InvalidInput("not base64 (RFC 4648, standard alphabet)", field=field) from None
+    if len(data) < 24 or not data.startswith(PNG_SIGNATURE) or data[12:16] != b"IHDR":
+        raise InvalidInput("not a PNG image", field=field)
+    width, height = struct.unpack(">II", data[16:24])
+    if (height, width) != tuple(shape):
+        raise InvalidInput(f"the mask is {height}x{width} pixels, the definition's shape {shape[0]}x{shape[1]}",
+                           field=field)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None or img.shape != tuple(shape):
+        raise InvalidInput("not a readable PNG image", field=field)
+    return img > 127
 
 
 def get_row(db: Session, phantom_id: str) -> models.Phantom:

@@ -6,7 +6,9 @@ from fastapi import APIRouter, Response
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
-from backend.schemas import DatasetCreate, DatasetPublic, ErrorBody
+from backend.api.params import IdPath, content_disposition
+from backend.errors import responses
+from backend.schemas import DatasetCreate, DatasetPublic
 from backend.services import datasets
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
@@ -19,7 +21,7 @@ def public(db, ds: models.Dataset) -> DatasetPublic:  # noqa: ANN001
 
 
 @router.post("", dependencies=[TRAIN], response_model=DatasetPublic, status_code=201,
-             responses={409: {"model": ErrorBody}})
+             responses=responses(409, descriptions={409: "a dataset of this name exists"}))
 def create_dataset(db: SessionDep, body: DatasetCreate) -> DatasetPublic:
     """A named dataset of the episodes matching the filter (or the listed ids)."""
     return public(db, datasets.create(db, body))
@@ -31,29 +33,30 @@ def list_datasets(db: SessionDep) -> list[DatasetPublic]:
     return [public(db, d) for d in datasets.list_all(db)]
 
 
-@router.get("/{dataset_id}", dependencies=[READ], response_model=DatasetPublic)
-def get_dataset(db: SessionDep, dataset_id: int) -> DatasetPublic:
+@router.get("/{dataset_id}", dependencies=[READ], response_model=DatasetPublic, responses=responses(404))
+def get_dataset(db: SessionDep, dataset_id: IdPath) -> DatasetPublic:
     """One dataset."""
     return public(db, datasets.get(db, dataset_id))
 
 
-@router.post("/{dataset_id}/freeze", dependencies=[TRAIN], response_model=DatasetPublic)
-def freeze_dataset(db: SessionDep, dataset_id: int) -> DatasetPublic:
+@router.post("/{dataset_id}/freeze", dependencies=[TRAIN], response_model=DatasetPublic, responses=responses(404))
+def freeze_dataset(db: SessionDep, dataset_id: IdPath) -> DatasetPublic:
     """Freeze the dataset now (a job queued on it freezes it too): it can no longer be deleted."""
     return public(db, datasets.freeze_now(db, dataset_id))
 
 
-@router.delete("/{dataset_id}", dependencies=[TRAIN], status_code=204, responses={409: {"model": ErrorBody}})
-def delete_dataset(db: SessionDep, dataset_id: int) -> Response:
+@router.delete("/{dataset_id}", dependencies=[TRAIN], status_code=204,
+               responses=responses(404, 409, descriptions={409: "the dataset is frozen"}))
+def delete_dataset(db: SessionDep, dataset_id: IdPath) -> Response:
     """Delete a dataset that no job has used."""
     datasets.delete(db, dataset_id)
     return Response(status_code=204)
 
 
 @router.get("/{dataset_id}/export.zip", dependencies=[READ], response_class=Response,
-            responses={200: {"content": {"application/zip": {}}}})
-def export_dataset(db: SessionDep, rt: RuntimeDep, dataset_id: int) -> Response:
+            responses={200: {"content": {"application/zip": {}}}, **responses(404)})
+def export_dataset(db: SessionDep, rt: RuntimeDep, dataset_id: IdPath) -> Response:
     """The dataset as the ``.npz`` folder the library trains on (``casog train --data``), zipped."""
     ds = datasets.get(db, dataset_id)
     return Response(datasets.export_zip(db, rt.blobs, dataset_id), media_type="application/zip",
-                    headers={"Content-Disposition": f'attachment; filename="{ds.name}.zip"'})
+                    headers={"Content-Disposition": content_disposition(f"{ds.name}.zip")})

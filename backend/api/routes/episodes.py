@@ -9,6 +9,17 @@ from fastapi import APIRouter, Depends, Query, Response
 
 from backend import models
 from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
+from backend.api.params import (
+    IdPath,
+    Limit,
+    Offset,
+    OptionalCountQuery,
+    OptionalIdQuery,
+    StepPath,
+    TextQuery,
+    content_disposition,
+)
+from backend.errors import responses
 from backend.schemas import (
     EpisodeAnnotate,
     EpisodeDetail,
@@ -24,11 +35,12 @@ from casog.sim.actions import ACTION_NAMES
 router = APIRouter(prefix="/episodes", tags=["episodes"])
 
 
-def episode_filter(operator: str | None = None, phantom: str | None = None, outcome: str | None = None,
+def episode_filter(operator: TextQuery = None, phantom: TextQuery = None, outcome: TextQuery = None,
                    success: bool | None = None, date_from: dt.date | None = None, date_to: dt.date | None = None,
-                   flag: str | None = None, unflagged: bool | None = None, min_length: int | None = None,
-                   max_length: int | None = None, session_id: int | None = None,
-                   kind: str | None = Query("demonstration", description="demonstration | autonomous | all"),
+                   flag: TextQuery = None, unflagged: bool | None = None, min_length: OptionalCountQuery = None,
+                   max_length: OptionalCountQuery = None, session_id: OptionalIdQuery = None,
+                   kind: Annotated[Literal["demonstration", "autonomous", "all"], Query(
+                       description="demonstration | autonomous | all")] = "demonstration",
                    ) -> EpisodeFilter:
     return EpisodeFilter(operator=operator, phantom=phantom, outcome=outcome, success=success, date_from=date_from,
                          date_to=date_to, flag=flag, unflagged=unflagged, min_length=min_length,
@@ -43,15 +55,14 @@ def public(row: models.Episode) -> EpisodePublic:
 
 
 @router.get("", dependencies=[READ], response_model=Page[EpisodePublic])
-def list_episodes(db: SessionDep, f: FilterDep, limit: Annotated[int, Query(ge=1, le=1000)] = 50,
-                  offset: Annotated[int, Query(ge=0)] = 0) -> Page[EpisodePublic]:
+def list_episodes(db: SessionDep, f: FilterDep, limit: Limit = 50, offset: Offset = 0) -> Page[EpisodePublic]:
     """Episodes matching the filter, by id, one page at a time."""
     rows, total = episodes.list_page(db, f, limit, offset)
     return Page[EpisodePublic](items=[public(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{episode_id}", dependencies=[READ], response_model=EpisodeDetail)
-def get_episode(db: SessionDep, episode_id: int, td_model_id: int | None = None) -> EpisodeDetail:
+@router.get("/{episode_id}", dependencies=[READ], response_model=EpisodeDetail, responses=responses(404))
+def get_episode(db: SessionDep, episode_id: IdPath, td_model_id: OptionalIdQuery = None) -> EpisodeDetail:
     """One episode with its per-step rows (and the TD errors of ``td_model_id`` when given)."""
     row = episodes.get(db, episode_id)
     steps = [StepPublic(t=s.t, action=s.action, action_name=None if s.action is None else ACTION_NAMES[s.action],
@@ -60,22 +71,23 @@ def get_episode(db: SessionDep, episode_id: int, td_model_id: int | None = None)
     return EpisodeDetail(**public(row).model_dump(), steps=steps, meta=row.meta)
 
 
-@router.get("/{episode_id}/td-models", dependencies=[READ], response_model=list[TDModelPublic])
-def episode_td_models(db: SessionDep, episode_id: int) -> list[TDModelPublic]:
+@router.get("/{episode_id}/td-models", dependencies=[READ], response_model=list[TDModelPublic],
+            responses=responses(404))
+def episode_td_models(db: SessionDep, episode_id: IdPath) -> list[TDModelPublic]:
     """The models with per-step TD errors for this episode (the choices for ``?td_model_id=``)."""
     return [TDModelPublic(id=m.id, name=m.name, version=m.version, algorithm=m.algorithm, n_steps=n)
             for m, n in episodes.td_models(db, episode_id)]
 
 
-@router.patch("/{episode_id}", dependencies=[UPLOAD], response_model=EpisodePublic)
-def annotate_episode(db: SessionDep, episode_id: int, body: EpisodeAnnotate) -> EpisodePublic:
+@router.patch("/{episode_id}", dependencies=[UPLOAD], response_model=EpisodePublic, responses=responses(404))
+def annotate_episode(db: SessionDep, episode_id: IdPath, body: EpisodeAnnotate) -> EpisodePublic:
     """Set an episode's flags and/or notes."""
     return public(episodes.annotate(db, episode_id, body.flags, body.notes))
 
 
 @router.get("/{episode_id}/frames/{t}.png", dependencies=[READ], response_class=Response,
-            responses={200: {"content": {"image/png": {}}}})
-def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: int, t: int,
+            responses={200: {"content": {"image/png": {}}}, **responses(404)})
+def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: IdPath, t: StepPath,
               view: Annotated[Literal["masks", "camera"], Query(description="masks: vessel grey, guidewire white, "
                               "tip red; camera: the top camera's view drawn from them")] = "masks") -> Response:
     """Observation o_t as a PNG: the masks, or the camera view drawn from them."""
@@ -84,9 +96,9 @@ def get_frame(db: SessionDep, rt: RuntimeDep, episode_id: int, t: int,
 
 
 @router.get("/{episode_id}/arrays.npz", dependencies=[READ], response_class=Response,
-            responses={200: {"content": {"application/octet-stream": {}}}})
-def get_arrays(db: SessionDep, rt: RuntimeDep, episode_id: int) -> Response:
+            responses={200: {"content": {"application/octet-stream": {}}}, **responses(404)})
+def get_arrays(db: SessionDep, rt: RuntimeDep, episode_id: IdPath) -> Response:
     """The episode's ``.npz`` exactly as uploaded (library format)."""
     row = episodes.get(db, episode_id)
     return Response(rt.blobs.get(row.blob_key), media_type="application/octet-stream",
-                    headers={"Content-Disposition": f'attachment; filename="{row.name}.npz"'})
+                    headers={"Content-Disposition": content_disposition(f"{row.name}.npz")})

@@ -7,9 +7,10 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
 from backend.api.deps import RuntimeDep
+from backend.errors import EVERY_ROUTE, responses
 from backend.schemas import Health
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], responses=responses(*EVERY_ROUTE))
 
 
 @router.get("/healthz", response_model=Health)
@@ -18,7 +19,7 @@ def healthz() -> Health:
     return Health(status="ok")
 
 
-@router.get("/readyz", response_model=Health, responses={503: {"model": Health}})
+@router.get("/readyz", response_model=Health, responses={503: {"model": Health, "description": "a check failed"}})
 def readyz(rt: RuntimeDep):  # noqa: ANN201
     """Database reachable, queue reachable, and the deployed policy loaded when one is deployed."""
     checks: dict[str, str] = {}

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Query
+from fastapi import APIRouter
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
-from backend.schemas import ErrorBody, JobCreate, JobPublic, JobStatus, Page
+from backend.api.params import IdPath, Limit, Offset
+from backend.errors import responses
+from backend.schemas import JobCreate, JobPublic, JobStatus, Page
 from backend.services import jobs
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -20,7 +20,7 @@ def public(db, job: models.TrainingJob) -> JobPublic:  # noqa: ANN001
 
 
 @router.post("", dependencies=[TRAIN], response_model=JobPublic, status_code=202,
-             responses={404: {"model": ErrorBody}})
+             responses=responses(404, descriptions={404: "no such dataset"}))
 def create_job(db: SessionDep, rt: RuntimeDep, body: JobCreate) -> JobPublic:
     """Queue a training job on a dataset (which is frozen from now on)."""
     job = jobs.create(db, body, validate=not rt.settings.trainer_command)  # a custom trainer checks its own
@@ -29,21 +29,21 @@ def create_job(db: SessionDep, rt: RuntimeDep, body: JobCreate) -> JobPublic:
 
 
 @router.get("", dependencies=[READ], response_model=Page[JobPublic])
-def list_jobs(db: SessionDep, status: JobStatus | None = None, limit: Annotated[int, Query(ge=1, le=500)] = 50,
-              offset: Annotated[int, Query(ge=0)] = 0) -> Page[JobPublic]:
+def list_jobs(db: SessionDep, status: JobStatus | None = None, limit: Limit = 50,
+              offset: Offset = 0) -> Page[JobPublic]:
     """Jobs, newest first."""
     rows, total = jobs.list_all(db, status, limit, offset)
     return Page[JobPublic](items=[public(db, j) for j in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{job_id}", dependencies=[READ], response_model=JobPublic)
-def get_job(db: SessionDep, job_id: int) -> JobPublic:
+@router.get("/{job_id}", dependencies=[READ], response_model=JobPublic, responses=responses(404))
+def get_job(db: SessionDep, job_id: IdPath) -> JobPublic:
     """One job: status, stage, progress, metrics history, heartbeat, worker, error."""
     return public(db, jobs.get(db, job_id))
 
 
 @router.post("/{job_id}/cancel", dependencies=[TRAIN], response_model=JobPublic,
-             responses={409: {"model": ErrorBody}})
-def cancel_job(db: SessionDep, job_id: int) -> JobPublic:
+             responses=responses(404, 409, descriptions={409: "the job has finished"}))
+def cancel_job(db: SessionDep, job_id: IdPath) -> JobPublic:
     """Cancel: a queued job at once, a running one as soon as its watcher sees it (its trainer is killed)."""
     return public(db, jobs.cancel(db, job_id))
