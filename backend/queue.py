@@ -33,6 +33,7 @@ class JobQueue:
         self._td_task = self.huey.task(name="casog.episode_td")(self._episode_td)
         self.stop_event = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._running: dict[int, str] = {}  # job id -> worker id, of the jobs this consumer runs now
 
     # ------------------------------------------------------------------ producer side
     def enqueue(self, job_id: int) -> None:
@@ -57,19 +58,45 @@ class JobQueue:
 
     # ------------------------------------------------------------------ consumer side
     def _run_job(self, job_id: int) -> None:
-        from backend.worker import run_job
+        from backend.worker import run_job, worker_id
 
-        run_job(self.rt, job_id, self.stop_event)
+        worker = worker_id()
+        self._running[job_id] = worker
+        try:
+            run_job(self.rt, job_id, self.stop_event, worker)
+        finally:
+            self._running.pop(job_id, None)
 
     def _episode_td(self, episode_id: int) -> None:
         from backend.worker import run_episode_td
 
         run_episode_td(self.rt, episode_id, self.stop_event)
 
+    def recover_orphans(self) -> list[int]:
+        """Jobs left running by a process of this machine that is gone (Ctrl-C'd or killed before it gave
+        them back): re-queued and dispatched now, not after ``stale_after_s``. Runs first thing when a
+        consumer starts, then with each maintenance. A job heartbeating within the last two intervals
+        is left alone whatever its pid says (a worker in a pid namespace this process cannot see)."""
+        import datetime as dt
+
+        from backend import models
+        from backend.services import jobs
+        from backend.worker import worker_gone
+
+        s = self.rt.settings
+        before = models.utcnow() - dt.timedelta(seconds=2 * s.heartbeat_interval_s)
+        with session_scope(self.rt.sessions) as db:
+            ids = jobs.reap_orphans(db, worker_gone, before, s.max_attempts)
+        for job_id in ids:
+            log.warning("job %s: its worker process is gone; re-queued and dispatched again", job_id)
+            self.enqueue(job_id)
+        return ids
+
     def maintenance(self) -> None:
-        """Re-queue jobs with stale heartbeats (their worker died) and clean killed uploads' blobs."""
+        """Re-queue jobs whose worker is gone or whose heartbeat is stale, and clean killed uploads' blobs."""
         from backend.services import jobs
 
+        self.recover_orphans()
         with session_scope(self.rt.sessions) as db:
             ids = jobs.reap_stale(db, self.rt.settings.stale_after_s, self.rt.settings.max_attempts)
         for job_id in ids:
@@ -107,7 +134,20 @@ class JobQueue:
             self._threads.append(t)
 
     def close(self, timeout: float = 30.0) -> None:
+        """Stop the consumers: a running job's trainer is stopped and the job given back to the queue
+        (dispatched again, to resume from its checkpoint). One still running after ``timeout`` is given
+        back here, so a restart never waits for its heartbeat to go stale."""
+        from backend.services import jobs
+
         self.stop_event.set()
         for t in self._threads:
             t.join(timeout)
         self._threads.clear()
+        for job_id, worker in list(self._running.items()):
+            try:
+                with session_scope(self.rt.sessions) as db:
+                    given_back = jobs.release(db, job_id, worker, "service shut down; re-queued to resume")
+                if given_back:
+                    self.enqueue(job_id)
+            except Exception:  # shutting down: the next start finds it by its gone worker
+                log.exception("job %s: could not give it back on shutdown", job_id)

@@ -37,8 +37,36 @@ LOG_TAIL_CHARS = 4000
 EPISODE_TD_TIMEOUT_S = 600.0
 
 
+_INCARNATION = uuid.uuid4().hex[:8]
+"""Tells this process from an earlier one with the same pid (a container restarted: pid 1 again)."""
+
+
 def worker_id() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}:{threading.get_ident()}"
+    """``host:pid:incarnation:thread`` — who runs a job, precise enough for :func:`worker_gone`."""
+    return f"{socket.gethostname()}:{os.getpid()}:{_INCARNATION}:{threading.get_ident()}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def worker_gone(worker: str) -> bool:
+    """True only when ``worker`` (a :func:`worker_id`) is certainly not running any more: a process of
+    this host that no longer exists, or an earlier incarnation of this very pid. Another host's worker,
+    or an id in another form, is never judged here (its heartbeat going stale is what tells)."""
+    parts = worker.split(":")
+    if len(parts) not in (3, 4) or parts[0] != socket.gethostname() or not parts[1].isdigit():
+        return False
+    pid = int(parts[1])
+    if pid == os.getpid():
+        return len(parts) == 4 and parts[2] != _INCARNATION
+    return not _pid_alive(pid)
 
 
 def train_command(trainer: list[str], job, data_dir: Path, out_dir: Path, resume: bool) -> list[str]:  # noqa: ANN001
@@ -193,9 +221,9 @@ def _watch(rt, job_id: int, worker: str, cmd: list[str], log_path: Path, stop: t
         _terminate(proc)
 
 
-def run_job(rt, job_id: int, stop: threading.Event) -> None:  # noqa: ANN001 - backend.runtime.Runtime
-    """The queue task: claim the job, train, register, evaluate, store TD errors."""
-    worker = worker_id()
+def run_job(rt, job_id: int, stop: threading.Event, worker: str | None = None) -> None:  # noqa: ANN001
+    """The queue task: claim the job, train, register, evaluate, store TD errors (``rt``: the Runtime)."""
+    worker = worker or worker_id()
     with session_scope(rt.sessions) as db:
         if not jobs.claim(db, job_id, worker):
             log.info("job %s: not claimable (taken, canceled or finished)", job_id)
@@ -238,8 +266,10 @@ def run_job(rt, job_id: int, stop: threading.Event) -> None:  # noqa: ANN001 - b
             if e.why == "canceled":
                 jobs.finish(db, job_id, worker, "canceled", "canceled on request")
             elif e.why == "shutdown":
-                jobs.release(db, job_id, worker, "worker shut down; re-queued to resume")
-                if rt.settings.queue_url:  # a shared queue: another worker may take it now
+                # Dispatched again at once: on Redis another worker may take it now; the SQLite queue
+                # keeps the task in its file, so the consumer after a restart (Ctrl-C, then `casog serve`)
+                # resumes it right away instead of when the lost dispatch is noticed (stale_after_s).
+                if jobs.release(db, job_id, worker, "worker shut down; re-queued to resume"):
                     rt.queue.enqueue(job_id)
         log.info("job %s stopped: %s", job_id, e.why)
     except Exception as e:

@@ -4,6 +4,7 @@ queue only carries job ids, so a job dispatched twice runs once (claiming is a c
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import func, select, update
@@ -114,6 +115,36 @@ def release(db: Session, job_id: int, worker: str, reason: str) -> bool:
     return n == 1
 
 
+def _take_back(db: Session, job: models.TrainingJob, now: dt.datetime, max_attempts: int, why: str) -> bool:
+    """A running job whose worker is gone: queued again (canceled if asked, failed after ``max_attempts``);
+    true if it is to be dispatched again. A compare-and-set on the heartbeat it was judged by."""
+    J = models.TrainingJob
+    if job.cancel_requested:
+        values: dict[str, Any] = {"status": "canceled", "finished_at": now, "worker": None}
+    elif job.attempts >= max_attempts:
+        values = {"status": "failed", "finished_at": now, "worker": None,
+                  "error": f"worker {job.worker} {why}; gave up after {job.attempts} attempts"}
+    else:
+        values = {"status": "queued", "worker": None, "error": f"worker {job.worker} {why}; re-queued"}
+    n = db.execute(update(J).where(J.id == job.id, J.status == "running", J.worker == job.worker,
+                                   J.heartbeat_at == job.heartbeat_at).values(**values)).rowcount
+    return bool(n) and values["status"] == "queued"
+
+
+def reap_orphans(db: Session, gone: Callable[[str], bool], beat_before: dt.datetime, max_attempts: int) -> list[int]:
+    """Running jobs whose worker process is known to be gone (``gone(worker)``, e.g. a process of this
+    machine that no longer exists: Ctrl-C'd or killed before it could give the job back) and whose last
+    heartbeat is before ``beat_before``: taken back at once instead of after ``stale_after_s``.
+    Returns the ids to dispatch again."""
+    J = models.TrainingJob
+    now = models.utcnow()
+    requeue = [job.id for job in db.scalars(select(J).where(J.status == "running", J.heartbeat_at < beat_before))
+               if job.worker and gone(job.worker)
+               and _take_back(db, job, now, max_attempts, f"is no longer running (last heartbeat {job.heartbeat_at})")]
+    db.commit()
+    return requeue
+
+
 def reap_stale(db: Session, stale_after_s: float, max_attempts: int) -> list[int]:
     """Running jobs whose heartbeat stopped: back to queued (or failed after ``max_attempts``).
 
@@ -123,20 +154,8 @@ def reap_stale(db: Session, stale_after_s: float, max_attempts: int) -> list[int
     J = models.TrainingJob
     now = models.utcnow()
     cutoff = now - dt.timedelta(seconds=stale_after_s)
-    requeue: list[int] = []
-    for job in db.scalars(select(J).where(J.status == "running", J.heartbeat_at < cutoff)):
-        if job.cancel_requested:
-            values: dict[str, Any] = {"status": "canceled", "finished_at": now, "worker": None}
-        elif job.attempts >= max_attempts:
-            values = {"status": "failed", "finished_at": now, "worker": None,
-                      "error": f"worker {job.worker} stopped sending heartbeats; gave up after {job.attempts} attempts"}
-        else:
-            values = {"status": "queued", "worker": None,
-                      "error": f"worker {job.worker} stopped sending heartbeats at {job.heartbeat_at}; re-queued"}
-        n = db.execute(update(J).where(J.id == job.id, J.status == "running", J.heartbeat_at == job.heartbeat_at)
-                       .values(**values)).rowcount
-        if n and values["status"] == "queued":
-            requeue.append(job.id)
+    requeue = [job.id for job in db.scalars(select(J).where(J.status == "running", J.heartbeat_at < cutoff))
+               if _take_back(db, job, now, max_attempts, f"stopped sending heartbeats at {job.heartbeat_at}")]
     lost = list(db.scalars(select(J.id).where(J.status == "queued", J.created_at < cutoff,
                                               (J.heartbeat_at.is_(None)) | (J.heartbeat_at < cutoff))))
     if lost:
