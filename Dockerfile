@@ -23,4 +23,11 @@ RUN useradd --create-home --uid 1000 casog && mkdir -p /data && chown casog /dat
 USER casog
 VOLUME /data
 EXPOSE 8000 8081
+# It binds every interface, so authentication is on (the service refuses CASOG_REQUIRE_AUTH=false there).
+# Signing in: `docker logs <container>` shows the sign-in link (http://127.0.0.1:8000/ui/signin.html#token=...,
+# for `-p 8000:8000`); its admin token is kept in /data/signin.token (`docker exec <container> cat
+# /data/signin.token`). Or pass -e CASOG_ADMIN_TOKEN=<a secret of 32+ characters> and sign in with that.
+# Reached by a name other than localhost? -e CASOG_ALLOWED_HOSTS=casog.lab.example closes the Host check
+# to it (docs/api.md, Security).
+ENV CASOG_REQUIRE_AUTH=true
 CMD ["casog", "serve", "--host", "0.0.0.0", "--port", "8000", "--no-viewer"]

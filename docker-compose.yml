@@ -8,8 +8,10 @@ x-casog: &casog
   restart: unless-stopped
   environment: &casog-env
     CASOG_ENVIRONMENT: ${CASOG_ENVIRONMENT:-production}
-    CASOG_REQUIRE_AUTH: "true"
+    CASOG_REQUIRE_AUTH: "true"   # sign in at http://HOST:PORT/ui/signin.html with CASOG_ADMIN_TOKEN
     CASOG_ADMIN_TOKEN: ${CASOG_ADMIN_TOKEN:?set CASOG_ADMIN_TOKEN to a secret of at least 32 characters}
+    # The names clients reach the API by (comma-separated); unset, a service bound to 0.0.0.0 answers to any.
+    CASOG_ALLOWED_HOSTS: ${CASOG_ALLOWED_HOSTS:-}
     CASOG_DATABASE_URL: postgresql+psycopg://${POSTGRES_USER:-casog}:${POSTGRES_PASSWORD:-casog}@postgres:5432/${POSTGRES_DB:-casog}
     CASOG_QUEUE_URL: redis://redis:6379/0
     CASOG_DATA_DIR: /data
