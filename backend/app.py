@@ -166,6 +166,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     app.include_router(api)
     app.include_router(health.router)
     app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)
+    viewer_proxy.keep_tickets_out_of_access_logs()
     mount_docs(app)  # Swagger UI from local files: the CDN is unreachable offline
     mount_pages(app, settings)
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)

@@ -13,9 +13,11 @@ authentication: bind it to localhost; people reach it through the service's ``/v
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl, urlsplit
 
@@ -25,7 +27,7 @@ import viser
 from backend.errors import NotFound
 from backend.runtime import Runtime
 from backend.viewer import data
-from backend.viewer.proxy import PRESELECT_KEYS
+from backend.viewer.proxy import CHALLENGE_HEADER, PRESELECT_KEYS, PROOF_HEADER, instance_key, prove
 from casog.sim.actions import ACTION_NAMES
 
 log = logging.getLogger("casog.viewer")
@@ -356,12 +358,50 @@ class Session:
                 self.set_playing(False)
 
 
-class ReplayViewer:
-    """The viser server and its tabs; a player thread advances the tabs that play."""
+_SERVE_PATCH = threading.Lock()
 
-    def __init__(self, rt: Runtime, host: str = "127.0.0.1", port: int = 8081, verbose: bool = False):
+
+@contextlib.contextmanager
+def answering_challenges(key: bytes) -> Iterator[None]:
+    """While a viser server starts inside: its websockets server answers the proxy's challenge header
+    with ``proxy.prove(key, challenge)`` on every response (page, assets and the websocket upgrade).
+
+    viser offers no hook for response headers, so this lends it a ``websockets.asyncio.server.serve``
+    with ``process_response`` set — a private corner of viser 1.x (it calls that function by its module
+    path); tests/backend/test_instances.py fails if an upgrade goes around it."""
+    import websockets.asyncio.server as ws_server
+
+    original = ws_server.serve
+
+    def process_response(connection, request, response):  # noqa: ANN001, ANN202
+        challenge = request.headers.get(CHALLENGE_HEADER)
+        if challenge:
+            response.headers[PROOF_HEADER] = prove(key, challenge)
+        return None  # the response, amended in place
+
+    class ProvingServe(original):  # type: ignore[misc, valid-type]
+        def __init__(self, *args, **kwargs):  # noqa: ANN002, ANN003
+            if kwargs.get("process_response") is not None:
+                raise RuntimeError("viser now sets process_response itself: answering_challenges needs a look")
+            super().__init__(*args, **{**kwargs, "process_response": process_response})
+
+    with _SERVE_PATCH:
+        ws_server.serve = ProvingServe
+        try:
+            yield
+        finally:
+            ws_server.serve = original
+
+
+class ReplayViewer:
+    """The viser server and its tabs; a player thread advances the tabs that play. It proves itself to
+    the service's proxy with ``key`` (default: ``proxy.instance_key`` of the runtime's settings)."""
+
+    def __init__(self, rt: Runtime, host: str = "127.0.0.1", port: int = 8081, verbose: bool = False,
+                 key: bytes | None = None):
         self.rt = rt
-        self.server = viser.ViserServer(host=host, port=port, label="casog replay", verbose=verbose)
+        with answering_challenges(instance_key(rt.settings) if key is None else key):
+            self.server = viser.ViserServer(host=host, port=port, label="casog replay", verbose=verbose)
         if port != 0 and self.server.get_port() != port:  # viser moves to the next free port by itself
             self.server.stop()
             raise OSError(f"port {port} is in use: the replay viewer needs exactly the port the service proxies to")

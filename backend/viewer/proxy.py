@@ -11,6 +11,14 @@ viser has no authentication and binds localhost; the service lets in exactly who
 3. Every later page request and the websocket need the cookie; each check also asks the database that the
    token it was issued to is still live and may read (a revoked token's cookie stops working). 401 without.
 
+A ticket opens once (its nonce is recorded in ``used_viewer_tickets``, shared by every API process), and
+never reaches the access log (:func:`keep_tickets_out_of_access_logs` blanks ``ticket=`` in uvicorn's).
+
+The proxy also checks that it talks to *its own* viewer, not another deployment's that happens to hold
+the port: every request upstream carries a fresh challenge, and the answer must carry
+``HMAC(instance key, challenge)`` (:func:`instance_key`; the viewer adds it in ``app.ReplayViewer``).
+An answer without it is refused with 502 ``viewer_mismatch``.
+
 With ``CASOG_REQUIRE_AUTH`` off the API refuses nobody, and so neither does the proxy — but a ticket or
 cookie that is sent is always checked (as a sent API token is).
 
@@ -25,13 +33,16 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import datetime as dt
 import hashlib
 import hmac
 import logging
 import os
+import re
 import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from urllib.parse import urlencode, urlsplit
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
@@ -62,6 +73,7 @@ class Grant:
 
     token_id: int | None
     expires: int
+    nonce: str = field(default="", compare=False)
 
 
 def secret_key(settings: Settings) -> bytes:
@@ -103,26 +115,130 @@ def verify(key: bytes, value: str, kind: str, now: float | None = None) -> Grant
     payload, mac = ".".join(parts[:4]), parts[4]
     if not hmac.compare_digest(_mac(key, payload), mac):
         return None
-    k, expires, token, _ = parts[:4]
+    k, expires, token, nonce = parts[:4]
     if k != kind or not expires.isdigit() or not (token == "-" or token.isdigit()):
         return None
     if int(expires) <= (time.time() if now is None else now):
         return None
-    return Grant(None if token == "-" else int(token), int(expires))
+    return Grant(None if token == "-" else int(token), int(expires), nonce)
+
+
+def redeem(rt: Runtime, grant: Grant) -> bool:
+    """Use a ticket up: true the first time its nonce is seen (by any API process), false after."""
+    from sqlalchemy import delete
+    from sqlalchemy.exc import IntegrityError
+
+    now = models.utcnow()
+    with rt.sessions() as db:
+        db.execute(delete(models.UsedViewerTicket).where(models.UsedViewerTicket.expires_at < now))
+        db.add(models.UsedViewerTicket(nonce=grant.nonce, expires_at=dt.datetime.fromtimestamp(grant.expires, dt.UTC)))
+        try:
+            db.commit()
+        except IntegrityError:
+            db.rollback()
+            return False
+    return True
 
 
 def authorize(rt: Runtime, value: str, kind: str) -> Grant | None:
-    """``verify``, and the token it was issued to still live with scope ``read`` (checked every time)."""
+    """``verify``, and the token it was issued to still live with scope ``read`` (checked every time);
+    a ticket also must not have been opened before (:func:`redeem`)."""
     grant = verify(secret_key(rt.settings), value, kind)
     if grant is None:
         return None
     if grant.token_id is None:
-        return None if rt.settings.require_auth else grant
-    with rt.sessions() as db:
-        row = db.get(models.ApiToken, grant.token_id)
-        if row is None or row.revoked or not tokens.allows(row, "read"):
+        if rt.settings.require_auth:
             return None
+    else:
+        with rt.sessions() as db:
+            row = db.get(models.ApiToken, grant.token_id)
+            if row is None or row.revoked or not tokens.allows(row, "read"):
+                return None
+    if kind == TICKET and not redeem(rt, grant):
+        return None
     return grant
+
+
+# ---- the viewer's identity ------------------------------------------------------------------------------
+
+CHALLENGE_HEADER = "X-Casog-Viewer-Challenge"
+PROOF_HEADER = "X-Casog-Viewer-Proof"
+
+
+def _database_identity(url: str) -> str:
+    """The database URL, a relative SQLite path made absolute (two folders' ``./data/casog.db`` differ)."""
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite" and u.database and u.database != ":memory:":
+        u = u.set(database=str(Path(u.database).resolve()))
+    return u.render_as_string(hide_password=True)
+
+
+def instance_key(settings: Settings) -> bytes:
+    """The key the viewer proves itself with: ``CASOG_VIEWER_INSTANCE_KEY``, else derived from the viewer
+    secret (shared by this deployment's processes) and its database, so another deployment's viewer —
+    another data folder, another database — never passes for this one's."""
+    if settings.viewer_instance_key is not None:
+        return hashlib.sha256(settings.viewer_instance_key.get_secret_value().encode()).digest()
+    return hmac.new(secret_key(settings), b"viewer-instance\0" + _database_identity(settings.database_url).encode(),
+                    hashlib.sha256).digest()
+
+
+def new_challenge() -> str:
+    return secrets.token_urlsafe(18)
+
+
+def prove(key: bytes, challenge: str) -> str:
+    """What the viewer answers to ``challenge`` (in ``PROOF_HEADER``)."""
+    return _mac(key, f"viewer-proof.{challenge}")
+
+
+def proof_ok(key: bytes, challenge: str, proof: str | None) -> bool:
+    return proof is not None and hmac.compare_digest(prove(key, challenge), proof)
+
+
+def probe(upstream: str, key: bytes, timeout_s: float = 2.0) -> str:
+    """``ours`` (the viewer at ``upstream`` proves this key), ``foreign`` (something answers, without the
+    proof) or ``down`` (nothing answers)."""
+    import httpx
+
+    challenge = new_challenge()
+    try:
+        r = httpx.get(f"{upstream.rstrip('/')}/", headers={CHALLENGE_HEADER: challenge}, timeout=timeout_s)
+    except httpx.HTTPError:
+        return "down"
+    return "ours" if proof_ok(key, challenge, r.headers.get(PROOF_HEADER)) else "foreign"
+
+
+def _mismatch_message(upstream: str) -> str:
+    return (f"the replay viewer at {upstream} is not this deployment's (it cannot prove this service's viewer "
+            "key): another instance's viewer may hold the port — restart this one's (casog viewer) or set "
+            "CASOG_VIEWER_PORT / CASOG_VIEWER_UPSTREAM")
+
+
+# ---- tickets stay out of the access log -------------------------------------------------------------------
+
+_TICKET_IN_URL = re.compile(r"(ticket=)[^&\s\"']+")
+
+
+class _RedactTickets(logging.Filter):
+    """Blanks ``ticket=...`` in the arguments of an access-log line (``GET /viewer/?ticket=...``)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple):
+            record.args = tuple(_TICKET_IN_URL.sub(r"\1[redacted]", a) if isinstance(a, str) else a
+                                for a in record.args)
+        elif isinstance(record.msg, str):
+            record.msg = _TICKET_IN_URL.sub(r"\1[redacted]", record.msg)
+        return True
+
+
+def keep_tickets_out_of_access_logs(logger_name: str = "uvicorn.access") -> None:
+    """Install the redaction on uvicorn's access log (once; the app factory calls it)."""
+    logger = logging.getLogger(logger_name)
+    if not any(isinstance(f, _RedactTickets) for f in logger.filters):
+        logger.addFilter(_RedactTickets())
 
 
 def issue_ticket(settings: Settings, token: models.ApiToken | None) -> str:
@@ -210,7 +326,8 @@ async def viewer_page(request: Request, path: str) -> Response:
         grant = await run_in_threadpool(authorize, rt, ticket, TICKET)
         if grant is None:
             return _unauthorized("this viewer link is invalid or has expired: open it from the episode page again")
-        resp = RedirectResponse(f"{PREFIX}/{preselect_path(_query_preselect(request))}", status_code=303)
+        resp = RedirectResponse(f"{PREFIX}/{preselect_path(_query_preselect(request))}", status_code=303,
+                                headers={"Referrer-Policy": "no-referrer", "Cache-Control": "no-store"})
         resp.set_cookie(COOKIE, sign(secret_key(s), SESSION, grant.token_id, s.viewer_cookie_ttl_s),
                         max_age=int(s.viewer_cookie_ttl_s), path=PREFIX, httponly=True, samesite="strict",
                         secure=request.url.scheme == "https")
@@ -221,16 +338,22 @@ async def viewer_page(request: Request, path: str) -> Response:
     if pre := _query_preselect(request):  # ?episode=N without a ticket: move it into the path (see above)
         return RedirectResponse(f"{PREFIX}/{preselect_path(pre)}", status_code=303)
     upstream_path = "/" if parse_preselect_path(path) is not None else f"/{path}"
-    return await _forward_http(s.resolved_viewer_upstream + upstream_path, request)
+    return await _forward_http(s.resolved_viewer_upstream + upstream_path, request, instance_key(s))
 
 
-async def _forward_http(url: str, request: Request) -> Response:
+async def _forward_http(url: str, request: Request, key: bytes) -> Response:
     import httpx
 
-    headers = {"Accept-Encoding": request.headers.get("accept-encoding", "identity")}
+    challenge = new_challenge()
+    headers = {"Accept-Encoding": request.headers.get("accept-encoding", "identity"), CHALLENGE_HEADER: challenge}
     try:
         async with httpx.AsyncClient(timeout=30.0) as http:
             async with http.stream("GET", url, headers=headers) as r:
+                if not proof_ok(key, challenge, r.headers.get(PROOF_HEADER)):  # read nothing of a stranger's
+                    upstream = f"{r.url.scheme}://{r.url.netloc.decode()}"
+                    log.error("viewer upstream %s did not prove this deployment's key: refused", upstream)
+                    return JSONResponse({"error": {"code": "viewer_mismatch", "message": _mismatch_message(upstream)}},
+                                        status_code=502, headers={"Cache-Control": "no-store"})
                 body = b"".join([chunk async for chunk in r.aiter_raw()])
     except httpx.HTTPError as e:
         log.warning("viewer upstream %s: %s", url, e)
@@ -277,12 +400,17 @@ async def viewer_socket(websocket: WebSocket, path: str = "") -> None:
     base = rt.settings.resolved_viewer_upstream.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
     url = f"{base}/" + (f"?{urlencode(pre)}" if pre else "")
     offered = websocket.scope.get("subprotocols") or []
+    challenge = new_challenge()
     try:
         upstream = await connect(url, subprotocols=offered or None, max_size=None, compression=None,
-                                 open_timeout=10)
+                                 open_timeout=10, additional_headers={CHALLENGE_HEADER: challenge})
     except (TimeoutError, OSError, websockets.exceptions.WebSocketException) as e:
         log.warning("viewer upstream %s: %s", url, e)
         return await _deny(websocket, 502, "the replay viewer is not running")
+    if not proof_ok(instance_key(rt.settings), challenge, upstream.response.headers.get(PROOF_HEADER)):
+        await upstream.close()
+        log.error("viewer upstream %s did not prove this deployment's key: refused", base)
+        return await _deny(websocket, 502, _mismatch_message(rt.settings.resolved_viewer_upstream))
     await websocket.accept(subprotocol=upstream.subprotocol)
 
     async def browser_to_viewer() -> None:

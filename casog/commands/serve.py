@@ -61,7 +61,12 @@ def serve(
     if with_viewer and rt.settings.viewer_upstream is None:  # an explicit upstream: it runs elsewhere
         from backend.viewer import process
 
-        viewer_proc = process.start(rt.settings.viewer_host, rt.settings.viewer_port)
+        try:  # returns once it answers as this deployment's viewer; a port it cannot bind is an error
+            viewer_proc = process.start(rt.settings)
+        except process.ViewerStartError as e:
+            typer.echo(f"error: casog serve: {e}", err=True)
+            rt.close()
+            raise typer.Exit(1) from None
     typer.echo(_banner(rt, host, port, new_token, viewer_proc is not None))
     try:
         uvicorn.run(create_app(runtime=rt), host=host, port=port, log_level=log_level)

@@ -166,3 +166,149 @@ def test_a_job_interrupted_by_shutdown_is_resumed_by_the_next_start(service, db_
     assert job.status == "succeeded" and job.attempts == 2, (job.status, job.error)
     first, second = invocations(rt, job_id)
     assert not first["resume"] and second["resume"]
+
+
+# ---- the viewer and its proxy ------------------------------------------------------------------------
+
+
+@pytest.fixture
+def viewer(runtime: Runtime) -> Iterator:
+    """This deployment's replay viewer (viser, a free port), on the ``runtime`` fixture's settings."""
+    from backend.viewer.app import ReplayViewer
+
+    v = ReplayViewer(runtime, "127.0.0.1", 0)
+    try:
+        yield v
+    finally:
+        v.stop()
+
+
+def proxy_client(settings):  # noqa: ANN001, ANN201
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+
+    return TestClient(create_app(runtime=Runtime(settings)), headers=bearer(ADMIN))
+
+
+def open_viewer(c) -> object:  # noqa: ANN001
+    """The episode page's way in: a link, its ticket exchanged for the cookie, then the page."""
+    ep = upload(c, [make_episode([0, 5, 1], seed=3, name="v")])["episode_ids"][0]
+    url = c.get("/api/v1/viewer/link", params={"episode_id": ep}).json()["url"]
+    r = c.get(url, follow_redirects=False)
+    assert r.status_code == 303, r.text
+    return c.get(r.headers["location"])
+
+
+def test_the_proxy_shows_its_own_viewer_and_refuses_another_deployments(runtime: Runtime, viewer,  # noqa: ANN001
+                                                                       db_url: str, tmp_path: Path) -> None:
+    from starlette.testclient import WebSocketDenialResponse
+
+    from backend.viewer import proxy
+
+    upstream = f"http://127.0.0.1:{viewer.port}"
+    assert proxy.probe(upstream, proxy.instance_key(runtime.settings)) == "ours"
+    # the same deployment (its settings: database, data folder): the viewer's page comes through
+    ours = service_settings(db_url, tmp_path, viewer_upstream=upstream)
+    assert proxy.instance_key(ours) == proxy.instance_key(runtime.settings)
+    with proxy_client(ours) as c:
+        page = open_viewer(c)
+        assert page.status_code == 200 and "<title>Viser</title>" in page.text
+
+    # another deployment on this machine (its own data folder and database) pointed at that port
+    other_db = f"sqlite:///{tmp_path / 'other' / 'casog.db'}"
+    (tmp_path / "other").mkdir()
+    theirs = service_settings(other_db, tmp_path / "other", viewer_upstream=upstream)
+    assert proxy.probe(upstream, proxy.instance_key(theirs)) == "foreign"
+    with proxy_client(theirs) as c:
+        page = open_viewer(c)
+        assert page.status_code == 502 and page.json()["error"]["code"] == "viewer_mismatch", page.text
+        assert "not this deployment's" in page.json()["error"]["message"]
+        assert "Viser" not in page.text
+        with pytest.raises(WebSocketDenialResponse) as denied:  # nor is its websocket relayed
+            with c.websocket_connect("/viewer", headers={"origin": "http://testserver"}):
+                pass
+        assert denied.value.status_code == 502
+
+
+def test_a_ticket_opens_once_and_stays_out_of_the_access_log(db_url: str, tmp_path: Path) -> None:
+    import logging
+    import threading
+
+    import httpx
+    import uvicorn
+
+    from backend.app import create_app
+    from tests.backend.test_cli import free_port
+
+    rt = Runtime(service_settings(db_url, tmp_path, viewer_upstream=f"http://127.0.0.1:{free_port()}"))
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(runtime=rt), host="127.0.0.1", port=port, log_level="info",
+                                           lifespan="on"))
+    lines: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            lines.append(record.getMessage())
+
+    access = logging.getLogger("uvicorn.access")
+    keep = Keep()
+    access.addHandler(keep)  # after uvicorn configured its loggers (in Config above)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        while not server.started and thread.is_alive():
+            time.sleep(0.05)
+        base = f"http://127.0.0.1:{port}"
+        with httpx.Client(base_url=base, headers=bearer(ADMIN)) as api:
+            ep = upload(api, [make_episode([0, 5, 1], seed=3, name="t")])["episode_ids"][0]
+            url = api.get("/api/v1/viewer/link", params={"episode_id": ep}).json()["url"]
+        ticket = url.split("ticket=")[1].split("&")[0]
+        with httpx.Client(base_url=base) as browser:
+            first = browser.get(url, follow_redirects=False)
+            assert first.status_code == 303 and "ticket" not in first.headers["location"]
+            assert first.headers["referrer-policy"] == "no-referrer"
+        with httpx.Client(base_url=base) as replay:  # the same link again, e.g. from a log or the history
+            again = replay.get(url, follow_redirects=False)
+            assert again.status_code == 401 and "casog_viewer" not in again.cookies
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        access.removeHandler(keep)
+        rt.close()
+    viewer_lines = [ln for ln in lines if '"GET /viewer/' in ln]
+    assert len(viewer_lines) == 2, lines  # both requests are logged ...
+    assert all("ticket=[redacted]" in ln for ln in viewer_lines), viewer_lines
+    assert not any(ticket in ln for ln in lines)  # ... without the ticket
+
+
+def child_env(settings) -> dict[str, str]:  # noqa: ANN001
+    """The environment `casog serve` hands its viewer: the settings it runs on."""
+    from tests.backend.test_cli import env_for
+
+    return env_for(database_url=settings.database_url, data_dir=settings.data_dir, environment="development",
+                   viewer_port=settings.viewer_port)
+
+
+def test_casog_serves_viewer_must_bind_its_port_and_prove_itself(runtime: Runtime, viewer, db_url: str,  # noqa: ANN001
+                                                                 tmp_path: Path) -> None:
+    """The second instance's viewer cannot bind the port the first one's holds: an error, not a proxy to
+    the first one's; with a free port it starts and proves itself with the key the service derives."""
+    from backend.viewer import process, proxy
+    from tests.backend.test_cli import free_port
+
+    (tmp_path / "second").mkdir()
+    second = make_settings(f"sqlite:///{tmp_path / 'second' / 'casog.db'}", tmp_path / "second",
+                           viewer_port=viewer.port)
+    with pytest.raises(process.ViewerStartError, match=f"could not start on 127.0.0.1:{viewer.port}") as refused:
+        process.start(second, env=child_env(second))
+    assert "by another process" in str(refused.value) and "CASOG_VIEWER_PORT" in str(refused.value)
+
+    free = second.model_copy(update={"viewer_port": free_port()})
+    proc = process.start(free, env=child_env(free))
+    try:
+        assert proc.poll() is None
+        assert proxy.probe(free.resolved_viewer_upstream, proxy.instance_key(free)) == "ours"
+        assert proxy.probe(free.resolved_viewer_upstream, proxy.instance_key(runtime.settings)) == "foreign"
+    finally:
+        process.stop(proc)
