@@ -130,13 +130,13 @@ def _banner(rt, host: str, port: int, sign_in_token: str | None, viewer: bool = 
     if not s.require_auth:  # the settings allow this on a loopback host only
         auth = (f"OFF (CASOG_REQUIRE_AUTH=false): anyone on this machine can use the API and steer the robot; "
                 f"allowed only because {host} is a loopback address")
-        warning = ["", "  " + "!" * 100, "  ! WARNING: authentication is OFF. Every local process and every page your "
-                   "browser opens that reaches", f"  ! {url} acts as an admin. Unset CASOG_REQUIRE_AUTH to turn it on.",
+        warning = ["", "  " + "!" * 100, "  ! WARNING: authentication is OFF. Every process and every user of this machine "
+                   "can do everything at", f"  ! {url}, steering the robot included. Unset CASOG_REQUIRE_AUTH to "
+                   "turn it on.",
                    "  " + "!" * 100, ""]
     elif sign_in_token:
-        auth = (f"on — sign in: {url}/ui/signin.html#token={sign_in_token}\n"
-                f"            (an admin token, kept in {s.data_dir / 'signin.token'}; revoke it with DELETE "
-                "/api/v1/tokens/{id} and the next start makes a new one)")
+        auth = (f"on — the link above signs in with an admin token kept in {s.data_dir / 'signin.token'}\n"
+                "            (revoke it with DELETE /api/v1/tokens/{id}: the next start makes a new one)")
     elif s.admin_token is not None:
         auth = (f"on — sign in at {url}/ui/signin.html with CASOG_ADMIN_TOKEN (or open "
                 f"{url}/ui/signin.html#token=<CASOG_ADMIN_TOKEN>); POST /api/v1/tokens makes scoped tokens")
@@ -145,7 +145,7 @@ def _banner(rt, host: str, port: int, sign_in_token: str | None, viewer: bool = 
     hosts = s.resolved_allowed_hosts
     listen = f"{host}:{port}" + (" (every interface)" if wildcard else "")
     hosts_line = ("any Host name (bound to every interface; set CASOG_ALLOWED_HOSTS to the names clients use)"
-                  if hosts is None else ", ".join(sorted(hosts)))
+                  if hosts is None else "Host " + ", ".join(sorted(hosts)))
     if viewer:
         shown_viewer = f"{url}/viewer/ (proxied; viser process on {s.viewer_host}:{s.viewer_port})"
     elif s.viewer_upstream:
@@ -153,9 +153,10 @@ def _banner(rt, host: str, port: int, sign_in_token: str | None, viewer: bool = 
     else:
         shown_viewer = f"not started (--no-viewer); {url}/viewer/ proxies to {s.resolved_viewer_upstream}"
     return "\n".join(warning + [
-        f"casog serve: open {url}/ (the pages: review, train, deploy, teleoperate)",
+        f"casog serve: open {f'{url}/ui/signin.html#token={sign_in_token}' if sign_in_token else f'{url}/'}",
+        "             (the pages: review, train, deploy, teleoperate)",
         f"  auth:     {auth}",
-        f"  listens:  {listen}; answers to Host {hosts_line}",
+        f"  listens:  {listen}; answers to {hosts_line}",
         f"  API:      {url}/docs (with examples); health {url}/readyz",
         f"  database: {db}",
         f"  blobs:    {s.resolved_blob_dir}",

@@ -14,9 +14,10 @@ from tests.backend.conftest import make_settings
 
 
 def test_settings_refuse_unsafe_defaults_outside_development() -> None:
-    Settings(_env_file=None)  # development: anything goes
+    Settings(_env_file=None, require_auth=False)  # development on loopback: auth may be off
     with pytest.raises(ValidationError, match="CASOG_REQUIRE_AUTH"):
-        Settings(environment="production", database_url="postgresql+psycopg://db/casog", _env_file=None)
+        Settings(environment="production", require_auth=False, database_url="postgresql+psycopg://db/casog",
+                 _env_file=None)
     with pytest.raises(ValidationError, match="CASOG_DATABASE_URL"):
         Settings(environment="production", require_auth=True, _env_file=None)
     with pytest.raises(ValidationError, match="at least 32"):

@@ -175,10 +175,11 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.2)
         text = log.read_text()
-        assert f"open {url}/ (the pages" in text and f"{url}/docs" in text and "embedded consumer" in text, text
+        assert f"open {url}/ui/signin.html#token=" in text and f"{url}/docs" in text, text
+        assert "embedded consumer" in text and "auth:     on" in text, text
         assert f"viewer:   {url}/viewer/ (proxied; viser process" in text, text
         assert (tmp_path / "data" / "casog.db").is_file()  # the default: ./data/ of the working folder
-        token = re.search(rf"sign in: {url}/ui/signin\.html#token=(casog_\S+)", text).group(1)
+        token = re.search(rf"open {url}/ui/signin\.html#token=(casog_\S+)", text).group(1)
         auth = {"Authorization": f"Bearer {token}"}
         while True:
             try:

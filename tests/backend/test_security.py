@@ -108,7 +108,7 @@ def test_sign_in_link_token_is_kept_owner_only_and_renewed_once_revoked(db_url: 
         assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
         assert _sign_in_token(rt) == first  # the next start prints the same link
         text = _banner(rt, "0.0.0.0", 8000, first)
-        assert f"sign in: http://127.0.0.1:8000/ui/signin.html#token={first}" in text
+        assert f"open http://127.0.0.1:8000/ui/signin.html#token={first}\n" in text
         assert "every interface" in text and "any Host name" in text
         who = c.get("/api/v1/auth/whoami", headers=bearer(first)).json()
         assert who["scopes"] == ["admin"] and who["auth_required"]
