@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "casog.commands.bridge",
     "casog.commands.dataset",
     "casog.commands.evaluate",
+    "casog.commands.interchange",
     "casog.commands.serve",
     "casog.commands.train",
 )

@@ -112,6 +112,10 @@ class TrainConfig:
     """Save a resumable checkpoint (and re-seed the RNG from (seed, step)) every this many steps."""
     compile: bool = False
     """torch.compile the loss computation of ``update`` (opt-in)."""
+    tensorboard: bool = True
+    """Also write every metrics line as TensorBoard scalars to ``<run>/tensorboard/`` (tag
+    "<kind>/<key>", e.g. "train/critic", "eval/td_train"); a no-op when the ``tensorboard`` package
+    is not installed (optional extra ``[tensorboard]``)."""
 
     net: NetConfig = field(default_factory=NetConfig)
 

@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 METRICS_FILE = "metrics.jsonl"
 TARGET_FILE = "target.safetensors"
+TENSORBOARD_DIR = "tensorboard"
 
 
 @dataclass
@@ -170,11 +171,14 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
     _truncate_metrics(metrics_path, start)
 
     written: list[dict] = []
+    tb = open_tensorboard(out, start) if cfg.tensorboard else None
 
     def emit(line: dict) -> None:
         written.append(line)
         with metrics_path.open("a") as f:
             f.write(json.dumps(line) + "\n")
+        if tb is not None:
+            write_scalars(tb, line)
         if callback is not None:
             callback(line["step"], line)
 
@@ -221,7 +225,37 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
         if s % cfg.checkpoint_every == 0 or s == end:
             _save(out, cfg, algo, sampler, s, best)
     bar.close()
+    if tb is not None:
+        tb.close()
     return TrainResult(out=out, step=end, metrics=written)
+
+
+def open_tensorboard(out: Path, start: int) -> Any:
+    """A ``SummaryWriter`` on ``out/tensorboard``, or None when the tensorboard package is absent.
+
+    It mirrors metrics.jsonl: a fresh run (``start`` 0) removes the event files of an earlier one in
+    the same folder; a resumed run purges events from ``start`` on (``purge_step``)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # optional extra: pip install -c constraints.txt -e '.[tensorboard]'
+        log.debug("tensorboard not installed: no event files")
+        return None
+    folder = out / TENSORBOARD_DIR
+    if start == 0:
+        for old in folder.glob("events.out.tfevents.*"):
+            old.unlink()
+    return SummaryWriter(str(folder), purge_step=start if start > 0 else None)
+
+
+def write_scalars(writer: Any, line: dict) -> None:
+    """One scalar per numeric key of a metrics line, tagged "<kind>/<key>" ("train/critic",
+    "eval/td_train") at the line's step; by kind rather than phase, so that a loss logged in both
+    phases stays one curve. Flushed per line (lines come every ``log_every`` steps)."""
+    for key, value in line.items():
+        if key == "step" or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        writer.add_scalar(f"{line['kind']}/{key}", value, line["step"])
+    writer.flush()
 
 
 def _save(out: Path, cfg: TrainConfig, algo: Algorithm, sampler: TransitionSampler, step: int, best: float) -> None:

@@ -1,0 +1,205 @@
+"""Minari datasets, written with minari's own ``create_dataset_from_buffers`` and read with
+``MinariDataset``.
+
+An episode maps onto Minari's one to one (gymnasium's convention is ours):
+
+| Minari | shape | casog |
+|---|---|---|
+| ``observations`` | (T+1, 2, H, W) uint8 | the env's observation: channel 0 the vessel mask, 1 the wire mask |
+| ``actions`` | (T,) int64 | ``actions`` (``Discrete(10)``) |
+| ``rewards`` | (T,) float32 | ``rewards``: ``rewards[t]`` is the reward of ``actions[t]`` |
+| ``terminations`` / ``truncations`` | (T,) bool | ``terminated`` / ``truncated`` on the last step |
+| ``infos["tip"|"torque"|"on_path"]`` | (T+1, …) | ``tip``, ``torque``, ``on_path`` |
+| episode metadata ``seed`` | | ``meta["seed"]`` (the env seed of the delivery) |
+| episode metadata ``casog_meta``, ``casog_name`` | | ``meta`` (JSON) and the episode's file name |
+| dataset metadata ``casog`` | | the phantoms (graph JSON, vessel mask PNG in base64) |
+
+The env spec stored is ``casog/GuidewireDelivery-v0``'s own when every episode ran on the default
+phantom, so ``recover_environment()`` gives our env; a dataset on another phantom is written without
+an env spec (the env takes a ``Phantom`` object, which a JSON env spec cannot carry).
+
+Minari JPEG-encodes (lossy) observations of an "image space" (uint8 Box 0–255 of 2–3 dimensions);
+ours is Box(0, 1) of 3, which it stores as raw uint8, and ``jpeg_encoding=False`` says so explicitly.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import os
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+import casog
+from casog.data.dataset import Dataset
+from casog.data.episode import Episode
+from casog.data.interchange import mask_to_png, png_to_mask, unique_stems
+from casog.sim import ENV_ID, N_ACTIONS, Phantom
+
+DATASET_ID = "casog/guidewire/demos-v0"
+FORMAT_VERSION = 1
+BATCH = 16  # episodes handed to minari at a time (observations are 2·H·W bytes a step unpacked)
+
+DESCRIPTION = (
+    "Guidewire-delivery episodes exported by casog (simulator casog/GuidewireDelivery-v0). "
+    "observations[t] is o_t, the env's (2, H, W) uint8 observation (channel 0 vessel mask, channel 1 "
+    "guidewire mask, values 0/1, stored losslessly); observations[T] is the last one, after the last "
+    "action. rewards[t] is r_t, the reward of actions[t]. infos hold tip (x, y px), torque and on_path "
+    "for every observation. Episode metadata casog_meta is the episode's casog metadata (JSON: "
+    "operator, phantom, outcome, seed); dataset metadata 'casog' holds the phantoms. "
+    "Import back with `casog import --format minari`."
+)
+
+
+@contextlib.contextmanager
+def _datasets_root(root: Path) -> Iterator[None]:
+    """minari finds its datasets under $MINARI_DATASETS_PATH; point it at ``root`` for one call."""
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def _is_default(ph: Phantom) -> bool:
+    d = Phantom.default()
+    return ph.to_json() == d.to_json() and np.array_equal(ph.vessel_mask, d.vessel_mask)
+
+
+def _buffer(ep: Episode, vessel: np.ndarray, index: int):
+    from minari import EpisodeBuffer
+
+    n = ep.wire.shape[0]
+    obs = np.empty((n, 2, *ep.image_shape), dtype=np.uint8)  # (T+1, 2, H, W), the env's layout
+    obs[:, 0] = vessel
+    obs[:, 1] = ep.wire
+    last = np.arange(ep.length) == ep.length - 1
+    seed = ep.meta.get("seed")
+    return EpisodeBuffer(
+        id=index,
+        seed=seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
+        observations=obs,
+        actions=ep.actions.astype(np.int64),
+        rewards=ep.rewards.astype(np.float32),
+        terminations=last & bool(ep.terminated),
+        truncations=last & bool(ep.truncated),
+        infos={"tip": ep.tip.astype(np.float32), "torque": ep.torque.astype(np.float32),
+               "on_path": ep.on_path.astype(bool)},
+    )
+
+
+def write_minari(dataset: Dataset, out: str | os.PathLike, dataset_id: str = DATASET_ID,
+                 data_format: str = "hdf5") -> Path:
+    """Write ``dataset`` as the Minari dataset ``dataset_id`` under the datasets root ``out``; returns
+    ``out/<dataset_id>``. Load it with ``MINARI_DATASETS_PATH=out`` and ``minari.load_dataset(dataset_id)``."""
+    import gymnasium as gym
+    import minari
+
+    out = Path(out).absolute()
+    shapes = {ep.image_shape for ep in dataset.episodes}
+    if len(shapes) != 1:
+        raise ValueError(f"Minari needs one observation space per dataset; episodes have {sorted(shapes)}")
+    h, w = shapes.pop()
+    used = {ep.meta["phantom_id"] for ep in dataset.episodes}
+    default = len(used) == 1 and _is_default(dataset.phantoms[next(iter(used))])
+    env_kw = ({"env": ENV_ID} if default else
+              {"observation_space": gym.spaces.Box(0, 1, (2, h, w), np.uint8),
+               "action_space": gym.spaces.Discrete(N_ACTIONS)})
+    if not default:
+        warnings.warn("episodes not on the default phantom: the Minari dataset gets no env spec "
+                      "(recover_environment() will not work)", stacklevel=2)
+    stems = [p.stem for p in dataset.paths]
+    vessel = {pid: dataset.phantoms[pid].vessel_mask for pid in used}
+    batches = [range(i, min(i + BATCH, len(dataset.episodes))) for i in range(0, len(dataset.episodes), BATCH)]
+    out.mkdir(parents=True, exist_ok=True)
+    with _datasets_root(out), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning, module="minari")
+        ds = None
+        for b in batches:
+            buf = [_buffer(dataset.episodes[i], vessel[dataset.episodes[i].meta["phantom_id"]], i) for i in b]
+            if ds is None:
+                ds = minari.create_dataset_from_buffers(
+                    dataset_id, buf, algorithm_name="human and scripted demonstrations (casog)",
+                    author="casog", description=DESCRIPTION, data_format=data_format,
+                    requirements=[f"casog>={casog.__version__}"], jpeg_encoding=False, **env_kw)
+            else:
+                ds.update_dataset_from_buffer(buf)
+        ds.storage.update_metadata({"casog": {
+            "format_version": FORMAT_VERSION,
+            "phantoms": [{"json": ph.to_json(), "vessel_png_base64": base64.b64encode(mask_to_png(ph.vessel_mask)).decode()}
+                         for ph in dataset.phantoms.values()],
+        }})
+        ds.storage.update_episode_metadata(
+            [{"casog_name": stems[i], "casog_meta": json.dumps(ep.meta, sort_keys=True)}
+             for i, ep in enumerate(dataset.episodes)],
+            range(len(dataset.episodes)))
+    return out / dataset_id
+
+
+def find_data_path(src: str | os.PathLike, dataset_id: str | None = None) -> Path:
+    """The folder holding ``metadata.json``: ``src`` itself, ``src/data``, ``src/<dataset_id>/data``, or
+    the only dataset under the datasets root ``src``."""
+    src = Path(src)
+    for p in ([src / dataset_id / "data"] if dataset_id else []) + [src / "data", src]:
+        if (p / "metadata.json").exists():
+            return p
+    found = sorted(p.parent for p in src.glob("**/data/metadata.json"))
+    if len(found) != 1:
+        raise FileNotFoundError(f"{src}: {'no Minari dataset' if not found else 'several Minari datasets'} "
+                                f"found{' (pass dataset_id)' if found else ''}")
+    return found[0]
+
+
+def read_minari(src: str | os.PathLike, dataset_id: str | None = None) -> Dataset:
+    """Read a Minari dataset written by :func:`write_minari` back into episodes."""
+    import minari
+
+    path = find_data_path(src, dataset_id)
+    ds = minari.MinariDataset(path)
+    info = ds.storage.metadata.get("casog")
+    if not isinstance(info, dict) or "phantoms" not in info:
+        raise ValueError(f"{path}: no 'casog' metadata (phantoms); not a casog export")
+    phantoms = {}
+    for rec in info["phantoms"]:
+        shape = tuple(int(s) for s in rec["json"]["shape"])
+        mask = png_to_mask(base64.b64decode(rec["vessel_png_base64"]), shape, f"{path}: phantom vessel mask")
+        ph = Phantom.from_json(rec["json"], mask)
+        phantoms[ph.id] = ph
+    metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
+    episodes, names = [], []
+    for i, (e, m) in enumerate(zip(ds.iterate_episodes(), metas, strict=True)):
+        where = f"{path}: episode {i}"
+        meta = json.loads(m["casog_meta"]) if "casog_meta" in m else {}
+        obs = np.asarray(e.observations)
+        t = len(e.rewards)
+        if obs.ndim != 4 or obs.shape[:2] != (t + 1, 2) or obs.dtype != np.uint8 or obs.max(initial=0) > 1:
+            raise ValueError(f"{where}: observations {obs.dtype} {obs.shape}, expected uint8 0/1 {(t + 1, 2, '…')}")
+        ph = phantoms.get(meta.get("phantom_id"))
+        if ph is not None and not np.array_equal(obs[:, 0].astype(bool), np.broadcast_to(ph.vessel_mask, obs[:, 0].shape)):
+            raise ValueError(f"{where}: observation channel 0 differs from phantom {ph.id!r}'s vessel mask")
+        term = np.asarray(e.terminations, dtype=bool)
+        trunc = np.asarray(e.truncations, dtype=bool)
+        if term[:-1].any() or trunc[:-1].any():
+            raise ValueError(f"{where}: terminations/truncations set before the last step")
+        episodes.append(Episode(
+            wire=obs[:, 1].astype(bool),
+            actions=np.asarray(e.actions).astype(np.int64),
+            rewards=np.asarray(e.rewards).astype(np.float32),
+            tip=np.asarray(e.infos["tip"], dtype=np.float32),
+            torque=np.asarray(e.infos["torque"], dtype=np.float32),
+            on_path=np.asarray(e.infos["on_path"]).astype(bool),
+            terminated=bool(term[-1]),
+            truncated=bool(trunc[-1]),
+            meta=meta,
+        ))
+        name = m.get("casog_name")
+        names.append(name.decode() if isinstance(name, bytes) else name)
+    return Dataset(episodes, phantoms, [Path(f"{s}.npz") for s in unique_stems(names)])
