@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import functools
 import json
 import os
 import warnings
@@ -69,13 +70,18 @@ def _datasets_root(root: Path) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
+@functools.cache
+def _default_phantom() -> Phantom:
+    return Phantom.default()
+
+
 def _is_default(ph: Phantom) -> bool:
-    d = Phantom.default()
+    d = _default_phantom()
     return ph.to_json() == d.to_json() and np.array_equal(ph.vessel_mask, d.vessel_mask)
 
 
 def _buffer(ep: Episode, vessel: np.ndarray, index: int):
-    from minari import EpisodeBuffer
+    from minari.data_collector import EpisodeBuffer
 
     n = ep.wire.shape[0]
     obs = np.empty((n, 2, *ep.image_shape), dtype=np.uint8)  # (T+1, 2, H, W), the env's layout
