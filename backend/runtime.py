@@ -51,11 +51,12 @@ class Runtime:
         return PolicyServer(self)
 
     @cached_property
-    def step_cache(self):  # -> backend.services.policy_sessions.StepCache
-        """o_{t-1}, a_{t-1} of the policy sessions this process answered last (validated against the database)."""
-        from backend.services.policy_sessions import StepCache
+    def recorder(self):  # -> backend.services.policy_sessions.StepRecorder
+        """The policy sessions this process serves: o_{t-1}, a_{t-1} and the served steps, written to the
+        database by a background thread (checked against it on every request)."""
+        from backend.services.policy_sessions import StepRecorder
 
-        return StepCache()
+        return StepRecorder(self.sessions)
 
     def blob_referenced(self, key: str) -> bool:
         with self.sessions() as db:
@@ -66,6 +67,8 @@ class Runtime:
         return recover_journals(self.blobs, self.journal_dir, self.blob_referenced, min_age_s)
 
     def close(self) -> None:
+        if "recorder" in self.__dict__:
+            self.recorder.close()  # the last served steps are stored
         if "queue" in self.__dict__:
             self.queue.close()
         self.engine.dispose()

@@ -102,6 +102,7 @@ def test_png_frame_goes_through_preprocess(client, runtime: Runtime, tmp_path: P
     assert r.json()["action_name"] == "forward_slow_cw" and not r.json()["safety"]
     from backend.services import policy_sessions
 
+    runtime.recorder.flush()  # what the writer does within its interval
     with runtime.sessions() as db:
         [step] = policy_sessions.steps(db, sid)
     vessel, wire = preprocess(frame)
@@ -235,9 +236,10 @@ def _obs(seed: int, torque: float = 0.1):  # noqa: ANN202
     return Observation(v, w, torque)
 
 
-def test_step_cache_is_used_and_follows_another_process(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
-    """Two API processes on one database take turns on a delivery: each answers with the o_{t-1}, a_{t-1}
-    the database holds, from its cache only when no other process answered in between."""
+def test_recorder_follows_another_process(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+    """Two API processes on one database take turns on a delivery (each turn's steps stored by its writer
+    before the other's, as the 0.5 s control period leaves time for): each answers with the o_{t-1},
+    a_{t-1} the database holds, from its memory only when no other process answered in between."""
     import time
 
     from backend.services import policy_sessions as ps
@@ -255,15 +257,17 @@ def test_step_cache_is_used_and_follows_another_process(client, runtime: Runtime
 
         def step(rt: Runtime, loaded, obs) -> dict:  # noqa: ANN001
             with rt.sessions() as db:
-                return ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
-                              rt.step_cache)
+                out = ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
+                             rt.recorder)
+            rt.recorder.flush()  # the writer's turn (it would within its interval)
+            return out
 
         o = [_obs(k, torque=0.95 if k == 2 else 0.1) for k in range(5)]
         assert step(runtime, mine, o[0])["t"] == 0
-        assert step(runtime, mine, o[1])["t"] == 1  # from the cache
-        assert runtime.step_cache.get(sid, 2) is not None
+        assert step(runtime, mine, o[1])["t"] == 1  # from memory
+        assert runtime.recorder.n_steps(sid) == 2
         assert step(other, theirs, o[2])["action"] == s.retract_action  # t = 2, elsewhere
-        r3 = step(runtime, mine, o[3])  # this cache says t = 2, the database 3: a miss
+        r3 = step(runtime, mine, o[3])  # this process says t = 2, the database 3: reloaded
         assert r3["t"] == 3
         r4 = step(runtime, mine, o[4])
         assert r4["t"] == 4
@@ -278,11 +282,12 @@ def test_step_cache_is_used_and_follows_another_process(client, runtime: Runtime
             rows = ps.steps(db, sid)
         assert [r.t for r in rows] == [0, 1, 2, 3, 4]
         assert [r.action for r in rows] == [3, 3, s.retract_action, 3, 3]
+        assert runtime.recorder.lost == other.recorder.lost == 0
     finally:
         other.close()
 
 
-def test_step_cache_misses_when_the_database_moved_on(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_recorder_reloads_when_the_database_moved_on(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
     """A step written by another process straight into the database (n_steps advanced) is what the next
     request gets as o_{t-1}, a_{t-1}; a closed session is 409 whatever the cache holds."""
     from sqlalchemy import update
@@ -294,6 +299,7 @@ def test_step_cache_misses_when_the_database_moved_on(client, runtime: Runtime, 
     seen = _recording(runtime.policy.current)
     v0, w0 = masks(0)
     assert client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(v0, w0, 0.1)).json()["t"] == 0
+    runtime.recorder.flush()
     v1, w1 = masks(1)
     with runtime.sessions() as db:  # another process answers step 1 (action 7)
         db.execute(update(models.PolicySession).where(models.PolicySession.id == sid).values(n_steps=2))
@@ -306,7 +312,8 @@ def test_step_cache_misses_when_the_database_moved_on(client, runtime: Runtime, 
     assert r["t"] == 2
     _, prev_obs, prev_action = seen[-1]
     assert prev_action == 7 and np.array_equal(prev_obs, np.stack([v1, w1]).astype(np.uint8))
-    assert runtime.step_cache.get(sid, 3) is not None
+    assert runtime.recorder.n_steps(sid) == 3
+    runtime.recorder.flush()
     with runtime.sessions() as db:  # closed elsewhere
         db.execute(update(models.PolicySession).where(models.PolicySession.id == sid).values(status="closed"))
         db.commit()
@@ -314,10 +321,9 @@ def test_step_cache_misses_when_the_database_moved_on(client, runtime: Runtime, 
     assert r.status_code == 409 and "closed" in r.json()["error"]["message"]
 
 
-def test_a_step_claimed_meanwhile_is_409_and_leaves_the_cache_right(client, runtime: Runtime,  # noqa: ANN001
-                                                                   tmp_path: Path) -> None:
-    """A request that loses the claim on n_steps (another request answered step t during its inference)
-    gets 409, records nothing and does not touch the cache; the next step chains on the winner's."""
+def test_a_concurrent_step_is_409_and_the_chain_stays_right(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+    """A request for a delivery whose step t is being answered (its inference running) gets 409 and
+    records nothing; the one in flight is step t, and the next step chains on it."""
     import time
 
     from backend import models
@@ -333,38 +339,39 @@ def test_a_step_claimed_meanwhile_is_409_and_leaves_the_cache_right(client, runt
     def step(obs) -> dict:  # noqa: ANN001
         with runtime.sessions() as db:
             return ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
-                          runtime.step_cache)
+                          runtime.recorder)
 
     step(o[0])
     inner = loaded.policy.act
+    refused = []
 
     def racing(obs, prev_obs, prev_action):  # noqa: ANN001, ANN202
         loaded.policy.act = inner
-        step(o[1])  # the concurrent request: claims and records t = 1 first
+        with pytest.raises(Conflict) as e:
+            step(o[2])  # the concurrent request, during this one's inference
+        refused.append(e.value)
         return inner(obs, prev_obs, prev_action)
 
     loaded.policy.act = racing
-    with pytest.raises(Conflict):
-        step(o[2])
+    assert step(o[1])["t"] == 1 and len(refused) == 1
     seen = _recording(loaded)
     assert step(o[2])["t"] == 2
     assert np.array_equal(seen[0][1], o[1].stacked())
+    runtime.recorder.flush()
     with runtime.sessions() as db:
         assert [r.t for r in ps.steps(db, sid)] == [0, 1, 2]
         assert db.get(models.PolicySession, sid).n_steps == 3
 
 
-def test_step_cache_is_bounded() -> None:
-    from backend.services.policy_sessions import StepCache
-
-    cache = StepCache(size=2)
-    x = np.zeros((2, 4, 4), np.uint8)
-    for k in range(3):
-        cache.put(f"s{k}", 1, x, 0)
-    assert len(cache) == 2 and cache.get("s0", 1) is None and cache.get("s2", 1) is not None
-    cache.put("s2", 5, x, 1)
-    cache.put("s2", 4, x, 2)  # an older step never replaces a newer one
-    assert cache.get("s2", 5)[1] == 1
-    assert cache.get("s2", 4) is None
-    cache.drop("s2")
-    assert cache.get("s2", 5) is None
+def test_recorder_is_bounded(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+    """At most ``size`` deliveries are held, the least recent with nothing pending dropped first; a
+    dropped one is reloaded from the database when it comes back."""
+    client.post("/api/v1/deployments", json={"model_id": add_model(runtime, tmp_path, action=1)})
+    runtime.recorder.size = 2
+    a, b, c, d = (client.post("/api/v1/policy/sessions", json={}).json()["id"] for _ in range(4))
+    for sid in (a, b, c):
+        assert client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(*masks(0), 0.1)).json()["t"] == 0
+    runtime.recorder.flush()
+    assert client.post(f"/api/v1/policy/sessions/{d}/act", json=packed(*masks(0), 0.1)).json()["t"] == 0
+    assert len(runtime.recorder) == 2 and runtime.recorder.n_steps(a) is None and runtime.recorder.n_steps(d) == 1
+    assert client.post(f"/api/v1/policy/sessions/{a}/act", json=packed(*masks(1), 0.1)).json()["t"] == 1

@@ -58,8 +58,9 @@ async def read_body(request: Request, limit: int) -> bytes:
     return bytes(buf)
 
 
-def _public(s, model_id: int | None) -> PolicySessionPublic:  # noqa: ANN001
-    return PolicySessionPublic(id=s.id, status=s.status, n_steps=s.n_steps, model_id=model_id,
+def _public(s, model_id: int | None, n_steps: int | None = None) -> PolicySessionPublic:  # noqa: ANN001
+    """``n_steps``: this process's count, pending steps included, when it serves the delivery."""
+    return PolicySessionPublic(id=s.id, status=s.status, n_steps=max(s.n_steps, n_steps or 0), model_id=model_id,
                                created_at=s.created_at, episode_id=s.episode_id, outcome=s.outcome)
 
 
@@ -75,7 +76,8 @@ def open_session(db: SessionDep, rt: RuntimeDep, body: PolicySessionCreate) -> P
 def get_session(db: SessionDep, rt: RuntimeDep, session_id: str) -> PolicySessionPublic:
     """A delivery's state."""
     cur = rt.policy.current
-    return _public(policy_sessions.get(db, session_id), cur.model_id if cur else None)
+    return _public(policy_sessions.get(db, session_id), cur.model_id if cur else None,
+                   rt.recorder.n_steps(session_id))
 
 
 @router.post("/sessions/{session_id}/act", dependencies=[ROBOT], response_model=ActPublic, openapi_extra=ACT_BODY,
@@ -114,7 +116,7 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> Response:
                 raise InvalidInput(f"unsupported content type {ctype!r}: send image/png, image/jpeg or "
                                    "application/json (packed masks)", field="content-type")
             out = ActPublic(**policy_sessions.act(db, loaded, session_id, obs, s.torque_threshold,
-                                                  s.retract_action, started, rt.step_cache))
+                                                  s.retract_action, started, rt.recorder))
             # serialised here, in the same trip to the threadpool, instead of validated again on the loop
             return Response(out.model_dump_json(), media_type="application/json")
 
@@ -126,7 +128,7 @@ def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id:
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""
     sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits,
-                                 rt.step_cache)
+                                 rt.recorder)
     if sess.episode_id is not None:
         rt.queue.enqueue_episode_td(sess.episode_id)  # the serving models' TD errors, for review
     cur = rt.policy.current

@@ -1,0 +1,188 @@
+"""Peak RSS of the server process for each hostile input of issue 10 (point 3): prints figures, asserts nothing.
+
+    .venv/bin/python bench/bombs.py [--root PATH] [--cases zip,tib,png,body]
+
+Each case runs against a fresh service (uvicorn on a free port, SQLite, default limits, the tests'
+fake policy deployed), started from ``--root`` (default: this checkout; pass a ``git worktree`` of an
+older commit to measure before/after). After start-up one ordinary request of the same kind warms the
+process (imports, caches); then the bomb is sent once and the server's peak RSS (``VmHWM`` in
+``/proc/PID/status``) is read. Printed: the answer's status, the peak RSS after the warm-up (idle) and
+after the bomb, and the growth.
+
+- ``zip``: a ~3 MiB ``.npz`` whose ``actions`` member unpacks to 3 GiB (zeros, deflated);
+- ``tib``: an ``.npz`` whose ``rewards`` member declares 8 TiB over 3 bytes;
+- ``png``: a 16000x16000 black PNG (~0.7 MiB) posted to ``/act``;
+- ``body``: a 200 MiB ``/act`` body (Content-Length given), streamed by the client.
+
+The bombs are built once into ``--cache`` (default ``/tmp/casog-bombs``): the 3 GiB member takes a
+while to deflate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import struct
+import sys
+import tempfile
+import time
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._service import (  # noqa: E402
+    FAKE_POLICY_LOADER,
+    ROOT,
+    register_fake_model,
+    running_process,
+    service_env,
+)
+
+GIB = 1 << 30
+
+
+def npy_header(shape: tuple[int, ...], dtype: str) -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+                                               "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def episode_arrays() -> dict[str, np.ndarray]:
+    from casog.data.episode import Episode
+
+    t = 3
+    ep = Episode(wire=np.zeros((t + 1, 140, 140), bool), actions=np.zeros(t, np.int64),
+                 rewards=np.zeros(t, np.float32), tip=np.full((t + 1, 2), 70, np.float32),
+                 torque=np.zeros(t + 1, np.float32), on_path=np.ones(t + 1, bool), terminated=True,
+                 truncated=False, meta={"operator_id": "bomber", "phantom_id": "default", "outcome": "success"})
+    return ep.to_arrays()
+
+
+def npz_bomb(member: str, header: bytes, payload: int) -> bytes:
+    arrays = episode_arrays()
+    del arrays[member]
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    with zipfile.ZipFile(buf, "a", zipfile.ZIP_DEFLATED) as zf, zf.open(f"{member}.npy", "w", force_zip64=True) as m:
+        m.write(header)
+        chunk = bytes(16 << 20)
+        for start in range(0, payload, len(chunk)):
+            m.write(chunk[:min(len(chunk), payload - start)])
+    return buf.getvalue()
+
+
+def png_of_zeros(width: int, height: int) -> bytes:
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    z = zlib.compressobj(9)
+    row = bytes(1 + 3 * width)
+    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def cached(cache: Path, name: str, build) -> bytes:  # noqa: ANN001
+    path = cache / name
+    if not path.exists():
+        t0 = time.perf_counter()
+        cache.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(build())
+        print(f"  built {name}: {path.stat().st_size / 2**20:.2f} MiB in {time.perf_counter() - t0:.0f} s", flush=True)
+    return path.read_bytes()
+
+
+def vm(pid: int, key: str) -> int:
+    """``VmHWM`` (peak RSS) or ``VmRSS`` of a process, bytes."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) * 1024
+    raise KeyError(key)
+
+
+def upload(http, name: str, data: bytes):  # noqa: ANN001, ANN201
+    return http.post("/api/v1/sessions", data={"metadata": json.dumps({"notes": "bomb"})},
+                     files=[("files", (name, data, "application/octet-stream"))])
+
+
+def run_case(case: str, bomb: bytes, root: Path, tmp: Path) -> dict:
+    import httpx
+
+    data = tmp / f"data-{case}"
+    env = service_env(data, policy_loader=FAKE_POLICY_LOADER, require_auth="false")
+    mid = register_fake_model(env, tmp / f"run-{case}", root, action=0)
+    out: dict = {"case": case}
+    with running_process(env, tmp / f"server-{case}.log", root) as (url, proc), \
+            httpx.Client(base_url=url, timeout=300) as http:
+        r = http.post("/api/v1/deployments", json={"model_id": mid, "override_reason": "bench/bombs.py"})
+        assert r.status_code == 201, r.text
+        sid = http.post("/api/v1/policy/sessions", json={"phantom_id": "default"}).json()["id"]
+        act = f"/api/v1/policy/sessions/{sid}/act"
+        # warm-up: the same kind of request, harmless
+        if case in ("zip", "tib"):
+            buf = io.BytesIO()
+            np.savez_compressed(buf, **episode_arrays())
+            r = upload(http, "warm.npz", buf.getvalue())
+        else:
+            r = http.post(act, params={"torque": 0.1}, content=png_of_zeros(640, 480),
+                          headers={"Content-Type": "image/png"})
+        assert r.status_code in (200, 201), r.text
+        idle = vm(proc.pid, "VmHWM")
+        t0 = time.perf_counter()
+        try:
+            if case in ("zip", "tib"):
+                r = upload(http, f"{case}.npz", bomb)
+            elif case == "png":
+                r = http.post(act, params={"torque": 0.1}, content=bomb, headers={"Content-Type": "image/png"})
+            else:
+                size = 200 << 20
+                piece = bytes(1 << 20)
+                r = http.post(act, params={"torque": 0.1}, content=(piece for _ in range(size >> 20)),
+                              headers={"Content-Type": "image/png", "Content-Length": str(size)})
+            try:
+                said = r.json().get("error", {}).get("message", "")
+            except ValueError:
+                said = r.text
+            status = f"{r.status_code} {said[:70]}"
+        except httpx.HTTPError as e:
+            status = f"connection: {type(e).__name__}"
+        out["seconds"] = time.perf_counter() - t0
+        time.sleep(0.5)
+        out.update(status=status, idle=idle, peak=vm(proc.pid, "VmHWM"), alive=proc.poll() is None)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", type=Path, default=ROOT, help="checkout whose server code runs")
+    p.add_argument("--cases", default="zip,tib,png,body")
+    p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "casog-bombs")
+    a = p.parse_args()
+
+    builders = {
+        "zip": ("zip-3gib.npz", lambda: npz_bomb("actions", npy_header((3 * GIB,), "i1"), 3 * GIB)),
+        "tib": ("tib-8.npz", lambda: npz_bomb("rewards", npy_header((2 * 2**40,), "<f4"), 3)),
+        "png": ("png-16000.png", lambda: png_of_zeros(16000, 16000)),
+        "body": ("body", lambda: b""),
+    }
+    cases = a.cases.split(",")
+    bombs = {c: cached(a.cache, builders[c][0], builders[c][1]) for c in cases}
+    print(f"server code: {a.root.resolve()}")
+    print(f"{'case':6} {'bomb':>9} {'idle peak':>10} {'bomb peak':>10} {'growth':>9} {'time':>6}  answer")
+    with tempfile.TemporaryDirectory(prefix="casog-bench-bombs-") as tmp:
+        for c in cases:
+            r = run_case(c, bombs[c], a.root.resolve(), Path(tmp))
+            size = "200 MiB" if c == "body" else f"{len(bombs[c]) / 2**20:.2f} MiB"
+            print(f"{c:6} {size:>9} {r['idle'] / 2**20:>7.0f} MiB {r['peak'] / 2**20:>7.0f} MiB "
+                  f"{(r['peak'] - r['idle']) / 2**20:>+6.0f} MiB {r['seconds']:>5.1f}s  {r['status']}"
+                  + ("" if r["alive"] else "  (server died)"), flush=True)
+
+
+if __name__ == "__main__":
+    main()
