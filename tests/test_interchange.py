@@ -113,6 +113,21 @@ def test_lerobot_layout_rewards_and_final_observation(dataset_dir, tmp_path):
     assert "reward of `action` at row `t`" in (out / "README.md").read_text()
 
 
+def test_lerobot_export_replaces_only_an_earlier_export(dataset_dir, tmp_path):
+    pytest.importorskip("pyarrow", reason=PYARROW)
+    ds = load_dataset(dataset_dir)
+    out = export_dataset(ds, tmp_path / "lr", "lerobot")
+    with pytest.raises(FileExistsError, match="not empty"):
+        export_dataset(ds, out, "lerobot")
+    export_dataset(ds, out, "lerobot", overwrite=True)
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not empty"):
+        export_dataset(ds, other, "lerobot", overwrite=True)
+    assert (other / "keep.txt").read_text() == "mine"
+
+
 LEROBOT_CHECK = textwrap.dedent('''
     import sys
     import numpy as np

@@ -26,7 +26,7 @@ def export_command(
     fmt: str = typer.Option(..., "--format", help=FORMAT_HELP),
     dataset_id: str = typer.Option("casog/guidewire/demos-v0", "--dataset-id",
                                    help="minari: the dataset id (namespace/env/name-vN)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="lerobot: replace a non-empty OUT."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="lerobot: replace an earlier LeRobot export in OUT."),
 ) -> None:
     """Write a dataset folder as a LeRobot or Minari dataset (masks lossless; rewards[t] is a_t's)."""
     from casog.data.interchange import export_dataset

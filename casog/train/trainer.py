@@ -234,7 +234,8 @@ def open_tensorboard(out: Path, start: int) -> Any:
     """A ``SummaryWriter`` on ``out/tensorboard``, or None when the tensorboard package is absent.
 
     It mirrors metrics.jsonl: a fresh run (``start`` 0) removes the event files of an earlier one in
-    the same folder; a resumed run purges events from ``start`` on (``purge_step``)."""
+    the same folder; a resumed run purges the events after ``start`` (``purge_step``: events at
+    steps ≥ it are dropped; the line at ``start`` itself was written before the checkpoint)."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:  # optional extra: pip install -c constraints.txt -e '.[tensorboard]'
@@ -244,7 +245,7 @@ def open_tensorboard(out: Path, start: int) -> Any:
     if start == 0:
         for old in folder.glob("events.out.tfevents.*"):
             old.unlink()
-    return SummaryWriter(str(folder), purge_step=start if start > 0 else None)
+    return SummaryWriter(str(folder), purge_step=start + 1 if start > 0 else None)
 
 
 def write_scalars(writer: Any, line: dict) -> None:

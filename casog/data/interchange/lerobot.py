@@ -190,8 +190,10 @@ def write_lerobot(dataset: Dataset, out: str | os.PathLike, task: str = TASK, ov
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise FileExistsError(f"{out}: not empty (pass overwrite=True to replace it)")
+        # only ever delete what is recognisably a LeRobot dataset, never an arbitrary folder
+        if not (overwrite and (out / "meta" / "info.json").is_file()):
+            raise FileExistsError(f"{out}: not empty" + ("" if overwrite else
+                                  " (overwrite=True replaces an earlier LeRobot export)"))
         shutil.rmtree(out)
     shapes = {ep.image_shape for ep in dataset.episodes}
     if len(shapes) != 1:
