@@ -420,7 +420,7 @@ def test_viser_protocol_directly_and_through_the_proxy(client, runtime: Runtime,
     assert {"/episode/b/phantom", "/episode/b/step_3/wire"} <= removed(direct)
 
     # through the service: the link's ticket gives the cookie, the page comes back, the websocket relays
-    with httpx.Client(base_url=f"http://{api}") as http:
+    with httpx.Client(base_url=f"http://{api}", timeout=60) as http:  # viser's page is 0.8 MB: slow on a busy CPU
         assert http.get("/viewer/").status_code == 200  # authentication off: the proxy refuses no one
         url = http.get("/api/v1/viewer/link", params={"episode_id": b, "model_id": m}).json()["url"]
         r = http.get(url, follow_redirects=False)
