@@ -3,6 +3,7 @@ policy server. The app, ``casog worker`` and tests each build their own (nothing
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -49,6 +50,13 @@ class Runtime:
         from backend.policy import PolicyServer
 
         return PolicyServer(self)
+
+    @cached_property
+    def ingest_slots(self) -> threading.BoundedSemaphore:
+        """Uploads validated and stored at once by this process: one. Their work (unpacking, hashing,
+        building rows) holds the GIL; four at once starved ``/act``'s threads of it, one keeps the upload
+        throughput of a 2-core machine and leaves control its turn."""
+        return threading.BoundedSemaphore(1)
 
     @cached_property
     def recorder(self):  # -> backend.services.policy_sessions.StepRecorder

@@ -295,6 +295,9 @@ class StepRecorder:
                 if d.t > d.stored + d.flushing:  # our pending steps lost the race to another process
                     log.error("policy session %s: another process answered steps %d.. while this one had "
                               "steps up to %d pending; those will not be stored", session_id, n_steps, d.t - 1)
+                    mine = [s for s in self._pending if s["session_id"] == session_id]
+                    self._pending = [s for s in self._pending if s["session_id"] != session_id]
+                    self.lost += len(mine)
                 d = None  # answered elsewhere meanwhile: the database knows better
             if d is not None:
                 if d.busy or d.sealed:

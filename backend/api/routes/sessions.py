@@ -73,7 +73,7 @@ async def upload_session(request: Request, response: Response, rt: RuntimeDep, l
     meta, files = await _read_form(request, limits)
 
     def ingest() -> SessionPublic:
-        with rt.sessions() as db:
+        with rt.ingest_slots, rt.sessions() as db:  # one at a time: robot control first
             session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits)
             return _public(session, created)
 
