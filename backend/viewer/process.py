@@ -48,7 +48,7 @@ def start(settings, timeout_s: float = 120.0, env: dict[str, str] | None = None)
                 f"the replay viewer could not start on {host}:{port} (it exited with code {rc}; its message is "
                 f"above): the port is taken{held} or unusable. Set CASOG_VIEWER_PORT to a free port, or run "
                 "with --no-viewer and point CASOG_VIEWER_UPSTREAM at this deployment's viewer")
-        seen = proxy.probe(upstream, key, timeout_s=2.0)
+        seen = proxy.probe(upstream, key, timeout_s=10.0)  # a busy machine answers slowly
         if seen == "ours":
             return proc
         if time.monotonic() > deadline:

@@ -204,8 +204,9 @@ def probe(upstream: str, key: bytes, timeout_s: float = 2.0) -> str:
     import httpx
 
     challenge = new_challenge()
-    try:
-        r = httpx.get(f"{upstream.rstrip('/')}/", headers={CHALLENGE_HEADER: challenge}, timeout=timeout_s)
+    try:  # a path no viewer serves: a small 404, still with the proof (viser's page is 0.8 MB)
+        r = httpx.get(f"{upstream.rstrip('/')}/casog-viewer-probe", headers={CHALLENGE_HEADER: challenge},
+                      timeout=timeout_s)
     except httpx.HTTPError:
         return "down"
     return "ours" if proof_ok(key, challenge, r.headers.get(PROOF_HEADER)) else "foreign"
