@@ -163,9 +163,13 @@ LEROBOT_CHECK = textwrap.dedent('''
 
 def test_lerobot_loads_with_lerobot(dataset_dir, tmp_path):
     pytest.importorskip("pyarrow", reason=PYARROW)
+    why = "lerobot pins torch<2.11, ours is 2.13: create its venv as docs/interchange.md says, or set CASOG_LEROBOT_PYTHON"
     if not LEROBOT_PYTHON.exists():
-        pytest.skip(f"no LeRobot environment at {LEROBOT_PYTHON} (lerobot pins torch<2.11, ours is 2.13: "
-                    "create it as docs/interchange.md says, or set CASOG_LEROBOT_PYTHON)")
+        pytest.skip(f"no LeRobot environment at {LEROBOT_PYTHON} ({why})")
+    probe = subprocess.run([str(LEROBOT_PYTHON), "-c", "import lerobot.datasets.lerobot_dataset"],
+                           capture_output=True, text=True, timeout=600)
+    if probe.returncode != 0:
+        pytest.skip(f"{LEROBOT_PYTHON} cannot import lerobot ({why}): {probe.stderr.strip().splitlines()[-1:]}")
     ds = load_dataset(dataset_dir)
     out = export_dataset(ds, tmp_path / "lr", "lerobot")
     eps = ds.episodes
