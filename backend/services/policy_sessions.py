@@ -291,7 +291,9 @@ class StepRecorder:
         """This process's delivery, checked against the session row just read; marked busy."""
         with self._lock:
             d = self._deliveries.get(session_id)
-            if d is not None and not (d.stored <= n_steps <= d.stored + d.flushing):
+            # A count below what this process stored is a read taken before its own flush committed;
+            # only a count beyond it says that another process answered steps meanwhile.
+            if d is not None and n_steps > d.stored + d.flushing:
                 if d.t > d.stored + d.flushing:  # our pending steps lost the race to another process
                     log.error("policy session %s: another process answered steps %d.. while this one had "
                               "steps up to %d pending; those will not be stored", session_id, n_steps, d.t - 1)
