@@ -1,5 +1,7 @@
 // models.html: model versions with their evaluations in the paper's results-table layout, the deployed one
-// marked, and a Deploy button (POST /deployments).
+// marked, the deployment gate's verdict (pass / fail with the numbers / overridden by whom and why / not
+// evaluated), and a Deploy button (POST /deployments) — for a model the gate refuses, "Deploy anyway…"
+// asks for the reason the server records with the token's name.
 import {
   api, clear, clearError, el, fmtDateTime, fmtHours, fmtNum, fmtPct, hasScope, renderNav, requireSignIn, showError,
   showNotice,
@@ -20,28 +22,74 @@ function over(evals, key, fmt) {
   return xs.length === 1 ? fmt(xs[0]) : `${fmt(mean(xs))} ± ${fmt(std(xs))}`;
 }
 
-async function deploy(model, btn) {
+async function deploy(model, btn, overrideReason) {
   clearError();
+  const label = btn.textContent;
   btn.disabled = true;
   btn.textContent = "Deploying…";
   try {
-    const dep = await api("/deployments", { method: "POST", json: { model_id: model.id } });
-    showNotice(`Now serving ${dep.model_name}:v${dep.model_version}.`);
+    const json = { model_id: model.id };
+    if (overrideReason !== undefined) json.override_reason = overrideReason;
+    const dep = await api("/deployments", { method: "POST", json });
+    showNotice(`Now serving ${dep.model_name}:v${dep.model_version}` +
+      (dep.gate === "overridden" ? ` (gate overridden by ${dep.override_by}).` : "."));
     await load();
   } catch (err) {
     showError(err);
     btn.disabled = false;
-    btn.textContent = "Deploy";
+    btn.textContent = label;
   }
+}
+
+const GATE_LABEL = { pass: "pass", fail: "fail", not_evaluated: "not evaluated", overridden: "overridden" };
+const GATE_PILL = { pass: "ok", fail: "bad", not_evaluated: "warn", overridden: "warn" };
+
+/** The gate's verdict: a pill, the numbers it judged against the thresholds, why it fails, who overrode it and why. */
+function gateCell(m) {
+  const g = m.gate;
+  if (!g) return el("td", {}, "—");
+  const numbers = g.evaluation_id == null ? null
+    : `${fmtPct(g.success_rate, 1)} success (≥ ${fmtPct(g.min_success, 1)}), ` +
+      `${g.torque_stop_rate == null ? "torque stops not recorded" : fmtPct(g.torque_stop_rate, 1) + " torque stops"} ` +
+      `(≤ ${fmtPct(g.max_torque_stop_rate, 1)}), ${g.n_episodes} deliveries (≥ ${g.min_episodes})`;
+  return el("td", { class: "gate", dataset: { gate: g.status } },
+    el("span", { class: `pill ${GATE_PILL[g.status] || ""}` }, GATE_LABEL[g.status] || g.status),
+    numbers && el("div", { class: "small muted gate-numbers" }, numbers),
+    g.status !== "pass" && g.reasons.length
+      ? el("ul", { class: "small gate-reasons" }, g.reasons.map((r) => el("li", {}, r))) : null,
+    g.override && el("div", { class: "small gate-override" }, "Overridden by ", el("strong", {}, g.override.by),
+      ` (${fmtDateTime(g.override.at)}): `, el("q", {}, g.override.reason)));
+}
+
+/** Deploy for a model that passes; for one that does not, "Deploy anyway…" opens a reason field first. */
+function deployControls(m) {
+  const name = `${m.name}:v${m.version}`;
+  const title = canDeploy ? "Serve this model on the policy endpoint" : "your token lacks the deploy scope";
+  if (m.gate?.status === "pass") {
+    const btn = el("button", { type: "button", class: "primary", disabled: !canDeploy, title,
+      "aria-label": `Deploy ${name}` }, "Deploy");
+    btn.addEventListener("click", () => deploy(m, btn));
+    return btn;
+  }
+  const open = el("button", { type: "button", disabled: !canDeploy, title: canDeploy
+    ? "It does not pass the deployment gate: deploy it only with a reason (recorded with your token's name)" : title,
+  "aria-label": `Deploy ${name} anyway` }, "Deploy anyway…");
+  const reason = el("textarea", { id: `override-${m.id}`, rows: 2, maxlength: 1000,
+    placeholder: "why this model may steer the robot anyway" });
+  const submit = el("button", { type: "submit", class: "primary" }, "Deploy with override");
+  const form = el("form", { class: "override-form", hidden: true },
+    el("label", { htmlFor: `override-${m.id}` }, `Reason for overriding the gate (${name})`), reason,
+    el("div", { class: "small muted" }, "Recorded with your token's name and shown here."),
+    submit, " ", el("button", { type: "button", class: "link", on: { click: () => { form.hidden = true; open.hidden = false; } } },
+      "Cancel"));
+  form.addEventListener("submit", (e) => { e.preventDefault(); deploy(m, submit, reason.value); });
+  open.addEventListener("click", () => { open.hidden = true; form.hidden = false; reason.focus(); });
+  return el("div", {}, open, form);
 }
 
 function modelRow(m, datasets) {
   const ev = m.evaluations;
   const hours = m.training_hours ?? (ev.find((e) => e.training_hours != null)?.training_hours ?? null);
-  const deployBtn = el("button", { type: "button", class: "primary", disabled: !canDeploy,
-    title: canDeploy ? "Serve this model on the policy endpoint" : "your token lacks the deploy scope",
-    "aria-label": `Deploy ${m.name}:v${m.version}` }, "Deploy");
-  deployBtn.addEventListener("click", () => deploy(m, deployBtn));
   return el("tr", { id: `model-${m.id}`, class: m.deployed ? "selected" : null, dataset: { modelId: m.id, deployed: String(m.deployed) } },
     el("th", { scope: "row" }, `${m.name}:v${m.version}`,
       el("div", { class: "small muted" }, `${m.algorithm} · ${m.job_id ? "job " + m.job_id : "no job"} · ${fmtDateTime(m.created_at)}`)),
@@ -53,7 +101,8 @@ function modelRow(m, datasets) {
     el("td", { class: "num" }, over(ev, "episode_reward_std", (x) => fmtNum(x, 2))),
     el("td", { class: "num", title: hours != null ? fmtHours(hours) : null }, hours != null ? fmtNum(hours, 3) : "—"),
     el("td", { class: "num" }, ev.length ? `${ev.reduce((a, e) => a + e.n_episodes, 0)}${ev.length > 1 ? ` (${ev.length}×)` : ""}` : "not evaluated"),
-    el("td", { class: "deploy-cell" }, m.deployed ? el("span", { class: "pill deployed" }, "deployed") : deployBtn),
+    gateCell(m),
+    el("td", { class: "deploy-cell" }, m.deployed ? el("span", { class: "pill deployed" }, "deployed") : deployControls(m)),
   );
 }
 
@@ -66,7 +115,7 @@ function humanRow(stats) {
     el("td", { class: "num" }, fmtPct(o.success_rate, 2)),
     el("td", { class: "num" }, fmtNum(o.mean_backward_steps, 2)), el("td", { class: "num" }, "—"),
     el("td", { class: "num" }, fmtNum(o.mean_episode_reward, 2)), el("td", { class: "num" }, "—"),
-    el("td", { class: "num" }, "—"), el("td", { class: "num" }, o.episodes), el("td", {}, ""));
+    el("td", { class: "num" }, "—"), el("td", { class: "num" }, o.episodes), el("td", {}, ""), el("td", {}, ""));
 }
 
 async function load() {
@@ -77,7 +126,7 @@ async function load() {
   const byId = new Map(datasets.map((d) => [d.id, d]));
   const body = document.querySelector("#models tbody");
   clear(body, list.length ? list.map((m) => modelRow(m, byId))
-    : el("tr", {}, el("td", { colspan: 10, class: "empty-state" }, "No models yet: a finished job registers one (Jobs page).")),
+    : el("tr", {}, el("td", { colspan: 11, class: "empty-state" }, "No models yet: a finished job registers one (Jobs page).")),
   humanRow(stats));
   clear(document.getElementById("current"), current
     ? [el("span", { class: "muted" }, "Serving "), el("strong", { id: "serving" }, `${current.model_name}:v${current.model_version}`),

@@ -312,9 +312,25 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     [ev] = model["evaluations"]
     expect(row.locator("td").nth(1)).to_have_text(f"{100 * ev['success_rate']:.2f} %")
     expect(row.locator("td").nth(4)).to_have_text(f"{ev['episode_reward_mean']:.2f}")
-    row.get_by_role("button", name=re.compile("Deploy")).click()
+    # A smoke model evaluated on 3 deliveries fails the deployment gate: deployed only with a reason.
+    assert model["gate"]["status"] == "fail", model["gate"]
+    gate = row.locator("td.gate")
+    expect(gate).to_have_attribute("data-gate", "fail")
+    expect(gate.locator(".gate-reasons li")).to_have_text(model["gate"]["reasons"])
+    expect(gate).to_contain_text("3 deliveries (≥ 20)")
+    expect(row.get_by_role("button", name=re.compile(r"^Deploy \S+ anyway"))).to_be_visible()
+    row.get_by_role("button", name=re.compile("anyway")).click()
+    row.get_by_role("button", name="Deploy with override").click()  # no reason: the server refuses
+    refused = error_message(live_server, "POST", "/deployments", json={"model_id": model["id"]})
+    expect(banner(page)).to_contain_text(refused)
+    assert "does not pass the deployment gate" in refused
+    row.get_by_label(re.compile("Reason for overriding the gate")).fill("browser smoke test of the pipeline")
+    row.get_by_role("button", name="Deploy with override").click()
     expect(row).to_have_attribute("data-deployed", "true", timeout=60_000)
     expect(row.locator(".pill.deployed")).to_have_text("deployed")
+    expect(row.locator("td.gate")).to_have_attribute("data-gate", "overridden")
+    expect(row.locator(".gate-override")).to_contain_text("Overridden by admin")
+    expect(row.locator(".gate-override q")).to_have_text("browser smoke test of the pipeline")
     expect(page.locator("#serving")).to_have_text(f"{model['name']}:v{model['version']}")
     assert api_json(live_server, "GET", "/deployments/current")["model_id"] == job["model_id"]
     expect(page.locator('#models tr[data-deployed="true"]')).to_have_count(1)
@@ -330,6 +346,48 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
         page.keyboard.press("ArrowRight")
     expect(page.locator("#frame")).to_have_attribute("data-t", "5")
     shot(page, "episode")
+
+
+def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+    """Pass (with the numbers), fail (with the threshold missed) and not evaluated, as the API judges them."""
+    from backend import models
+    from backend.services import registry
+
+    tag = uuid.uuid4().hex[:6]
+    rt = live_server.runtime
+    evals = {"pass": {"n_episodes": 50, "success_rate": 0.96, "torque_stop_rate": 0.0},
+             "fail": {"n_episodes": 50, "success_rate": 0.14, "torque_stop_rate": 0.06}, "not_evaluated": None}
+    ids = {}
+    with rt.sessions() as db:
+        for status, ev in evals.items():
+            row = models.Model(name=f"gate-{status}-{tag}", version=1, algorithm="casog", checkpoint_blob="0" * 64,
+                               config_blob="0" * 64, config={}, metrics={})
+            db.add(row)
+            db.commit()
+            ids[status] = row.id
+            if ev is not None:
+                registry.add_evaluation(db, row.id, {"seeds": [0], "episode_reward_mean": 1.0, **ev})
+    page = signed_in_page
+    goto(page, "/ui/models.html")
+    for status, mid in ids.items():
+        gate = api_json(live_server, "GET", f"/models/{mid}")["gate"]
+        assert gate["status"] == status, gate
+        cell = page.locator(f"#model-{mid} td.gate")
+        expect(cell).to_have_attribute("data-gate", status)
+        expect(cell.locator(".pill")).to_have_text(status.replace("_", " "))
+    expect(page.locator(f"#model-{ids['pass']} td.gate")).to_contain_text("96.0 % success (≥ 90.0 %)")
+    expect(page.locator(f"#model-{ids['pass']}").get_by_role("button", name=f"Deploy gate-pass-{tag}:v1")).to_be_visible()
+    expect(page.locator(f"#model-{ids['fail']} .gate-reasons li")).to_have_text(
+        ["success rate 14.0 % < 90.0 % (CASOG_DEPLOY_MIN_SUCCESS)",
+         "torque stops in 6.0 % of deliveries > 2.0 % (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)"])
+    fail_row = page.locator(f"#model-{ids['fail']}")
+    expect(fail_row.get_by_role("button", name="Deploy with override")).to_be_hidden()  # only after "anyway"
+    fail_row.get_by_role("button", name=f"Deploy gate-fail-{tag}:v1 anyway").click()
+    expect(fail_row.get_by_label(re.compile("Reason for overriding the gate"))).to_be_visible()
+    expect(fail_row.get_by_role("button", name="Deploy with override")).to_be_visible()
+    expect(page.locator(f"#model-{ids['not_evaluated']} td.gate")).to_contain_text("no evaluation in the simulator")
+    page.locator(f"#model-{ids['fail']}").scroll_into_view_if_needed()
+    shot(page, "models-gate")
 
 
 def test_cancel_a_running_job(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
