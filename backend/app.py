@@ -14,6 +14,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend import __doc__ as backend_doc
 from backend.api.deps import require_token
+from backend.api.params import allowed_methods
 from backend.api.routes import (
     auth,
     datasets,
@@ -155,9 +156,12 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
                                        "details": jsonable(exc.errors())}}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = getattr(exc, "headers", None)
+        if exc.status_code == 405:  # Starlette names only the first route of the path's methods
+            headers = {**(headers or {}), "Allow": allowed_methods(app.router.routes, request.scope)}
         return JSONResponse({"error": {"code": "http_error", "message": str(exc.detail)}},
-                            status_code=exc.status_code, headers=getattr(exc, "headers", None))
+                            status_code=exc.status_code, headers=headers)
 
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
     for module in (auth, sessions, episodes, operators, datasets, jobs, models, policy, phantoms, tokens, teleop, viewer):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from casog.sim.actions import N_ACTIONS
 
@@ -21,8 +21,17 @@ MAX_ID = 2**31 - 1
 NO_CONTROL_CHARS = r"^[^\x00-\x1f\x7f-\x9f]*$"
 """Names and filters that reach a header or a SQL comparison carry no control characters (CR, LF, NUL:
 PostgreSQL refuses NUL in text)."""
-RowId = Annotated[int, Field(ge=1, le=MAX_ID, description="a row id, 1 to 2^31-1")]
-Count = Annotated[int, Field(ge=0, le=MAX_ID)]
+
+
+def _not_bool(v: Any) -> Any:
+    if isinstance(v, bool):  # pydantic would take false as 0
+        raise ValueError("expected an integer, not a boolean")
+    return v
+
+
+NotBool = BeforeValidator(_not_bool)
+RowId = Annotated[int, NotBool, Field(ge=1, le=MAX_ID, description="a row id, 1 to 2^31-1")]
+Count = Annotated[int, NotBool, Field(ge=0, le=MAX_ID)]
 Name = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_CONTROL_CHARS)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 NO_NUL = r"^[^\x00]*$"
@@ -30,6 +39,15 @@ Note = Annotated[str, Field(max_length=10_000, pattern=NO_NUL, description="free
 KEY_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
 """String ids that also name files (a phantom's ``phantoms/<id>.json`` in an export): no separators."""
 Key = Annotated[str, Field(min_length=1, max_length=100, pattern=KEY_PATTERN)]
+
+
+def _iso_date(v: Any) -> Any:
+    if isinstance(v, dt.date) or (isinstance(v, str) and len(v) == 10 and v[4] == v[7] == "-"):
+        return v
+    raise ValueError("expected a date as YYYY-MM-DD")  # pydantic would take 0 as 1970-01-01
+
+
+IsoDate = Annotated[dt.date, BeforeValidator(_iso_date)]
 
 
 class Public(BaseModel):
@@ -88,8 +106,8 @@ MAX_PHANTOM_NODES = 20_000
 """Centerline nodes (about 1 px apart) of one phantom; the shipped one has 413."""
 MAX_VESSEL_RADIUS = 32.0
 Coordinate = Annotated[float, Field(ge=-4 * MAX_PHANTOM_SIDE, le=4 * MAX_PHANTOM_SIDE, allow_inf_nan=False)]
-Side = Annotated[int, Field(ge=1, le=MAX_PHANTOM_SIDE)]
-NodeIndex = Annotated[int, Field(ge=0, lt=MAX_PHANTOM_NODES)]
+Side = Annotated[int, NotBool, Field(ge=1, le=MAX_PHANTOM_SIDE)]
+NodeIndex = Annotated[int, NotBool, Field(ge=0, lt=MAX_PHANTOM_NODES)]
 
 
 class PhantomDefinition(BaseModel):
@@ -122,7 +140,7 @@ class SessionCreate(BaseModel):
 
     operator: OperatorCreate | None = None
     phantom_id: Key | None = Field(None, examples=["default"])
-    date: dt.date | None = Field(None, examples=["2024-03-01"])
+    date: IsoDate | None = Field(None, examples=["2024-03-01"])
     robot: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["vascular robot v2"])
     device: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["Terumo RF*GA35153M"])
     notes: Note | None = None
@@ -215,8 +233,8 @@ class EpisodeFilter(BaseModel):
     phantom: FilterText | None = None
     outcome: FilterText | None = None
     success: bool | None = None
-    date_from: dt.date | None = None
-    date_to: dt.date | None = None
+    date_from: IsoDate | None = None
+    date_to: IsoDate | None = None
     flag: FilterText | None = None
     unflagged: bool | None = Field(None, description="true: only episodes without any flag")
     min_length: Count | None = None

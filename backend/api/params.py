@@ -56,3 +56,14 @@ def content_disposition(filename: str, disposition: str = "attachment") -> str:
 def _ascii(text: str) -> str:
     plain = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii")
     return _UNSAFE_FALLBACK.sub("_", plain)
+
+
+def allowed_methods(routes: list, scope: dict) -> str:
+    """The ``Allow`` header of a 405: the methods of every route of this path (several routes share one)."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in routes:
+        if getattr(route, "methods", None) and route.matches(scope)[0] is not Match.NONE:
+            methods |= route.methods
+    return ", ".join(sorted(methods))

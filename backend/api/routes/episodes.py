@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Response
@@ -25,6 +24,7 @@ from backend.schemas import (
     EpisodeDetail,
     EpisodeFilter,
     EpisodePublic,
+    IsoDate,
     Page,
     StepPublic,
     TDModelPublic,
@@ -36,7 +36,7 @@ router = APIRouter(prefix="/episodes", tags=["episodes"])
 
 
 def episode_filter(operator: TextQuery = None, phantom: TextQuery = None, outcome: TextQuery = None,
-                   success: bool | None = None, date_from: dt.date | None = None, date_to: dt.date | None = None,
+                   success: bool | None = None, date_from: IsoDate | None = None, date_to: IsoDate | None = None,
                    flag: TextQuery = None, unflagged: bool | None = None, min_length: OptionalCountQuery = None,
                    max_length: OptionalCountQuery = None, session_id: OptionalIdQuery = None,
                    kind: Annotated[Literal["demonstration", "autonomous", "all"], Query(

@@ -6,6 +6,8 @@ from fastapi import APIRouter, Response
 
 from backend import models
 from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep, TokenDep
+from backend.api.params import IdPath
+from backend.errors import responses
 from backend.schemas import (
     DeploymentCreate,
     DeploymentPublic,
@@ -50,8 +52,8 @@ def list_models(db: SessionDep, rt: RuntimeDep) -> list[ModelPublic]:
     return [public(m, dep, limits, over.get(m.id)) for m in registry.list_all(db)]
 
 
-@router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic)
-def get_model(db: SessionDep, rt: RuntimeDep, model_id: int) -> ModelPublic:
+@router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic, responses=responses(404))
+def get_model(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> ModelPublic:
     """One model version, with the deployment gate's verdict."""
     row = registry.get(db, model_id)
     return public(row, _deployed_id(db), registry.GateThresholds.from_settings(rt.settings),
@@ -59,8 +61,8 @@ def get_model(db: SessionDep, rt: RuntimeDep, model_id: int) -> ModelPublic:
 
 
 @router.get("/{model_id}/checkpoint.safetensors", dependencies=[READ], response_class=Response,
-            responses={200: {"content": {"application/octet-stream": {}}}})
-def get_checkpoint(db: SessionDep, rt: RuntimeDep, model_id: int) -> Response:
+            responses={200: {"content": {"application/octet-stream": {}}}, **responses(404)})
+def get_checkpoint(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> Response:
     """The weights (safetensors); the config is in the model's ``config``."""
     row = registry.get(db, model_id)
     return Response(rt.blobs.get(row.checkpoint_blob), media_type="application/octet-stream")

@@ -9,7 +9,8 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.deps import ROBOT, LimitsDep, RuntimeDep, SessionDep
-from backend.errors import InvalidInput, TooLarge
+from backend.api.params import KeyPath
+from backend.errors import InvalidInput, TooLarge, responses
 from backend.schemas import (
     ActPublic,
     ErrorBody,
@@ -72,8 +73,9 @@ def open_session(db: SessionDep, rt: RuntimeDep, body: PolicySessionCreate) -> P
     return _public(policy_sessions.open_session(db, body), loaded.model_id)
 
 
-@router.get("/sessions/{session_id}", dependencies=[ROBOT], response_model=PolicySessionPublic)
-def get_session(db: SessionDep, rt: RuntimeDep, session_id: str) -> PolicySessionPublic:
+@router.get("/sessions/{session_id}", dependencies=[ROBOT], response_model=PolicySessionPublic,
+            responses=responses(404))
+def get_session(db: SessionDep, rt: RuntimeDep, session_id: KeyPath) -> PolicySessionPublic:
     """A delivery's state."""
     cur = rt.policy.current
     return _public(policy_sessions.get(db, session_id), cur.model_id if cur else None,
@@ -81,9 +83,9 @@ def get_session(db: SessionDep, rt: RuntimeDep, session_id: str) -> PolicySessio
 
 
 @router.post("/sessions/{session_id}/act", dependencies=[ROBOT], response_model=ActPublic, openapi_extra=ACT_BODY,
-             responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 413: {"model": ErrorBody},
-                        503: {"model": ErrorBody, "description": "no model deployed"}})
-async def act(request: Request, rt: RuntimeDep, session_id: str) -> Response:
+             responses=responses(404, 409, 503, descriptions={409: "the session is closed, or a step of it is "
+                                                             "being answered", 503: "no model deployed"}))
+async def act(request: Request, rt: RuntimeDep, session_id: KeyPath) -> Response:
     """The action for the current observation (camera frame or packed masks) and measured torque."""
     started = time.perf_counter()
     s = rt.settings
@@ -123,8 +125,9 @@ async def act(request: Request, rt: RuntimeDep, session_id: str) -> Response:
     return await run_in_threadpool(answer)
 
 
-@router.post("/sessions/{session_id}/close", dependencies=[ROBOT], response_model=PolicySessionPublic)
-def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id: str,
+@router.post("/sessions/{session_id}/close", dependencies=[ROBOT], response_model=PolicySessionPublic,
+             responses=responses(404, 409, descriptions={409: "the session is closed"}))
+def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id: KeyPath,
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""
     sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits,

@@ -12,7 +12,8 @@ from starlette.formparsers import MultiPartException
 
 from backend import models
 from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep
-from backend.errors import InvalidInput, TooLarge
+from backend.api.params import IdPath, Limit, Offset
+from backend.errors import InvalidInput, TooLarge, responses
 from backend.schemas import ErrorBody, SessionCreate, SessionPublic
 from backend.services import uploads
 
@@ -84,12 +85,12 @@ async def upload_session(request: Request, response: Response, rt: RuntimeDep, l
 
 
 @router.get("", dependencies=[READ], response_model=list[SessionPublic])
-def list_sessions(db: SessionDep, limit: int = 100, offset: int = 0) -> list[SessionPublic]:
+def list_sessions(db: SessionDep, limit: Limit = 100, offset: Offset = 0) -> list[SessionPublic]:
     """Sessions, newest last."""
-    return [_public(s, False) for s in uploads.list_sessions(db, min(limit, 1000), offset)]
+    return [_public(s, False) for s in uploads.list_sessions(db, limit, offset)]
 
 
-@router.get("/{session_id}", dependencies=[READ], response_model=SessionPublic)
-def get_session(db: SessionDep, session_id: int) -> SessionPublic:
+@router.get("/{session_id}", dependencies=[READ], response_model=SessionPublic, responses=responses(404))
+def get_session(db: SessionDep, session_id: IdPath) -> SessionPublic:
     """One session with its episode ids."""
     return _public(uploads.get_session(db, session_id), False)

@@ -6,6 +6,8 @@ from fastapi import APIRouter, Response
 
 from backend import models
 from backend.api.deps import ADMIN, SessionDep, SettingsDep
+from backend.api.params import IdPath
+from backend.errors import responses
 from backend.schemas import TokenCreate, TokenPublic
 from backend.services import tokens
 
@@ -31,8 +33,8 @@ def list_tokens(db: SessionDep) -> list[TokenPublic]:
     return [public(r) for r in tokens.list_all(db) if not r.revoked]
 
 
-@router.delete("/{token_id}", dependencies=[ADMIN], status_code=204)
-def revoke_token(db: SessionDep, token_id: int) -> Response:
+@router.delete("/{token_id}", dependencies=[ADMIN], status_code=204, responses=responses(404))
+def revoke_token(db: SessionDep, token_id: IdPath) -> Response:
     """Revoke a token."""
     tokens.revoke(db, token_id)
     return Response(status_code=204)

@@ -5,16 +5,18 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from backend.api.deps import READ, SessionDep, SettingsDep, TokenDep
-from backend.schemas import ErrorBody, ViewerLink
+from backend.api.params import IdQuery, OptionalIdQuery
+from backend.errors import responses
+from backend.schemas import ViewerLink
 from backend.services import episodes, registry
 from backend.viewer import proxy
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
 
 
-@router.get("/link", dependencies=[READ], response_model=ViewerLink, responses={404: {"model": ErrorBody}})
-def viewer_link(db: SessionDep, settings: SettingsDep, token: TokenDep, episode_id: int,
-                model_id: int | None = None, compare_id: int | None = None) -> ViewerLink:
+@router.get("/link", dependencies=[READ], response_model=ViewerLink, responses=responses(404))
+def viewer_link(db: SessionDep, settings: SettingsDep, token: TokenDep, episode_id: IdQuery,
+                model_id: OptionalIdQuery = None, compare_id: OptionalIdQuery = None) -> ViewerLink:
     """A link that opens the replay viewer on this episode (TD errors of ``model_id``, ``compare_id`` beside)."""
     for eid in (episode_id, compare_id):
         if eid is not None:
