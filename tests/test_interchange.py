@@ -161,13 +161,46 @@ LEROBOT_CHECK = textwrap.dedent('''
 ''')
 
 
+TORCHVISION_STANDIN = textwrap.dedent('''
+    """Stand-in for torchvision's transforms.ToTensor only (see tests/test_interchange.py)."""
+    import sys, types
+    import numpy as np
+    import torch
+
+    __version__ = "0.0-standin"
+
+
+    class ToTensor:
+        def __call__(self, pic):
+            a = np.array(pic)
+            a = a[:, :, None] if a.ndim == 2 else a
+            t = torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))
+            return t.float().div(255) if t.dtype == torch.uint8 else t.float()
+
+
+    transforms = types.ModuleType("torchvision.transforms")
+    transforms.ToTensor = ToTensor
+    sys.modules["torchvision.transforms"] = transforms
+''')
+
+
 def test_lerobot_loads_with_lerobot(dataset_dir, tmp_path):
     pytest.importorskip("pyarrow", reason=PYARROW)
     why = "lerobot pins torch<2.11, ours is 2.13: create its venv as docs/interchange.md says, or set CASOG_LEROBOT_PYTHON"
     if not LEROBOT_PYTHON.exists():
         pytest.skip(f"no LeRobot environment at {LEROBOT_PYTHON} ({why})")
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_CACHE": str(tmp_path / "hf-cache")}
+    probe = subprocess.run([str(LEROBOT_PYTHON), "-c", "import torchvision"], capture_output=True, timeout=600)
+    if probe.returncode != 0:
+        # PyPI's torchvision for torch 2.13 is a CUDA build that cannot load beside the CPU torch; on a
+        # dataset without videos LeRobot uses torchvision for one thing, transforms.ToTensor (PIL → CHW
+        # float in [0, 1]), so a stand-in with exactly that goes first on the path (docs/interchange.md)
+        stub = tmp_path / "stub" / "torchvision"
+        stub.mkdir(parents=True)
+        (stub / "__init__.py").write_text(TORCHVISION_STANDIN)
+        env["PYTHONPATH"] = str(stub.parent)
     probe = subprocess.run([str(LEROBOT_PYTHON), "-c", "import lerobot.datasets.lerobot_dataset"],
-                           capture_output=True, text=True, timeout=600)
+                           capture_output=True, text=True, env=env, timeout=600)
     if probe.returncode != 0:
         pytest.skip(f"{LEROBOT_PYTHON} cannot import lerobot ({why}): {probe.stderr.strip().splitlines()[-1:]}")
     ds = load_dataset(dataset_dir)
@@ -183,7 +216,6 @@ def test_lerobot_loads_with_lerobot(dataset_dir, tmp_path):
                 "frame_index": np.concatenate([np.arange(e.length) for e in eps])},
              state=np.concatenate([np.column_stack([e.tip, e.torque, e.on_path])[:-1] for e in eps]).astype(np.float32))
     (tmp_path / "check.py").write_text(LEROBOT_CHECK)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_CACHE": str(tmp_path / "hf-cache")}
     r = subprocess.run([str(LEROBOT_PYTHON), str(tmp_path / "check.py"), str(out), str(tmp_path / "expected.npz")],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
