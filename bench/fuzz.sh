@@ -84,7 +84,7 @@ SEED
 "$CASOG" serve --host 127.0.0.1 --port "$port" --no-viewer --log-level warning >"$tmp/serve.log" 2>&1 &
 server=$!
 url="http://127.0.0.1:$port"
-for _ in $(seq 1 300); do
+for _ in $(seq 1 1500); do  # up to 5 minutes on a loaded machine
   curl -sf "$url/readyz" >/dev/null 2>&1 && break
   kill -0 "$server" 2>/dev/null || { echo "casog serve exited:" >&2; tail -30 "$tmp/serve.log" >&2; exit 1; }
   sleep 0.2
@@ -103,6 +103,9 @@ curl -sf "${auth[@]}" -H 'Content-Type: application/json' -o /dev/null "$url/api
   -d "{\"model_id\": $model_id, \"override_reason\": \"bench/fuzz.sh: a fake policy to fuzz the endpoint\"}" \
   || { echo "deploying the fake model failed" >&2; tail -30 "$tmp/serve.log" >&2; exit 1; }
 
+# FastAPI builds the schema on its first request (seconds on a loaded machine); then it is cached.
+curl -sf --max-time 120 "${auth[@]}" -o /dev/null "$url/openapi.json" || { echo "no /openapi.json" >&2; exit 1; }
+
 # Two runs: revoking tokens comes last, alone — it revokes the fuzzer's own token (id 1) sooner or later,
 # after which every request is a (documented) 401.
 revoke="DELETE /api/v1/tokens/{token_id}"
@@ -119,7 +122,9 @@ for pass in main revoke; do
   set -e
   [ $status -eq 0 ] || rc=$status
   sed -n '/^=* SUMMARY =*$/,$p' "$tmp/$pass.log"
-  grep -qE "^=* SUMMARY" "$tmp/$pass.log" || tail -40 "$tmp/$pass.log"
+  if ! grep -qE "^=* SUMMARY" "$tmp/$pass.log"; then
+    tail -40 "$tmp/$pass.log"; echo "error: the $pass run did not complete: its counts are missing below" >&2; rc=2
+  fi
 done
 if [ -n "${FUZZ_KEEP:-}" ]; then grep -B2 -A30 -E "Server error|Undocumented status" "$tmp"/*.log | head -400 || true; fi
 echo
