@@ -159,7 +159,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         headers = getattr(exc, "headers", None)
         if exc.status_code == 405:  # Starlette names only the first route of the path's methods
-            headers = {**(headers or {}), "Allow": allowed_methods(app.router.routes, request.scope)}
+            headers = {**(headers or {}), "Allow": allowed_methods(app.openapi()["paths"], request.url.path)}
         return JSONResponse({"error": {"code": "http_error", "message": str(exc.detail)}},
                             status_code=exc.status_code, headers=headers)
 

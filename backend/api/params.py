@@ -58,12 +58,11 @@ def _ascii(text: str) -> str:
     return _UNSAFE_FALLBACK.sub("_", plain)
 
 
-def allowed_methods(routes: list, scope: dict) -> str:
-    """The ``Allow`` header of a 405: the methods of every route of this path (several routes share one)."""
-    from starlette.routing import Match
-
+def allowed_methods(openapi_paths: dict, path: str) -> str:
+    """The ``Allow`` header of a 405: the methods of every route of this path (several routes share one),
+    read from the app's OpenAPI paths (templates such as ``/api/v1/datasets/{dataset_id}``)."""
     methods: set[str] = set()
-    for route in routes:
-        if getattr(route, "methods", None) and route.matches(scope)[0] is not Match.NONE:
-            methods |= route.methods
+    for template, ops in openapi_paths.items():
+        if re.fullmatch(re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template)), path):
+            methods |= {m.upper() for m in ops if m in ("get", "put", "post", "delete", "patch", "head", "options")}
     return ", ".join(sorted(methods))

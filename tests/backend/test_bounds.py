@@ -140,7 +140,7 @@ def test_string_ids_with_control_characters_are_422(client) -> None:  # noqa: AN
 # ----------------------------------------------------------------------------- phantoms: base64, PNG, shape
 def _definition(**changes) -> dict:  # noqa: ANN003
     d = Phantom.default().to_json()
-    d.update(id="p2", **changes)
+    d.update({"id": "p2", **changes})
     return d
 
 
@@ -213,7 +213,7 @@ NASTY = ['quo"te', "back\\slash", "semi;colon = x", "ünïcødé 日本", "..", 
 def test_content_disposition_parses_back_to_the_name(name: str) -> None:
     header = content_disposition(f"{name}.zip")
     assert "\r" not in header and "\n" not in header and header.isascii()
-    assert filename_of(header) == f"{name.replace('/', '_')}.zip"  # a name, never a path
+    assert filename_of(header) == f"{name.replace('/', '_').replace(chr(92), '_')}.zip"  # a name, never a path
     fallback = header.split('filename="', 1)[1].split('"', 1)[0]
     assert fallback.endswith(".zip") and not set(fallback) & set('"\\/;') and fallback.strip("._")
 
