@@ -193,6 +193,7 @@ def bearer(token: str) -> dict:
 
 def test_viewer_needs_a_ticket_or_cookie(auth_client) -> None:  # noqa: ANN001
     from starlette.testclient import WebSocketDenialResponse
+    from starlette.websockets import WebSocketDisconnect
 
     c, rt = auth_client
     ids = upload_as_admin(c)
@@ -233,10 +234,12 @@ def test_viewer_needs_a_ticket_or_cookie(auth_client) -> None:  # noqa: ANN001
     assert proxy.COOKIE in c.cookies
     r = c.get(r.headers["location"])
     assert r.status_code == 502 and r.json()["error"]["code"] == "viewer_unavailable"  # let in; nothing behind
-    with pytest.raises(WebSocketDenialResponse) as denied:  # another site's page riding the cookie
+    # another site's page riding the cookie: the Origin guard (backend/security.py) closes the handshake
+    # with 1008 (policy violation) before the proxy sees it
+    with pytest.raises(WebSocketDisconnect) as denied:
         with c.websocket_connect("/viewer", headers={"origin": "http://evil.example"}):
             pass
-    assert denied.value.status_code == 403
+    assert denied.value.code == 1008
 
     # the cookie dies with its token
     assert c.delete(f"/api/v1/tokens/{reader_id}", headers=bearer(ADMIN)).status_code in (200, 204)
