@@ -334,6 +334,7 @@ def test_a_delivery_with_a_safety_event_closes_and_is_stored(client, runtime: Ru
     assert act(client, delivery, json=packed(v, w, 0.1)).json()["safety"] is False
     assert act(client, delivery, json=packed(v, w, 0.95)).json()["safety"] is True
     assert act(client, delivery, json=packed(v, w, 0.97)).json()["safety"] is True
+    runtime.recorder.flush(raise_errors=True)  # the served steps are in the database (StepRecorder batches them)
     with runtime.sessions() as db:  # what /act accepted before it checked its readings
         db.execute(update(models.PolicyStep).where(models.PolicyStep.session_id == delivery, models.PolicyStep.t == 2)
                    .values(torque=math.inf, tip_x=1e9, tip_y=float("nan")))
