@@ -14,7 +14,7 @@ after the bomb, and the growth.
 - ``png``: a 16000x16000 black PNG (~0.7 MiB) posted to ``/act``;
 - ``body``: a 200 MiB ``/act`` body (Content-Length given), streamed by the client.
 
-The bombs are built once into ``--cache`` (default ``/tmp/casog-bombs``): the 3 GiB member takes a
+The bombs are built once into ``--cache`` (default ``runs/bombs`` under the project): the 3 GiB member takes a
 while to deflate.
 """
 
@@ -27,7 +27,6 @@ import struct
 import sys
 import tempfile
 import time
-import zipfile
 import zlib
 from pathlib import Path
 
@@ -65,16 +64,9 @@ def episode_arrays() -> dict[str, np.ndarray]:
 
 
 def npz_bomb(member: str, header: bytes, payload: int) -> bytes:
-    arrays = episode_arrays()
-    del arrays[member]
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    with zipfile.ZipFile(buf, "a", zipfile.ZIP_DEFLATED) as zf, zf.open(f"{member}.npy", "w", force_zip64=True) as m:
-        m.write(header)
-        chunk = bytes(16 << 20)
-        for start in range(0, payload, len(chunk)):
-            m.write(chunk[:min(len(chunk), payload - start)])
-    return buf.getvalue()
+    from tests.backend.fakes import npz_with_member
+
+    return npz_with_member(episode_arrays(), member, header, payload, chunk_bytes=16 << 20)
 
 
 def png_of_zeros(width: int, height: int) -> bytes:
@@ -162,7 +154,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, default=ROOT, help="checkout whose server code runs")
     p.add_argument("--cases", default="zip,tib,png,body")
-    p.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "casog-bombs")
+    p.add_argument("--cache", type=Path, default=Path(__file__).resolve().parent.parent / "runs" / "bombs")
     a = p.parse_args()
 
     builders = {

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -75,3 +76,19 @@ def upload(client, episodes: list[Episode], **meta):  # noqa: ANN001, ANN201
     r = client.post("/api/v1/sessions", data={"metadata": json.dumps(meta)}, files=files)
     assert r.status_code in (200, 201), r.text
     return r.json()
+
+
+def npz_with_member(arrays: dict[str, np.ndarray], name: str, header: bytes, payload_bytes: int,
+                    chunk_bytes: int = 1 << 20) -> bytes:
+    """An episode's ``.npz`` (``arrays``) whose member ``name`` is replaced by ``header`` + ``payload_bytes``
+    zeros, written in ``chunk_bytes`` pieces, so that the unpacked member is never held whole."""
+    arrays = dict(arrays)
+    del arrays[name]
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    with zipfile.ZipFile(buf, "a", zipfile.ZIP_DEFLATED) as zf, zf.open(f"{name}.npy", "w", force_zip64=True) as m:
+        m.write(header)
+        chunk = bytes(chunk_bytes)
+        for start in range(0, payload_bytes, chunk_bytes):
+            m.write(chunk[:min(chunk_bytes, payload_bytes - start)])
+    return buf.getvalue()

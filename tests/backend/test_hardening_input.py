@@ -29,6 +29,7 @@ from backend import models
 from backend.runtime import Runtime
 from backend.services import uploads
 from casog.bridge import ABORTED, Reading, run_delivery
+from tests.backend import fakes
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import make_episode
 from tests.backend.test_policy import add_model, masks, packed
@@ -57,16 +58,7 @@ def npy_header(shape: tuple[int, ...], dtype: str) -> bytes:
 def npz_with_member(name: str, header: bytes, payload_bytes: int, seed: int = 0) -> bytes:
     """A valid episode's ``.npz`` whose member ``name`` is replaced by ``header`` + ``payload_bytes`` zeros,
     written in 1 MiB pieces (this test never holds the unpacked member either)."""
-    arrays = make_episode([0, 1, 2], seed=seed).to_arrays()
-    del arrays[name]
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    with zipfile.ZipFile(buf, "a", zipfile.ZIP_DEFLATED) as zf, zf.open(f"{name}.npy", "w", force_zip64=True) as m:
-        m.write(header)
-        chunk = bytes(1 << 20)
-        for start in range(0, payload_bytes, len(chunk)):
-            m.write(chunk[:min(len(chunk), payload_bytes - start)])
-    return buf.getvalue()
+    return fakes.npz_with_member(make_episode([0, 1, 2], seed=seed).to_arrays(), name, header, payload_bytes)
 
 
 def traced_peak(fn):  # noqa: ANN001, ANN201
