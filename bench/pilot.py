@@ -5,6 +5,10 @@ at the end of imitation pretraining and at the end of training, greedy and sampl
 Prints one JSON line per evaluation; the run folder keeps metrics.jsonl. Resumable (re-run the same
 command). Use it to choose hyperparameters, never on the reported seeds.
 
+``--from RUN`` branches a variant of the offline-RL loop off another pilot's pretraining (its
+``after-pretraining/checkpoint``) instead of pretraining again; only options that act after
+pretraining may differ from that run's config (``RL_ONLY``).
+
     python bench/pilot.py --algo casog --preset cpu --seed 100 --set pretrain_encoder=imitation \\
         --data data/demos --out runs/pilot/imitation
 """
@@ -18,6 +22,10 @@ from pathlib import Path
 import typer
 
 app = typer.Typer(add_completion=False)
+
+# Config keys that change nothing before the first offline-RL step (so a branch may differ in them).
+RL_ONLY = {"rl_encoder", "actor_imitation", "lr_actor", "lr_alpha", "lr_shift", "alpha_init",
+           "target_entropy", "nd_target", "tensorboard", "log_every", "eval_every"}
 
 
 def _evaluate(model_dir: Path, seed: int, n: int, label: str) -> None:
@@ -35,7 +43,8 @@ def main(data: Path = typer.Option(..., help="dataset folder"),
          algo: str = typer.Option("casog"), preset: str = typer.Option("cpu"),
          seed: int = typer.Option(100, help="training and evaluation seed (not 1, 2 or 3)"),
          n: int = typer.Option(50, help="deliveries per evaluation"),
-         set_: list[str] = typer.Option([], "--set", help="config override k=v (JSON value), repeatable")) -> None:
+         set_: list[str] = typer.Option([], "--set", help="config override k=v (JSON value), repeatable"),
+         from_: Path = typer.Option(None, "--from", help="branch off this pilot run's pretraining")) -> None:
     from casog.train import make_config, train
 
     if seed in (1, 2, 3):
@@ -50,6 +59,9 @@ def main(data: Path = typer.Option(..., help="dataset folder"),
     cfg = make_config(algo, preset, {"seed": seed, **overrides})
     resume = (out / "checkpoint").exists()
     pre = out / "after-pretraining"
+    if from_ is not None and not pre.exists():
+        _branch(from_ / "after-pretraining", pre, out, cfg)
+        resume = True
     if cfg.pretrain_steps and cfg.family != "bc" and not pre.exists():
         train(cfg, data, out, resume=resume, stop_at=cfg.pretrain_steps)
         tmp = out / "after-pretraining.tmp"
@@ -57,12 +69,38 @@ def main(data: Path = typer.Option(..., help="dataset folder"),
         tmp.mkdir()
         for f in ("config.json", "model.safetensors"):
             shutil.copy2(out / f, tmp / f)
+        shutil.copytree(out / "checkpoint", tmp / "checkpoint")  # for --from branches
         tmp.replace(pre)
         resume = True
     if pre.exists():
         _evaluate(pre, seed, n, f"step {cfg.pretrain_steps} (end of pretraining)")
     train(cfg, data, out, resume=resume)
     _evaluate(out, seed, n, f"step {cfg.total_steps} (end)")
+
+
+def _branch(src: Path, pre: Path, out: Path, cfg) -> None:
+    """Start ``out`` from ``src`` (another pilot's after-pretraining folder) with ``cfg``'s RL options."""
+    from casog.train.trainer import load_saved_config
+
+    if not (src / "checkpoint").exists():
+        raise typer.BadParameter(f"{src}/checkpoint missing: pretrain that pilot first", param_hint="--from")
+    saved = json.loads((src / "config.json").read_text())
+    theirs = dict(saved)
+    theirs.pop("format", None)
+    ours = json.loads(json.dumps(cfg.to_dict()))  # tuples as JSON lists, like the saved config
+    ours["net"]["image_shape"] = theirs["net"]["image_shape"]
+    for k in ("precision",):  # resolved when training starts (bf16 / channels_last land in net)
+        ours[k] = theirs[k]
+    ours["net"].update({k: theirs["net"][k] for k in ("bf16", "channels_last")})
+    differ = {k for k in ours if ours[k] != theirs.get(k)} - RL_ONLY
+    if differ:
+        raise typer.BadParameter(f"differs from {src} before offline RL: {sorted(differ)}", param_hint="--from")
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src, out / "after-pretraining.tmp", dirs_exist_ok=True)
+    shutil.copytree(src / "checkpoint", out / "checkpoint", dirs_exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"format": saved["format"], **ours}, indent=2))
+    assert load_saved_config(out) is not None
+    (out / "after-pretraining.tmp").replace(pre)
 
 
 if __name__ == "__main__":

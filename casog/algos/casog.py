@@ -9,6 +9,8 @@ Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target n
   (``pretrain_encoder="imitation"``: J(Q) → Q only, on detached features.)
 * offline RL:   J(π) on detached features → policy only;  J(Q) → encoder, Q;  J(α) → α;
   then J(S) → S from the ND the critic's backward left at the last A-LIX layer.
+  (``rl_encoder="frozen"``: no loss reaches the encoder; ``actor_imitation`` = λ adds λ·J_im to J(π);
+  ``alix_pretrain=False``: the A-LIX layers shift in offline RL only.)
 
 J(Q)'s pessimism is ATAC's relative term on each online critic, Σ_i E[π(o)ᵀQ_i(o) − Q_i(o, a)]
 (``pessimism_value="online"``); ``"mixed"`` keeps the paper's V^π(o) of Eq. V (docs/algorithms.md).
@@ -77,7 +79,9 @@ class Casog(Algorithm):
         pretrain = phase == "pretrain"
         x = b.obs  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
         pa = torch.cat([b.prev_action, b.action])
-        feat = net.features(x, pa)  # (2B, F)
+        # rl_encoder="frozen": in offline RL nobody trains the encoder (a departure, docs/algorithms.md).
+        with torch.set_grad_enabled(pretrain or cfg.rl_encoder == "critic"):
+            feat = net.features(x, pa)  # (2B, F)
         # pretrain_encoder="imitation": in pretraining the encoder learns from J_im alone (a departure
         # from the paper's "together", docs/algorithms.md); the Q head still learns J(Q) on its features.
         q_in = feat.detach() if pretrain and cfg.pretrain_encoder == "imitation" else feat
@@ -112,10 +116,13 @@ class Casog(Algorithm):
             j_pi = j_alpha = None
             total = j_q  # J_im goes through the imitation optimiser (update)
         else:
-            j_im = None
+            j_im = None  # set below when actor_imitation > 0
             probs = F.softmax(logits[:n], -1)
             v_pi_actor = L.v_pi(probs, q_bar_o, q_min[:n].detach(), cfg.w)  # gradient to π only
             j_pi = L.actor_loss(h, v_pi_actor, alpha.detach())
+            if cfg.actor_imitation:  # TD3+BC's behaviour term (a departure, docs/algorithms.md)
+                j_im = L.imitation_loss(logits[:n], b.action)
+                j_pi = j_pi + cfg.actor_imitation * j_im
             j_alpha = L.alpha_loss(alpha, h.detach(), cfg.target_entropy)
             total = j_pi + j_q + j_alpha
         loss = CasogLoss(critic=j_q, bellman=bell, pessimism=pess, imitation=j_im, actor=j_pi,
@@ -124,13 +131,17 @@ class Casog(Algorithm):
         return loss, total, td_rows
 
     def update(self, b: Batch, phase: str):
+        alix = self.net.alix
+        if alix is not None:
+            alix.nd = None  # measured afresh by this step's backward, if any reaches the layer
+            # alix_pretrain=False: identity layers in pretraining (eval mode), the shift in offline RL.
+            alix.train(phase == "rl" or self.cfg.alix_pretrain)
         loss, total, td_rows = self.compute_fn(b, phase)
         if phase == "pretrain":
             self.step_pretrain(loss.imitation, total)
         else:
             self.step(total)
         self.net.q.project_l2_(self.cfg.q_l2_bound)  # ATAC: after every critic step
-        alix = self.net.alix
         if alix is not None and alix.nd is not None:
             j_s = None
             if phase == "rl":

@@ -76,6 +76,17 @@ class TrainConfig:
     "separate": a step of each loss, with one Adam state per loss; "imitation": the encoder learns from
     ∇J_im alone and the Q head trains on detached features (a departure from the paper,
     docs/algorithms.md). The offline-RL loop is the same for all three."""
+    alix_pretrain: bool = True
+    """A-LIX's random shift in imitation pretraining too (the paper: A-LIX throughout). False: the A-LIX
+    layers are identities in pretraining and shift only in offline RL (a departure, docs/algorithms.md:
+    at 70×70 the initial S = 1.25 px keeps the imitation from reading the tip)."""
+    rl_encoder: str = "critic"
+    """Who trains the encoder in offline RL. "critic": J(Q), with π on detached features (the paper,
+    SAC-AE's rule); "frozen": nobody — the encoder keeps its pretrained weights and both heads learn on
+    its features (a departure, docs/algorithms.md: J(Q) otherwise rewrites the features under a
+    policy head that moves at 1e-5)."""
+    actor_imitation: float = 0.0
+    """λ of J(π) + λ·J_im in offline RL (TD3+BC's behaviour term; 0: the paper's J(π) alone)."""
     residual_gradient: bool = True
     """Let J(Q)'s gradient flow through the online half of V^π(o') (ATAC's double-Q residual update)."""
     q_l2_bound: float = 100.0
@@ -153,12 +164,15 @@ class TrainConfig:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, not {self.algo!r}")
         choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed"),
-                   "pretrain_encoder": ("summed", "separate", "imitation"), "precision": ("auto", "bf16", "fp32")}
+                   "pretrain_encoder": ("summed", "separate", "imitation"),
+                   "rl_encoder": ("critic", "frozen"), "precision": ("auto", "bf16", "fp32")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
         if self.checkpoint_every % self.log_every:
             raise ValueError("checkpoint_every must be a multiple of log_every (exact resume)")
+        if self.actor_imitation < 0:
+            raise ValueError("actor_imitation must be >= 0")
         if self.total_steps <= 0 or self.batch_size <= 0:
             raise ValueError("need a positive number of steps and batch size")
 
