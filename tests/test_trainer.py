@@ -349,6 +349,54 @@ def test_pretraining_steps_the_encoder_once_on_the_summed_gradient(toy, mode):
         torch.testing.assert_close(p.detach() - before[k], want, atol=1e-5, rtol=1e-2)  # a sign error: 2e-3
 
 
+def test_frozen_rl_encoder_keeps_the_pretrained_encoder_and_trains_both_heads(toy):
+    """rl_encoder="frozen": an offline-RL step leaves the encoder (and its Q̄ copy's source) as it was;
+    the Q head and the policy head still move. "critic" (the paper) moves the encoder."""
+    for mode, encoder_moves in (("frozen", False), ("critic", True)):
+        cfg = make_config("casog", "smoke", rl_encoder=mode, precision="fp32")
+        algo, b = _batch(cfg, toy)
+        algo.train_mode()
+        before = {k: p.detach().clone() for k, p in algo.net.named_parameters()}
+        algo.update(b, "rl")
+        moved = {k: not torch.equal(p.detach(), before[k]) for k, p in algo.net.named_parameters()}
+        assert any(v for k, v in moved.items() if k.startswith("encoder.convs")) is encoder_moves
+        assert any(v for k, v in moved.items() if k.startswith("q."))
+        assert any(v for k, v in moved.items() if k.startswith("policy."))
+        if mode == "frozen":  # no backward reached the last A-LIX layer, so no J(S) step from a stale ND
+            assert algo.net.alix.nd is None and algo.net.alix.shift_range.item() == pytest.approx(1.25)
+
+
+def test_alix_pretrain_off_makes_the_layers_identities_in_pretraining_only(toy):
+    """alix_pretrain=False: in pretraining the features are those of eval mode (no shift); in
+    offline RL the layers shift again (training mode)."""
+    cfg = make_config("casog", "smoke", alix_pretrain=False, precision="fp32")
+    algo, b = _batch(cfg, toy)
+    algo.train_mode()
+    algo.update(b, "pretrain")
+    assert not algo.net.alix.training
+    pa = torch.cat([b.prev_action, b.action])
+    with torch.no_grad():
+        torch.testing.assert_close(algo.net.features(b.obs, pa), algo.net.eval().features(b.obs, pa))
+    algo.update(b, "rl")
+    assert algo.net.alix.training
+
+
+def test_actor_imitation_adds_lambda_times_the_nll_of_the_data_action(toy):
+    """actor_imitation = λ: J(π) = E[−αH − V^π] + λ·E[−log π(a|o)], the NLL from the same logits."""
+    cfg0 = make_config("casog", "smoke", precision="fp32", **{"net.alix": False})
+    algo, b = _batch(cfg0, toy)
+    algo.train_mode()
+    loss0, _, _ = algo.compute(b, "rl")
+    algo.cfg = dataclasses.replace(cfg0, actor_imitation=0.7)
+    loss1, _, _ = algo.compute(b, "rl")
+    n = len(b)
+    logits = algo.net.policy_logits(algo.net.features(b.obs, torch.cat([b.prev_action, b.action]))[:n])
+    nll = -torch.log_softmax(logits, -1).gather(1, b.action[:, None]).mean()
+    assert loss0.imitation is None
+    torch.testing.assert_close(loss1.imitation, nll)
+    torch.testing.assert_close(loss1.actor, loss0.actor + 0.7 * nll)
+
+
 def test_imitation_learning_rate_drives_bc_and_bcq_policy_heads_only():
     cfg = make_config("casog", "smoke", lr_imitation=3e-3, lr_actor=7e-5)
     for algo_name, main_actor_lr in (("casog", 7e-5), ("cql", 7e-5), ("bc", 3e-3), ("bcq", 3e-3)):
