@@ -152,12 +152,30 @@ class Episode(Base):
     session: Mapped[DemoSession] = relationship(back_populates="episodes")
     operator: Mapped[Operator] = relationship()
     flags: Mapped[list[EpisodeFlag]] = relationship(cascade="all, delete-orphan", order_by="EpisodeFlag.flag")
+    spans: Mapped[list[EpisodeSpan]] = relationship(cascade="all, delete-orphan", passive_deletes=True,
+                                                    order_by="(EpisodeSpan.t_start, EpisodeSpan.id)")
 
 
 class EpisodeFlag(Base):
     __tablename__ = "episode_flags"
     episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True)
     flag: Mapped[str] = mapped_column(String(50), primary_key=True, index=True)
+
+
+class EpisodeSpan(Base):
+    """A reviewer's label on the steps ``t_start..t_end`` (both included) of an episode: "tip lost 31–38"."""
+
+    __tablename__ = "episode_spans"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), index=True)
+    t_start: Mapped[int] = mapped_column(Integer)
+    t_end: Mapped[int] = mapped_column(Integer)
+    """``0 ≤ t_start ≤ t_end < length``: steps that have an action (o_T, the last observation, has none)."""
+    label: Mapped[str] = mapped_column(String(50), index=True)
+    note: Mapped[str | None] = mapped_column(Text)
+    author: Mapped[str] = mapped_column(String(100))
+    """The name of the API token that made it (``no token (authentication off)`` without one)."""
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 class Step(Base):

@@ -5,7 +5,15 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    ValidationInfo,
+    field_validator,
+)
 
 from casog.sim.actions import N_ACTIONS
 
@@ -149,6 +157,41 @@ class SessionCreate(BaseModel):
         "date": "2024-03-01", "robot": "bench robot", "device": "0.035in guidewire"}]})
 
 
+MAX_SPAN_LABEL = 50
+"""A span's label is a short tag, as a flag is (``tip-lost``); the story goes in its note."""
+SpanLabel = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=MAX_SPAN_LABEL,
+                                             pattern=NO_CONTROL_CHARS)]
+
+
+class SpanCreate(BaseModel):
+    """A labelled time range of an episode: steps ``t_start..t_end``, both included, each with an action
+    (``0 ≤ t_start ≤ t_end < length``; the episode's length is checked when it is stored)."""
+
+    t_start: Count = Field(examples=[31])
+    t_end: Count = Field(examples=[38])
+    label: SpanLabel = Field(examples=["tip-lost"], description=f"1 to {MAX_SPAN_LABEL} characters (trimmed)")
+    note: Note | None = Field(None, examples=["the tip left the image behind the catheter"])
+
+    @field_validator("t_end")
+    @classmethod
+    def _end_after_start(cls, v: int, info: ValidationInfo) -> int:
+        start = info.data.get("t_start")
+        if start is not None and v < start:
+            raise ValueError(f"t_end ({v}) is before t_start ({start})")
+        return v
+
+
+class SpanPublic(Public):
+    id: int
+    episode_id: int
+    t_start: int
+    t_end: int
+    label: str
+    note: str | None
+    author: str = Field(description="the name of the API token that made it")
+    created_at: dt.datetime
+
+
 class EpisodePublic(Public):
     id: int
     session_id: int
@@ -169,6 +212,7 @@ class EpisodePublic(Public):
     truncated: bool
     flags: list[str] = []
     notes: str | None
+    spans: list[SpanPublic] = Field([], description="the reviewers' labelled time ranges, by t_start")
 
     @field_validator("flags", mode="before")
     @classmethod
@@ -237,6 +281,7 @@ class EpisodeFilter(BaseModel):
     date_to: IsoDate | None = None
     flag: FilterText | None = None
     unflagged: bool | None = Field(None, description="true: only episodes without any flag")
+    label: FilterText | None = Field(None, description="only episodes with a span of this label")
     min_length: Count | None = None
     max_length: Count | None = None
     session_id: RowId | None = None

@@ -16,6 +16,9 @@ from backend.schemas import EpisodeFilter, OperatorStats, OperatorStatsTable
 from backend.services import phantoms
 from casog.data.episode import Episode, episode_from_npz
 
+ANNOTATIONS = [selectinload(models.Episode.flags), selectinload(models.Episode.spans)]
+"""What every episode answer carries besides its columns: flags and spans, loaded in one query each."""
+
 
 def filtered(f: EpisodeFilter) -> Select:
     """``SELECT episodes`` restricted by the filter (every condition in SQL)."""
@@ -45,13 +48,15 @@ def filtered(f: EpisodeFilter) -> Select:
         q = q.where(exists().where(models.EpisodeFlag.episode_id == E.id, models.EpisodeFlag.flag == f.flag))
     if f.unflagged:
         q = q.where(~exists().where(models.EpisodeFlag.episode_id == E.id))
+    if f.label is not None:
+        q = q.where(exists().where(models.EpisodeSpan.episode_id == E.id, models.EpisodeSpan.label == f.label))
     return q
 
 
 def list_page(db: Session, f: EpisodeFilter, limit: int, offset: int) -> tuple[list[models.Episode], int]:
     q = filtered(f)
     total = db.scalar(select(func.count()).select_from(q.subquery())) or 0
-    rows = db.scalars(q.options(selectinload(models.Episode.flags)).order_by(models.Episode.id)
+    rows = db.scalars(q.options(*ANNOTATIONS).order_by(models.Episode.id)
                       .limit(limit).offset(offset))
     return list(rows), total
 
@@ -61,7 +66,7 @@ def ids(db: Session, f: EpisodeFilter) -> list[int]:
 
 
 def get(db: Session, episode_id: int) -> models.Episode:
-    row = db.get(models.Episode, episode_id, options=[selectinload(models.Episode.flags)])
+    row = db.get(models.Episode, episode_id, options=ANNOTATIONS)
     if row is None:
         raise NotFound(f"episode {episode_id} not found")
     return row

@@ -9,9 +9,14 @@
  *     onPick: (x) => {},       // optional: click / arrow keys on the chart pick the nearest x
  *     xDomain: [0, 100], yDomain: [-1, 1],   // optional fixed domains
  *     legend: true,            // a legend above the plot (default: when more than one series)
+ *     bands: [{ x0: 31, x1: 38, label: "tip-lost", color: "#7b4fa0", pending: false }],
+ *                              // optional shaded x ranges (both ends included: half a step beyond each)
+ *     onSelect: (x0, x1) => {}, // optional: dragging across the plot selects the x range (x0 <= x1);
+ *                              // a click without a drag still picks (onPick)
  *   });
  *   c.update({ series: [...] });   // re-render with changed options
  *   c.setMarker(13);               // move the marker only
+ *   c.setBands([...]);             // redraw the bands only
  *
  * Points with a null/NaN y leave a gap. `step: true` draws a staircase (for discrete actions).
  * The SVG is role="img" with an aria-label naming the series and their last values.
@@ -63,7 +68,7 @@ export function lineChart(container, options) {
   const wrap = document.createElement("div");
   wrap.className = "chart-wrap";
   container.append(wrap);
-  let svg = null, geom = null, markerLine = null;
+  let svg = null, geom = null, markerLine = null, bandLayer = null;
 
   function render() {
     const width = Math.max(wrap.clientWidth || container.clientWidth || 600, 240);
@@ -78,7 +83,7 @@ export function lineChart(container, options) {
     const iw = width - m.left - m.right, ih = height - m.top - m.bottom;
     const X = (v) => m.left + ((v - x0) / (x1 - x0 || 1)) * iw;
     const Y = (v) => m.top + (1 - (v - y0) / (y1 - y0 || 1)) * ih;
-    geom = { X, x0, x1, m, iw, xs: [...new Set(xs)].sort((a, b) => a - b) };
+    geom = { X, x0, x1, m, iw, ih, xs: [...new Set(xs)].sort((a, b) => a - b) };
 
     const last = series.map((sr) => {
       const p = [...sr.points].reverse().find((q) => finite(q[1]));
@@ -100,7 +105,8 @@ export function lineChart(container, options) {
     axis.append(s("path", { d: `M${m.left},${m.top}V${m.top + ih}H${m.left + iw}`, fill: "none" }));
     if (opts.xLabel) axis.append(s("text", { x: m.left + iw, y: height - 4, "text-anchor": "end" }, opts.xLabel));
     if (opts.yLabel) axis.append(s("text", { x: 4, y: m.top - 8 }, opts.yLabel));
-    root.append(grid, axis);
+    bandLayer = s("g", { class: "bands" });
+    root.append(grid, bandLayer, axis);
 
     if (!series.some((sr) => sr.points.some((p) => finite(p[1])))) {
       root.append(s("text", { class: "empty", x: m.left + iw / 2, y: m.top + ih / 2, "text-anchor": "middle" },
@@ -125,12 +131,47 @@ export function lineChart(container, options) {
     markerLine = s("line", { class: "marker", y1: m.top, y2: m.top + ih, visibility: "hidden" });
     root.append(markerLine);
 
+    const xAt = (ev) => {
+      const r = root.getBoundingClientRect();
+      const px = ((ev.clientX - r.left) / r.width) * width;
+      return x0 + ((px - m.left) / iw) * (x1 - x0);
+    };
+    let drag = null, dragged = false; // drag: {from, px, rect} while the button is down
+    if (opts.onSelect) {
+      root.addEventListener("pointerdown", (ev) => {
+        if (ev.button !== 0) return;
+        drag = { from: xAt(ev), px: ev.clientX, rect: null };
+        dragged = false;
+        root.setPointerCapture?.(ev.pointerId);
+      });
+      root.addEventListener("pointermove", (ev) => {
+        if (!drag) return;
+        if (!drag.rect && Math.abs(ev.clientX - drag.px) < 5) return; // a click that trembled
+        const a = nearestX(Math.min(drag.from, xAt(ev))), b = nearestX(Math.max(drag.from, xAt(ev)));
+        if (!drag.rect) { drag.rect = bandRect(a, b, { class: "band selecting" }); bandLayer.append(drag.rect); }
+        const [left, w] = bandSpan(a, b);
+        drag.rect.setAttribute("x", left); drag.rect.setAttribute("width", w);
+      });
+      const end = (ev, cancel) => {
+        if (!drag) return;
+        const d = drag;
+        drag = null;
+        if (!d.rect) return;
+        d.rect.remove();
+        dragged = true; // the click that follows this pointerup is the drag's, not a pick
+        setTimeout(() => { dragged = false; }); // (and there may be none: released outside)
+        if (cancel) return;
+        const to = xAt(ev);
+        opts.onSelect(nearestX(Math.min(d.from, to)), nearestX(Math.max(d.from, to)));
+      };
+      root.addEventListener("pointerup", (ev) => end(ev, false));
+      root.addEventListener("pointercancel", (ev) => end(ev, true));
+    }
+    if (opts.onPick || opts.onSelect) root.style.cursor = "crosshair";
     if (opts.onPick) {
-      root.style.cursor = "crosshair";
       root.addEventListener("click", (ev) => {
-        const r = root.getBoundingClientRect();
-        const px = ((ev.clientX - r.left) / r.width) * width;
-        opts.onPick(nearestX(x0 + ((px - m.left) / iw) * (x1 - x0)));
+        if (dragged) { dragged = false; return; }
+        opts.onPick(nearestX(xAt(ev)));
       });
     }
 
@@ -149,6 +190,36 @@ export function lineChart(container, options) {
     wrap.replaceChildren(...(legend ? [legend] : []), root);
     svg = root;
     setMarker(opts.marker);
+    setBands(opts.bands);
+  }
+
+  /** [left, width] in pixels of the steps x0..x1, half a step beyond each end, inside the plot. */
+  function bandSpan(a, b) {
+    const { X, m, iw } = geom;
+    const half = Math.abs(X(1) - X(0)) / 2;
+    const left = Math.max(m.left, Math.min(X(a), X(b)) - half);
+    const right = Math.min(m.left + iw, Math.max(X(a), X(b)) + half);
+    return [left, Math.max(right - left, 1)];
+  }
+
+  function bandRect(a, b, attrs = {}) {
+    const [left, w] = bandSpan(a, b);
+    return s("rect", { x: left, width: w, y: geom.m.top, height: geom.ih, ...attrs });
+  }
+
+  function setBands(bands) {
+    opts.bands = bands;
+    if (!bandLayer || !geom) return;
+    bandLayer.replaceChildren();
+    for (const b of bands || []) {
+      if (!finite(b.x0) || !finite(b.x1)) continue;
+      const r = bandRect(b.x0, b.x1, { class: b.pending ? "band pending" : "band", fill: b.color,
+        "data-label": b.label ?? null, "data-x0": b.x0, "data-x1": b.x1 });
+      if (b.label) r.append(s("title", {}, `${b.label}: ${b.x0}–${b.x1}`));
+      bandLayer.append(r);
+      const [left, w] = bandSpan(b.x0, b.x1);
+      if (b.label && !b.pending && w > 40) bandLayer.append(s("text", { class: "band-label", x: left + 3, y: geom.m.top + 10 }, b.label));
+    }
   }
 
   function nearestX(x) {
@@ -180,6 +251,7 @@ export function lineChart(container, options) {
     element: wrap,
     update(next) { opts = { ...opts, ...next }; render(); },
     setMarker,
+    setBands,
     destroy() { if (ro) ro.disconnect(); wrap.remove(); },
   };
 }

@@ -1,11 +1,12 @@
 // episode.html?id=N: frame scrubber, per-step charts (action, reward, torque, TD error), flags and notes,
-// and the link into the replay viewer.
+// spans (drag across a chart to select steps, label them; shaded on the charts), and the link into the
+// replay viewer.
 import {
   api, blobUrl, clear, clearError, el, fmtDate, fmtInt, fmtNum, param, renderNav, requireSignIn, setParams,
   showError, showNotice,
   pageReady,
 } from "./common.js";
-import { lineChart } from "./chart.js";
+import { lineChart, PALETTE } from "./chart.js";
 
 renderNav("episodes");
 await requireSignIn();
@@ -15,6 +16,7 @@ const $ = (sel) => document.querySelector(sel);
 const img = $("#frame"), range = $("#scrubber"), label = $("#step-label");
 const frames = new Map(); // "view:t" -> object URL (frames never change)
 let episode = null, t = 0, layer = "frame", maskUrl = null, charts = {}, playing = null, wanted = 0;
+let selection = null; // [t_start, t_end] chosen for a new span, shaded until it is saved or cleared
 
 if (!Number.isInteger(id) || id < 1) {
   showError("No episode chosen: open this page as episode.html?id=N (from the episode list).");
@@ -91,7 +93,7 @@ function renderCharts() {
   const pts = (key) => rows.map((s) => [s.t, s[key] ?? null]);
   const pick = (x) => seek(x);
   const xDomain = [0, Math.max(episode.length, 1)];
-  const common = { height: 118, onPick: pick, xDomain, marker: t };
+  const common = { height: 118, onPick: pick, onSelect: select, bands: spanBands(), xDomain, marker: t };
   charts.action = lineChart(box, { ...common, title: "Action a_t (0–4 forward, 5–9 backward; rotation within)",
     series: [{ name: "action", points: pts("action"), step: true }], yDomain: [-0.5, 9.5] });
   charts.reward = lineChart(box, { ...common, title: "Reward r_t", series: [{ name: "reward", points: pts("reward"), color: "#5b8c2a" }] });
@@ -102,6 +104,81 @@ function renderCharts() {
     emptyText: $("#td-model").value ? "no TD errors for this episode" : "choose a model with TD errors above",
     series: [{ name: "TD error", points: pts("td_error"), color: "#b3261e" }] });
   box.querySelectorAll(".chart-wrap").forEach((w, i) => { w.dataset.chart = Object.keys(charts)[i]; });
+}
+
+// ----------------------------------------------------------------------------- spans
+const spanForm = $("#span-form");
+const labelColor = (label) => { // the same label has the same colour on every chart and every visit
+  let h = 0;
+  for (const ch of label) h = (h * 31 + ch.codePointAt(0)) >>> 0;
+  return PALETTE[h % PALETTE.length];
+};
+const lastStep = () => Math.max(episode.length - 1, 0); // spans cover steps with an action: 0..length-1
+
+function spanBands() {
+  const bands = (episode?.spans ?? []).map((sp) => ({ x0: sp.t_start, x1: sp.t_end, label: sp.label,
+    color: labelColor(sp.label) }));
+  if (selection) bands.push({ x0: selection[0], x1: selection[1], label: "selected", pending: true });
+  return bands;
+}
+
+function renderBands() {
+  for (const c of Object.values(charts)) c.setBands(spanBands());
+}
+
+function select(a, b) {
+  const lo = Math.max(0, Math.min(a, b)), hi = Math.min(lastStep(), Math.max(a, b));
+  selection = [lo, Math.max(lo, hi)];
+  spanForm.elements.t_start.value = String(selection[0]);
+  spanForm.elements.t_end.value = String(selection[1]);
+  spanForm.dataset.selection = `${selection[0]}-${selection[1]}`;
+  renderBands();
+  spanForm.elements.label.focus();
+}
+
+function selectionFromFields() {
+  const a = Number(spanForm.elements.t_start.value), b = Number(spanForm.elements.t_end.value);
+  if (spanForm.elements.t_start.value === "" || spanForm.elements.t_end.value === "" ||
+      !Number.isInteger(a) || !Number.isInteger(b)) { selection = null; delete spanForm.dataset.selection; }
+  else { selection = [a, b]; spanForm.dataset.selection = `${a}-${b}`; }
+  renderBands();
+}
+
+function clearSelection() {
+  selection = null;
+  spanForm.elements.t_start.value = "";
+  spanForm.elements.t_end.value = "";
+  delete spanForm.dataset.selection;
+  renderBands();
+}
+
+function renderSpans() {
+  const list = $("#span-list");
+  const spans = episode.spans ?? [];
+  clear(list, spans.length ? spans.map((sp) => el("li", { class: "span-item", dataset: { spanId: sp.id, label: sp.label } },
+    el("i", { class: "swatch", style: { background: labelColor(sp.label) }, "aria-hidden": "true" }),
+    el("button", { type: "button", class: "link", title: `go to step ${sp.t_start}`, on: { click: () => seek(sp.t_start) } },
+      el("strong", {}, sp.label), ` ${sp.t_start}–${sp.t_end}`),
+    sp.note ? el("span", { class: "span-note" }, ` ${sp.note}`) : null,
+    el("span", { class: "muted small" }, ` · ${sp.author} · ${fmtDate(sp.created_at)}`),
+    el("button", { type: "button", class: "link danger", "aria-label": `Delete span ${sp.label} ${sp.t_start}–${sp.t_end}`,
+      on: { click: () => deleteSpan(sp) } }, "Delete"),
+  )) : el("li", { class: "muted" }, "no spans yet"));
+  const labels = new Set([...spans.map((sp) => sp.label), ...[...$("#known-labels").options].map((o) => o.value)]);
+  clear($("#known-labels"), [...labels].sort().map((l) => el("option", { value: l })));
+}
+
+async function deleteSpan(sp) {
+  clearError();
+  try {
+    await api(`/episodes/${id}/spans/${sp.id}`, { method: "DELETE" });
+    episode.spans = episode.spans.filter((x) => x.id !== sp.id);
+    renderSpans();
+    renderBands();
+    showNotice(`Span ${sp.label} ${sp.t_start}–${sp.t_end} deleted.`);
+  } catch (err) {
+    showError(err);
+  }
 }
 
 // ----------------------------------------------------------------------------- data
@@ -135,6 +212,7 @@ async function loadEpisode() {
   episode = await api(`/episodes/${id}`, { query: { td_model_id: td || null } });
   renderInfo();
   renderCharts();
+  renderSpans();
 }
 
 async function loadTdModels() {
@@ -196,6 +274,39 @@ $("#annotate").addEventListener("submit", async (ev) => {
     episode.flags = out.flags; episode.notes = out.notes;
     renderAnnotations();
     showNotice("Flags and notes saved.");
+  } catch (err) {
+    showError(err);
+  } finally {
+    btn.disabled = false;
+  }
+});
+
+spanForm.elements.t_start.addEventListener("input", selectionFromFields);
+spanForm.elements.t_end.addEventListener("input", selectionFromFields);
+$("#span-from-t").addEventListener("click", () => {
+  const end = spanForm.elements.t_end.value === "" ? Math.min(t, lastStep()) : Number(spanForm.elements.t_end.value);
+  select(Math.min(t, lastStep()), Math.max(end, Math.min(t, lastStep())));
+});
+$("#span-to-t").addEventListener("click", () => {
+  const start = spanForm.elements.t_start.value === "" ? Math.min(t, lastStep()) : Number(spanForm.elements.t_start.value);
+  select(Math.min(start, t), Math.min(t, lastStep()));
+});
+$("#span-clear").addEventListener("click", clearSelection);
+spanForm.addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  clearError();
+  const f = spanForm.elements;
+  const btn = $("#span-add");
+  btn.disabled = true;
+  try {
+    const sp = await api(`/episodes/${id}/spans`, { method: "POST", json: {
+      t_start: Number(f.t_start.value), t_end: Number(f.t_end.value), label: f.label.value,
+      note: f.note.value.trim() ? f.note.value : null } });
+    episode.spans = [...episode.spans, sp].sort((a, b) => a.t_start - b.t_start || a.id - b.id);
+    f.label.value = ""; f.note.value = "";
+    clearSelection();
+    renderSpans();
+    showNotice(`Span ${sp.label} ${sp.t_start}–${sp.t_end} added.`);
   } catch (err) {
     showError(err);
   } finally {

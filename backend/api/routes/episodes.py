@@ -1,4 +1,4 @@
-"""Reviewing episodes: filter and page, per-step data, frames, raw arrays, flags and notes."""
+"""Reviewing episodes: filter and page, per-step data, frames, raw arrays, flags and notes, spans."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, Query, Response
 
 from backend import models
-from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
+from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep, TokenDep
 from backend.api.params import (
     IdPath,
     Limit,
@@ -26,10 +26,12 @@ from backend.schemas import (
     EpisodePublic,
     IsoDate,
     Page,
+    SpanCreate,
+    SpanPublic,
     StepPublic,
     TDModelPublic,
 )
-from backend.services import episodes
+from backend.services import episodes, spans
 from casog.sim.actions import ACTION_NAMES
 
 router = APIRouter(prefix="/episodes", tags=["episodes"])
@@ -41,10 +43,12 @@ def episode_filter(operator: TextQuery = None, phantom: TextQuery = None, outcom
                    max_length: OptionalCountQuery = None, session_id: OptionalIdQuery = None,
                    kind: Annotated[Literal["demonstration", "autonomous", "all"], Query(
                        description="demonstration | autonomous | all")] = "demonstration",
+                   label: TextQuery = None,
                    ) -> EpisodeFilter:
     return EpisodeFilter(operator=operator, phantom=phantom, outcome=outcome, success=success, date_from=date_from,
                          date_to=date_to, flag=flag, unflagged=unflagged, min_length=min_length,
-                         max_length=max_length, session_id=session_id, kind=None if kind == "all" else kind)
+                         max_length=max_length, session_id=session_id, kind=None if kind == "all" else kind,
+                         label=label)
 
 
 FilterDep = Annotated[EpisodeFilter, Depends(episode_filter)]
@@ -83,6 +87,26 @@ def episode_td_models(db: SessionDep, episode_id: IdPath) -> list[TDModelPublic]
 def annotate_episode(db: SessionDep, episode_id: IdPath, body: EpisodeAnnotate) -> EpisodePublic:
     """Set an episode's flags and/or notes."""
     return public(episodes.annotate(db, episode_id, body.flags, body.notes))
+
+
+@router.post("/{episode_id}/spans", dependencies=[UPLOAD], response_model=SpanPublic, status_code=201,
+             responses=responses(404))
+def create_span(db: SessionDep, token: TokenDep, episode_id: IdPath, body: SpanCreate) -> SpanPublic:
+    """Label the steps ``t_start..t_end`` of an episode (the token's name is recorded as the author)."""
+    return SpanPublic.model_validate(spans.create(db, episode_id, body, spans.author_of(token)))
+
+
+@router.get("/{episode_id}/spans", dependencies=[READ], response_model=list[SpanPublic], responses=responses(404))
+def list_spans(db: SessionDep, episode_id: IdPath) -> list[SpanPublic]:
+    """An episode's spans, by ``t_start``."""
+    return [SpanPublic.model_validate(s) for s in spans.list_for(db, episode_id)]
+
+
+@router.delete("/{episode_id}/spans/{span_id}", dependencies=[UPLOAD], status_code=204, responses=responses(404))
+def delete_span(db: SessionDep, episode_id: IdPath, span_id: IdPath) -> Response:
+    """Delete one span of an episode."""
+    spans.delete(db, episode_id, span_id)
+    return Response(status_code=204)
 
 
 @router.get("/{episode_id}/frames/{t}.png", dependencies=[READ], response_class=Response,
