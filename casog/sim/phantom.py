@@ -10,11 +10,14 @@ algorithm"). Three ways to get one:
   path, dead-end side branches and branches with open outlets at the model's edge.
 - :meth:`Phantom.generate` — random trees of the same kind.
 - :meth:`Phantom.from_mask` — a lab's own binary vessel-mask image, by skeletonization.
+
+This module holds the data class and its constructors; the pixel graph, Dijkstra and the centerline
+tree are in ``casog.sim.centerline``, the ``.json`` + ``.png`` files in ``casog.sim.phantom_io`` and the
+random layouts in ``casog.sim.phantom_random``.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -23,16 +26,21 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
+
+from casog.sim.centerline import (
+    Tree,
+    pixel_dijkstra,
+    pixel_graph,
+    pixel_shortest_path,
+    prune_spurs,
+    rasterize,
+)
+from casog.sim.errors import PhantomError  # what every constructor raises, imported from here
+from casog.sim.phantom_io import read_files, read_mask, write_files
+from casog.sim.phantom_random import random_tree
 
 IMAGE_SIZE = 140  # px; the model is 15 x 15 cm, about 1.07 mm/px
 MM_PER_PX = 150.0 / IMAGE_SIZE
-HEADING_LOOKBACK = 4  # nodes behind the tip that define the shaft's local direction
-
-
-class PhantomError(ValueError):
-    """A phantom that cannot be built: outset/target outside a vessel, not connected, ..."""
 
 
 @dataclass
@@ -134,7 +142,7 @@ class Phantom:
         on the way to the target (the last one a triple), dead ends and open outlets."""
         rng = np.random.default_rng(seed)
         for _attempt in range(200):
-            ph = _random_tree(rng, f"generated-{seed}")
+            ph = random_tree(cls, rng, f"generated-{seed}", IMAGE_SIZE)
             if ph is not None and min_path <= ph.correct_path_length <= max_path:
                 return ph
         raise PhantomError(f"could not generate a phantom for seed {seed}")
@@ -154,13 +162,11 @@ class Phantom:
         outset. Raises :class:`PhantomError` when the outset or target is not inside a vessel, or they are
         not connected through the vessels.
         """
-        import cv2
         from skimage.morphology import skeletonize
 
-        img = cv2.imread(str(png_path), cv2.IMREAD_GRAYSCALE)
-        if img is None:
+        mask = read_mask(png_path)
+        if mask is None:
             raise PhantomError(f"{png_path}: not a readable image")
-        mask = img > 127
         h, w = mask.shape
         for label, (x, y) in (("outset", outset), ("target", target)):
             xi, yi = round(x), round(y)
@@ -170,8 +176,8 @@ class Phantom:
         if lab[round(outset[1]), round(outset[0])] != lab[round(target[1]), round(target[0])]:
             raise PhantomError(f"outset {outset} and target {target} are not connected by vessels")
         comp = lab == lab[round(outset[1]), round(outset[0])]
-        skel = _prune_spurs(skeletonize(comp), 4)
-        graph, _, xs, ys = _pixel_graph(skel)  # skeleton pixels as nodes, 8-neighbours as edges
+        skel = prune_spurs(skeletonize(comp), 4)
+        graph, _, xs, ys = pixel_graph(skel)  # skeleton pixels as nodes, 8-neighbours as edges
         nodes = np.stack([xs, ys], axis=1).astype(np.float32)
         coo = graph.tocoo()
         edges = np.stack([coo.row, coo.col], axis=1)
@@ -230,36 +236,11 @@ class Phantom:
 
     def save(self, folder: str | os.PathLike) -> Path:
         """Write ``<folder>/<id>.json`` (graph) and ``<folder>/<id>.png`` (vessel mask), atomically."""
-        import cv2
-
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        js, png = folder / f"{self.id}.json", folder / f"{self.id}.png"
-        tmp_png = folder / f".{self.id}.png.tmp.png"
-        cv2.imwrite(str(tmp_png), self.vessel_mask.astype(np.uint8) * 255)
-        os.replace(tmp_png, png)
-        tmp = folder / f".{self.id}.json.tmp"
-        tmp.write_text(json.dumps(self.to_json()))
-        os.replace(tmp, js)
-        return js
+        return write_files(folder, self.id, self.to_json(), self.vessel_mask)
 
     @classmethod
     def load(cls, json_path: str | os.PathLike) -> Phantom:
-        import cv2
-
-        json_path = Path(json_path)
-        try:
-            d = json.loads(json_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise PhantomError(f"{json_path}: unreadable phantom ({e})") from None
-        png = json_path.with_suffix(".png")
-        mask = None
-        if png.exists():
-            img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise PhantomError(f"{png}: unreadable vessel mask")
-            mask = img > 127
-        return cls.from_json(d, mask)
+        return cls.from_json(*read_files(json_path))
 
     # ------------------------------------------------------------------ derived geometry
     @property
@@ -306,260 +287,3 @@ def _fresh(nodes: list, radius: list, q: tuple[float, float], r: float) -> int:
 
 def _nearest_node(nodes: np.ndarray, p: tuple[float, float]) -> int:
     return int(np.argmin(((nodes - np.asarray(p, dtype=np.float32)) ** 2).sum(1)))
-
-
-def rasterize(nodes: np.ndarray, radius: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Vessel mask: pixels whose centre lies within the local radius of a centerline node."""
-    h, w = shape
-    mask = np.zeros(shape, dtype=bool)
-    for (x, y), r in zip(nodes, radius, strict=True):
-        x0, x1 = max(0, int(x - r - 1)), min(w, int(x + r + 2))
-        y0, y1 = max(0, int(y - r - 1)), min(h, int(y + r + 2))
-        if x0 >= x1 or y0 >= y1:
-            continue
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        mask[y0:y1, x0:x1] |= (xx - x) ** 2 + (yy - y) ** 2 <= r * r
-    return mask
-
-
-def _pixel_graph(mask: np.ndarray):
-    h, w = mask.shape
-    ys, xs = np.nonzero(mask)
-    idx = -np.ones(mask.shape, dtype=np.int64)
-    idx[ys, xs] = np.arange(len(xs))
-    rows, cols, wts = [], [], []
-    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
-        y2, x2 = ys + dy, xs + dx
-        ok = (y2 >= 0) & (y2 < h) & (x2 >= 0) & (x2 < w)
-        j = np.full(len(xs), -1)
-        j[ok] = idx[y2[ok], x2[ok]]
-        sel = j >= 0
-        rows.append(np.arange(len(xs))[sel])
-        cols.append(j[sel])
-        wts.append(np.full(sel.sum(), math.hypot(dy, dx)))
-    r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
-    g = coo_matrix((wt, (r, c)), shape=(len(xs), len(xs))).tocsr()
-    return g, idx, xs, ys
-
-
-def _pixel_index(mask: np.ndarray, idx: np.ndarray, p: tuple[float, float]) -> int:
-    ys, xs = np.nonzero(mask)
-    k = int(np.argmin((xs - p[0]) ** 2 + (ys - p[1]) ** 2))
-    return int(idx[ys[k], xs[k]])
-
-
-def pixel_dijkstra(mask: np.ndarray, source: tuple[float, float]) -> np.ndarray:
-    g, idx, xs, ys = _pixel_graph(mask)
-    d = dijkstra(g, directed=False, indices=_pixel_index(mask, idx, source))
-    out = np.full(mask.shape, np.inf, dtype=np.float32)
-    out[ys, xs] = d
-    return out
-
-
-def pixel_shortest_path(mask: np.ndarray, a: tuple[float, float], b: tuple[float, float]) -> np.ndarray:
-    g, idx, xs, ys = _pixel_graph(mask)
-    ia, ib = _pixel_index(mask, idx, a), _pixel_index(mask, idx, b)
-    _, pred = dijkstra(g, directed=False, indices=ia, return_predecessors=True)
-    path = [ib]
-    while path[-1] != ia:
-        p = pred[path[-1]]
-        if p < 0:
-            raise PhantomError("target not reachable from the outset through vessel pixels")
-        path.append(int(p))
-    path.reverse()
-    return np.stack([xs[path], ys[path]], axis=1)
-
-
-def _skeleton_neighbours(skel: np.ndarray, y: int, x: int) -> list[tuple[int, int]]:
-    """The 8-connected skeleton pixels around (y, x)."""
-    h, w = skel.shape
-    return [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-            if (dy or dx) and 0 <= y + dy < h and 0 <= x + dx < w and skel[y + dy, x + dx]]
-
-
-def _prune_spurs(skel: np.ndarray, min_len: int) -> np.ndarray:
-    """Remove skeleton end branches shorter than ``min_len`` px (skeletonization noise)."""
-    skel = skel.copy()
-    k = np.ones((3, 3), dtype=int)
-    for _ in range(2):
-        nb = ndimage.convolve(skel.astype(int), k, mode="constant") - 1
-        ends = np.argwhere(skel & (nb == 1))
-        for y, x in ends:
-            branch = [(y, x)]
-            cy, cx = y, x
-            while len(branch) <= min_len:
-                nbrs = [p for p in _skeleton_neighbours(skel, cy, cx) if p not in branch]
-                if len(nbrs) != 1:
-                    break
-                cy, cx = nbrs[0]
-                branch.append((cy, cx))
-            n_nb = len(_skeleton_neighbours(skel, cy, cx))
-            if len(branch) <= min_len and n_nb >= 3:  # a short spur off a junction
-                for by, bx in branch[:-1]:
-                    skel[by, bx] = False
-    return skel
-
-
-@dataclass
-class Tree:
-    """The centerline graph as a tree rooted at the outset (shortest-path tree; loops are cut)."""
-
-    parent: np.ndarray  # (N,) int64, -1 at the root and at unreachable nodes
-    children: list[list[int]]
-    depth: np.ndarray  # (N,) float64 arc length from the outset (px)
-    heading: np.ndarray  # (N,) float64 shaft direction angle at each node (rad, image coordinates)
-    cum_turn: np.ndarray  # (N,) float64 total absolute turning of the path from the outset (rad)
-    on_path: np.ndarray  # (N,) bool: node on the correct path (outset -> target)
-    correct_path: np.ndarray  # (K,) node indices from outset to target
-    outlet: np.ndarray  # (N,) bool: leaf at the model's edge (an open outlet)
-    child_angle: dict[int, np.ndarray]  # branching node -> angle of each child relative to heading
-    pixel: np.ndarray  # (N,) int64 flat pixel index (y * W + x) of each node
-
-    @classmethod
-    def build(cls, ph: Phantom) -> Tree:
-        n = len(ph.nodes)
-        e = ph.edges
-        lengths = np.linalg.norm(ph.nodes[e[:, 0]] - ph.nodes[e[:, 1]], axis=1).astype(np.float64)
-        g = coo_matrix((np.maximum(lengths, 1e-6), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-        ncomp, labels = connected_components(g, directed=False)
-        if labels[ph.outset_node] != labels[ph.target_node]:
-            raise PhantomError("outset and target are not connected in the centerline graph")
-        depth, pred = dijkstra(g, directed=False, indices=ph.outset_node, return_predecessors=True)
-        parent = np.where(pred < 0, -1, pred).astype(np.int64)
-        parent[ph.outset_node] = -1
-        children: list[list[int]] = [[] for _ in range(n)]
-        order = np.argsort(depth)
-        for v in order:
-            if parent[v] >= 0:
-                children[parent[v]].append(int(v))
-        # shaft heading: direction from the ancestor HEADING_LOOKBACK nodes up to the node
-        heading = np.zeros(n)
-        cum_turn = np.zeros(n)
-        for v in order:
-            if not np.isfinite(depth[v]):
-                continue
-            a = v
-            for _ in range(HEADING_LOOKBACK):
-                if parent[a] < 0:
-                    break
-                a = parent[a]
-            if a == v:  # the root: point along its first child
-                c = children[v][0] if children[v] else v
-                d = ph.nodes[c] - ph.nodes[v]
-            else:
-                d = ph.nodes[v] - ph.nodes[a]
-            heading[v] = math.atan2(float(d[1]), float(d[0]))
-            if parent[v] >= 0:
-                cum_turn[v] = cum_turn[parent[v]] + abs(_wrap(heading[v] - heading[parent[v]]))
-        path = [ph.target_node]
-        while path[-1] != ph.outset_node:
-            path.append(int(parent[path[-1]]))
-        path.reverse()
-        on_path = np.zeros(n, dtype=bool)
-        on_path[path] = True
-        h, w = ph.shape
-        x, y = ph.nodes[:, 0], ph.nodes[:, 1]
-        edge = (x < 2.0) | (x > w - 3.0) | (y < 2.0) | (y > h - 3.0)
-        outlet = np.array([not children[v] and edge[v] and v != ph.outset_node for v in range(n)])
-        child_angle = {}
-        for v in range(n):
-            if len(children[v]) >= 2:
-                angles = []
-                for c in children[v]:
-                    end = c
-                    for _ in range(2 * HEADING_LOOKBACK):  # look a few px down each child
-                        if not children[end]:
-                            break
-                        end = children[end][0]
-                    d = ph.nodes[end] - ph.nodes[v]
-                    angles.append(_wrap(math.atan2(float(d[1]), float(d[0])) - heading[v]))
-                child_angle[v] = np.asarray(angles)
-        xi = np.clip(np.round(x).astype(np.int64), 0, w - 1)
-        yi = np.clip(np.round(y).astype(np.int64), 0, h - 1)
-        return cls(
-            parent,
-            children,
-            depth,
-            heading,
-            cum_turn,
-            on_path,
-            np.asarray(path),
-            outlet,
-            child_angle,
-            yi * w + xi,
-        )
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
-def _random_tree(rng: np.random.Generator, pid: str) -> Phantom | None:
-    """One attempt at a random tree; ``None`` when vessels collide or the layout is degenerate."""
-    size = IMAGE_SIZE
-    x0 = float(rng.uniform(40, 100))
-    main_r, side_r, small_r = 2.4, 2.0, 1.6
-    heading = -math.pi / 2 + rng.uniform(-0.2, 0.2)
-    p = (x0, size - 0.5)
-    polylines: list[tuple[list[tuple[float, float]], float]] = []
-    n_bif = int(rng.integers(3, 6))
-    seg_len = rng.uniform(18, 30, size=n_bif + 1)
-    seg_len[-1] = rng.uniform(16, 26)
-    radius = main_r
-    for k in range(n_bif + 1):
-        turn = rng.uniform(-0.5, 0.5)
-        mid_h = heading + turn / 2
-        mid = (p[0] + math.cos(mid_h) * seg_len[k] / 2, p[1] + math.sin(mid_h) * seg_len[k] / 2)
-        heading = heading + turn
-        q = (mid[0] + math.cos(heading) * seg_len[k] / 2, mid[1] + math.sin(heading) * seg_len[k] / 2)
-        if not (8 <= q[0] <= size - 8 and 8 <= q[1] <= size - 8):
-            return None
-        polylines.append(([p, mid, q], radius))
-        if k == n_bif:
-            target = q
-            break
-        triple = k == n_bif - 1
-        sides = (-1, 1) if triple else (int(rng.choice([-1, 1])),)
-        for s in sides:
-            ang = heading + s * rng.uniform(0.6, 1.0)
-            to_edge = rng.random() < 0.5
-            pts = [q]
-            h2, cur = ang, q
-            length = rng.uniform(15, 30) if not to_edge else 400
-            walked = 0.0
-            while walked < length:
-                h2 += rng.uniform(-0.15, 0.15)
-                nxt = (cur[0] + 6 * math.cos(h2), cur[1] + 6 * math.sin(h2))
-                walked += 6
-                if not (-0.5 <= nxt[0] <= size - 0.5 and -0.5 <= nxt[1] <= size - 0.5):
-                    nxt = (min(max(nxt[0], -0.5), size - 0.5), min(max(nxt[1], -0.5), size - 0.5))
-                    pts.append(nxt)
-                    break
-                pts.append(nxt)
-                cur = nxt
-            polylines.append((pts, small_r if triple else side_r))
-        if triple:  # the correct continuation of a triple bifurcation turns too
-            heading += float(rng.choice([-1, 1])) * rng.uniform(0.0, 0.3)
-        radius = side_r if k >= 1 else main_r
-        if k == n_bif - 1:
-            radius = small_r
-        p = q
-    ph = Phantom.from_polylines(pid, polylines, outset=(x0, size - 0.5), target=target)
-    # reject layouts where distinct vessels touch: each vessel pixel must be near one polyline only
-    count = np.zeros(ph.shape, dtype=np.int32)
-    for pts, r in polylines:
-        part = Phantom.from_polylines("tmp", [(pts, r + 1.5)], pts[0], pts[-1])
-        count += part.vessel_mask
-    junction_px = np.zeros(ph.shape, dtype=bool)
-    yy, xx = np.mgrid[: ph.shape[0], : ph.shape[1]]
-    for pts, _ in polylines:
-        junction_px |= (xx - pts[0][0]) ** 2 + (yy - pts[0][1]) ** 2 <= 12**2
-    if (count[~junction_px] > 1).any():
-        return None
-    try:
-        ph.tree  # noqa: B018 - builds and validates the tree
-    except PhantomError:
-        return None
-    if len(ph.bifurcations_on_path()) < 3:
-        return None
-    return ph

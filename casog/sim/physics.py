@@ -32,7 +32,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from casog.sim.actions import ACTIONS
-from casog.sim.phantom import Phantom, Tree
+from casog.sim.centerline import Tree
+from casog.sim.phantom import Phantom
 
 
 @dataclass(frozen=True)
