@@ -106,8 +106,9 @@ def test_simulated_robot_is_a_driver_and_is_seeded() -> None:
 
 
 def test_rewards_from_the_tip_track_are_the_simulators() -> None:
-    """The service's reward replay (one rule: ``casog.sim.physics.reward``) against the env's rewards."""
-    from backend.services.policy_sessions import track_rewards
+    """The reward replay of a tip track that the service scores deliveries with (one rule:
+    ``casog.sim.physics.reward``) against the env's rewards, through the bridge's simulated robot."""
+    from casog.sim.physics import track_rewards
 
     for seed in range(8):
         robot = SimulatedRobot(seed=seed)

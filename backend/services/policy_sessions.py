@@ -28,7 +28,7 @@ from backend.services import uploads
 from casog.data.episode import Episode
 from casog.sim.actions import ACTION_NAMES, START_ACTION
 from casog.sim.phantom import Phantom
-from casog.sim.physics import Events, SimParams, reward, tip_distance
+from casog.sim.physics import track_rewards
 
 log = logging.getLogger("casog.policy")
 
@@ -445,8 +445,8 @@ def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noq
     The episode holds the observations o_0..o_{T-1} that were sent and the actions a_0..a_{T-2}: the
     answer to the last observation is not part of it (a bridge that posts the final state after its
     last executed action makes the episode complete). Rewards and ``on_path`` are recomputed with the
-    simulator's reward rule when every step carried a tip position (:func:`track_rewards`); otherwise
-    they are unknown and stored as 0 / false.
+    simulator's reward rule when every step carried a tip position
+    (:func:`casog.sim.physics.track_rewards`); otherwise they are unknown and stored as 0 / false.
     """
     if recorder is not None:  # every step served is in the database before the episode is built
         recorder.seal(session_id)
@@ -512,37 +512,3 @@ def _episode(rows: list[models.PolicyStep], sess: models.PolicySession, outcome:
     return Episode(wire=wire, actions=np.array([r.action for r in rows[:-1]], dtype=np.int64),
                    rewards=rewards, tip=tip, torque=torque, on_path=on_path,
                    terminated=outcome in ("success", "torque", "exit"), truncated=outcome == "truncated", meta=meta)
-
-
-def track_rewards(phantom: Phantom, tip: np.ndarray, torque: np.ndarray, outcome: str,
-                  params: SimParams | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """r_0..r_{T-2} and on_path_0..on_path_{T-1} of a delivery from its tip track (T, 2) and torque (T,).
-
-    The simulator's own rule (``casog.sim.physics.reward``) applied to the events the track shows: each
-    tip is put on the nearest centerline node; the progress telescopes from the last on-path distance;
-    −20/+20 for leaving/rejoining the correct path; −50 on the last transition of an ``exit`` delivery;
-    −100 where the torque after an action is over ``params.torque_limit``. For the simulator (which
-    reports its tip node's position) this gives its rewards exactly (``tests/test_bridge.py``).
-    """
-    params = params or SimParams()
-    tree = phantom.tree
-    d2 = ((tip[:, None, :].astype(np.float64) - phantom.nodes[None, :, :]) ** 2).sum(axis=2)  # (T, N)
-    nodes = d2.argmin(axis=1)
-    on_path = tree.on_path[nodes].astype(bool)
-    first = int(nodes[0])
-    while not tree.on_path[first] and tree.parent[first] >= 0:  # measured from where the tip left the path
-        first = int(tree.parent[first])
-    last = tip_distance(phantom, first)
-    rewards = np.zeros(len(nodes) - 1, dtype=np.float32)
-    for t in range(len(nodes) - 1):
-        dist = tip_distance(phantom, int(nodes[t + 1]))
-        progress = 0.0
-        if on_path[t + 1]:
-            progress, last = last - dist, dist
-        ev = Events(moved=0, blocked=False, left_path=bool(on_path[t] and not on_path[t + 1]),
-                    returned=bool(on_path[t + 1] and not on_path[t]),
-                    exited=outcome == "exit" and t == len(nodes) - 2, torque=float(torque[t + 1]),
-                    over_torque=bool(torque[t + 1] > params.torque_limit), success=False, distance=dist,
-                    progress=progress)
-        rewards[t] = sum(reward(params, ev).values())
-    return rewards, on_path

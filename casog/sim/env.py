@@ -16,9 +16,9 @@ from casog.sim.physics import (
     Events,
     SimParams,
     WireState,
+    last_on_path_distance,
     reset_state,
     reward,
-    tip_distance,
     tip_pixels,
     transition,
 )
@@ -104,12 +104,7 @@ class GuidewireDeliveryEnv(gym.Env):
         s.tip, s.tip_roll = int(tip_node), float(tip_roll)
         s.motor_roll = float(tip_roll if motor_roll is None else motor_roll)
         s.pressure, s.carry = 0.0, 0.0
-        on = self.tree.on_path[s.tip]
-        # the reward telescopes from the last on-path distance; off the path that is where the tip left it
-        node = s.tip
-        while not self.tree.on_path[node]:
-            node = int(self.tree.parent[node])
-        s.last_on_path_distance = tip_distance(self.phantom, s.tip if on else node)
+        s.last_on_path_distance = last_on_path_distance(self.phantom, s.tip)
         self._redraw()
         return self._obs()
 

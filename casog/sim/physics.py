@@ -2,7 +2,8 @@
 
 One implementation of each rule: the gymnasium env (``env.py``) is a thin wrapper around
 :func:`reset_state`, :func:`transition` and :func:`reward`, and everything else (synthetic
-volunteers, evaluation, tests) goes through the env.
+volunteers, evaluation, tests) goes through the env. :func:`track_rewards` applies the same reward
+rule to a delivery seen only as a tip track (the service's policy endpoint).
 
 Model (``docs/simulator.md`` says why each choice was made):
 
@@ -147,6 +148,25 @@ def tip_distance(phantom: Phantom, node: int) -> float:
     return float(phantom.distance_map.flat[px])
 
 
+def last_on_path_distance(phantom: Phantom, node: int) -> float:
+    """The distance the progress term telescopes from with the tip at ``node``: the tip's own distance
+    when ``node`` is on the correct path; off it, that of the node where the tip left the path (its
+    nearest on-path ancestor)."""
+    tree = phantom.tree
+    while not tree.on_path[node] and tree.parent[node] >= 0:
+        node = int(tree.parent[node])
+    return tip_distance(phantom, node)
+
+
+def telescoped_progress(last: float, distance: float, on_path: bool) -> tuple[float, float]:
+    """(progress, the new last on-path distance) with the tip ``distance`` from the target and ``last`` the
+    last on-path distance: on the correct path the decrease ``last − distance``, and ``distance`` becomes
+    the last; off it 0, ``last`` kept."""
+    if on_path:
+        return last - distance, distance
+    return 0.0, last
+
+
 def reset_state(phantom: Phantom, params: SimParams, rng: np.random.Generator) -> WireState:
     """Tip 10–15 px from the outset along the correct path, roll uniformly random."""
     tree = phantom.tree
@@ -225,10 +245,7 @@ def transition(
     torque = friction(params, tree, s.tip) + s.pressure
     on_path = bool(tree.on_path[s.tip])
     dist = tip_distance(phantom, s.tip)
-    progress = 0.0
-    if on_path:
-        progress = s.last_on_path_distance - dist
-        s.last_on_path_distance = dist
+    progress, s.last_on_path_distance = telescoped_progress(s.last_on_path_distance, dist, on_path)
     tx, ty = phantom.nodes[s.tip]
     gx, gy = phantom.nodes[phantom.target_node]
     success = on_path and math.hypot(tx - gx, ty - gy) <= params.success_radius_px
@@ -259,6 +276,37 @@ def reward(params: SimParams, ev: Events) -> dict[str, float]:
         "exit": -params.exit_penalty * float(ev.exited),
         "torque": -params.torque_penalty * float(ev.over_torque),
     }
+
+
+def track_rewards(phantom: Phantom, tip: np.ndarray, torque: np.ndarray, outcome: str,
+                  params: SimParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """r_0..r_{T-2} and on_path_0..on_path_{T-1} of a delivery from its tip track (T, 2) and torque (T,).
+
+    The reward rule (:func:`reward`) applied to the events the track shows, for deliveries seen only
+    from outside (a robot's, through the policy endpoint): each tip is put on the nearest centerline
+    node; the progress telescopes from the last on-path distance, as in :func:`transition`; −20/+20
+    for leaving/rejoining the correct path; −50 on the last transition of an ``exit`` delivery; −100
+    where the torque after an action is over ``params.torque_limit``. For the simulator (whose
+    reported tip is its tip node's position) this gives the env's rewards exactly
+    (``tests/test_rewards.py``, ``tests/test_bridge.py``).
+    """
+    params = params or SimParams()
+    tree = phantom.tree
+    d2 = ((tip[:, None, :].astype(np.float64) - phantom.nodes[None, :, :]) ** 2).sum(axis=2)  # (T, N)
+    nodes = d2.argmin(axis=1)
+    on_path = tree.on_path[nodes].astype(bool)
+    last = last_on_path_distance(phantom, int(nodes[0]))
+    rewards = np.zeros(len(nodes) - 1, dtype=np.float32)
+    for t in range(len(nodes) - 1):
+        dist = tip_distance(phantom, int(nodes[t + 1]))
+        progress, last = telescoped_progress(last, dist, bool(on_path[t + 1]))
+        ev = Events(moved=0, blocked=False, left_path=bool(on_path[t] and not on_path[t + 1]),
+                    returned=bool(on_path[t + 1] and not on_path[t]),
+                    exited=outcome == "exit" and t == len(nodes) - 2, torque=float(torque[t + 1]),
+                    over_torque=bool(torque[t + 1] > params.torque_limit), success=False, distance=dist,
+                    progress=progress)
+        rewards[t] = sum(reward(params, ev).values())
+    return rewards, on_path
 
 
 def tip_pixels(phantom: Phantom, params: SimParams, state: WireState) -> list[int]:
