@@ -111,14 +111,20 @@ def startup(rt: Runtime) -> None:
         rt.policy.sync(db, force=True)
 
 
-def create_app(settings: Settings | None = None, runtime: Runtime | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, runtime: Runtime | None = None, *,
+               started_up: bool = False) -> FastAPI:
+    """The app; its lifespan runs ``startup`` on the runtime unless ``started_up`` says that ``runtime``
+    has been through it already (``casog serve``: ``backend.bootstrap.prepare``)."""
     settings = settings or (runtime.settings if runtime else get_settings())
+    if started_up and runtime is None:
+        raise ValueError("started_up=True needs the runtime that was started up")
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         rt = runtime or Runtime(settings)
         app.state.runtime = rt
-        startup(rt)
+        if not started_up:
+            startup(rt)
         if not settings.require_auth:
             log.warning("AUTHENTICATION IS OFF (CASOG_REQUIRE_AUTH=false): anyone on this machine can use the API "
                         "and steer the robot; allowed only because the service binds %s (loopback)", settings.host)

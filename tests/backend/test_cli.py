@@ -14,6 +14,7 @@ import uuid
 from pathlib import Path
 
 import httpx
+import pytest
 
 from tests.backend.conftest import FAKE_POLICY_LOADER, FAKE_TRAINER
 from tests.backend.fakes import make_episode
@@ -135,18 +136,67 @@ def test_killed_worker_job_is_requeued_and_resumed(db_url: str, tmp_path: Path, 
         rt.close()
 
 
+def test_serve_starts_up_once_then_seeds_then_serves(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`casog serve --seed-demo` migrates, registers the default phantom, recovers journals and syncs the
+    policy exactly once (the app's lifespan does not repeat what bootstrap ran), seeds after the migration
+    and prints a sign-in token that the served app accepts."""
+    import re
+
+    import uvicorn
+    from fastapi.testclient import TestClient
+    from typer.testing import CliRunner
+
+    from backend import bootstrap, migrate
+    from backend.policy import PolicyServer
+    from backend.runtime import Runtime
+    from backend.services import phantoms
+    from casog.cli import app
+
+    events: list[str] = []
+
+    def counted(name: str, fn):  # noqa: ANN001, ANN202
+        def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            events.append(name)
+            return fn(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(migrate, "upgrade", counted("migrate", migrate.upgrade))
+    monkeypatch.setattr(phantoms, "register", counted("phantom", phantoms.register))
+    monkeypatch.setattr(Runtime, "recover", counted("recover", Runtime.recover))
+    monkeypatch.setattr(PolicyServer, "sync", counted("sync", PolicyServer.sync))
+    monkeypatch.setattr(bootstrap, "seed_demo", lambda rt: events.append("seed"))  # the real one: test below
+    answers = {}
+
+    def fake_run(asgi, host: str, port: int, log_level: str) -> None:  # noqa: ANN001
+        with TestClient(asgi, base_url=f"http://{host}:{port}") as client:  # runs the lifespan, as uvicorn would
+            events.append("serving")
+            token = (tmp_path / "data" / "signin.token").read_text().strip()
+            answers["token"] = token
+            answers["whoami"] = client.get("/api/v1/auth/whoami", headers={"Authorization": f"Bearer {token}"})
+
+    monkeypatch.setattr(uvicorn, "run", fake_run)
+    env = {"CASOG_DATA_DIR": str(tmp_path / "data"), "CASOG_DATABASE_URL": f"sqlite:///{tmp_path / 'casog.db'}",
+           "CASOG_REQUIRE_AUTH": "true", "CASOG_ADMIN_TOKEN": None, "CASOG_QUEUE_URL": None,
+           "CASOG_EMBEDDED_WORKER": "false"}
+    r = CliRunner().invoke(app, ["serve", "--no-viewer", "--seed-demo"], env=env)
+    assert r.exit_code == 0, (r.output, r.exception)
+    assert events == ["migrate", "phantom", "recover", "sync", "seed", "serving"]
+    assert re.search(r"#token=(casog_\S+)", r.output).group(1) == answers["token"]  # the banner's link
+    assert answers["whoami"].status_code == 200 and answers["whoami"].json()["scopes"] == ["admin"]
+
+
 def test_seed_demo_loads_the_synthetic_volunteers(tmp_path: Path) -> None:
     from backend.app import startup
+    from backend.bootstrap import seed_demo
     from backend.runtime import Runtime
     from backend.schemas import EpisodeFilter
     from backend.services import episodes
-    from casog.commands.serve import _seed_demo
     from tests.backend.conftest import make_settings
 
     rt = Runtime(make_settings(f"sqlite:///{tmp_path / 'seed.db'}", tmp_path))  # fresh: startup migrates
     try:
         startup(rt)
-        _seed_demo(rt)
+        seed_demo(rt)
         with rt.sessions() as db:
             table = episodes.operator_stats(db, EpisodeFilter())
         assert len(table.operators) == 7 and table.overall.episodes == 42

@@ -84,12 +84,13 @@ def test_serve_refuses_to_start_on_every_interface_with_auth_off(tmp_path: Path)
 
 
 def test_auth_off_says_so_in_the_banner_and_the_log(db_url: str, tmp_path: Path, caplog) -> None:  # noqa: ANN001
-    from casog.commands.serve import _banner, _sign_in_token
+    from backend.bootstrap import sign_in_token
+    from backend.cli import _banner
 
     settings = make_settings(db_url, tmp_path)
     assert not settings.require_auth
     with caplog.at_level(logging.WARNING, logger="casog.app"), client_for(settings) as c:
-        text = _banner(c.runtime, "127.0.0.1", 8000, _sign_in_token(c.runtime))
+        text = _banner(c.runtime, "127.0.0.1", 8000, sign_in_token(c.runtime))
     assert "WARNING: authentication is OFF" in text and "auth:     OFF" in text and "token=" not in text
     assert any("AUTHENTICATION IS OFF" in r.getMessage() for r in caplog.records)
 
@@ -97,16 +98,17 @@ def test_auth_off_says_so_in_the_banner_and_the_log(db_url: str, tmp_path: Path,
 # ----------------------------------------------------------------------------- the sign-in link
 
 def test_sign_in_link_token_is_kept_owner_only_and_renewed_once_revoked(db_url: str, tmp_path: Path) -> None:
+    from backend.bootstrap import sign_in_token
+    from backend.cli import _banner
     from backend.services import tokens
-    from casog.commands.serve import _banner, _sign_in_token
 
     with client_for(make_settings(db_url, tmp_path, require_auth=True, host="0.0.0.0", allowed_hosts=[])) as c:
         rt = c.runtime
-        first = _sign_in_token(rt)
+        first = sign_in_token(rt)
         path = rt.settings.data_dir / "signin.token"
         assert first and path.read_text().strip() == first
         assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
-        assert _sign_in_token(rt) == first  # the next start prints the same link
+        assert sign_in_token(rt) == first  # the next start prints the same link
         text = _banner(rt, "0.0.0.0", 8000, first)
         assert f"open http://127.0.0.1:8000/ui/signin.html#token={first}\n" in text
         assert "every interface" in text and "any Host name" in text
@@ -115,17 +117,18 @@ def test_sign_in_link_token_is_kept_owner_only_and_renewed_once_revoked(db_url: 
 
         with rt.sessions() as db:
             tokens.revoke(db, tokens.authenticate(db, first).id)
-        second = _sign_in_token(rt)
+        second = sign_in_token(rt)
         assert second and second != first and path.read_text().strip() == second
         assert c.get("/api/v1/auth/whoami", headers=bearer(first)).status_code == 401
         assert c.get("/api/v1/auth/whoami", headers=bearer(second)).status_code == 200
 
 
 def test_no_sign_in_token_with_auth_off_or_an_admin_token(db_url: str, tmp_path: Path) -> None:
-    from casog.commands.serve import _banner, _sign_in_token
+    from backend.bootstrap import sign_in_token
+    from backend.cli import _banner
 
     with client_for(make_settings(db_url, tmp_path, require_auth=True, admin_token=ADMIN)) as c:
-        assert _sign_in_token(c.runtime) is None
+        assert sign_in_token(c.runtime) is None
         assert "with CASOG_ADMIN_TOKEN" in _banner(c.runtime, "127.0.0.1", 8000, None)
         assert not (c.runtime.settings.data_dir / "signin.token").exists()
 

@@ -9,8 +9,8 @@ uniquely and look it up by that name).
     ``backend.app.create_app``: SQLite database and data folder in a temporary directory,
     ``CASOG_REQUIRE_AUTH=true`` with a random admin token, the embedded queue consumer ON with the REAL
     trainer (the default ``python -m backend.trainer_cli``), ``eval_episodes=3``, and the synthetic
-    volunteers' 42 demonstrations stored (``casog serve --seed-demo``'s ``_seed_demo``), and the replay
-    viewer (``backend.viewer.app.ReplayViewer``, viser) on another free port on the same runtime and settings,
+    volunteers' 42 demonstrations stored (``backend.bootstrap.prepare``, as ``casog serve --seed-demo``
+    does), and the replay viewer (``backend.viewer.app.ReplayViewer``, viser) on another free port on the same runtime and settings,
     reached through the server's ``/viewer/`` proxy as in ``casog serve`` (docs/viewer.md). It is a
     :class:`LiveServer` with ``.url`` (``http://127.0.0.1:PORT``), ``.token`` (the admin token),
     ``.runtime`` (the :class:`backend.runtime.Runtime` the server runs on, for direct database looks),
@@ -88,8 +88,8 @@ def _free_port() -> int:
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
     import uvicorn
 
-    from backend.app import create_app, startup
-    from casog.commands.serve import _seed_demo
+    from backend import bootstrap
+    from backend.app import create_app
 
     root = tmp_path_factory.mktemp("live")
     token = "casog_test_" + secrets.token_hex(24)
@@ -99,12 +99,11 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
                         embedded_worker=True, eval_episodes=3, heartbeat_interval_s=0.5,
                         maintenance_every_s=5.0, viewer_port=viewer_port, _env_file=None)
     rt = Runtime(settings)
-    startup(rt)
-    _seed_demo(rt)
+    bootstrap.prepare(rt, seed=True)  # startup, then the seed; the lifespan does not repeat startup
     port = _free_port()
     while port == viewer_port:
         port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(create_app(runtime=rt), host="127.0.0.1", port=port,
+    server = uvicorn.Server(uvicorn.Config(create_app(runtime=rt, started_up=True), host="127.0.0.1", port=port,
                                            log_level="warning", lifespan="on"))
     thread = threading.Thread(target=server.run, name="casog-live-server", daemon=True)
     thread.start()

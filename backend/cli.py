@@ -1,15 +1,21 @@
-"""``casog serve``, ``casog worker`` and ``casog upload``: the platform service from the command line.
+"""The service's commands: ``casog serve``, ``casog worker``, ``casog viewer`` and ``casog upload``.
 
-The service lives in ``backend/``; it is imported inside the command functions only, so the library
-never depends on it (and ``casog --help`` stays instant).
+The ``casog`` command finds them through the ``casog.commands`` entry-point group (``register``), so
+the library never imports the service. What ``serve`` does before serving is ``backend.bootstrap``.
+Everything heavier than typer is imported inside the command functions (``casog --help`` stays instant).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    import httpx
+
+    from backend.runtime import Runtime
 
 
 def register(app: typer.Typer) -> None:
@@ -41,7 +47,8 @@ def serve(
     import uvicorn
     from pydantic import ValidationError
 
-    from backend.app import create_app, startup
+    from backend import bootstrap
+    from backend.app import create_app
     from backend.runtime import Runtime
     from backend.settings import get_settings
 
@@ -53,10 +60,7 @@ def serve(
         raise typer.Exit(2) from None
     host = settings.host
     rt = Runtime(settings)
-    startup(rt)  # migrate and register the default phantom before anything else reads the database
-    if seed_demo:
-        _seed_demo(rt)
-    new_token = _sign_in_token(rt)
+    new_token = bootstrap.prepare(rt, seed=seed_demo)  # startup once, here: the lifespan skips it
     viewer_proc = None
     if with_viewer and rt.settings.viewer_upstream is None:  # an explicit upstream: it runs elsewhere
         from backend.viewer import process
@@ -69,47 +73,13 @@ def serve(
             raise typer.Exit(1) from None
     typer.echo(_banner(rt, host, port, new_token, viewer_proc is not None))
     try:
-        uvicorn.run(create_app(runtime=rt), host=host, port=port, log_level=log_level)
+        uvicorn.run(create_app(runtime=rt, started_up=True), host=host, port=port, log_level=log_level)
     finally:
         if viewer_proc is not None:
             process.stop(viewer_proc)
 
 
-SIGN_IN_TOKEN_NAME = "sign-in link (casog serve)"
-
-
-def _sign_in_token(rt) -> str | None:  # noqa: ANN001
-    """The admin token of the sign-in link, as Jupyter prints one: with authentication on and no
-    CASOG_ADMIN_TOKEN, the token kept in ``data_dir/signin.token`` (owner-only) while it is still valid,
-    else a new one written there. ``None`` when authentication is off or CASOG_ADMIN_TOKEN is the way in."""
-    import os
-
-    from backend.errors import Unauthorized
-    from backend.services import tokens
-
-    s = rt.settings
-    if not s.require_auth or s.admin_token is not None:
-        return None
-    path = s.data_dir / "signin.token"
-    with rt.sessions() as db:
-        if path.is_file():
-            kept = path.read_text().strip()
-            try:
-                if tokens.ADMIN in tokens.authenticate(db, kept).scopes:
-                    return kept
-            except Unauthorized:
-                pass  # revoked: make a new one
-        secret = tokens.create(db, SIGN_IN_TOKEN_NAME, (tokens.ADMIN,))[1]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(secret + "\n")
-    os.replace(tmp, path)
-    return secret
-
-
-def _banner(rt, host: str, port: int, sign_in_token: str | None, viewer: bool = False) -> str:  # noqa: ANN001
+def _banner(rt: Runtime, host: str, port: int, sign_in_token: str | None, viewer: bool = False) -> str:
     """Where to open the service, how to sign in, and what it runs on."""
     from sqlalchemy.engine import make_url
 
@@ -163,33 +133,6 @@ def _banner(rt, host: str, port: int, sign_in_token: str | None, viewer: bool = 
         f"  jobs:     {queue}",
         f"  viewer:   {shown_viewer}",
     ] + warning)
-
-
-def _seed_demo(rt) -> None:  # noqa: ANN001
-    """Generate the synthetic volunteers' demonstrations and store them (idempotent: same content)."""
-    import tempfile
-
-    from backend.schemas import SessionCreate
-    from backend.services import uploads
-    from casog.demos.generate import generate_dataset
-
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = generate_dataset(tmp, seed=0, progress=True)
-        groups: dict[tuple[str, str], list[uploads.UploadedFile]] = {}
-        from casog.data.episode import load_episode
-
-        for p in paths:
-            ep = load_episode(p)
-            key = (str(ep.meta["operator_id"]), str(ep.meta["phantom_id"]))
-            groups.setdefault(key, []).append(uploads.UploadedFile(p.name, p.read_bytes()))
-        s = rt.settings
-        limits = uploads.Limits(s.max_episode_bytes, s.max_files_per_upload, s.max_upload_bytes)
-        for (operator, phantom), files in sorted(groups.items()):
-            with rt.sessions() as db:
-                sess, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir,
-                                                       SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
-                                                       files, limits)
-                typer.echo(f"{operator}: session {sess.id} ({len(files)} episodes{'' if created else ', existed'})")
 
 
 def viewer(
@@ -300,7 +243,7 @@ def upload(
                           + ("" if out["created"] else " (already stored)"))
 
 
-def _check(r, what: str) -> None:  # noqa: ANN001
+def _check(r: httpx.Response, what: str) -> None:
     if r.status_code < 400:
         return
     try:
