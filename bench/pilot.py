@@ -25,7 +25,8 @@ app = typer.Typer(add_completion=False)
 
 # Config keys that change nothing before the first offline-RL step (so a branch may differ in them).
 RL_ONLY = {"rl_encoder", "actor_imitation", "lr_actor", "lr_alpha", "lr_shift", "alpha_init",
-           "target_entropy", "nd_target", "tensorboard", "log_every", "eval_every"}
+           "target_entropy", "nd_target", "tensorboard", "log_every", "eval_every",
+           "threads"}  # threads: how many cores, not what is computed
 
 
 def _evaluate(model_dir: Path, seed: int, n: int, label: str) -> None:
@@ -92,12 +93,24 @@ def _branch(src: Path, pre: Path, out: Path, cfg) -> None:
     for k in ("precision",):  # resolved when training starts (bf16 / channels_last land in net)
         ours[k] = theirs[k]
     ours["net"].update({k: theirs["net"][k] for k in ("bf16", "channels_last")})
+    # A-LIX layers that were identities in pretraining (alix_pretrain=False) hold only S: a branch may
+    # drop them (net.alix=false), and with them S from the checkpoint.
+    drop_alix = not ours["net"]["alix"] and theirs["net"]["alix"] and not theirs["alix_pretrain"]
+    if drop_alix:
+        ours["net"]["alix"], ours["alix_pretrain"] = True, False
     differ = {k for k in ours if ours[k] != theirs.get(k)} - RL_ONLY
+    if drop_alix:
+        ours["net"]["alix"] = False
     if differ:
         raise typer.BadParameter(f"differs from {src} before offline RL: {sorted(differ)}", param_hint="--from")
     out.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src, out / "after-pretraining.tmp", dirs_exist_ok=True)
     shutil.copytree(src / "checkpoint", out / "checkpoint", dirs_exist_ok=True)
+    if drop_alix:
+        from safetensors.torch import load_file, save_file
+
+        state = out / "checkpoint" / "state.safetensors"
+        save_file({k: v for k, v in load_file(str(state)).items() if "shift_param" not in k}, str(state))
     (out / "config.json").write_text(json.dumps({"format": saved["format"], **ours}, indent=2))
     assert load_saved_config(out) is not None
     (out / "after-pretraining.tmp").replace(pre)
