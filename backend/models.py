@@ -136,9 +136,9 @@ class Episode(Base):
     date: Mapped[dt.date] = mapped_column(Date, index=True)
     outcome: Mapped[str] = mapped_column(String(20))
     success: Mapped[bool] = mapped_column(Boolean)
-    length: Mapped[int] = mapped_column(Integer)
-    episode_reward: Mapped[float] = mapped_column(Float)
-    backward_steps: Mapped[int] = mapped_column(Integer)
+    length: Mapped[int] = mapped_column(Integer, index=True)
+    episode_reward: Mapped[float] = mapped_column(Float, index=True)
+    backward_steps: Mapped[int] = mapped_column(Integer, index=True)
     high_speed_rotations: Mapped[int] = mapped_column(Integer)
     low_speed_rotations: Mapped[int] = mapped_column(Integer)
     terminated: Mapped[bool] = mapped_column(Boolean)
@@ -295,6 +295,20 @@ class TDError(Base):
                                             index=True)
     t: Mapped[int] = mapped_column(Integer, primary_key=True)
     td_error: Mapped[float] = mapped_column(Float)
+
+
+class EpisodeTDSummary(Base):
+    """A model's TD errors on an episode summed up: ``mean_abs_td_error`` = mean over its stored steps of
+    |δ_t|. Written with the per-step rows (``registry.store_td_errors``), so that sorting the episode list
+    by it reads one row per episode rather than every step."""
+
+    __tablename__ = "episode_td_summaries"
+    __table_args__ = (Index("ix_episode_td_summaries_model_mean", "model_id", "mean_abs_td_error"),)
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"), primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True,
+                                            index=True)
+    mean_abs_td_error: Mapped[float] = mapped_column(Float)
+    n_steps: Mapped[int] = mapped_column(Integer)
 
 
 class Deployment(Base):

@@ -246,6 +246,11 @@ class StepPublic(Public):
     td_error: float | None = None
 
 
+class EpisodeListItem(EpisodePublic):
+    mean_abs_td_error: float | None = Field(None, description="mean |TD error| over the episode's steps under "
+                                            "the model ``td_model_id`` (null: none given, or none stored)")
+
+
 class EpisodeDetail(EpisodePublic):
     steps: list[StepPublic]
     meta: dict[str, Any]
@@ -282,10 +287,23 @@ class EpisodeFilter(BaseModel):
     flag: FilterText | None = None
     unflagged: bool | None = Field(None, description="true: only episodes without any flag")
     label: FilterText | None = Field(None, description="only episodes with a span of this label")
+    flagged: bool | None = Field(None, description="true: only episodes with at least one flag")
     min_length: Count | None = None
     max_length: Count | None = None
     session_id: RowId | None = None
     kind: FilterText | None = Field("demonstration", description="demonstration, autonomous, or null for both")
+
+
+SortKey = Literal["id", "length", "episode_reward", "backward_steps", "flags", "td_error"]
+
+
+class EpisodeSort(BaseModel):
+    """The order of the episode list: by ``key`` (``flags``: how many; ``td_error``: mean |TD error| under
+    the model ``td_model_id``, episodes without one last), ``asc`` or ``desc``, then by id."""
+
+    key: SortKey = "id"
+    order: Literal["asc", "desc"] = "asc"
+    td_model_id: RowId | None = None
 
 
 class OperatorStats(BaseModel):

@@ -6,13 +6,13 @@ import io
 
 import cv2
 import numpy as np
-from sqlalchemy import Select, case, exists, func, select
+from sqlalchemy import Float, Select, case, cast, exists, func, null, select
 from sqlalchemy.orm import Session, selectinload
 
 from backend import models
 from backend.blobs import BlobStore
 from backend.errors import InvalidInput, NotFound
-from backend.schemas import EpisodeFilter, OperatorStats, OperatorStatsTable
+from backend.schemas import EpisodeFilter, EpisodeSort, OperatorStats, OperatorStatsTable
 from backend.services import phantoms
 from casog.data.episode import Episode, episode_from_npz
 
@@ -48,17 +48,39 @@ def filtered(f: EpisodeFilter) -> Select:
         q = q.where(exists().where(models.EpisodeFlag.episode_id == E.id, models.EpisodeFlag.flag == f.flag))
     if f.unflagged:
         q = q.where(~exists().where(models.EpisodeFlag.episode_id == E.id))
+    if f.flagged:
+        q = q.where(exists().where(models.EpisodeFlag.episode_id == E.id))
     if f.label is not None:
         q = q.where(exists().where(models.EpisodeSpan.episode_id == E.id, models.EpisodeSpan.label == f.label))
     return q
 
 
-def list_page(db: Session, f: EpisodeFilter, limit: int, offset: int) -> tuple[list[models.Episode], int]:
+def list_page(db: Session, f: EpisodeFilter, limit: int, offset: int,
+              sort: EpisodeSort | None = None) -> tuple[list[tuple[models.Episode, float | None]], int]:
+    """One page of the filtered episodes in the sort's order, each with its mean |TD error| under the
+    sort's ``td_model_id`` (None without one), and how many match in all."""
+    sort = sort or EpisodeSort()
+    E, SUM = models.Episode, models.EpisodeTDSummary
+    if sort.key == "td_error" and sort.td_model_id is None:
+        raise InvalidInput("sorting by td_error needs the model: give td_model_id", field="td_model_id")
+    if sort.td_model_id is not None and db.get(models.Model, sort.td_model_id) is None:
+        raise NotFound(f"model {sort.td_model_id} not found", field="td_model_id")
     q = filtered(f)
     total = db.scalar(select(func.count()).select_from(q.subquery())) or 0
-    rows = db.scalars(q.options(*ANNOTATIONS).order_by(models.Episode.id)
-                      .limit(limit).offset(offset))
-    return list(rows), total
+    if sort.td_model_id is not None:
+        q = q.outerjoin(SUM, (SUM.episode_id == E.id) & (SUM.model_id == sort.td_model_id)).add_columns(
+            SUM.mean_abs_td_error)
+    else:
+        q = q.add_columns(cast(null(), Float).label("mean_abs_td_error"))
+    n_flags = select(func.count()).where(models.EpisodeFlag.episode_id == E.id).correlate(E).scalar_subquery()
+    key = {"id": E.id, "length": E.length, "episode_reward": E.episode_reward, "backward_steps": E.backward_steps,
+           "flags": n_flags, "td_error": SUM.mean_abs_td_error}[sort.key]
+    first = key.desc() if sort.order == "desc" else key.asc()
+    q = q.order_by(first.nulls_last() if sort.key == "td_error" else first)
+    if sort.key != "id":
+        q = q.order_by(E.id)  # ties in a fixed order, so pages neither repeat nor skip an episode
+    rows = db.execute(q.options(*ANNOTATIONS).limit(limit).offset(offset)).all()
+    return [(ep, None if td is None else float(td)) for ep, td in rows], total
 
 
 def ids(db: Session, f: EpisodeFilter) -> list[int]:

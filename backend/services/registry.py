@@ -111,19 +111,26 @@ _EPISODE_FILE = re.compile(r"^(\d{6})-")
 def store_td_errors(db: Session, model_id: int, per_file: dict[str, list[float]]) -> int:
     """TD errors keyed by exported file name (``<episode id:06d>-<name>.npz``); returns rows stored.
 
-    An episode's earlier TD errors of the same model are replaced (a task that ran twice stores once)."""
-    rows = []
+    An episode's earlier TD errors of the same model are replaced (a task that ran twice stores once), and
+    so is its summary row (mean |δ| over the steps, ``models.EpisodeTDSummary``: the episode list's sort)."""
+    TD, SUM = models.TDError, models.EpisodeTDSummary
+    rows, summaries = [], []
     for fname, values in per_file.items():
         m = _EPISODE_FILE.match(Path(fname).name)
         if not m:
             continue
         episode_id = int(m.group(1))
-        db.execute(delete(models.TDError).where(models.TDError.model_id == model_id,
-                                                models.TDError.episode_id == episode_id))
-        rows.extend({"model_id": model_id, "episode_id": episode_id, "t": t, "td_error": float(v)}
-                    for t, v in enumerate(values))
+        db.execute(delete(TD).where(TD.model_id == model_id, TD.episode_id == episode_id))
+        db.execute(delete(SUM).where(SUM.model_id == model_id, SUM.episode_id == episode_id))
+        deltas = [float(v) for v in values]
+        rows.extend({"model_id": model_id, "episode_id": episode_id, "t": t, "td_error": v}
+                    for t, v in enumerate(deltas))
+        if deltas:
+            summaries.append({"model_id": model_id, "episode_id": episode_id, "n_steps": len(deltas),
+                              "mean_abs_td_error": sum(abs(v) for v in deltas) / len(deltas)})
     if rows:
-        db.execute(insert(models.TDError), rows)
+        db.execute(insert(TD), rows)
+        db.execute(insert(SUM), summaries)
     db.commit()
     return len(rows)
 

@@ -1,4 +1,5 @@
-// episodes.html: sessions and a filtered, paged episode list (GET /sessions, GET /episodes).
+// episodes.html: sessions and a filtered, sorted, paged episode list (GET /sessions, GET /episodes): the
+// server filters, sorts (id, steps, reward, backward steps, flags, mean |TD error| of a model) and pages.
 import {
   api, clear, el, fmtDate, fmtInt, fmtNum, formValues, param, renderNav, requireSignIn, setParams, showError, clearError,
   enterSubmits,
@@ -8,7 +9,11 @@ import {
 renderNav("episodes");
 await requireSignIn();
 
-const FILTERS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag", "kind", "session_id"];
+const FILTERS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag", "label", "flagged", "kind",
+  "session_id", "sort", "order", "td_model_id"];
+const DEFAULTS = { sort: "id", order: "asc" }; // left out of the address
+const SORT_NAMES = { id: "episode #", length: "steps", episode_reward: "episode reward", backward_steps: "backward steps",
+  flags: "number of flags", td_error: "mean |TD error|" };
 const form = document.getElementById("filters");
 enterSubmits(form);
 const state = { offset: Number(param("offset")) || 0, limit: Number(param("limit")) || 20 };
@@ -18,7 +23,7 @@ let sessions = [];
 function current() {
   const v = formValues(form);
   const f = {};
-  for (const k of FILTERS) if (v[k] !== undefined) f[k] = v[k];
+  for (const k of FILTERS) if (v[k] !== undefined && v[k] !== DEFAULTS[k]) f[k] = v[k];
   return f;
 }
 
@@ -26,13 +31,56 @@ function fillForm() {
   for (const k of FILTERS) {
     const input = form.elements[k];
     const v = param(k);
-    if (input && v !== null) input.value = v;
+    if (!input || v === null) continue;
+    if (input.type === "checkbox") input.checked = v === "true";
+    else input.value = v;
   }
   form.elements.limit.value = String(state.limit);
 }
 
+function checkSort() { // sorting by TD error needs a model: say so before asking the server
+  const needsModel = form.elements.sort.value === "td_error" && !form.elements.td_model_id.value;
+  form.elements.td_model_id.setCustomValidity(needsModel ? "choose the model whose TD errors to sort by" : "");
+}
+
+function renderSortHeaders() {
+  const sort = form.elements.sort.value, order = form.elements.order.value;
+  document.querySelectorAll("#episodes th[data-sort]").forEach((th) => {
+    const key = th.dataset.sort;
+    const on = key === sort;
+    if (on) th.setAttribute("aria-sort", order === "desc" ? "descending" : "ascending");
+    else th.removeAttribute("aria-sort");
+    if (!th.querySelector("button")) {
+      const text = th.textContent;
+      clear(th, el("button", { type: "button", class: "link sort", on: { click: () => sortBy(key) } }, text,
+        el("span", { class: "sort-mark", "aria-hidden": "true" })));
+    }
+    const btn = th.querySelector("button");
+    btn.title = on ? `sorted by ${SORT_NAMES[key]}, ${order === "desc" ? "descending" : "ascending"}: click to reverse`
+      : `sort by ${SORT_NAMES[key]}`;
+    btn.querySelector(".sort-mark").textContent = on ? (order === "desc" ? " ▼" : " ▲") : "";
+  });
+}
+
+function sortBy(key) {
+  const same = form.elements.sort.value === key;
+  form.elements.sort.value = key;
+  form.elements.order.value = same ? (form.elements.order.value === "asc" ? "desc" : "asc")
+    : key === "id" ? "asc" : "desc"; // a new column starts with its largest: what triage looks at first
+  if (key === "td_error" && !form.elements.td_model_id.value && form.elements.td_model_id.options.length > 1) {
+    form.elements.td_model_id.selectedIndex = form.elements.td_model_id.options.length - 1; // the newest model
+  }
+  checkSort();
+  if (!form.reportValidity()) return;
+  state.offset = 0;
+  refresh();
+}
+
 async function loadChoices() {
-  const [ops, phantoms] = await Promise.all([api("/operators"), api("/phantoms")]);
+  const [ops, phantoms, models] = await Promise.all([api("/operators"), api("/phantoms"),
+    api("/models").catch(() => [])]); // the list works without models
+  const mSel = form.elements.td_model_id;
+  for (const m of models) mSel.append(el("option", { value: m.id }, `${m.name}:v${m.version}`));
   operators = new Map(ops.map((o) => [o.id, o.anon_id]));
   const opSel = form.elements.operator;
   for (const o of ops) opSel.append(el("option", { value: o.anon_id }, o.display_name ? `${o.anon_id} (${o.display_name})` : o.anon_id));
@@ -94,8 +142,11 @@ async function loadEpisodes() {
     el("td", { class: "num" }, fmtNum(e.episode_reward, 1)),
     el("td", { class: "num" }, fmtInt(e.backward_steps)),
     el("td", { class: "num" }, `${e.high_speed_rotations} / ${e.low_speed_rotations}`),
-    el("td", {}, e.flags.map((fl) => el("span", { class: "flag" }, fl))),
-  )) : el("tr", {}, el("td", { colspan: 11, class: "empty-state" }, "No episodes match these filters.")));
+    el("td", { class: "num td" }, fmtNum(e.mean_abs_td_error, 3)),
+    el("td", { class: "flags" }, e.flags.map((fl) => el("span", { class: "flag" }, fl)),
+      [...new Set(e.spans.map((sp) => sp.label))].map((l) =>
+        el("span", { class: "flag span-label", title: `span: ${spanTitle(e, l)}` }, l))),
+  )) : el("tr", {}, el("td", { colspan: 12, class: "empty-state" }, "No episodes match these filters.")));
 
   const total = document.getElementById("episode-total");
   total.dataset.total = String(page.total);
@@ -105,10 +156,20 @@ async function loadEpisodes() {
   document.getElementById("prev").disabled = page.offset <= 0;
   document.getElementById("next").disabled = to >= page.total;
   document.getElementById("episode-summary").textContent = `${page.total} episode${page.total === 1 ? "" : "s"}`;
-  const flags = new Set(page.items.flatMap((e) => e.flags));
-  const dl = document.getElementById("known-flags");
-  for (const o of dl.options) flags.add(o.value);
-  clear(dl, [...flags].sort().map((fl) => el("option", { value: fl })));
+  for (const [listId, values] of [["known-flags", page.items.flatMap((e) => e.flags)],
+    ["known-labels", page.items.flatMap((e) => e.spans.map((sp) => sp.label))]]) {
+    const dl = document.getElementById(listId);
+    const known = new Set(values);
+    for (const o of dl.options) known.add(o.value);
+    clear(dl, [...known].sort().map((v) => el("option", { value: v })));
+  }
+  renderSortHeaders();
+  // the |TD| column only while a model is chosen: the table is wide enough without an empty one
+  document.getElementById("episodes").classList.toggle("no-td", !form.elements.td_model_id.value);
+}
+
+function spanTitle(e, label) {
+  return e.spans.filter((sp) => sp.label === label).map((sp) => `${sp.t_start}–${sp.t_end}`).join(", ");
 }
 
 async function refresh() {
@@ -122,8 +183,12 @@ async function refresh() {
   }
 }
 
+form.elements.sort.addEventListener("change", checkSort);
+form.elements.td_model_id.addEventListener("change", checkSort);
 form.addEventListener("submit", (ev) => {
   ev.preventDefault();
+  checkSort();
+  if (!form.reportValidity()) return;
   state.limit = Number(form.elements.limit.value) || 20;
   state.offset = 0;
   refresh();
@@ -132,6 +197,7 @@ form.addEventListener("reset", () => {
   setTimeout(() => { // after the browser has reset the fields
     form.elements.session_id.value = "";
     form.elements.kind.value = "demonstration";
+    checkSort();
     state.offset = 0;
     state.limit = 20;
     refresh();

@@ -23,9 +23,12 @@ from backend.schemas import (
     EpisodeAnnotate,
     EpisodeDetail,
     EpisodeFilter,
+    EpisodeListItem,
     EpisodePublic,
+    EpisodeSort,
     IsoDate,
     Page,
+    SortKey,
     SpanCreate,
     SpanPublic,
     StepPublic,
@@ -43,12 +46,12 @@ def episode_filter(operator: TextQuery = None, phantom: TextQuery = None, outcom
                    max_length: OptionalCountQuery = None, session_id: OptionalIdQuery = None,
                    kind: Annotated[Literal["demonstration", "autonomous", "all"], Query(
                        description="demonstration | autonomous | all")] = "demonstration",
-                   label: TextQuery = None,
+                   label: TextQuery = None, flagged: bool | None = None,
                    ) -> EpisodeFilter:
     return EpisodeFilter(operator=operator, phantom=phantom, outcome=outcome, success=success, date_from=date_from,
                          date_to=date_to, flag=flag, unflagged=unflagged, min_length=min_length,
                          max_length=max_length, session_id=session_id, kind=None if kind == "all" else kind,
-                         label=label)
+                         label=label, flagged=flagged)
 
 
 FilterDep = Annotated[EpisodeFilter, Depends(episode_filter)]
@@ -58,11 +61,21 @@ def public(row: models.Episode) -> EpisodePublic:
     return EpisodePublic.model_validate(row, from_attributes=True)
 
 
-@router.get("", dependencies=[READ], response_model=Page[EpisodePublic])
-def list_episodes(db: SessionDep, f: FilterDep, limit: Limit = 50, offset: Offset = 0) -> Page[EpisodePublic]:
-    """Episodes matching the filter, by id, one page at a time."""
-    rows, total = episodes.list_page(db, f, limit, offset)
-    return Page[EpisodePublic](items=[public(r) for r in rows], total=total, limit=limit, offset=offset)
+def episode_sort(sort: Annotated[SortKey, Query(description="id | length | episode_reward | backward_steps | "
+                                                 "flags (how many) | td_error (mean |TD error|, needs td_model_id)")]
+                 = "id",
+                 order: Annotated[Literal["asc", "desc"], Query(description="asc | desc")] = "asc",
+                 td_model_id: OptionalIdQuery = None) -> EpisodeSort:
+    return EpisodeSort(key=sort, order=order, td_model_id=td_model_id)
+
+
+@router.get("", dependencies=[READ], response_model=Page[EpisodeListItem], responses=responses(404))
+def list_episodes(db: SessionDep, f: FilterDep, sort: Annotated[EpisodeSort, Depends(episode_sort)],
+                  limit: Limit = 50, offset: Offset = 0) -> Page[EpisodeListItem]:
+    """Episodes matching the filter, sorted (by id unless told), one page at a time."""
+    rows, total = episodes.list_page(db, f, limit, offset, sort)
+    items = [EpisodeListItem.model_validate(r).model_copy(update={"mean_abs_td_error": td}) for r, td in rows]
+    return Page[EpisodeListItem](items=items, total=total, limit=limit, offset=offset)
 
 
 @router.get("/{episode_id}", dependencies=[READ], response_model=EpisodeDetail, responses=responses(404))
