@@ -187,9 +187,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     # smallest budget at which BC read the tip; what is left of the 15 minutes goes to offline RL. The
     # RL actor keeps the paper's rate (1e-5, two timescales with the critic's 2e-4); only imitation
     # is faster (2e-4), and α's rate is raised so that α can reach its range within the budget.
+    # CASOG's own departures at this budget, chosen on seed 100 (docs/results/README.md, "Pilot on
+    # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
+    # RL, A-LIX is off (at 70×70 its 1.25-px shift kept the imitation from reading the tip), and J(π)
+    # carries TD3+BC's behaviour term (λ = 8 ≈ E|Q|/2.5) with H̄ = 0.5 (the pretrained entropy, ~0.6).
+    # The baselines read none of these keys.
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_alpha": 3e-3,
+        "pretrain_encoder": "imitation", "rl_encoder": "frozen", "actor_imitation": 8.0,
+        "target_entropy": 0.5, "net.alix": False,
         "log_every": 100, "eval_every": 1000, "checkpoint_every": 1000,
         "net.downsample": 2,
     },
@@ -210,7 +217,9 @@ def for_algo(algo: str) -> dict[str, Any]:
         "casog-no-per": {"per": False},
         "casog-no-alix": {"net.alix": False},
         # "Offline RL training steps is set as 90k to keep total steps consistent" (paper, Ablation).
-        "casog-no-pretrain": {"_rl_all": True},
+        # Nothing pretrained to keep, so J(Q) trains the encoder (rl_encoder="frozen" would freeze a
+        # random one).
+        "casog-no-pretrain": {"_rl_all": True, "rl_encoder": "critic"},
         # Baselines run without A-LIX, which is CASOG's own component, and without PER.
         "bc": {"_pretrain_all": True, "per": False, "net.alix": False, "successful_only": True,
                "valid_fraction": 0.2},
