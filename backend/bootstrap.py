@@ -1,6 +1,6 @@
 """What ``casog serve`` does before it serves: ``startup`` (migrate, default phantom, journals, policy),
-the optional demo seed, and the sign-in link's token — each once, in that order (the seed and the token
-need the migrated database; the banner needs the token before uvicorn starts).
+the optional demo seed and its training job, and the sign-in link's token — each once, in that order (the
+seed and the token need the migrated database; the banner needs the token before uvicorn starts).
 
 The app's lifespan then skips ``startup`` (``create_app(runtime=rt, started_up=True)``).
 """
@@ -16,15 +16,24 @@ if TYPE_CHECKING:
     from backend.runtime import Runtime
 
 SIGN_IN_TOKEN_NAME = "sign-in link (casog serve)"
+DEMO_DATASET = "synthetic volunteers (demo)"
+"""The dataset ``seed_demo`` makes of the 42 demonstrations; the demo training job trains on it."""
+DEMO_PRESET = "smoke"
+"""The demo job's preset: the smallest (12 steps), so that TD errors are there soon after the first start (about
+30 s of CPU in all; minutes when the two cores are busy). A model that shows the pipeline, not a policy: train
+``cpu`` for that (docs/api.md, "The demo training job")."""
 
 
-def prepare(rt: Runtime, *, seed: bool = False) -> str | None:
-    """Run ``startup``, then ``seed_demo`` if ``seed``; return the sign-in token (``sign_in_token``)."""
+def prepare(rt: Runtime, *, seed: bool = False, demo_job: bool = True) -> str | None:
+    """Run ``startup``, then ``seed_demo`` and ``queue_demo_job`` if ``seed`` (the job unless ``demo_job`` is
+    false); return the sign-in token (``sign_in_token``)."""
     from backend.app import startup
 
     startup(rt)
     if seed:
         seed_demo(rt)
+        if demo_job:
+            queue_demo_job(rt)
     return sign_in_token(rt)
 
 
@@ -58,7 +67,8 @@ def sign_in_token(rt: Runtime) -> str | None:
 
 
 def seed_demo(rt: Runtime) -> None:
-    """Generate the synthetic volunteers' demonstrations and store them (idempotent: same content)."""
+    """Generate the synthetic volunteers' demonstrations and store them, and the dataset ``DEMO_DATASET`` of
+    them (idempotent: same content, and a dataset of that name is made only once)."""
     import tempfile
 
     from backend.schemas import SessionCreate
@@ -75,9 +85,63 @@ def seed_demo(rt: Runtime) -> None:
             groups.setdefault(key, []).append(uploads.UploadedFile(p.name, p.read_bytes()))
         s = rt.settings
         limits = uploads.Limits(s.max_episode_bytes, s.max_files_per_upload, s.max_upload_bytes)
+        episode_ids: list[int] = []
         for (operator, phantom), files in sorted(groups.items()):
             with rt.sessions() as db:
                 sess, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir,
                                                        SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
                                                        files, limits)
+                episode_ids += [e.id for e in sess.episodes]
                 typer.echo(f"{operator}: session {sess.id} ({len(files)} episodes{'' if created else ', existed'})")
+    _demo_dataset(rt, episode_ids)
+
+
+def _demo_dataset(rt: Runtime, episode_ids: list[int]) -> None:
+    from backend.errors import Conflict
+    from backend.schemas import DatasetCreate
+    from backend.services import datasets
+
+    with rt.sessions() as db:
+        if (ds := datasets.by_name(db, DEMO_DATASET)) is not None:
+            typer.echo(f"dataset {ds.id} {DEMO_DATASET!r}: existed")
+            return
+        try:
+            ds = datasets.create(db, DatasetCreate(name=DEMO_DATASET, episode_ids=episode_ids,
+                                                   description="the 42 demonstrations of casog serve --seed-demo"))
+        except Conflict:  # another process seeding at the same time made it
+            return
+        typer.echo(f"dataset {ds.id} {DEMO_DATASET!r}: {len(episode_ids)} episodes")
+
+
+def queue_demo_job(rt: Runtime) -> int | None:
+    """Queue one training job (CASOG, preset ``DEMO_PRESET``) on the demo dataset, so that the episode pages
+    and the viewer have TD errors to show after the first start. Exactly once per database, however often
+    ``casog serve --seed-demo`` starts: the job is queued by whoever freezes the demo dataset — a
+    compare-and-set on ``frozen_at``, committed with the job row (``jobs.create`` freezes in the same
+    transaction) — and a frozen dataset stays frozen and cannot be deleted. Returns the job's id, or
+    ``None`` when it was queued before (or there is no demo dataset)."""
+    from sqlalchemy import select, update
+
+    from backend import models
+    from backend.schemas import JobCreate
+    from backend.services import datasets, jobs
+
+    D, J = models.Dataset, models.TrainingJob
+    with rt.sessions() as db:
+        ds = datasets.by_name(db, DEMO_DATASET)
+        if ds is None:
+            return None
+        if not db.execute(update(D).where(D.id == ds.id, D.frozen_at.is_(None))
+                          .values(frozen_at=models.utcnow())).rowcount:
+            db.rollback()
+            first = db.scalar(select(J).where(J.dataset_id == ds.id).order_by(J.id).limit(1))
+            typer.echo("demo training job: queued at the first start"
+                       + (f" (job {first.id}, {first.status})" if first is not None else "") + "; not again")
+            return None
+        body = JobCreate(algorithm="casog", dataset_id=ds.id, preset=DEMO_PRESET, seed=0)
+        job = jobs.create(db, body, validate=not rt.settings.trainer_command)  # a custom trainer checks its own
+        job_id = job.id
+    rt.queue.enqueue(job_id)  # if this fails the job stays queued and maintenance dispatches it later
+    typer.echo(f"demo training job {job_id} queued (casog, preset {DEMO_PRESET}, dataset {DEMO_DATASET!r}): "
+               "its TD errors colour the episode pages and the viewer once it finishes")
+    return job_id

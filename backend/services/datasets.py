@@ -58,6 +58,10 @@ def get(db: Session, dataset_id: int) -> models.Dataset:
     return ds
 
 
+def by_name(db: Session, name: str) -> models.Dataset | None:
+    return db.scalar(select(models.Dataset).where(models.Dataset.name == name))
+
+
 def episode_ids(db: Session, dataset_id: int) -> list[int]:
     DE = models.DatasetEpisode
     return list(db.scalars(select(DE.episode_id).where(DE.dataset_id == dataset_id).order_by(DE.episode_id)))

@@ -47,12 +47,34 @@ def get(db: Session, job_id: int) -> models.TrainingJob:
     return job
 
 
-def list_all(db: Session, status: str | None, limit: int, offset: int) -> tuple[list[models.TrainingJob], int]:
-    q = select(models.TrainingJob)
+def list_all(db: Session, status: str | None, limit: int, offset: int,
+             episode_id: int | None = None) -> tuple[list[models.TrainingJob], int]:
+    """Jobs newest first; ``episode_id``: only those whose dataset holds that episode (the ones that will
+    store its TD errors)."""
+    J, DE = models.TrainingJob, models.DatasetEpisode
+    q = select(J)
     if status:
-        q = q.where(models.TrainingJob.status == status)
+        q = q.where(J.status == status)
+    if episode_id is not None:
+        q = q.where(J.dataset_id.in_(select(DE.dataset_id).where(DE.episode_id == episode_id)))
     total = db.scalar(select(func.count()).select_from(q.subquery())) or 0
     return list(db.scalars(q.order_by(models.TrainingJob.id.desc()).limit(limit).offset(offset))), total
+
+
+def active_for_episode(db: Session, episode_id: int) -> list[models.TrainingJob]:
+    """Queued or running jobs whose dataset holds the episode, oldest first: what will store its TD errors."""
+    J, DE = models.TrainingJob, models.DatasetEpisode
+    return list(db.scalars(select(J).where(J.status.in_(ACTIVE), J.dataset_id.in_(
+        select(DE.dataset_id).where(DE.episode_id == episode_id))).order_by(J.id)))
+
+
+def describe_state(job: models.TrainingJob) -> str:
+    """``queued``, ``running (training, 40 %)``, ``running (evaluating in the simulator)``, ..."""
+    if job.status != "running":
+        return job.status
+    stage = {"training": f"training, {100 * (job.progress or 0):.0f} %", "evaluating": "evaluating in the simulator",
+             "td": "computing the TD errors"}.get(job.stage or "", f"{100 * (job.progress or 0):.0f} %")
+    return f"running ({stage})"
 
 
 def model_id_of(db: Session, job_id: int) -> int | None:

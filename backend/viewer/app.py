@@ -183,6 +183,9 @@ class Session:
                 if model_id is not None:
                     heat = {pid: data.td_heatmap(db, model_id, pid, ph.shape, HEATMAP_CELL_PX)
                             for pid, ph in phantom_data.items()}
+                # an episode without a single TD error under the model would be silently grey: say why
+                bare = next((ep.id for ep in loaded.values() if not np.isfinite(ep.td_error).any()), None)
+                note = data.no_td_errors_note(db, bare) if bare is not None else ""
             values = [ep.td_error for ep in loaded.values()] + [h.mean[h.count > 0] for h in heat.values()]
             self.td_vmax = data.td_scale(np.concatenate(values)) if values else 1.0
             with self.client.atomic():  # the old episodes out, the new ones in, in one frame
@@ -194,8 +197,9 @@ class Session:
                     self._draw(s, phantom_data[s.ep.phantom_id], heat.get(s.ep.phantom_id))
             last = max((s.ep.length for s in self.shown.values()), default=0)
             self.gui_step.max = max(last, 1)
-            self.gui_legend.content = (f"TD colours: 0 (violet) … {self.td_vmax:.3g} and above (yellow); grey: none"
-                                       if model_id is not None else "No TD model chosen: trajectory grey")
+            legend = (f"TD colours: 0 (violet) … {self.td_vmax:.3g} and above (yellow); grey: none"
+                      if model_id is not None else "No TD model chosen: trajectory grey")
+            self.gui_legend.content = f"{legend}\n\n{note}" if note else legend
             self._frame_camera()
             if self.shown:
                 self._set_plot_data()

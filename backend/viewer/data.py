@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 
 from backend import models
 from backend.blobs import BlobStore
-from backend.services import episodes, phantoms, registry
+from backend.services import episodes, jobs, phantoms, registry
 
 PX = 0.01
 """World units per image pixel (a 140 px phantom is 1.4 units wide)."""
@@ -221,6 +221,25 @@ def default_model(db: Session) -> int | None:
     if dep is not None:
         return dep.model_id
     return db.scalar(select(models.Model.id).order_by(models.Model.id.desc()).limit(1))
+
+
+def no_td_errors_note(db: Session, episode_id: int) -> str:
+    """What to do about an episode without TD errors (the episode page says the same): train a model on a
+    dataset holding it — or wait for the queued or running job that does (``casog serve --seed-demo`` queues
+    one on the demonstrations), named with its state."""
+    scored = [registry.label(m) for m, _ in episodes.td_models(db, episode_id)]
+    if scored:
+        return f"Episode {episode_id} has TD errors under {', '.join(scored)}: choose one under TD model."
+    active = jobs.active_for_episode(db, episode_id)
+    if not active:
+        return (f"**No TD errors yet** for episode {episode_id}: train a model on a dataset holding it (the "
+                "service's Jobs page), then press Refresh lists and choose it under TD model.")
+    j = active[0]
+    ds = db.get(models.Dataset, j.dataset_id)
+    more = f" (and {len(active) - 1} more)" if len(active) > 1 else ""
+    return (f"**No TD errors yet** for episode {episode_id}: training job {j.id} ({j.algorithm}, preset {j.preset}, "
+            f"dataset “{ds.name if ds else j.dataset_id}”) is {jobs.describe_state(j)}{more}. When it has "
+            "finished, press Refresh lists and choose its model under TD model.")
 
 
 def load_episode(db: Session, blobs: BlobStore, episode_id: int, model_id: int | None) -> EpisodeData:

@@ -3,7 +3,7 @@
 // replay viewer.
 import {
   api, blobUrl, clear, clearError, el, fmtDate, fmtInt, fmtNum, param, renderNav, requireSignIn, setParams,
-  showError, showNotice,
+  showError, showNotice, fmtPct,
   pageReady,
 } from "./common.js";
 import { lineChart, PALETTE } from "./chart.js";
@@ -17,6 +17,7 @@ const img = $("#frame"), range = $("#scrubber"), label = $("#step-label");
 const frames = new Map(); // "view:t" -> object URL (frames never change)
 let episode = null, t = 0, layer = "frame", maskUrl = null, charts = {}, playing = null, wanted = 0;
 let selection = null; // [t_start, t_end] chosen for a new span, shaded until it is saved or cleared
+let tdModelCount = 0, hintTimer = null; // models with TD errors for this episode; the TD hint's next look
 
 if (!Number.isInteger(id) || id < 1) {
   showError("No episode chosen: open this page as episode.html?id=N (from the episode list).");
@@ -101,7 +102,8 @@ function renderCharts() {
   const tdName = $("#td-model").selectedOptions[0]?.textContent;
   charts.td = lineChart(box, { ...common, height: 140, xLabel: "step t",
     title: $("#td-model").value ? `TD error (${tdName})` : "TD error",
-    emptyText: $("#td-model").value ? "no TD errors for this episode" : "choose a model with TD errors above",
+    emptyText: $("#td-model").value ? "this model has no TD errors for this episode"
+      : tdModelCount ? "choose a model with TD errors above" : "no TD errors yet (see above)",
     series: [{ name: "TD error", points: pts("td_error"), color: "#b3261e" }] });
   box.querySelectorAll(".chart-wrap").forEach((w, i) => { w.dataset.chart = Object.keys(charts)[i]; });
 }
@@ -218,12 +220,71 @@ async function loadEpisode() {
 async function loadTdModels() {
   const list = await api(`/episodes/${id}/td-models`);
   const sel = $("#td-model");
+  clear(sel, el("option", { value: "" }, "no model"));
   for (const m of list) sel.append(el("option", { value: m.id }, `${m.name}:v${m.version}`));
   const want = param("td_model");
   if (want && list.some((m) => String(m.id) === want)) sel.value = want;
   else if (list.length) sel.value = String(list[list.length - 1].id); // the newest model
   sel.disabled = list.length === 0;
-  if (!list.length) sel.title = "no model has TD errors for this episode yet (train a job on a dataset holding it)";
+  sel.title = list.length ? "" : "no model has TD errors for this episode yet (train a job on a dataset holding it)";
+  tdModelCount = list.length;
+}
+
+// ----------------------------------------------------------------------------- TD errors absent: say why
+// Without TD errors the TD chart would stay empty: say so above it, with what to do, and follow the jobs
+// whose dataset holds this episode (casog serve --seed-demo queues one) until one of them has stored them.
+const HINT_POLL_MS = 3000;
+const datasetNames = new Map();
+
+function jobState(j) {
+  if (j.status === "queued") return "queued";
+  const stage = { training: `training, ${fmtPct(j.progress)}`, evaluating: "evaluating in the simulator",
+    td: "computing the TD errors" }[j.stage] ?? fmtPct(j.progress);
+  return `running (${stage})`;
+}
+
+async function activeJobs() {
+  const pages = await Promise.all(["running", "queued"].map((status) =>
+    api("/jobs", { query: { episode_id: id, status, limit: 10 } })));
+  return pages.flatMap((p) => p.items).sort((a, b) => a.id - b.id);
+}
+
+async function renderTdHint() {
+  clearTimeout(hintTimer);
+  const box = $("#td-hint");
+  if (tdModelCount) { box.classList.add("hidden"); delete box.dataset.state; return; }
+  const jobs = await activeJobs();
+  const lead = el("strong", {}, "No TD errors yet: ");
+  const jobsPage = el("a", { href: "jobs.html" }, "Jobs page");
+  if (!jobs.length) {
+    box.dataset.state = "untrained";
+    clear(box, lead, "train a model on a dataset holding this episode (", jobsPage,
+      "); its per-step TD errors show here once the job has finished.");
+  } else {
+    const j = jobs[0];
+    if (!datasetNames.has(j.dataset_id)) {
+      datasetNames.set(j.dataset_id, (await api(`/datasets/${j.dataset_id}`)).name);
+    }
+    box.dataset.state = j.status;
+    box.dataset.jobId = String(j.id);
+    clear(box, lead, "train a model on this dataset (", jobsPage, ") — ",
+      el("a", { href: `jobs.html?job=${j.id}` }, `training job ${j.id}`),
+      ` (${j.algorithm}, preset ${j.preset}, dataset “${datasetNames.get(j.dataset_id)}”) is ${jobState(j)}`,
+      jobs.length > 1 ? ` (and ${jobs.length - 1} more)` : "",
+      ". Its TD errors show here when it finishes.");
+    hintTimer = setTimeout(followJobs, HINT_POLL_MS);
+  }
+  box.classList.remove("hidden");
+}
+
+async function followJobs() {
+  try {
+    await loadTdModels();
+    if (tdModelCount) { await loadEpisode(); seek(t); } // a job has stored them: draw them
+    await renderTdHint();
+  } catch {
+    hintTimer = setTimeout(followJobs, 4 * HINT_POLL_MS); // the server is busy or restarting: later
+  }
 }
 
 // ----------------------------------------------------------------------------- events
@@ -339,6 +400,7 @@ $("#open-viewer").addEventListener("click", async () => {
 try {
   await loadTdModels().catch((err) => showError(err)); // the page works without TD errors
   await loadEpisode();
+  renderTdHint().catch(() => {}); // only a hint: the page works without it
   renderAnnotations();
   $("#back").href = "episodes.html";
   seek(Number(param("t")) || 0);

@@ -165,6 +165,7 @@ def test_serve_starts_up_once_then_seeds_then_serves(tmp_path: Path, monkeypatch
     monkeypatch.setattr(Runtime, "recover", counted("recover", Runtime.recover))
     monkeypatch.setattr(PolicyServer, "sync", counted("sync", PolicyServer.sync))
     monkeypatch.setattr(bootstrap, "seed_demo", lambda rt: events.append("seed"))  # the real one: test below
+    monkeypatch.setattr(bootstrap, "queue_demo_job", counted("demo job", bootstrap.queue_demo_job))
     answers = {}
 
     def fake_run(asgi, host: str, port: int, log_level: str) -> None:  # noqa: ANN001
@@ -180,7 +181,7 @@ def test_serve_starts_up_once_then_seeds_then_serves(tmp_path: Path, monkeypatch
            "CASOG_EMBEDDED_WORKER": "false"}
     r = CliRunner().invoke(app, ["serve", "--no-viewer", "--seed-demo"], env=env)
     assert r.exit_code == 0, (r.output, r.exception)
-    assert events == ["migrate", "phantom", "recover", "sync", "seed", "serving"]
+    assert events == ["migrate", "phantom", "recover", "sync", "seed", "demo job", "serving"]
     assert re.search(r"#token=(casog_\S+)", r.output).group(1) == answers["token"]  # the banner's link
     assert answers["whoami"].status_code == 200 and answers["whoami"].json()["scopes"] == ["admin"]
 
@@ -204,6 +205,77 @@ def test_seed_demo_loads_the_synthetic_volunteers(tmp_path: Path) -> None:
         rt.close()
 
 
+def test_serve_seed_demo_queues_one_demo_job_and_it_stores_td_errors(db_url: str, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """`casog serve --seed-demo` queues one training job on the demo dataset (preset smoke) — exactly once:
+    a restart against the same data does not queue another. Run by the worker in-process (fake trainer),
+    it stores TD errors for every demo episode; until then the viewer's note names the job, after it the
+    model."""
+    import threading
+
+    import uvicorn
+    from fastapi.testclient import TestClient
+    from sqlalchemy import func, select
+    from typer.testing import CliRunner
+
+    from backend import bootstrap, models
+    from backend.app import create_app
+    from backend.runtime import Runtime
+    from backend.services import datasets, episodes
+    from backend.viewer import data as viewer_data
+    from backend.worker import run_job
+    from casog.cli import app
+    from tests.backend.conftest import make_settings
+
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: None)
+    env = {"CASOG_DATA_DIR": str(tmp_path / "data"), "CASOG_DATABASE_URL": db_url, "CASOG_REQUIRE_AUTH": "true",
+           "CASOG_ADMIN_TOKEN": None, "CASOG_QUEUE_URL": None, "CASOG_EMBEDDED_WORKER": "false",
+           "CASOG_TRAINER_COMMAND": json.dumps(FAKE_TRAINER)}
+    rt = Runtime(make_settings(db_url, tmp_path))  # the same database and data folder as the serves
+    try:
+        def jobs_now() -> list[models.TrainingJob]:
+            with rt.sessions() as db:
+                return list(db.scalars(select(models.TrainingJob).order_by(models.TrainingJob.id)))
+
+        first = CliRunner().invoke(app, ["serve", "--no-viewer", "--seed-demo"], env=env)
+        assert first.exit_code == 0, (first.output, first.exception)
+        [job] = jobs_now()
+        assert f"demo training job {job.id} queued" in first.output, first.output
+        with rt.sessions() as db:
+            ds = datasets.by_name(db, bootstrap.DEMO_DATASET)
+            assert (job.dataset_id, job.algorithm, job.preset, job.status) == (ds.id, "casog", "smoke", "queued")
+            assert ds.frozen_at is not None and datasets.count(db, ds.id) == 42
+            demo = datasets.episode_ids(db, ds.id)
+            assert viewer_data.no_td_errors_note(db, demo[0]).startswith(
+                f"**No TD errors yet** for episode {demo[0]}: training job {job.id} (casog, preset smoke, "
+                f"dataset “{bootstrap.DEMO_DATASET}”) is queued.")
+
+        again = CliRunner().invoke(app, ["serve", "--no-viewer", "--seed-demo"], env=env)
+        assert again.exit_code == 0, (again.output, again.exception)
+        assert [j.id for j in jobs_now()] == [job.id], again.output  # no second job
+        assert f"queued at the first start (job {job.id}, queued); not again" in again.output, again.output
+        with rt.sessions() as db:
+            assert db.scalar(select(func.count()).select_from(models.Dataset)) == 1
+            assert db.scalar(select(func.count()).select_from(models.Episode)) == 42
+        with TestClient(create_app(runtime=rt)) as client:  # the jobs that will store an episode's TD errors
+            assert [j["id"] for j in client.get("/api/v1/jobs", params={"episode_id": demo[0]}).json()["items"]] \
+                == [job.id]
+            assert client.get("/api/v1/jobs", params={"episode_id": 999_999}).json()["total"] == 0
+
+        run_job(rt, job.id, threading.Event())  # the worker's task, in this process
+        [job] = jobs_now()
+        assert job.status == "succeeded", job.error
+        with rt.sessions() as db:
+            [model] = db.scalars(select(models.Model).where(models.Model.job_id == job.id))
+            for eid in demo:
+                [(scored, n)] = episodes.td_models(db, eid)
+                assert scored.id == model.id and n == episodes.get(db, eid).length
+            assert viewer_data.no_td_errors_note(db, demo[0]) == (
+                f"Episode {demo[0]} has TD errors under casog:v1: choose one under TD model.")
+    finally:
+        rt.close()
+
+
 def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
     """`casog serve --seed-demo` in an empty folder with auth on: migrates, registers the default phantom,
     loads the 42 synthetic episodes, prints the URL and a one-time admin token, and runs jobs itself."""
@@ -220,7 +292,8 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
                                   stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 90
+        # seeding, the viewer's start and the demo training job (run first) on a busy 2-core machine
+        deadline = time.monotonic() + 240
         while "auth:" not in log.read_text():
             assert server.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.2)
@@ -262,6 +335,8 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
             assert time.monotonic() < deadline, job
             time.sleep(0.2)
         assert job["status"] == "succeeded", job  # the embedded consumer ran it
+        demo = httpx.get(f"{url}/api/v1/jobs", params={"status": "succeeded"}, headers=auth).json()["items"]
+        assert [(j["dataset_id"], j["preset"]) for j in demo if j["id"] != job["id"]] == [(1, "smoke")], demo
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(20)

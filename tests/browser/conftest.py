@@ -10,7 +10,7 @@ uniquely and look it up by that name).
     ``CASOG_REQUIRE_AUTH=true`` with a random admin token, the embedded queue consumer ON with the REAL
     trainer (the default ``python -m backend.trainer_cli``), ``eval_episodes=3``, and the synthetic
     volunteers' 42 demonstrations stored (``backend.bootstrap.prepare``, as ``casog serve --seed-demo``
-    does), and the replay viewer (``backend.viewer.app.ReplayViewer``, viser) on another free port on the same runtime and settings,
+    does, but without its demo training job: no model has TD errors until a test trains one), and the replay viewer (``backend.viewer.app.ReplayViewer``, viser) on another free port on the same runtime and settings,
     reached through the server's ``/viewer/`` proxy as in ``casog serve`` (docs/viewer.md). It is a
     :class:`LiveServer` with ``.url`` (``http://127.0.0.1:PORT``), ``.token`` (the admin token),
     ``.runtime`` (the :class:`backend.runtime.Runtime` the server runs on, for direct database looks),
@@ -99,7 +99,10 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
                         embedded_worker=True, eval_episodes=3, heartbeat_interval_s=0.5,
                         maintenance_every_s=5.0, viewer_port=viewer_port, _env_file=None)
     rt = Runtime(settings)
-    bootstrap.prepare(rt, seed=True)  # startup, then the seed; the lifespan does not repeat startup
+    # startup, then the seed; the lifespan does not repeat startup. Without the demo training job that
+    # `casog serve --seed-demo` queues: on the real trainer it would hold the consumer (and the cores) for
+    # minutes while tests wait for jobs of their own, then give every demo episode TD errors.
+    bootstrap.prepare(rt, seed=True, demo_job=False)
     port = _free_port()
     while port == viewer_port:
         port = _free_port()

@@ -6,7 +6,7 @@ from fastapi import APIRouter
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
-from backend.api.params import IdPath, Limit, Offset
+from backend.api.params import IdPath, Limit, Offset, OptionalIdQuery
 from backend.errors import responses
 from backend.schemas import JobCreate, JobPublic, JobStatus, Page
 from backend.services import jobs
@@ -29,10 +29,10 @@ def create_job(db: SessionDep, rt: RuntimeDep, body: JobCreate) -> JobPublic:
 
 
 @router.get("", dependencies=[READ], response_model=Page[JobPublic])
-def list_jobs(db: SessionDep, status: JobStatus | None = None, limit: Limit = 50,
-              offset: Offset = 0) -> Page[JobPublic]:
-    """Jobs, newest first."""
-    rows, total = jobs.list_all(db, status, limit, offset)
+def list_jobs(db: SessionDep, status: JobStatus | None = None, episode_id: OptionalIdQuery = None,
+              limit: Limit = 50, offset: Offset = 0) -> Page[JobPublic]:
+    """Jobs, newest first (``episode_id``: only jobs whose dataset holds that episode)."""
+    rows, total = jobs.list_all(db, status, limit, offset, episode_id=episode_id)
     return Page[JobPublic](items=[public(db, j) for j in rows], total=total, limit=limit, offset=offset)
 
 
