@@ -202,7 +202,7 @@ def mount_pages(app: FastAPI, settings: Settings) -> None:
     app.mount("/ui", StaticFiles(directory=root, html=True), name="ui")
 
 
-def jsonable(obj):  # noqa: ANN001, ANN201
+def jsonable(obj):
     from fastapi.encoders import jsonable_encoder
 
     return jsonable_encoder(obj, custom_encoder={Exception: str})

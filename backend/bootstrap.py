@@ -7,7 +7,6 @@ The app's lifespan then skips ``startup`` (``create_app(runtime=rt, started_up=T
 
 from __future__ import annotations
 
-import os
 from typing import TYPE_CHECKING
 
 import typer
@@ -43,6 +42,7 @@ def sign_in_token(rt: Runtime) -> str | None:
     else a new one written there. ``None`` when authentication is off or CASOG_ADMIN_TOKEN is the way in."""
     from backend.errors import Unauthorized
     from backend.services import tokens
+    from casog.files import atomic_write_text
 
     s = rt.settings
     if not s.require_auth or s.admin_token is not None:
@@ -58,11 +58,7 @@ def sign_in_token(rt: Runtime) -> str | None:
                 pass  # revoked: make a new one
         secret = tokens.create(db, SIGN_IN_TOKEN_NAME, (tokens.ADMIN,))[1]
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(secret + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, secret + "\n", mode=0o600)
     return secret
 
 

@@ -8,7 +8,7 @@ Everything heavier than typer is imported inside the command functions (``casog 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -26,13 +26,13 @@ def register(app: typer.Typer) -> None:
 
 
 def serve(
-    host: Annotated[str | None, typer.Option(help="interface to bind (default CASOG_HOST, 127.0.0.1); with "
-                                            "CASOG_REQUIRE_AUTH=false only a loopback one")] = None,
-    port: Annotated[int, typer.Option(help="TCP port")] = 8000,
-    seed_demo: Annotated[bool, typer.Option("--seed-demo", help="also load the synthetic volunteer dataset")] = False,
-    log_level: Annotated[str, typer.Option(help="uvicorn log level")] = "info",
-    with_viewer: Annotated[bool, typer.Option("--viewer/--no-viewer", help="also run the replay viewer process "
-                                              "(one per deployment: --no-viewer on further API processes)")] = True,
+    host: str | None = typer.Option(None, "--host", help="interface to bind (default CASOG_HOST, 127.0.0.1); with "
+                                    "CASOG_REQUIRE_AUTH=false only a loopback one"),
+    port: int = typer.Option(8000, "--port", help="TCP port"),
+    seed_demo: bool = typer.Option(False, "--seed-demo", help="also load the synthetic volunteer dataset"),
+    log_level: str = typer.Option("info", "--log-level", help="uvicorn log level"),
+    with_viewer: bool = typer.Option(True, "--viewer/--no-viewer", help="also run the replay viewer process "
+                                     "(one per deployment: --no-viewer on further API processes)"),
 ) -> None:
     """Run the platform service (API, embedded job queue consumer unless CASOG_QUEUE_URL is Redis).
 
@@ -136,8 +136,8 @@ def _banner(rt: Runtime, host: str, port: int, sign_in_token: str | None, viewer
 
 
 def viewer(
-    host: Annotated[str | None, typer.Option(help="interface to bind (default CASOG_VIEWER_HOST, 127.0.0.1)")] = None,
-    port: Annotated[int | None, typer.Option(help="TCP port (default CASOG_VIEWER_PORT, 8081)")] = None,
+    host: str | None = typer.Option(None, "--host", help="interface to bind (default CASOG_VIEWER_HOST, 127.0.0.1)"),
+    port: int | None = typer.Option(None, "--port", help="TCP port (default CASOG_VIEWER_PORT, 8081)"),
 ) -> None:
     """Run the replay viewer (viser) — one per deployment; `casog serve` starts one unless --no-viewer.
 
@@ -165,7 +165,7 @@ def viewer(
 
 
 def worker(
-    concurrency: Annotated[int, typer.Option(help="jobs run at once (one per GPU)")] = 1,
+    concurrency: int = typer.Option(1, "--concurrency", help="jobs run at once (one per GPU)"),
 ) -> None:
     """Run a job-queue consumer (production: CASOG_QUEUE_URL=redis://..., one worker per GPU).
 
@@ -194,12 +194,12 @@ def worker(
 
 
 def upload(
-    directory: Annotated[Path, typer.Argument(help="a dataset folder: phantoms/ and *.npz episodes")],
-    url: Annotated[str, typer.Option(help="the service's base URL")] = "http://127.0.0.1:8000",
-    token: Annotated[str | None, typer.Option(envvar="CASOG_TOKEN", help="API token")] = None,
-    robot: Annotated[str | None, typer.Option(help="robot name for the session metadata")] = None,
-    device: Annotated[str | None, typer.Option(help="device (guidewire) for the session metadata")] = None,
-    notes: Annotated[str | None, typer.Option(help="session notes")] = None,
+    directory: Path = typer.Argument(..., help="a dataset folder: phantoms/ and *.npz episodes"),
+    url: str = typer.Option("http://127.0.0.1:8000", "--url", help="the service's base URL"),
+    token: str | None = typer.Option(None, "--token", envvar="CASOG_TOKEN", help="API token"),
+    robot: str | None = typer.Option(None, "--robot", help="robot name for the session metadata"),
+    device: str | None = typer.Option(None, "--device", help="device (guidewire) for the session metadata"),
+    notes: str | None = typer.Option(None, "--notes", help="session notes"),
 ) -> None:
     """Upload a folder of episodes: one session per (operator, phantom), phantoms registered first."""
     import base64

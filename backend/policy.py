@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -23,12 +23,16 @@ from backend.errors import InvalidInput, Unavailable
 from backend.services import registry
 from casog.sim.actions import N_ACTIONS, START_ACTION
 
+if TYPE_CHECKING:
+    from backend import models
+    from backend.runtime import Runtime
+
 log = logging.getLogger("casog.policy")
 
 SYNC_EVERY_S = 1.0
 
 
-def resolve(spec: str):  # noqa: ANN201
+def resolve(spec: str):
     """``module:function`` (``CASOG_POLICY_LOADER``) -> the function."""
     module, _, name = spec.partition(":")
     if not name:
@@ -69,7 +73,7 @@ def check_answer(action: Any, probs: Any) -> tuple[int, list[float]]:
 
 
 class PolicyServer:
-    def __init__(self, rt):  # noqa: ANN001 - backend.runtime.Runtime
+    def __init__(self, rt: Runtime):
         self.rt = rt
         self._current: Loaded | None = None
         self._swap_lock = threading.Lock()
@@ -95,7 +99,7 @@ class PolicyServer:
                                f"{type(e).__name__}: {e}", field="model_id") from None
         return Loaded(row.id, registry.label(row), deployment_id, policy, (int(shape[0]), int(shape[1])))
 
-    def deploy(self, db: Session, model_id: int, decision: registry.GateDecision):  # noqa: ANN201 - models.Deployment
+    def deploy(self, db: Session, model_id: int, decision: registry.GateDecision) -> models.Deployment:
         """Load and test, record the deployment with how it passed the gate (``registry.decide``), then
         switch (the serving model is untouched on failure)."""
         with self._swap_lock:

@@ -7,10 +7,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from huey import RedisHuey, SqliteHuey
 
 from backend.db import session_scope
+
+if TYPE_CHECKING:
+    from backend.runtime import Runtime  # which imports this module
 
 log = logging.getLogger("casog.queue")
 
@@ -18,7 +22,7 @@ JOURNAL_MIN_AGE_S = 600.0
 
 
 class JobQueue:
-    def __init__(self, rt):  # noqa: ANN001 - backend.runtime.Runtime (import cycle)
+    def __init__(self, rt: Runtime):
         self.rt = rt
         s = rt.settings
         url = s.queue_url or ""

@@ -19,8 +19,9 @@ import importlib.util
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from fastapi import FastAPI
 from fastapi.responses import JSONResponse
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.errors import Forbidden, ServiceError
 from backend.settings import Settings
@@ -99,7 +100,7 @@ class SecurityHeaders:
         extra = [(b"content-security-policy", csp.encode()), (b"x-frame-options", b"DENY"),
                  (b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer")]
 
-        async def with_headers(msg) -> None:  # noqa: ANN001
+        async def with_headers(msg: Message) -> None:
             if msg["type"] == "http.response.start":
                 present = {k.lower() for k, _ in msg.get("headers", [])}
                 msg["headers"] = list(msg.get("headers", [])) + [(k, v) for k, v in extra if k not in present]
@@ -163,7 +164,7 @@ def swagger_ui_dir() -> Path:
     return Path(next(iter(spec.submodule_search_locations))) / "static"
 
 
-def mount_docs(app) -> None:  # noqa: ANN001 - a FastAPI app built with docs_url=None
+def mount_docs(app: FastAPI) -> None:  # an app built with docs_url=None
     """``/docs``: Swagger UI from local files, its start-up script a file too (the CSP allows no inline one)."""
     from fastapi.responses import HTMLResponse, Response
     from fastapi.staticfiles import StaticFiles

@@ -126,7 +126,7 @@ class Settings(BaseSettings):
 
     @field_validator("allowed_hosts", "allowed_origins", mode="before")
     @classmethod
-    def _comma_separated(cls, v):  # noqa: ANN001, ANN206 - CASOG_ALLOWED_HOSTS=a.example,b.example (or JSON)
+    def _comma_separated(cls, v):  # CASOG_ALLOWED_HOSTS=a.example,b.example (or JSON)
         if isinstance(v, str):
             v = v.strip()
             if v.startswith("["):

@@ -24,10 +24,14 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from backend import models
 from backend.db import session_scope
 from backend.services import datasets, jobs, phantoms, registry
+
+if TYPE_CHECKING:
+    from backend.runtime import Runtime
 
 log = logging.getLogger("casog.worker")
 
@@ -69,7 +73,8 @@ def worker_gone(worker: str) -> bool:
     return not _pid_alive(pid)
 
 
-def train_command(trainer: list[str], job, data_dir: Path, out_dir: Path, resume: bool) -> list[str]:  # noqa: ANN001
+def train_command(trainer: list[str], job: models.TrainingJob, data_dir: Path, out_dir: Path,
+                  resume: bool) -> list[str]:
     cmd = [*trainer, "train", "--algo", job.algorithm, "--data", str(data_dir), "--preset", job.preset,
            "--seed", str(job.seed), "--out", str(out_dir)]
     for key, value in sorted(job.overrides.items()):
@@ -184,7 +189,7 @@ def _tail(path: Path) -> str:
         return ""
 
 
-def _watch(rt, job_id: int, worker: str, cmd: list[str], log_path: Path, stop: threading.Event,  # noqa: ANN001
+def _watch(rt: Runtime, job_id: int, worker: str, cmd: list[str], log_path: Path, stop: threading.Event,
            stage: str, progress: _Progress | None = None) -> int:
     """Run ``cmd``, heartbeating; returns its exit code, or raises :class:`_Stopped`."""
     log.info("job %s: %s", job_id, " ".join(cmd))
@@ -221,7 +226,7 @@ def _watch(rt, job_id: int, worker: str, cmd: list[str], log_path: Path, stop: t
         _terminate(proc)
 
 
-def run_job(rt, job_id: int, stop: threading.Event, worker: str | None = None) -> None:  # noqa: ANN001
+def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None = None) -> None:
     """The queue task: claim the job, train, register, evaluate, store TD errors (``rt``: the Runtime)."""
     worker = worker or worker_id()
     with session_scope(rt.sessions) as db:
@@ -278,7 +283,7 @@ def run_job(rt, job_id: int, stop: threading.Event, worker: str | None = None) -
             jobs.finish(db, job_id, worker, "failed", f"{type(e).__name__}: {e}")
 
 
-def _post_training(rt, job_id: int, worker: str, model_id: int, model_dir: Path, data_dir: Path,  # noqa: ANN001
+def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_dir: Path, data_dir: Path,
                    work: Path, stop: threading.Event, hours: float) -> list[str]:
     """Evaluation and TD errors; a failure here leaves the model registered and is reported as a warning."""
     s = rt.settings
@@ -305,7 +310,7 @@ def _post_training(rt, job_id: int, worker: str, model_id: int, model_dir: Path,
     return warnings
 
 
-def run_episode_td(rt, episode_id: int, stop: threading.Event) -> None:  # noqa: ANN001 - backend.runtime.Runtime
+def run_episode_td(rt: Runtime, episode_id: int, stop: threading.Event) -> None:
     """The queue task after a policy session closed: per-step TD errors of the episode for each model
     that served it (``meta["model_ids"]``), by the trainer's ``td`` command on a one-episode folder."""
     work = rt.settings.resolved_work_dir / f"episode-{episode_id}-td-{uuid.uuid4().hex[:8]}"

@@ -11,8 +11,12 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import httpx
+
+if TYPE_CHECKING:
+    from backend.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +37,7 @@ def service_env(data_dir: Path, **values: str) -> dict[str, str]:
     return env
 
 
-def settings_for(env: dict[str, str]):  # noqa: ANN201 - backend.settings.Settings
+def settings_for(env: dict[str, str]) -> Settings:
     """The same settings in this process (to register models beside the server)."""
     from backend.settings import Settings
 

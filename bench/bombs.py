@@ -28,9 +28,14 @@ import sys
 import tempfile
 import time
 import zlib
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -80,7 +85,7 @@ def png_of_zeros(width: int, height: int) -> bytes:
             + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
 
 
-def cached(cache: Path, name: str, build) -> bytes:  # noqa: ANN001
+def cached(cache: Path, name: str, build: Callable[[], bytes]) -> bytes:
     path = cache / name
     if not path.exists():
         t0 = time.perf_counter()
@@ -98,7 +103,7 @@ def vm(pid: int, key: str) -> int:
     raise KeyError(key)
 
 
-def upload(http, name: str, data: bytes):  # noqa: ANN001, ANN201
+def upload(http: httpx.Client, name: str, data: bytes) -> httpx.Response:
     return http.post("/api/v1/sessions", data={"metadata": json.dumps({"notes": "bomb"})},
                      files=[("files", (name, data, "application/octet-stream"))])
 

@@ -31,8 +31,12 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -136,7 +140,7 @@ def uploader_run(url: str, payloads: list, stop: threading.Event, start: threadi
             done.append(r.status_code)
 
 
-def lost_steps(http, robots: list[Robot]) -> tuple[int, int]:  # noqa: ANN001
+def lost_steps(http: httpx.Client, robots: list[Robot]) -> tuple[int, int]:
     """(steps answered but missing from the stored episodes, deliveries checked)."""
     lost = checked = 0
     for rb in robots:

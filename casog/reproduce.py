@@ -34,6 +34,7 @@ from casog.evaluate import (
     results_csv,
     table_row,
 )
+from casog.files import atomic_write_text
 
 METHODS: tuple[tuple[str, str], ...] = (
     ("CASOG (ours)", "casog"),
@@ -63,9 +64,7 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
     def save_clock(*_: object) -> None:
         # at every log line too, so a run killed mid-way keeps the time it had spent (atomic write)
         run.mkdir(parents=True, exist_ok=True)
-        tmp = clock.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"seconds": spent + time.perf_counter() - t0}))
-        tmp.replace(clock)
+        atomic_write_text(clock, json.dumps({"seconds": spent + time.perf_counter() - t0}))
 
     train(cfg, data, run, resume=(run / "checkpoint").exists(), progress=progress, callback=save_clock)
     save_clock()
@@ -76,9 +75,7 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
 
 def _save_result(path: Path, result: SeedResult, hours: float) -> None:
     d = asdict(result) | {"hours": hours}
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(d, indent=1))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(d, indent=1))
 
 
 def _load_result(path: Path) -> tuple[SeedResult, float]:

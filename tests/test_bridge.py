@@ -38,7 +38,7 @@ def runtime(tmp_path: Path) -> Iterator[Runtime]:
 
 
 @pytest.fixture
-def client(runtime: Runtime):  # noqa: ANN201
+def client(runtime: Runtime):
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
@@ -47,13 +47,13 @@ def client(runtime: Runtime):  # noqa: ANN201
         yield c
 
 
-def deploy(client, runtime: Runtime, tmp_path: Path, action: int) -> int:  # noqa: ANN001
+def deploy(client, runtime: Runtime, tmp_path: Path, action: int) -> int:
     mid = add_model(runtime, tmp_path, action=action)
     assert client.post("/api/v1/deployments", json={"model_id": mid}).status_code == 201
     return mid
 
 
-def session(client, sid: str) -> dict:  # noqa: ANN001
+def session(client, sid: str) -> dict:
     return client.get(f"/api/v1/policy/sessions/{sid}").json()
 
 
@@ -123,7 +123,7 @@ def test_rewards_from_the_tip_track_are_the_simulators() -> None:
         assert on_path[0]
 
 
-def test_safety_flag_stops_the_delivery(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_safety_flag_stops_the_delivery(client, runtime: Runtime, tmp_path: Path) -> None:
     """Always forward on seed 0 builds torque against a wall: the server's 0.8 threshold answers the
     retract, the bridge executes it, posts the final state, stops the robot and closes as ``torque``."""
     mid = deploy(client, runtime, tmp_path, FORWARD)
@@ -159,7 +159,7 @@ def test_safety_flag_stops_the_delivery(client, runtime: Runtime, tmp_path: Path
     assert [s["td_error"] for s in again] == tds
 
 
-def test_max_steps_truncates_and_summary(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_max_steps_truncates_and_summary(client, runtime: Runtime, tmp_path: Path) -> None:
     deploy(client, runtime, tmp_path, BACKWARD)  # backing out never ends a delivery
     robot = SimulatedRobot(seed=1)
     summary = run_deliveries(client, robot, n=2, max_steps=4, progress=False)
@@ -171,7 +171,7 @@ def test_max_steps_truncates_and_summary(client, runtime: Runtime, tmp_path: Pat
     assert all(e["length"] == 4 and e["truncated"] for e in listed)
 
 
-def test_http_error_mid_delivery_stops_the_robot_and_closes_as_aborted(client, runtime: Runtime,  # noqa: ANN001
+def test_http_error_mid_delivery_stops_the_robot_and_closes_as_aborted(client, runtime: Runtime,
                                                                         tmp_path: Path) -> None:
     deploy(client, runtime, tmp_path, FORWARD)
     robot = Recording(SimulatedRobot(seed=0), big_frame_at=3)
@@ -183,7 +183,7 @@ def test_http_error_mid_delivery_stops_the_robot_and_closes_as_aborted(client, r
     assert s["outcome"] == ABORTED and s["length"] == 2  # o_0..o_2 were sent before the failing o_3
 
 
-def test_ctrl_c_stops_the_robot_and_closes_as_aborted(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_ctrl_c_stops_the_robot_and_closes_as_aborted(client, runtime: Runtime, tmp_path: Path) -> None:
     deploy(client, runtime, tmp_path, FORWARD)
     robot = Recording(SimulatedRobot(seed=0), fail_at=2, error=KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
@@ -193,14 +193,14 @@ def test_ctrl_c_stops_the_robot_and_closes_as_aborted(client, runtime: Runtime, 
     assert ep["outcome"] == ABORTED
 
 
-def test_no_model_deployed_is_a_readable_error(client) -> None:  # noqa: ANN001
+def test_no_model_deployed_is_a_readable_error(client) -> None:
     robot = Recording(SimulatedRobot())
     with pytest.raises(BridgeError, match="503: no model is deployed"):
         run_delivery(client, robot, "default")
     assert robot.calls == []  # nothing moved: the session was never opened
 
 
-def test_tip_query_parameters_are_checked(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_tip_query_parameters_are_checked(client, runtime: Runtime, tmp_path: Path) -> None:
     from casog.bridge import encode_png
 
     deploy(client, runtime, tmp_path, FORWARD)

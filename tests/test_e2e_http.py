@@ -33,7 +33,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(what: str, check, timeout: float, every: float = 0.3):  # noqa: ANN001, ANN201
+def wait_for(what: str, check, timeout: float, every: float = 0.3):
     deadline = time.monotonic() + timeout
     while True:
         value = check()
@@ -86,7 +86,7 @@ def run_cli(args: list[str], env: dict, timeout: float) -> subprocess.CompletedP
     return r
 
 
-def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:  # noqa: ANN001
+def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:
     url, admin, env = server
     started = time.monotonic()
     api = httpx.Client(base_url=f"{url}/api/v1", headers={"Authorization": f"Bearer {admin}"}, timeout=30)

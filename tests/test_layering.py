@@ -61,7 +61,7 @@ def test_importing_the_library_loads_no_service_module() -> None:
     assert r.returncode == 0, r.stderr
 
 
-def test_the_cli_gets_the_service_commands_from_the_entry_point_group(monkeypatch) -> None:  # noqa: ANN001
+def test_the_cli_gets_the_service_commands_from_the_entry_point_group(monkeypatch) -> None:
     from importlib.metadata import EntryPoint
 
     import casog.cli

@@ -37,7 +37,7 @@ def down(phantom: Phantom, node: int, k: int) -> int:
     return node
 
 
-def run(env: GuidewireDeliveryEnv, actions) -> dict:  # noqa: ANN001
+def run(env: GuidewireDeliveryEnv, actions) -> dict:
     """The env's rewards and reward terms over ``actions`` from its current state, with the tip track
     (T, 2), torque (T,) and on_path (T,) a bridge would report; stops where the episode ends."""
     s = env.state

@@ -4,7 +4,6 @@ dataset folder (``phantoms/<id>.json`` + ``.png``, ``*.npz``)."""
 from __future__ import annotations
 
 import io
-import os
 import tempfile
 import zipfile
 from pathlib import Path
@@ -19,6 +18,7 @@ from backend.errors import Conflict, InvalidInput, NotFound
 from backend.schemas import DatasetCreate
 from backend.services import episodes as episodes_service
 from backend.services import phantoms as phantoms_service
+from casog.files import atomic_write_bytes
 
 IN_CHUNK = 1000
 
@@ -117,10 +117,7 @@ def export_folder(db: Session, blobs: BlobStore, dataset_id: int, folder: Path) 
     for ep in eps:
         target = folder / file_name(ep)
         if not target.exists():
-            fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                f.write(blobs.get(ep.blob_key))
-            os.replace(tmp, target)
+            atomic_write_bytes(target, blobs.get(ep.blob_key), mode=0o600)
     return folder
 
 

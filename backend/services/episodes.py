@@ -181,7 +181,7 @@ def operator_stats(db: Session, f: EpisodeFilter) -> OperatorStatsTable:
                      .group_by(O.anon_id).order_by(O.anon_id)).all()
     overall = db.execute(select(*cols).select_from(base)).one()
 
-    def row(name: str, r) -> OperatorStats:  # noqa: ANN001
+    def row(name: str, r) -> OperatorStats:
         n, s = int(r.episodes), int(r.successes or 0)
         return OperatorStats(
             operator=name, episodes=n, successes=s, success_rate=s / n if n else 0.0,

@@ -13,6 +13,7 @@ import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,6 +21,7 @@ from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend import models
+from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.policy import Loaded, check_answer
 from backend.schemas import OperatorCreate, PackedObservation, PolicySessionCreate, SessionCreate
@@ -438,7 +440,7 @@ def steps(db: Session, session_id: str) -> list[models.PolicyStep]:
                            .order_by(models.PolicyStep.t)))
 
 
-def close(db: Session, blobs, journal_dir, session_id: str, outcome: str,  # noqa: ANN001
+def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, outcome: str,
           limits: uploads.Limits, recorder: StepRecorder | None = None) -> models.PolicySession:
     """Close the delivery; with a phantom and at least two steps it is stored as an autonomous episode.
 

@@ -16,7 +16,7 @@ import re
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session, selectinload
@@ -24,6 +24,9 @@ from sqlalchemy.orm import Session, selectinload
 from backend import models
 from backend.blobs import BlobStore, blob_batch
 from backend.errors import Conflict, InvalidInput, NotFound
+
+if TYPE_CHECKING:
+    from backend.settings import Settings
 
 CHECKPOINT = "model.safetensors"
 CONFIG = "config.json"
@@ -151,7 +154,7 @@ class GateThresholds:
     min_episodes: int
 
     @classmethod
-    def from_settings(cls, s) -> GateThresholds:  # noqa: ANN001 - backend.settings.Settings
+    def from_settings(cls, s: Settings) -> GateThresholds:
         return cls(s.deploy_min_success, s.deploy_max_torque_stop_rate, s.deploy_min_episodes)
 
 

@@ -149,7 +149,7 @@ class Session:
             self.gui_b.options = [NONE, *opts]
             self.gui_model.options = [NONE, *(self.model_label[i] for i in sorted(self.model_label))]
 
-    def _chosen(self, handle) -> int | None:  # noqa: ANN001
+    def _chosen(self, handle) -> int | None:
         for i, lbl in self.episode_label.items():
             if lbl == handle.value:
                 return i
@@ -219,7 +219,7 @@ class Session:
         def world(xy: np.ndarray, z: float) -> np.ndarray:  # z only orders the layers seen from above
             return data.to_world(xy, ep.shape, s.offset, z)
 
-        def squares(name: str, xy: np.ndarray, z: float, colours, size_px: float = 1.0, visible: bool = True):  # noqa: ANN001, ANN202
+        def squares(name: str, xy: np.ndarray, z: float, colours, size_px: float = 1.0, visible: bool = True):
             return scene.add_point_cloud(f"{root}/{name}", world(xy, z), colours, point_size=size_px * data.PX,
                                          point_shape="square", point_shading="flat", visible=visible)
 
@@ -377,14 +377,14 @@ def answering_challenges(key: bytes) -> Iterator[None]:
 
     original = ws_server.serve
 
-    def process_response(connection, request, response):  # noqa: ANN001, ANN202
+    def process_response(connection, request, response):
         challenge = request.headers.get(CHALLENGE_HEADER)
         if challenge:
             response.headers[PROOF_HEADER] = prove(key, challenge)
         return None  # the response, amended in place
 
     class ProvingServe(original):  # type: ignore[misc, valid-type]
-        def __init__(self, *args, **kwargs):  # noqa: ANN002, ANN003
+        def __init__(self, *args, **kwargs):
             if kwargs.get("process_response") is not None:
                 raise RuntimeError("viser now sets process_response itself: answering_challenges needs a look")
             super().__init__(*args, **{**kwargs, "process_response": process_response})

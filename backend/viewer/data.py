@@ -248,7 +248,7 @@ def load_episode(db: Session, blobs: BlobStore, episode_id: int, model_id: int |
     steps = episodes.steps(db, episode_id, model_id)
     arrays = episodes.load_arrays(blobs, row)
 
-    def col(get) -> np.ndarray:  # noqa: ANN001
+    def col(get) -> np.ndarray:
         return np.array([np.nan if (v := get(s, td)) is None else float(v) for s, td in steps], dtype=np.float64)
 
     wire = tuple(np.argwhere(m)[:, ::-1].astype(np.int32) for m in arrays.wire)  # (y, x) -> (x, y)

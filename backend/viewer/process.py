@@ -8,6 +8,10 @@ import signal
 import subprocess
 import sys
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from backend.settings import Settings
 
 
 def _die_with_parent() -> None:
@@ -24,7 +28,7 @@ class ViewerStartError(RuntimeError):
     """The viewer process could not start, or something else answers on its port."""
 
 
-def start(settings, timeout_s: float = 120.0, env: dict[str, str] | None = None) -> subprocess.Popen:  # noqa: ANN001
+def start(settings: Settings, timeout_s: float = 120.0, env: dict[str, str] | None = None) -> subprocess.Popen:
     """``casog viewer`` as a child process with this process's settings (``env``, default this
     process's environment, from which ``settings`` were built), returned once it answers on
     ``CASOG_VIEWER_HOST:PORT`` *as this deployment's viewer* (``proxy.probe``).

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
 import typer
 
 
@@ -12,18 +10,19 @@ def register(app: typer.Typer) -> None:
 
 
 def bridge(
-    url: Annotated[str, typer.Option(help="the service's base URL")] = "http://127.0.0.1:8000",
-    token: Annotated[str | None, typer.Option(envvar="CASOG_TOKEN", help="API token with the `robot` scope")] = None,
-    n: Annotated[int, typer.Option("--n", min=1, help="deliveries to run, one after another")] = 1,
-    seed: Annotated[int, typer.Option(help="simulator: delivery k starts from seed + k")] = 0,
-    phantom: Annotated[str, typer.Option(help="phantom id sent to the server; simulator: 'default' or a "
-                                         "phantom .json file (its id is sent)")] = "default",
-    max_steps: Annotated[int, typer.Option(min=1, help="actions per delivery before it is closed as truncated")] = 200,
-    driver: Annotated[str | None, typer.Option(help="module:Class of a real robot's RobotDriver (see "
-                                               "docs/bridge-contract.md); default: the simulator")] = None,
-    robot: Annotated[str | None, typer.Option(help="robot name recorded with each delivery")] = None,
-    timeout: Annotated[float, typer.Option(help="seconds to wait for each HTTP answer")] = 10.0,
-    quiet: Annotated[bool, typer.Option("--quiet", help="no progress bar")] = False,
+    url: str = typer.Option("http://127.0.0.1:8000", "--url", help="the service's base URL"),
+    token: str | None = typer.Option(None, "--token", envvar="CASOG_TOKEN", help="API token with the `robot` scope"),
+    n: int = typer.Option(1, "--n", min=1, help="deliveries to run, one after another"),
+    seed: int = typer.Option(0, "--seed", help="simulator: delivery k starts from seed + k"),
+    phantom: str = typer.Option("default", "--phantom", help="phantom id sent to the server; simulator: 'default' "
+                                "or a phantom .json file (its id is sent)"),
+    max_steps: int = typer.Option(200, "--max-steps", min=1, help="actions per delivery before it is closed as "
+                                  "truncated"),
+    driver: str | None = typer.Option(None, "--driver", help="module:Class of a real robot's RobotDriver (see "
+                                      "docs/bridge-contract.md); default: the simulator"),
+    robot: str | None = typer.Option(None, "--robot", help="robot name recorded with each delivery"),
+    timeout: float = typer.Option(10.0, "--timeout", help="seconds to wait for each HTTP answer"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Run N deliveries through the deployed policy: every 0.5 s step posts the camera frame and the
     motor torque to /api/v1/policy, executes the answered action, and stops on the server's safety flag.

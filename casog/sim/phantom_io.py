@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from casog.files import atomic_path, atomic_write_text
 from casog.sim.errors import PhantomError
 
 
@@ -29,12 +30,9 @@ def write_files(folder: str | os.PathLike, name: str, definition: dict, mask: np
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     js, png = folder / f"{name}.json", folder / f"{name}.png"
-    tmp_png = folder / f".{name}.png.tmp.png"
-    cv2.imwrite(str(tmp_png), mask.astype(np.uint8) * 255)
-    os.replace(tmp_png, png)
-    tmp = folder / f".{name}.json.tmp"
-    tmp.write_text(json.dumps(definition))
-    os.replace(tmp, js)
+    with atomic_path(png, suffix=".png") as tmp:  # cv2 picks the format from the name's end
+        cv2.imwrite(str(tmp), mask.astype(np.uint8) * 255)
+    atomic_write_text(js, json.dumps(definition))
     return js
 
 

@@ -60,7 +60,7 @@ def pg_template() -> Iterator[str]:
 
 
 @pytest.fixture(scope="session")
-def sqlite_template(tmp_path_factory) -> Path:  # noqa: ANN001
+def sqlite_template(tmp_path_factory) -> Path:
     from backend import migrate
     from backend.db import make_engine
 
@@ -87,12 +87,12 @@ def fresh_pg(pg_template: str | None = None) -> tuple[str, callable]:
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
-def engine_kind(request) -> str:  # noqa: ANN001
+def engine_kind(request) -> str:
     return request.param
 
 
 @pytest.fixture
-def db_url(engine_kind: str, tmp_path: Path, request) -> Iterator[str]:  # noqa: ANN001
+def db_url(engine_kind: str, tmp_path: Path, request) -> Iterator[str]:
     """A fresh, migrated database of this test's engine, dropped afterwards."""
     if engine_kind == "sqlite":
         path = tmp_path / "casog.db"
@@ -133,7 +133,7 @@ def runtime(settings: Settings) -> Iterator[Runtime]:
 
 
 @pytest.fixture
-def client(runtime: Runtime):  # noqa: ANN201
+def client(runtime: Runtime):
     from fastapi.testclient import TestClient
 
     from backend.app import create_app

@@ -69,7 +69,7 @@ def load_policy(model_dir: str | Path) -> FakePolicy:
     return FakePolicy(cfg)
 
 
-def upload(client, episodes: list[Episode], **meta):  # noqa: ANN001, ANN201
+def upload(client, episodes: list[Episode], **meta):
     """POST one session of ``episodes`` (operator and phantom from the episodes unless given)."""
     files = [("files", (f"{e.meta.get('name', f'ep{i}')}.npz", npz_bytes(e), "application/octet-stream"))
              for i, e in enumerate(episodes)]

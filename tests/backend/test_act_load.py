@@ -17,12 +17,12 @@ from tests.backend.fakes import make_episode, npz_bytes
 from tests.backend.test_policy import add_model, masks, packed
 
 
-def _deploy(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def _deploy(client, runtime: Runtime, tmp_path: Path) -> None:
     mid = add_model(runtime, tmp_path, action=1)
     assert client.post("/api/v1/deployments", json={"model_id": mid}).status_code == 201
 
 
-def test_every_served_step_is_in_the_stored_episode_under_uploads(client, runtime: Runtime,  # noqa: ANN001
+def test_every_served_step_is_in_the_stored_episode_under_uploads(client, runtime: Runtime,
                                                                   tmp_path: Path) -> None:
     """Four robots step their deliveries while uploads store sessions of many rows: each closed
     delivery's episode holds every observation that was answered, in order, and nothing was lost."""
@@ -77,7 +77,7 @@ def test_every_served_step_is_in_the_stored_episode_under_uploads(client, runtim
     assert runtime.recorder.lost == 0
 
 
-def test_act_answers_while_the_database_is_locked_and_stores_it_after(client, runtime: Runtime,  # noqa: ANN001
+def test_act_answers_while_the_database_is_locked_and_stores_it_after(client, runtime: Runtime,
                                                                        tmp_path: Path) -> None:
     """A writer holds the lock that the old ``/act`` needed for its step (SQLite: the database's write
     lock; PostgreSQL: the session's row): the steps are still answered, then stored once it is free."""
@@ -112,7 +112,7 @@ def test_act_answers_while_the_database_is_locked_and_stores_it_after(client, ru
     assert ep["length"] == 3 and runtime.recorder.lost == 0
 
 
-def test_pending_steps_are_stored_when_the_process_stops(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_pending_steps_are_stored_when_the_process_stops(client, runtime: Runtime, tmp_path: Path) -> None:
     """The runtime's close (the service's shutdown) flushes what its writer had not stored yet."""
     _deploy(client, runtime, tmp_path)
     sid = client.post("/api/v1/policy/sessions", json={"phantom_id": "default"}).json()["id"]
@@ -124,7 +124,7 @@ def test_pending_steps_are_stored_when_the_process_stops(client, runtime: Runtim
         assert ps.get(db, sid).n_steps == 3
 
 
-def test_a_session_closed_by_another_process_refuses_further_steps(client, runtime: Runtime,  # noqa: ANN001
+def test_a_session_closed_by_another_process_refuses_further_steps(client, runtime: Runtime,
                                                                    tmp_path: Path) -> None:
     """Closed by another API process (its own recorder): this one's next step is 409 and nothing more
     is stored, the close's episode holding what was stored before it."""

@@ -13,7 +13,7 @@ from tests.backend.fakes import make_episode, npz_bytes, upload
 
 
 @pytest.fixture
-def seeded(client) -> list[int]:  # noqa: ANN001
+def seeded(client) -> list[int]:
     """Two episodes of 10 and 4 steps (actions)."""
     return upload(client, [make_episode([0] * 10, seed=1, name="long"), make_episode([0, 5, 5, 1], seed=2,
                                                                                      name="short")])["episode_ids"]
@@ -23,7 +23,7 @@ def spans_url(episode_id: int | str) -> str:
     return f"/api/v1/episodes/{episode_id}/spans"
 
 
-def test_create_list_and_delete_a_span(client, seeded) -> None:  # noqa: ANN001
+def test_create_list_and_delete_a_span(client, seeded) -> None:
     long, short = seeded
     r = client.post(spans_url(long), json={"t_start": 3, "t_end": 7, "label": "  tip-lost ", "note": "behind the catheter"})
     assert r.status_code == 201, r.text
@@ -54,13 +54,13 @@ def test_create_list_and_delete_a_span(client, seeded) -> None:  # noqa: ANN001
     assert len(client.get(spans_url(long)).json()) == 2
 
 
-def test_the_episode_list_filters_by_label(client, seeded) -> None:  # noqa: ANN001
+def test_the_episode_list_filters_by_label(client, seeded) -> None:
     long, short = seeded
     client.post(spans_url(long), json={"t_start": 1, "t_end": 2, "label": "tip-lost"})
     client.post(spans_url(short), json={"t_start": 0, "t_end": 3, "label": "wire-slipped"})
     client.post(spans_url(short), json={"t_start": 1, "t_end": 1, "label": "tip-lost"})
 
-    def ids(**params) -> list[int]:  # noqa: ANN003
+    def ids(**params) -> list[int]:
         r = client.get("/api/v1/episodes", params=params)
         assert r.status_code == 200, r.text
         return [e["id"] for e in r.json()["items"]]
@@ -88,14 +88,14 @@ def test_the_episode_list_filters_by_label(client, seeded) -> None:  # noqa: ANN
     ({"t_start": 0, "t_end": 1, "label": "x", "note": "a\x00b"}, "body.note"),
     ({"t_start": True, "t_end": 1, "label": "x"}, "body.t_start"),
 ])
-def test_bad_spans_are_422_naming_the_field(client, seeded, body: dict, field: str) -> None:  # noqa: ANN001
+def test_bad_spans_are_422_naming_the_field(client, seeded, body: dict, field: str) -> None:
     r = client.post(spans_url(seeded[0]), json=body)
     assert r.status_code == 422, r.text
     assert r.json()["error"]["field"] == field, r.json()
     assert client.get(spans_url(seeded[0])).json() == []
 
 
-def test_unknown_episodes_and_ids_out_of_range(client, seeded) -> None:  # noqa: ANN001
+def test_unknown_episodes_and_ids_out_of_range(client, seeded) -> None:
     body = {"t_start": 0, "t_end": 1, "label": "x"}
     for method, url, kw in (("POST", spans_url(MAX_ID), {"json": body}), ("GET", spans_url(MAX_ID), {}),
                             ("DELETE", f"{spans_url(MAX_ID)}/1", {})):

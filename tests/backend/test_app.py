@@ -27,7 +27,7 @@ def test_settings_refuse_unsafe_defaults_outside_development() -> None:
     assert ok.require_auth
 
 
-def test_settings_from_environment(monkeypatch) -> None:  # noqa: ANN001
+def test_settings_from_environment(monkeypatch) -> None:
     monkeypatch.setenv("CASOG_DATABASE_URL", "postgresql+psycopg://u@h/d")
     monkeypatch.setenv("CASOG_QUEUE_URL", "redis://127.0.0.1:6379/0")
     monkeypatch.setenv("CASOG_TRAINER_COMMAND", '["python", "t.py"]')
@@ -40,7 +40,7 @@ ADMIN = "a" * 40
 
 
 @pytest.fixture
-def auth_client(db_url: str, tmp_path: Path):  # noqa: ANN201
+def auth_client(db_url: str, tmp_path: Path):
     """A service that requires tokens, with ``CASOG_ADMIN_TOKEN`` = ADMIN; yields (client, runtime)."""
     from fastapi.testclient import TestClient
 
@@ -58,14 +58,14 @@ def bearer(token: str) -> dict:
     return {"Authorization": f"Bearer {token}"}
 
 
-def make_token(c, *scopes: str) -> str:  # noqa: ANN001
+def make_token(c, *scopes: str) -> str:
     r = c.post("/api/v1/tokens", json={"name": "-".join(scopes) or "t", "scopes": list(scopes)}, headers=bearer(ADMIN))
     assert r.status_code == 201, r.text
     assert r.json()["scopes"] == sorted(scopes)
     return r.json()["token"]
 
 
-def test_tokens_required_when_auth_is_on(auth_client) -> None:  # noqa: ANN001
+def test_tokens_required_when_auth_is_on(auth_client) -> None:
     c, rt = auth_client
     assert c.get("/healthz").status_code == 200  # probes need no token
     r = c.get("/api/v1/episodes")
@@ -117,7 +117,7 @@ GUARDED = [
 ]
 
 
-def test_each_route_needs_its_scope(auth_client) -> None:  # noqa: ANN001
+def test_each_route_needs_its_scope(auth_client) -> None:
     """401 without a token, 403 with a token lacking the scope, past the check (any other status) with it."""
     c, _ = auth_client
     by_scope = {s: make_token(c, s) for s in ("read", "upload", "train", "deploy", "robot")}
@@ -173,7 +173,7 @@ def test_every_api_route_declares_one_scope() -> None:
         assert len(scopes) == 1, (route.path, route.methods, scopes)
 
 
-def test_whoami_names_the_token_and_its_scopes(auth_client) -> None:  # noqa: ANN001
+def test_whoami_names_the_token_and_its_scopes(auth_client) -> None:
     c, _ = auth_client
     assert c.get("/api/v1/auth/whoami").status_code == 401
     assert c.get("/api/v1/auth/whoami", headers=bearer("casog_not-a-token")).status_code == 401
@@ -183,7 +183,7 @@ def test_whoami_names_the_token_and_its_scopes(auth_client) -> None:  # noqa: AN
     assert r.json() == {"name": "read-upload", "scopes": ["read", "upload"], "auth_required": True}
 
 
-def test_whoami_without_auth_is_an_anonymous_caller_who_may_do_everything(client) -> None:  # noqa: ANN001
+def test_whoami_without_auth_is_an_anonymous_caller_who_may_do_everything(client) -> None:
     from backend.services.tokens import SCOPES
 
     r = client.get("/api/v1/auth/whoami")
@@ -191,7 +191,7 @@ def test_whoami_without_auth_is_an_anonymous_caller_who_may_do_everything(client
     assert r.json() == {"name": "anonymous", "scopes": sorted(SCOPES), "auth_required": False}
 
 
-def test_pages_are_served_from_the_frontend_folder(client) -> None:  # noqa: ANN001
+def test_pages_are_served_from_the_frontend_folder(client) -> None:
     r = client.get("/", follow_redirects=False)
     assert r.status_code in (302, 307) and r.headers["location"] == "/ui/episodes.html"
     r = client.get("/ui/assets/common.js")

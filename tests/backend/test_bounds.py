@@ -30,20 +30,20 @@ ROOT = Path(__file__).resolve().parents[2]
 TOO_BIG = "99999999999999999999"  # > 2^64: overflowed SQLite's driver (500) before
 
 
-def documented(client, method: str, path: str) -> set[int]:  # noqa: ANN001
+def documented(client, method: str, path: str) -> set[int]:
     """The status codes the app's OpenAPI schema declares for ``method path`` (a template path)."""
     op = client.app.openapi()["paths"][path][method.lower()]
     return {int(c) for c in op["responses"]}
 
 
-def check(client, r, path: str, *expected: int) -> None:  # noqa: ANN001
+def check(client, r, path: str, *expected: int) -> None:
     """``r`` answered one of ``expected``, and the schema documents what it answered."""
     assert r.status_code in expected, (r.status_code, r.text)
     assert r.status_code in documented(client, r.request.method, path), (path, r.status_code)
 
 
 @pytest.fixture
-def seeded(client) -> dict:  # noqa: ANN001
+def seeded(client) -> dict:
     return upload(client, [make_episode([0, 0, 1], seed=1, name="ép 1;x"), make_episode([0, 2], seed=2)])
 
 
@@ -68,7 +68,7 @@ ID_ROUTES = [
 
 
 @pytest.mark.parametrize(("method", "url", "path"), ID_ROUTES, ids=[f"{m} {p}" for m, _, p in ID_ROUTES])
-def test_ids_out_of_range_are_422_and_the_largest_is_a_404(client, method: str, url: str, path: str) -> None:  # noqa: ANN001
+def test_ids_out_of_range_are_422_and_the_largest_is_a_404(client, method: str, url: str, path: str) -> None:
     for bad in (TOO_BIG, str(MAX_ID + 1), "0", "-1", "1.5"):
         r = client.request(method, url.replace("{id}", bad))
         check(client, r, path, 422)
@@ -77,7 +77,7 @@ def test_ids_out_of_range_are_422_and_the_largest_is_a_404(client, method: str, 
     check(client, client.request(method, url.replace("{id}", str(MAX_ID))), path, 404)
 
 
-def test_a_step_index_out_of_range_is_422(client, seeded) -> None:  # noqa: ANN001
+def test_a_step_index_out_of_range_is_422(client, seeded) -> None:
     eid = seeded["episode_ids"][0]
     path = "/api/v1/episodes/{episode_id}/frames/{t}.png"
     check(client, client.get(f"/api/v1/episodes/{eid}/frames/{TOO_BIG}.png"), path, 422)
@@ -87,7 +87,7 @@ def test_a_step_index_out_of_range_is_422(client, seeded) -> None:  # noqa: ANN0
 
 
 @pytest.mark.parametrize("route", ["/api/v1/episodes", "/api/v1/jobs", "/api/v1/sessions"])
-def test_offsets_and_limits_are_bounded(client, seeded, route: str) -> None:  # noqa: ANN001
+def test_offsets_and_limits_are_bounded(client, seeded, route: str) -> None:
     for query, field in [("offset=-1", "offset"), (f"offset={TOO_BIG}", "offset"), ("limit=-1", "limit"),
                          ("limit=0", "limit"), (f"limit={MAX_PAGE + 1}", "limit"), (f"limit={TOO_BIG}", "limit")]:
         r = client.get(f"{route}?{query}")
@@ -102,7 +102,7 @@ def test_offsets_and_limits_are_bounded(client, seeded, route: str) -> None:  # 
         assert client.get(f"{route}?offset={MAX_ID}").json()["items"] == []
 
 
-def test_ids_and_counts_in_bodies_and_filters_are_bounded(client, seeded) -> None:  # noqa: ANN001
+def test_ids_and_counts_in_bodies_and_filters_are_bounded(client, seeded) -> None:
     eid = seeded["episode_ids"][0]
     bad_bodies = [
         ("/api/v1/datasets", {"name": "x", "episode_ids": [eid, 2**40]}, "episode_ids"),
@@ -126,7 +126,7 @@ def test_ids_and_counts_in_bodies_and_filters_are_bounded(client, seeded) -> Non
     assert r.status_code == 200 and r.json()["total"] == 0
 
 
-def test_string_ids_with_control_characters_are_422(client) -> None:  # noqa: ANN001
+def test_string_ids_with_control_characters_are_422(client) -> None:
     # a NUL reached PostgreSQL, which refuses it in text (a 500)
     check(client, client.get("/api/v1/phantoms/default%00"), "/api/v1/phantoms/{phantom_id}", 422)
     check(client, client.get("/api/v1/policy/sessions/a%00b"), "/api/v1/policy/sessions/{session_id}", 422)
@@ -138,7 +138,7 @@ def test_string_ids_with_control_characters_are_422(client) -> None:  # noqa: AN
 
 
 # ----------------------------------------------------------------------------- phantoms: base64, PNG, shape
-def _definition(**changes) -> dict:  # noqa: ANN003
+def _definition(**changes) -> dict:
     d = Phantom.default().to_json()
     d.update({"id": "p2", **changes})
     return d
@@ -148,7 +148,7 @@ def _png(mask: np.ndarray) -> str:
     return base64.b64encode(cv2.imencode(".png", mask.astype(np.uint8) * 255)[1].tobytes()).decode()
 
 
-def test_phantom_mask_bad_base64_or_not_png_is_422_naming_the_field(client) -> None:  # noqa: ANN001
+def test_phantom_mask_bad_base64_or_not_png_is_422_naming_the_field(client) -> None:
     path = "/api/v1/phantoms"
     for text, says in [("not base64!", "base64"), ("QUJ", "base64"), (base64.b64encode(b"GIF89a....").decode(), "PNG")]:
         r = client.post(path, json={"definition": _definition(), "vessel_mask_png_base64": text})
@@ -157,7 +157,7 @@ def test_phantom_mask_bad_base64_or_not_png_is_422_naming_the_field(client) -> N
     assert client.get("/api/v1/phantoms/p2").status_code == 404  # nothing stored
 
 
-def test_phantom_mask_size_is_read_from_the_png_header_before_decoding(client) -> None:  # noqa: ANN001
+def test_phantom_mask_size_is_read_from_the_png_header_before_decoding(client) -> None:
     # a 60000 x 60000 PNG header on a tiny file: refused from the header, never decoded (3.6 GB of pixels)
     png = bytearray(base64.b64decode(_png(np.zeros((8, 8), bool))))
     png[16:24] = (60000).to_bytes(4, "big") * 2
@@ -173,7 +173,7 @@ def test_phantom_mask_size_is_read_from_the_png_header_before_decoding(client) -
     assert np.array_equal(stored, mask)
 
 
-def test_phantom_definitions_are_bounded_before_rasterising(client) -> None:  # noqa: ANN001
+def test_phantom_definitions_are_bounded_before_rasterising(client) -> None:
     d = Phantom.default().to_json()
     bad = [
         (_definition(shape=[100_000, 100_000]), "definition.shape"),  # 10 GB of mask to rasterise
@@ -222,7 +222,7 @@ def test_content_disposition_replaces_control_characters() -> None:
     assert filename_of(content_disposition("a\r\nSet-Cookie: x=1\x00.npz")) == "a__Set-Cookie: x=1_.npz"
 
 
-def test_dataset_names_without_control_characters_and_a_safe_export_header(client, seeded) -> None:  # noqa: ANN001
+def test_dataset_names_without_control_characters_and_a_safe_export_header(client, seeded) -> None:
     for name in ["a\r\nX-Evil: 1", "tab\there", "nul\x00", "", "x" * 201]:
         r = client.post("/api/v1/datasets", json={"name": name, "filter": {}})
         check(client, r, "/api/v1/datasets", 422)
@@ -239,7 +239,7 @@ def test_dataset_names_without_control_characters_and_a_safe_export_header(clien
     assert filename_of(r.headers["content-disposition"]) == client.get(f"/api/v1/episodes/{eid}").json()["name"] + ".npz"
 
 
-def test_explicit_episode_lists_are_looked_up_in_chunks(client, seeded) -> None:  # noqa: ANN001
+def test_explicit_episode_lists_are_looked_up_in_chunks(client, seeded) -> None:
     # 40000 ids exceeded SQLite's 32766 bound values in one IN (...) (an OperationalError, a 500)
     r = client.post("/api/v1/datasets", json={"name": "many", "episode_ids": list(range(1, 40_001))})
     check(client, r, "/api/v1/datasets", 422)
@@ -247,7 +247,7 @@ def test_explicit_episode_lists_are_looked_up_in_chunks(client, seeded) -> None:
 
 
 # ----------------------------------------------------------------------------- the schema's side
-def test_every_api_route_documents_the_shared_codes_and_its_own(client) -> None:  # noqa: ANN001
+def test_every_api_route_documents_the_shared_codes_and_its_own(client) -> None:
     spec = client.app.openapi()
     for path, ops in spec["paths"].items():
         for method, op in ops.items():
@@ -270,7 +270,7 @@ def test_every_api_route_documents_the_shared_codes_and_its_own(client) -> None:
     assert params["offset"]["minimum"] == 0
 
 
-def test_a_405_names_every_method_of_the_path(client) -> None:  # noqa: ANN001
+def test_a_405_names_every_method_of_the_path(client) -> None:
     r = client.request("PUT", "/api/v1/datasets/1")
     assert r.status_code == 405
     assert set(r.headers["allow"].split(", ")) == {"GET", "DELETE"}

@@ -154,8 +154,8 @@ def test_serve_starts_up_once_then_seeds_then_serves(tmp_path: Path, monkeypatch
 
     events: list[str] = []
 
-    def counted(name: str, fn):  # noqa: ANN001, ANN202
-        def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+    def counted(name: str, fn):
+        def wrapper(*args, **kwargs):
             events.append(name)
             return fn(*args, **kwargs)
         return wrapper
@@ -168,7 +168,7 @@ def test_serve_starts_up_once_then_seeds_then_serves(tmp_path: Path, monkeypatch
     monkeypatch.setattr(bootstrap, "queue_demo_job", counted("demo job", bootstrap.queue_demo_job))
     answers = {}
 
-    def fake_run(asgi, host: str, port: int, log_level: str) -> None:  # noqa: ANN001
+    def fake_run(asgi, host: str, port: int, log_level: str) -> None:
         with TestClient(asgi, base_url=f"http://{host}:{port}") as client:  # runs the lifespan, as uvicorn would
             events.append("serving")
             token = (tmp_path / "data" / "signin.token").read_text().strip()

@@ -64,7 +64,7 @@ def deployments(rt: Runtime) -> list[models.Deployment]:
 GOOD = {"n_episodes": 50, "success_rate": 0.96, "torque_stop_rate": 0.0}
 
 
-def test_a_model_below_the_threshold_is_refused_with_the_numbers(gated, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_model_below_the_threshold_is_refused_with_the_numbers(gated, tmp_path: Path) -> None:
     c, rt, _ = gated
     weak = model_with(rt, tmp_path, {"n_episodes": 50, "success_rate": 0.14, "torque_stop_rate": 0.0})
     r = c.post("/api/v1/deployments", json={"model_id": weak})
@@ -80,7 +80,7 @@ def test_a_model_below_the_threshold_is_refused_with_the_numbers(gated, tmp_path
     assert (g["min_success"], g["n_episodes"], g["override"]) == (0.9, 50, None)
 
 
-def test_each_threshold_and_a_missing_evaluation_refuse(gated, tmp_path: Path) -> None:  # noqa: ANN001
+def test_each_threshold_and_a_missing_evaluation_refuse(gated, tmp_path: Path) -> None:
     c, rt, _ = gated
     cases = {
         "torque stops in 8.0 % of deliveries > 2.0 % (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)":
@@ -100,7 +100,7 @@ def test_each_threshold_and_a_missing_evaluation_refuse(gated, tmp_path: Path) -
     assert deployments(rt) == []
 
 
-def test_a_model_that_passes_is_deployed_and_the_record_says_so(gated, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_model_that_passes_is_deployed_and_the_record_says_so(gated, tmp_path: Path) -> None:
     c, rt, _ = gated
     good = model_with(rt, tmp_path, GOOD)
     assert c.get(f"/api/v1/models/{good}").json()["gate"]["status"] == "pass"
@@ -119,7 +119,7 @@ def test_a_model_that_passes_is_deployed_and_the_record_says_so(gated, tmp_path:
     assert c.post("/api/v1/deployments", json={"model_id": good}).status_code == 409
 
 
-def test_an_override_needs_a_reason_and_records_who_and_why(gated, tmp_path: Path) -> None:  # noqa: ANN001
+def test_an_override_needs_a_reason_and_records_who_and_why(gated, tmp_path: Path) -> None:
     c, rt, token_id = gated
     good = model_with(rt, tmp_path, GOOD)
     assert c.post("/api/v1/deployments", json={"model_id": good}).status_code == 201
@@ -146,7 +146,7 @@ def test_an_override_needs_a_reason_and_records_who_and_why(gated, tmp_path: Pat
     assert (g["override"]["by"], g["override"]["token_id"], g["override"]["reason"]) == ("dr-okafor", token_id, why)
 
 
-def test_a_token_without_the_deploy_scope_cannot_override(gated, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_token_without_the_deploy_scope_cannot_override(gated, tmp_path: Path) -> None:
     c, rt, _ = gated
     reader = c.post("/api/v1/tokens", json={"name": "reader", "scopes": ["read"]}, headers=bearer(ADMIN)).json()
     weak = model_with(rt, tmp_path, {"n_episodes": 50, "success_rate": 0.14, "torque_stop_rate": 0.0})

@@ -41,7 +41,7 @@ MAX_FRAME_PIXELS = 1_000_000
 
 
 @pytest.fixture
-def settings(db_url: str, tmp_path: Path):  # noqa: ANN201 - the conftest's, with small frame limits
+def settings(db_url: str, tmp_path: Path):  # the conftest's, with small frame limits
     return make_settings(db_url, tmp_path, max_frame_bytes=MAX_FRAME_BYTES, max_frame_pixels=MAX_FRAME_PIXELS)
 
 
@@ -61,7 +61,7 @@ def npz_with_member(name: str, header: bytes, payload_bytes: int, seed: int = 0)
     return fakes.npz_with_member(make_episode([0, 1, 2], seed=seed).to_arrays(), name, header, payload_bytes)
 
 
-def traced_peak(fn):  # noqa: ANN001, ANN201
+def traced_peak(fn):
     """(fn's result, the peak of memory traced while it ran, in bytes): Python objects and numpy arrays."""
     tracemalloc.start()
     try:
@@ -72,7 +72,7 @@ def traced_peak(fn):  # noqa: ANN001, ANN201
         tracemalloc.stop()
 
 
-def test_zip_bomb_member_is_refused_before_it_is_unpacked(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_zip_bomb_member_is_refused_before_it_is_unpacked(client, runtime: Runtime) -> None:
     """64 MB of ``actions`` in a ~65 KB file (a 1 MB episode limit): 413 naming file and member, and the
     server never held the 64 MB (before the fix ``np.load`` unpacked it, then the length check refused it)."""
     unpacked = 64_000_000
@@ -87,7 +87,7 @@ def test_zip_bomb_member_is_refused_before_it_is_unpacked(client, runtime: Runti
     assert counts(runtime) == before
 
 
-def test_member_declaring_8_tib_is_a_clear_413(client) -> None:  # noqa: ANN001
+def test_member_declaring_8_tib_is_a_clear_413(client) -> None:
     """A header declaring 8 TiB over 3 bytes of data: before the fix ``np.load`` tried to allocate it (500)."""
     bomb = npz_with_member("rewards", npy_header((2**41,), "<f4"), 3)
     r, peak = traced_peak(lambda: post(client, [("huge.npz", bomb)]))
@@ -113,7 +113,7 @@ def test_object_member_is_refused_without_numpys_pickle_wording() -> None:
 
 
 @pytest.mark.parametrize("data", [b"hello!!\n", b""], ids=["8-byte text", "empty"])
-def test_text_upload_gets_a_plain_message(client, data: bytes) -> None:  # noqa: ANN001
+def test_text_upload_gets_a_plain_message(client, data: bytes) -> None:
     r = post(client, [("notes.npz", data)])
     assert r.status_code == 422, r.text
     err = r.json()["error"]
@@ -130,8 +130,8 @@ def test_a_real_episode_still_loads_after_the_header_checks() -> None:
     assert ep.length == 3 and ep.wire.shape == (4, 140, 140) and ep.wire.dtype == bool
 
 
-def test_memory_error_is_a_503_not_a_500(client, monkeypatch) -> None:  # noqa: ANN001
-    def out_of_memory(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+def test_memory_error_is_a_503_not_a_500(client, monkeypatch) -> None:
+    def out_of_memory(*_a, **_k):
         raise MemoryError
 
     monkeypatch.setattr(uploads, "ingest_session", out_of_memory)
@@ -201,12 +201,12 @@ def test_png_bomb_is_refused_from_its_header_in_a_child_that_stays_small(tmp_pat
     assert decoded["status"] == 200 and decoded["grew_kib"] > 40_000, decoded
 
 
-def act_headers(client) -> list[tuple[bytes, bytes]]:  # noqa: ANN001
+def act_headers(client) -> list[tuple[bytes, bytes]]:
     return [(k.lower().encode(), v.encode()) for k, v in client.headers.items()
             if k.lower() in ("authorization", "user-agent")]
 
 
-def test_act_body_is_read_in_bounded_chunks(client) -> None:  # noqa: ANN001
+def test_act_body_is_read_in_bounded_chunks(client) -> None:
     """A 200 MiB streamed body (no Content-Length) is refused once it passes ``max_frame_bytes``: the app
     pulled at most one chunk beyond the limit, instead of reading it whole (before: up to the global
     upload limit)."""
@@ -233,7 +233,7 @@ def test_act_body_is_read_in_bounded_chunks(client) -> None:  # noqa: ANN001
     assert pulled <= MAX_FRAME_BYTES + chunk, f"{pulled} bytes read of a {MAX_FRAME_BYTES}-byte limit"
 
 
-def test_content_length_over_the_limit_is_refused_unread(client) -> None:  # noqa: ANN001
+def test_content_length_over_the_limit_is_refused_unread(client) -> None:
     r = client.post("/api/v1/policy/sessions/s/act", params={"torque": 0.1}, content=bytes(MAX_FRAME_BYTES + 1),
                     headers={"Content-Type": "image/png"})
     assert r.status_code == 413 and f"{MAX_FRAME_BYTES + 1} bytes" in r.json()["error"]["message"]
@@ -243,24 +243,24 @@ def test_content_length_over_the_limit_is_refused_unread(client) -> None:  # noq
 
 
 @pytest.fixture
-def delivery(client, runtime: Runtime, tmp_path: Path) -> str:  # noqa: ANN001
+def delivery(client, runtime: Runtime, tmp_path: Path) -> str:
     mid = add_model(runtime, tmp_path, action=0)
     assert client.post("/api/v1/deployments", json={"model_id": mid}).status_code == 201
     return client.post("/api/v1/policy/sessions", json={"phantom_id": "default", "robot": "sim"}).json()["id"]
 
 
-def act(client, sid: str, **kw):  # noqa: ANN001, ANN003, ANN201
+def act(client, sid: str, **kw):
     return client.post(f"/api/v1/policy/sessions/{sid}/act", **kw)
 
 
 @pytest.mark.parametrize("body", [b"", b"\x00" * 8, b"GIF89a....", b"BM6\x00\x00\x00"], ids=["empty", "zeros", "gif", "bmp"])
 @pytest.mark.parametrize("ctype", ["image/png", "image/jpeg"])
-def test_act_takes_only_png_and_jpeg_by_their_bytes(client, delivery: str, body: bytes, ctype: str) -> None:  # noqa: ANN001
+def test_act_takes_only_png_and_jpeg_by_their_bytes(client, delivery: str, body: bytes, ctype: str) -> None:
     r = act(client, delivery, params={"torque": 0.1}, content=body, headers={"Content-Type": ctype})
     assert r.status_code == 422 and r.json()["error"]["field"] == "body", r.text
 
 
-def test_empty_json_or_untyped_body_is_4xx(client, delivery: str) -> None:  # noqa: ANN001
+def test_empty_json_or_untyped_body_is_4xx(client, delivery: str) -> None:
     r = act(client, delivery, content=b"", headers={"Content-Type": "application/json"})
     assert r.status_code == 422 and r.json()["error"] == {"code": "invalid", "message": "the body is empty",
                                                          "field": "body"}
@@ -268,7 +268,7 @@ def test_empty_json_or_untyped_body_is_4xx(client, delivery: str) -> None:  # no
     assert r.status_code == 422 and r.json()["error"]["field"] == "content-type"
 
 
-def test_png_over_the_pixel_limit_is_413_and_a_small_one_is_answered(client, delivery: str) -> None:  # noqa: ANN001
+def test_png_over_the_pixel_limit_is_413_and_a_small_one_is_answered(client, delivery: str) -> None:
     big = act(client, delivery, params={"torque": 0.1}, content=png_of_zeros(2000, 1000),
               headers={"Content-Type": "image/jpeg"})  # the bytes decide, not the label
     assert big.status_code == 413 and "2000x1000 PNG" in big.json()["error"]["message"]
@@ -285,7 +285,7 @@ def jpeg(width: int, height: int) -> bytes:
     return buf.tobytes()
 
 
-def test_jpeg_size_is_read_from_its_frame_header(client, delivery: str) -> None:  # noqa: ANN001
+def test_jpeg_size_is_read_from_its_frame_header(client, delivery: str) -> None:
     from backend.services.policy_sessions import image_size
 
     assert image_size(jpeg(1200, 900)) == ("jpeg", 1200, 900)
@@ -302,7 +302,7 @@ def test_jpeg_size_is_read_from_its_frame_header(client, delivery: str) -> None:
     ({"torque": "0.1", "tip_x": "3", "tip_y": "nan"}, "tip_y"),
     ({"torque": "0.1", "tip_x": "-2", "tip_y": "3"}, "tip_x"),
 ])
-def test_image_reading_out_of_range_is_422_naming_it(client, delivery: str, params: dict, field: str) -> None:  # noqa: ANN001
+def test_image_reading_out_of_range_is_422_naming_it(client, delivery: str, params: dict, field: str) -> None:
     r = act(client, delivery, params=params, content=png_of_zeros(140, 140), headers={"Content-Type": "image/png"})
     assert r.status_code == 422 and r.json()["error"]["field"] == field, r.text
 
@@ -311,7 +311,7 @@ def test_image_reading_out_of_range_is_422_naming_it(client, delivery: str, para
     ('"torque": 1e400', "torque"), ('"torque": 1e9', "torque"), ('"torque": NaN', "torque"),
     ('"torque": 0.1, "tip_x": 5.0, "tip_y": 1e9', "tip_y"), ('"torque": 0.1, "tip_x": Infinity, "tip_y": 2', "tip_x"),
 ])
-def test_json_reading_out_of_range_is_422_naming_it(client, delivery: str, extra: str, field: str) -> None:  # noqa: ANN001
+def test_json_reading_out_of_range_is_422_naming_it(client, delivery: str, extra: str, field: str) -> None:
     body = packed(*masks(), 0.1)
     raw = json.dumps({k: v for k, v in body.items() if k != "torque"})[:-1] + ", " + extra + "}"
     r = act(client, delivery, content=raw.encode(), headers={"Content-Type": "application/json"})
@@ -319,7 +319,7 @@ def test_json_reading_out_of_range_is_422_naming_it(client, delivery: str, extra
     assert client.get(f"/api/v1/policy/sessions/{delivery}").json()["n_steps"] == 0  # nothing recorded
 
 
-def test_a_delivery_with_a_safety_event_closes_and_is_stored(client, runtime: Runtime, delivery: str) -> None:  # noqa: ANN001
+def test_a_delivery_with_a_safety_event_closes_and_is_stored(client, runtime: Runtime, delivery: str) -> None:
     """Torque over the threshold (a retract) on the last steps, and a row recorded before the door's
     check with an infinite torque and a tip far outside: the delivery still closes, stored as it is."""
     v, w = masks()
@@ -340,7 +340,7 @@ def test_a_delivery_with_a_safety_event_closes_and_is_stored(client, runtime: Ru
     assert [s["tip_x"] for s in ep["steps"]] == [-1.0, -1.0, -1.0]
 
 
-def test_an_episode_that_cannot_be_stored_still_closes(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_an_episode_that_cannot_be_stored_still_closes(client, runtime: Runtime, tmp_path: Path) -> None:
     """64x64 observations on the 140x140 default phantom: no episode, but the session is closed."""
     mid = add_model(runtime, tmp_path, action=0)
     assert client.post("/api/v1/deployments", json={"model_id": mid}).status_code == 201
@@ -356,7 +356,7 @@ def test_an_episode_that_cannot_be_stored_still_closes(client, runtime: Runtime,
     assert (closed.json()["status"], closed.json()["episode_id"]) == ("closed", None)
 
 
-def test_aborted_is_an_outcome_of_its_own(client, delivery: str) -> None:  # noqa: ANN001
+def test_aborted_is_an_outcome_of_its_own(client, delivery: str) -> None:
     v, w = masks()
     for torque in (0.1, 0.2):
         assert act(client, delivery, json=packed(v, w, torque)).status_code == 200
@@ -393,7 +393,7 @@ class _Script:
         pass
 
 
-def test_bridge_counts_a_safety_flag_on_the_last_answer(client, delivery: str) -> None:  # noqa: ANN001
+def test_bridge_counts_a_safety_flag_on_the_last_answer(client, delivery: str) -> None:
     """Before: the flag on the answer to o_T was never counted, so the summary said 0 safety stops."""
     d = run_delivery(client, _Script([0.1, 0.3, 0.95], ended_at_last="torque"), "default")
     assert (d.outcome, d.steps, d.safety_stops) == ("torque", 2, 1)
@@ -404,7 +404,7 @@ def test_bridge_counts_a_safety_flag_on_the_last_answer(client, delivery: str) -
     assert (d2.outcome, d2.steps, d2.safety_stops) == ("torque", 2, 1)
 
 
-def test_npy_version_2_headers_are_accepted(client) -> None:  # noqa: ANN001
+def test_npy_version_2_headers_are_accepted(client) -> None:
     """The header check accepts what np.savez writes, version 2.0 headers included."""
     arrays = make_episode([0, 1], seed=11).to_arrays()
     buf = io.BytesIO()

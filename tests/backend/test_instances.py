@@ -28,6 +28,7 @@ from sqlalchemy import update
 from backend import models
 from backend.runtime import Runtime
 from backend.services import jobs
+from backend.settings import Settings
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import make_episode, upload
 
@@ -40,7 +41,7 @@ def bearer(token: str) -> dict:
     return {"Authorization": f"Bearer {token}"}
 
 
-def service_settings(db_url: str, tmp_path: Path, **kw):  # noqa: ANN003, ANN201
+def service_settings(db_url: str, tmp_path: Path, **kw):
     return make_settings(db_url, tmp_path, environment="test", require_auth=True, admin_token=ADMIN,
                          stale_after_s=NEVER_STALE, **kw)
 
@@ -63,7 +64,7 @@ def service(db_url: str, tmp_path: Path) -> Iterator[tuple]:
         rt.close()
 
 
-def queue_job(c, dataset_id: int, **overrides) -> int:  # noqa: ANN001, ANN003
+def queue_job(c, dataset_id: int, **overrides) -> int:
     r = c.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": dataset_id, "preset": "smoke",
                                      "overrides": overrides, "seed": 1})
     assert r.status_code == 202, r.text
@@ -75,7 +76,7 @@ def job_row(rt: Runtime, job_id: int) -> models.TrainingJob:
         return jobs.get(db, job_id)
 
 
-def wait_job(rt: Runtime, job_id: int, until, limit_s: float = 60.0) -> models.TrainingJob:  # noqa: ANN001
+def wait_job(rt: Runtime, job_id: int, until, limit_s: float = 60.0) -> models.TrainingJob:
     """Poll until ``until(job)``; the limit only stops a hung test (the assertions after it decide)."""
     end = time.monotonic() + limit_s
     while not until(job := job_row(rt, job_id)) and time.monotonic() < end:
@@ -109,7 +110,7 @@ def left_running(rt: Runtime, job_id: int, worker: str, beat_s_ago: float = 10.0
 # ---- jobs --------------------------------------------------------------------------------------------
 
 
-def test_a_job_whose_worker_process_is_gone_is_requeued_when_a_consumer_starts(service) -> None:  # noqa: ANN001
+def test_a_job_whose_worker_process_is_gone_is_requeued_when_a_consumer_starts(service) -> None:
     from backend.worker import worker_id
 
     c, rt, ds = service
@@ -145,7 +146,7 @@ def test_a_job_whose_worker_process_is_gone_is_requeued_when_a_consumer_starts(s
         assert job.status == "succeeded" and job.attempts == 2, (job.status, job.error)
 
 
-def test_a_job_interrupted_by_shutdown_is_resumed_by_the_next_start(service, db_url: str,  # noqa: ANN001
+def test_a_job_interrupted_by_shutdown_is_resumed_by_the_next_start(service, db_url: str,
                                                                     tmp_path: Path) -> None:
     c, rt, ds = service
     job_id = queue_job(c, ds, steps=40, sleep=0.05)
@@ -183,7 +184,7 @@ def viewer(runtime: Runtime) -> Iterator:
         v.stop()
 
 
-def proxy_client(settings):  # noqa: ANN001, ANN201
+def proxy_client(settings: Settings):
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
@@ -191,7 +192,7 @@ def proxy_client(settings):  # noqa: ANN001, ANN201
     return TestClient(create_app(runtime=Runtime(settings)), headers=bearer(ADMIN))
 
 
-def open_viewer(c) -> object:  # noqa: ANN001
+def open_viewer(c) -> object:
     """The episode page's way in: a link, its ticket exchanged for the cookie, then the page."""
     ep = upload(c, [make_episode([0, 5, 1], seed=3, name="v")])["episode_ids"][0]
     url = c.get("/api/v1/viewer/link", params={"episode_id": ep}).json()["url"]
@@ -200,7 +201,7 @@ def open_viewer(c) -> object:  # noqa: ANN001
     return c.get(r.headers["location"])
 
 
-def test_the_proxy_shows_its_own_viewer_and_refuses_another_deployments(runtime: Runtime, viewer,  # noqa: ANN001
+def test_the_proxy_shows_its_own_viewer_and_refuses_another_deployments(runtime: Runtime, viewer,
                                                                        db_url: str, tmp_path: Path) -> None:
     from starlette.testclient import WebSocketDenialResponse
 
@@ -282,7 +283,7 @@ def test_a_ticket_opens_once_and_stays_out_of_the_access_log(db_url: str, tmp_pa
     assert not any(ticket in ln for ln in lines)  # ... without the ticket
 
 
-def child_env(settings) -> dict[str, str]:  # noqa: ANN001
+def child_env(settings: Settings) -> dict[str, str]:
     """The environment `casog serve` hands its viewer: the settings it runs on."""
     from tests.backend.test_cli import env_for
 
@@ -290,7 +291,7 @@ def child_env(settings) -> dict[str, str]:  # noqa: ANN001
                    viewer_port=settings.viewer_port)
 
 
-def test_casog_serves_viewer_must_bind_its_port_and_prove_itself(runtime: Runtime, viewer, db_url: str,  # noqa: ANN001
+def test_casog_serves_viewer_must_bind_its_port_and_prove_itself(runtime: Runtime, viewer, db_url: str,
                                                                  tmp_path: Path) -> None:
     """The second instance's viewer cannot bind the port the first one's holds: an error, not a proxy to
     the first one's; with a free port it starts and proves itself with the key the service derives."""

@@ -21,14 +21,14 @@ from tests.backend.fakes import make_episode, upload
 
 
 @pytest.fixture
-def dataset_id(client) -> int:  # noqa: ANN001
+def dataset_id(client) -> int:
     upload(client, [make_episode([0, 0, 5], seed=1, name="e1"), make_episode([0, 1, 0, 0], seed=2, name="e2")])
     r = client.post("/api/v1/datasets", json={"name": f"ds-{uuid.uuid4().hex[:6]}"})
     assert r.status_code == 201, r.text
     return r.json()["id"]
 
 
-def queue_job(client, dataset_id: int, **overrides) -> dict:  # noqa: ANN001, ANN003
+def queue_job(client, dataset_id: int, **overrides) -> dict:
     r = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": dataset_id, "preset": "smoke",
                                           "overrides": overrides, "seed": 1})
     assert r.status_code == 202, r.text
@@ -36,7 +36,7 @@ def queue_job(client, dataset_id: int, **overrides) -> dict:  # noqa: ANN001, AN
     return r.json()
 
 
-def wait(client, job_id: int, until, timeout: float = 30.0) -> dict:  # noqa: ANN001
+def wait(client, job_id: int, until, timeout: float = 30.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:
         job = client.get(f"/api/v1/jobs/{job_id}").json()
@@ -55,7 +55,7 @@ def done(job: dict) -> bool:
     return job["status"] not in ("queued", "running")
 
 
-def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int) -> None:
     job = queue_job(client, dataset_id, steps=4, sleep=0.02)
     assert client.get(f"/api/v1/datasets/{dataset_id}").json()["frozen_at"] is not None
     assert client.delete(f"/api/v1/datasets/{dataset_id}").status_code == 409
@@ -75,7 +75,7 @@ def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: in
     assert [s["td_error"] for s in steps] == pytest.approx([0.1, 0.2, 0.3, 0.4, None])
 
 
-def test_failing_trainer_marks_the_job_failed(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+def test_failing_trainer_marks_the_job_failed(client, runtime: Runtime, dataset_id: int) -> None:
     job = queue_job(client, dataset_id, fail=True, sleep=0.01)
     runtime.queue.start_consumer()
     job = wait(client, job["id"], done)
@@ -83,7 +83,7 @@ def test_failing_trainer_marks_the_job_failed(client, runtime: Runtime, dataset_
     assert "failing on purpose" in job["error"] and job["model_id"] is None
 
 
-def test_cancel_queued_job(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+def test_cancel_queued_job(client, runtime: Runtime, dataset_id: int) -> None:
     job = queue_job(client, dataset_id)
     r = client.post(f"/api/v1/jobs/{job['id']}/cancel")
     assert r.status_code == 200 and r.json()["status"] == "canceled"
@@ -92,7 +92,7 @@ def test_cancel_queued_job(client, runtime: Runtime, dataset_id: int) -> None:  
     assert client.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 409
 
 
-def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_id: int) -> None:
     job = queue_job(client, dataset_id, steps=1000, sleep=0.05)
     runtime.queue.start_consumer()
     wait(client, job["id"], lambda j: j["status"] == "running" and j["current_step"] >= 2)
@@ -104,7 +104,7 @@ def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_
         os.kill(pid, 0)
 
 
-def test_stale_heartbeat_requeues_and_resumes(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+def test_stale_heartbeat_requeues_and_resumes(client, runtime: Runtime, dataset_id: int) -> None:
     """A worker died mid-run (its heartbeat stopped); maintenance re-queues, the next run resumes."""
     job = queue_job(client, dataset_id, steps=6, sleep=0.01)
     job_id = job["id"]
@@ -128,7 +128,7 @@ def test_stale_heartbeat_requeues_and_resumes(client, runtime: Runtime, dataset_
     assert [m["step"] for m in job["metrics"]] == [4, 5, 6]
 
 
-def test_stale_job_gives_up_after_max_attempts(client, runtime: Runtime, dataset_id: int) -> None:  # noqa: ANN001
+def test_stale_job_gives_up_after_max_attempts(client, runtime: Runtime, dataset_id: int) -> None:
     job_id = queue_job(client, dataset_id)["id"]
     with runtime.sessions() as db:
         db.execute(update(models.TrainingJob).where(models.TrainingJob.id == job_id)

@@ -16,7 +16,7 @@ from tests.backend.conftest import fresh_pg
 
 
 @pytest.fixture
-def empty_url(engine_kind: str, tmp_path: Path):  # noqa: ANN201
+def empty_url(engine_kind: str, tmp_path: Path):
     if engine_kind == "sqlite":
         yield f"sqlite:///{tmp_path / 'empty.db'}"
         return

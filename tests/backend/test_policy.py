@@ -17,7 +17,7 @@ from backend.services import registry
 from casog.sim.actions import N_ACTIONS
 
 
-def add_model(rt: Runtime, tmp_path: Path, name: str = "casog", **fake) -> int:  # noqa: ANN003
+def add_model(rt: Runtime, tmp_path: Path, name: str = "casog", **fake) -> int:
     run = tmp_path / f"run-{name}-{len(list(tmp_path.glob('run-*')))}"
     run.mkdir()
     (run / "model.safetensors").write_bytes(b"weights " + json.dumps(fake).encode() + run.name.encode())
@@ -44,13 +44,13 @@ def masks(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return rng.random((140, 140)) < 0.2, rng.random((140, 140)) < 0.02
 
 
-def test_no_model_is_503(client) -> None:  # noqa: ANN001
+def test_no_model_is_503(client) -> None:
     r = client.post("/api/v1/policy/sessions", json={})
     assert r.status_code == 503 and "no model is deployed" in r.json()["error"]["message"]
     assert client.get("/readyz").json()["checks"]["policy"] == "none deployed"
 
 
-def test_packed_masks_torque_safety_and_recording(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_packed_masks_torque_safety_and_recording(client, runtime: Runtime, tmp_path: Path) -> None:
     mid = add_model(runtime, tmp_path, action=3)
     r = client.post("/api/v1/deployments", json={"model_id": mid})
     assert r.status_code == 201, r.text
@@ -83,7 +83,7 @@ def test_packed_masks_torque_safety_and_recording(client, runtime: Runtime, tmp_
     assert client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(v, w, 0.1)).status_code == 409
 
 
-def test_png_frame_goes_through_preprocess(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_png_frame_goes_through_preprocess(client, runtime: Runtime, tmp_path: Path) -> None:
     import gymnasium
 
     import casog.sim  # noqa: F401 - registers the env
@@ -117,7 +117,7 @@ def test_png_frame_goes_through_preprocess(client, runtime: Runtime, tmp_path: P
     assert junk.status_code == 422
 
 
-def test_hot_swap(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_hot_swap(client, runtime: Runtime, tmp_path: Path) -> None:
     slow = add_model(runtime, tmp_path, action=0, sleep=0.6)
     assert client.post("/api/v1/deployments", json={"model_id": slow}).status_code == 201
     sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
@@ -146,7 +146,7 @@ def test_hot_swap(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: AN
     assert models[fast]["deployed"] and not models[slow]["deployed"]
 
 
-def test_another_process_follows_the_deployment(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_another_process_follows_the_deployment(client, runtime: Runtime, tmp_path: Path) -> None:
     mid = add_model(runtime, tmp_path, action=4)
     client.post("/api/v1/deployments", json={"model_id": mid})
     other = Runtime(runtime.settings)  # a second API worker process
@@ -158,7 +158,7 @@ def test_another_process_follows_the_deployment(client, runtime: Runtime, tmp_pa
         other.close()
 
 
-def test_hot_swap_under_concurrent_requests_fails_none(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_hot_swap_under_concurrent_requests_fails_none(client, runtime: Runtime, tmp_path: Path) -> None:
     """Four bridges hammer /act while the deployment switches A → B → A: every request answers 200, each
     bridge sees the versions change in deployment order, and a request sent after a switch returned never
     gets the old model."""
@@ -216,12 +216,12 @@ def test_hot_swap_under_concurrent_requests_fails_none(client, runtime: Runtime,
         assert all(m == first for at, m in answers if at > switched[1])
 
 
-def _recording(loaded) -> list[tuple[np.ndarray, np.ndarray, int]]:  # noqa: ANN001
+def _recording(loaded) -> list[tuple[np.ndarray, np.ndarray, int]]:
     """Wrap a loaded fake policy so that each inference's (obs, prev_obs, prev_action) is kept."""
     seen: list[tuple[np.ndarray, np.ndarray, int]] = []
     inner = loaded.policy.act
 
-    def act(obs, prev_obs, prev_action):  # noqa: ANN001, ANN202
+    def act(obs, prev_obs, prev_action):
         seen.append((obs.copy(), prev_obs.copy(), prev_action))
         return inner(obs, prev_obs, prev_action)
 
@@ -229,14 +229,14 @@ def _recording(loaded) -> list[tuple[np.ndarray, np.ndarray, int]]:  # noqa: ANN
     return seen
 
 
-def _obs(seed: int, torque: float = 0.1):  # noqa: ANN202
+def _obs(seed: int, torque: float = 0.1):
     from backend.services.policy_sessions import Observation
 
     v, w = masks(seed)
     return Observation(v, w, torque)
 
 
-def test_recorder_follows_another_process(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_recorder_follows_another_process(client, runtime: Runtime, tmp_path: Path) -> None:
     """Two API processes on one database take turns on a delivery (each turn's steps stored by its writer
     before the other's, as the 0.5 s control period leaves time for): each answers with the o_{t-1},
     a_{t-1} the database holds, from its memory only when no other process answered in between."""
@@ -255,7 +255,7 @@ def test_recorder_follows_another_process(client, runtime: Runtime, tmp_path: Pa
         seen_mine, seen_theirs = _recording(mine), _recording(theirs)
         s = runtime.settings
 
-        def step(rt: Runtime, loaded, obs) -> dict:  # noqa: ANN001
+        def step(rt: Runtime, loaded, obs) -> dict:
             with rt.sessions() as db:
                 out = ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
                              rt.recorder)
@@ -287,7 +287,7 @@ def test_recorder_follows_another_process(client, runtime: Runtime, tmp_path: Pa
         other.close()
 
 
-def test_recorder_reloads_when_the_database_moved_on(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_recorder_reloads_when_the_database_moved_on(client, runtime: Runtime, tmp_path: Path) -> None:
     """A step written by another process straight into the database (n_steps advanced) is what the next
     request gets as o_{t-1}, a_{t-1}; a closed session is 409 whatever the cache holds."""
     from sqlalchemy import update
@@ -321,7 +321,7 @@ def test_recorder_reloads_when_the_database_moved_on(client, runtime: Runtime, t
     assert r.status_code == 409 and "closed" in r.json()["error"]["message"]
 
 
-def test_a_concurrent_step_is_409_and_the_chain_stays_right(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_a_concurrent_step_is_409_and_the_chain_stays_right(client, runtime: Runtime, tmp_path: Path) -> None:
     """A request for a delivery whose step t is being answered (its inference running) gets 409 and
     records nothing; the one in flight is step t, and the next step chains on it."""
     import time
@@ -336,7 +336,7 @@ def test_a_concurrent_step_is_409_and_the_chain_stays_right(client, runtime: Run
     s = runtime.settings
     o = [_obs(k) for k in range(3)]
 
-    def step(obs) -> dict:  # noqa: ANN001
+    def step(obs) -> dict:
         with runtime.sessions() as db:
             return ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
                           runtime.recorder)
@@ -345,7 +345,7 @@ def test_a_concurrent_step_is_409_and_the_chain_stays_right(client, runtime: Run
     inner = loaded.policy.act
     refused = []
 
-    def racing(obs, prev_obs, prev_action):  # noqa: ANN001, ANN202
+    def racing(obs, prev_obs, prev_action):
         loaded.policy.act = inner
         with pytest.raises(Conflict) as e:
             step(o[2])  # the concurrent request, during this one's inference
@@ -363,7 +363,7 @@ def test_a_concurrent_step_is_409_and_the_chain_stays_right(client, runtime: Run
         assert db.get(models.PolicySession, sid).n_steps == 3
 
 
-def test_recorder_is_bounded(client, runtime: Runtime, tmp_path: Path) -> None:  # noqa: ANN001
+def test_recorder_is_bounded(client, runtime: Runtime, tmp_path: Path) -> None:
     """At most ``size`` deliveries are held, the least recent with nothing pending dropped first; a
     dropped one is reloaded from the database when it comes back."""
     client.post("/api/v1/deployments", json={"model_id": add_model(runtime, tmp_path, action=1)})

@@ -13,7 +13,7 @@ from tests.backend.fakes import make_episode, upload
 
 
 @pytest.fixture
-def seeded(client):  # noqa: ANN001, ANN201
+def seeded(client):
     a = upload(client, [make_episode([0, 5, 5, 1, 3], operator="A", seed=1, name="a1"),
                         make_episode([0, 2, 4, 0], operator="A", seed=2, name="a2"),
                         make_episode([5, 5, 5], operator="A", outcome="torque", seed=3, name="a3")],
@@ -22,7 +22,7 @@ def seeded(client):  # noqa: ANN001, ANN201
     return a["episode_ids"], b["episode_ids"]
 
 
-def test_operator_stats_match_hand_computed(client, seeded) -> None:  # noqa: ANN001
+def test_operator_stats_match_hand_computed(client, seeded) -> None:
     table = client.get("/api/v1/operators/stats").json()
     by = {r["operator"]: r for r in table["operators"]}
     a, b, all_ = by["A"], by["B"], table["overall"]
@@ -41,10 +41,10 @@ def test_operator_stats_match_hand_computed(client, seeded) -> None:  # noqa: AN
     assert [r["operator"] for r in only_b["operators"]] == ["B"]
 
 
-def test_filters_and_paging(client, seeded) -> None:  # noqa: ANN001
+def test_filters_and_paging(client, seeded) -> None:
     a_ids, b_ids = seeded
 
-    def ids(**params) -> list[int]:  # noqa: ANN003
+    def ids(**params) -> list[int]:
         r = client.get("/api/v1/episodes", params=params)
         assert r.status_code == 200, r.text
         return [e["id"] for e in r.json()["items"]]
@@ -69,7 +69,7 @@ def test_filters_and_paging(client, seeded) -> None:  # noqa: ANN001
     assert client.get("/api/v1/episodes/999999").status_code == 404
 
 
-def test_dataset_from_filter_and_export(client, seeded) -> None:  # noqa: ANN001
+def test_dataset_from_filter_and_export(client, seeded) -> None:
     a_ids, _ = seeded
     r = client.post("/api/v1/datasets", json={"name": "a-successes", "filter": {"operator": "A", "success": True}})
     assert r.status_code == 201, r.text
@@ -89,7 +89,7 @@ def test_dataset_from_filter_and_export(client, seeded) -> None:  # noqa: ANN001
     assert sorted(e.length for e in loaded.episodes) == [4, 5]
 
 
-def test_freeze_a_dataset_by_hand(client, seeded) -> None:  # noqa: ANN001
+def test_freeze_a_dataset_by_hand(client, seeded) -> None:
     a_ids, _ = seeded
     ds = client.post("/api/v1/datasets", json={"name": "to-freeze", "filter": {"operator": "A"}}).json()
     r = client.post(f"/api/v1/datasets/{ds['id']}/freeze")

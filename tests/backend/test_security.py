@@ -31,7 +31,7 @@ def bearer(token: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"}
 
 
-def client_for(settings: Settings, base_url: str = "http://testserver"):  # noqa: ANN201
+def client_for(settings: Settings, base_url: str = "http://testserver"):
     """A TestClient on its own runtime; closes both."""
     from contextlib import contextmanager
 
@@ -40,7 +40,7 @@ def client_for(settings: Settings, base_url: str = "http://testserver"):  # noqa
     from backend.app import create_app
 
     @contextmanager
-    def run():  # noqa: ANN202
+    def run():
         rt = Runtime(settings)
         try:
             with TestClient(create_app(runtime=rt), base_url=base_url) as c:
@@ -83,7 +83,7 @@ def test_serve_refuses_to_start_on_every_interface_with_auth_off(tmp_path: Path)
     assert r.exit_code == 2 and "'10.1.2.3'" in r.output, r.output
 
 
-def test_auth_off_says_so_in_the_banner_and_the_log(db_url: str, tmp_path: Path, caplog) -> None:  # noqa: ANN001
+def test_auth_off_says_so_in_the_banner_and_the_log(db_url: str, tmp_path: Path, caplog) -> None:
     from backend.bootstrap import sign_in_token
     from backend.cli import _banner
 
@@ -165,7 +165,7 @@ def test_no_token_is_minted_while_auth_is_off_so_none_survives_into_auth_on(db_u
 # ----------------------------------------------------------------------------- Host header
 
 @pytest.mark.parametrize("path", ["/api/v1/episodes", "/ui/episodes.html", "/readyz", "/docs"])
-def test_a_foreign_host_is_refused(client, path: str) -> None:  # noqa: ANN001
+def test_a_foreign_host_is_refused(client, path: str) -> None:
     """DNS rebinding: a page on evil.example whose name now points at 127.0.0.1 sends Host: evil.example."""
     assert client.get(path).status_code == 200
     for host in ("evil.example", "evil.example:8000", "127.0.0.1.evil.example", "testserver.evil.example"):
@@ -201,7 +201,7 @@ def test_every_interface_answers_any_host_unless_names_are_set(db_url: str, tmp_
 # ----------------------------------------------------------------------------- Origin on state-changing requests
 
 @pytest.fixture
-def queued_job(client) -> int:  # noqa: ANN001
+def queued_job(client) -> int:
     upload(client, [make_episode([0, 0, 5], seed=1, name="e1")])
     ds = client.post("/api/v1/datasets", json={"name": f"ds-{uuid.uuid4().hex[:6]}"}).json()["id"]
     r = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": ds, "preset": "smoke", "seed": 1})
@@ -211,7 +211,7 @@ def queued_job(client) -> int:  # noqa: ANN001
 
 @pytest.mark.parametrize("origin", ["http://evil.example", "https://testserver.evil.example", "null",
                                     "http://127.0.0.1:8000", "http://testserver:8080", "file://"])
-def test_a_cross_site_form_post_cannot_cancel_a_job(client, queued_job: int, origin: str) -> None:  # noqa: ANN001
+def test_a_cross_site_form_post_cannot_cancel_a_job(client, queued_job: int, origin: str) -> None:
     """What an attacker's page sends with <form method=post action=http://127.0.0.1:8000/api/v1/jobs/1/cancel>."""
     r = client.post(f"/api/v1/jobs/{queued_job}/cancel", data={"x": "1"}, headers={"Origin": origin})
     assert r.status_code == 403, r.text
@@ -220,13 +220,13 @@ def test_a_cross_site_form_post_cannot_cancel_a_job(client, queued_job: int, ori
 
 
 @pytest.mark.parametrize("method", ["POST", "PUT", "PATCH", "DELETE"])
-def test_every_state_changing_method_checks_the_origin(client, queued_job: int, method: str) -> None:  # noqa: ANN001
+def test_every_state_changing_method_checks_the_origin(client, queued_job: int, method: str) -> None:
     r = client.request(method, f"/api/v1/jobs/{queued_job}", headers={"Origin": "http://evil.example"})
     assert r.status_code == 403
     assert r.json()["error"]["code"] == "forbidden"
 
 
-def test_same_origin_and_originless_requests_pass(client, queued_job: int) -> None:  # noqa: ANN001
+def test_same_origin_and_originless_requests_pass(client, queued_job: int) -> None:
     # a page of this service (same scheme, host and port) ...
     r = client.post(f"/api/v1/jobs/{queued_job}/cancel", headers={"Origin": "http://testserver"})
     assert r.status_code == 200 and r.json()["status"] == "canceled"
@@ -246,7 +246,7 @@ def test_allowed_origins_let_a_named_site_post(db_url: str, tmp_path: Path) -> N
                       headers={"Origin": "http://portal.lab.example"}).status_code == 403  # another scheme
 
 
-def test_a_cross_site_websocket_is_refused(client) -> None:  # noqa: ANN001
+def test_a_cross_site_websocket_is_refused(client) -> None:
     from starlette.websockets import WebSocketDisconnect
 
     with pytest.raises(WebSocketDisconnect) as e, client.websocket_connect(
@@ -262,7 +262,7 @@ STRICT_SCRIPT = re.compile(r"script-src 'self';")
 
 @pytest.mark.parametrize("path", ["/ui/episodes.html", "/ui/signin.html", "/ui/teleop.html", "/api/v1/episodes",
                                   "/readyz"])
-def test_pages_and_answers_carry_the_security_headers(client, path: str) -> None:  # noqa: ANN001
+def test_pages_and_answers_carry_the_security_headers(client, path: str) -> None:
     r = client.get(path)
     assert r.status_code == 200
     csp = r.headers["content-security-policy"]
@@ -272,7 +272,7 @@ def test_pages_and_answers_carry_the_security_headers(client, path: str) -> None
     assert r.headers["x-content-type-options"] == "nosniff"
 
 
-def test_refusals_carry_the_headers_too(client) -> None:  # noqa: ANN001
+def test_refusals_carry_the_headers_too(client) -> None:
     r = client.get("/readyz", headers={"Host": "evil.example"})
     assert r.status_code == 400 and r.headers["x-frame-options"] == "DENY"
 
@@ -300,7 +300,7 @@ def test_the_pages_need_no_inline_script_or_style_element(page: str) -> None:
     assert parser.inline == []
 
 
-def test_docs_are_served_from_local_files(client) -> None:  # noqa: ANN001
+def test_docs_are_served_from_local_files(client) -> None:
     r = client.get("/docs")
     assert r.status_code == 200 and "swagger-ui" in r.text
     refs = re.findall(r'(?:src|href)="([^"]+)"', r.text)

@@ -7,7 +7,7 @@ from backend.runtime import Runtime
 from tests.backend.fakes import make_episode, upload
 
 
-def _model(db, name: str, version: int) -> models.Model:  # noqa: ANN001
+def _model(db, name: str, version: int) -> models.Model:
     m = models.Model(name=name, version=version, algorithm=name, checkpoint_blob="0" * 64, config_blob="0" * 64,
                      config={}, metrics={})
     db.add(m)
@@ -15,7 +15,7 @@ def _model(db, name: str, version: int) -> models.Model:  # noqa: ANN001
     return m
 
 
-def test_td_models_lists_models_with_td_errors_of_that_episode(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_td_models_lists_models_with_td_errors_of_that_episode(client, runtime: Runtime) -> None:
     first, second = upload(client, [make_episode([0, 0, 5], seed=1, name="e1"),
                                     make_episode([0, 1, 0, 0], seed=2, name="e2")])["episode_ids"]
     with runtime.sessions() as db:

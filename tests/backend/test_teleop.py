@@ -81,7 +81,7 @@ def test_keyboard_mapping(keys: list[str], expected: int | None) -> None:
 
 
 # ----------------------------------------------------------------------------- step
-def test_step_replays_deterministically(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_step_replays_deterministically(client, runtime: Runtime) -> None:
     a = client.post(STEP, json=body(ACTIONS))
     b = client.post(STEP, json=body(ACTIONS))
     assert a.status_code == 200, a.text
@@ -111,7 +111,7 @@ def test_step_replays_deterministically(client, runtime: Runtime) -> None:  # no
     assert start["step"] == 0 and start["reward"] is None and start["total_reward"] == 0
 
 
-def test_step_validation(client) -> None:  # noqa: ANN001
+def test_step_validation(client) -> None:
     r = client.post(STEP, json={**body(ACTIONS), "phantom_id": "no-such-phantom"})
     assert r.status_code == 404
     assert r.json()["error"]["field"] == "phantom_id" and "no-such-phantom" in r.json()["error"]["message"]
@@ -139,7 +139,7 @@ def test_step_validation(client) -> None:  # noqa: ANN001
 
 
 # ----------------------------------------------------------------------------- save
-def test_save_stores_the_env_rollout_as_a_demonstration(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_save_stores_the_env_rollout_as_a_demonstration(client, runtime: Runtime) -> None:
     devices = ["keyboard"] * 6 + ["gamepad"] * 6
     r = client.post(SAVE, json=body(ACTIONS, devices=devices, notes="first try", operator_id="vol-anna"))
     assert r.status_code == 201, r.text
@@ -187,7 +187,7 @@ def test_save_stores_the_env_rollout_as_a_demonstration(client, runtime: Runtime
     assert client.post(STEP, json=body(ACTIONS[:4]), headers={"Authorization": f"Bearer {reader}"}).status_code == 200
 
 
-def test_failed_saves_store_nothing(client, runtime: Runtime, monkeypatch) -> None:  # noqa: ANN001
+def test_failed_saves_store_nothing(client, runtime: Runtime, monkeypatch) -> None:
     before = counts(runtime)
     refused = [
         (body(ACTIONS), 422, "operator_id"),  # no token and no operator
@@ -205,7 +205,7 @@ def test_failed_saves_store_nothing(client, runtime: Runtime, monkeypatch) -> No
             assert r.json()["error"]["field"] == field
     assert counts(runtime) == before
 
-    def fail(*_args):  # noqa: ANN002
+    def fail(*_args):
         raise RuntimeError("disk on fire")
 
     monkeypatch.setattr(uploads, "_insert_steps", fail)  # after the blob and the session row are written

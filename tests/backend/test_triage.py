@@ -16,7 +16,7 @@ from tests.backend.fakes import make_episode, upload
 
 
 @pytest.fixture
-def seeded(client) -> list[int]:  # noqa: ANN001
+def seeded(client) -> list[int]:
     """e1..e4: (length, episode reward, backward steps) = (5, 5, 2), (4, 12, 0), (3, -6, 3), (2, 2, 1);
     flags: e2 two, e4 one."""
     ids = upload(client, [make_episode([0, 5, 5, 1, 3], reward=1.0, seed=1, name="e1"),
@@ -28,7 +28,7 @@ def seeded(client) -> list[int]:  # noqa: ANN001
     return ids
 
 
-def listed(client, **params) -> list[int]:  # noqa: ANN001
+def listed(client, **params) -> list[int]:
     r = client.get("/api/v1/episodes", params=params)
     assert r.status_code == 200, r.text
     return [e["id"] for e in r.json()["items"]]
@@ -43,7 +43,7 @@ def _model(runtime: Runtime, name: str = "casog") -> int:
         return m.id
 
 
-def test_sort_by_each_column_both_ways(client, seeded) -> None:  # noqa: ANN001
+def test_sort_by_each_column_both_ways(client, seeded) -> None:
     e1, e2, e3, e4 = seeded
     assert listed(client) == [e1, e2, e3, e4]  # by id unless told
     assert listed(client, sort="id", order="desc") == [e4, e3, e2, e1]
@@ -57,7 +57,7 @@ def test_sort_by_each_column_both_ways(client, seeded) -> None:  # noqa: ANN001
     assert listed(client, sort="flags") == [e1, e3, e4, e2]
 
 
-def test_sorted_pages_and_filters(client, seeded) -> None:  # noqa: ANN001
+def test_sorted_pages_and_filters(client, seeded) -> None:
     e1, e2, e3, e4 = seeded
     page = client.get("/api/v1/episodes", params={"sort": "length", "order": "desc", "limit": 2, "offset": 2}).json()
     assert page["total"] == 4 and [e["id"] for e in page["items"]] == [e3, e4]
@@ -75,7 +75,7 @@ def test_sorted_pages_and_filters(client, seeded) -> None:  # noqa: ANN001
     assert r.status_code == 201 and r.json()["episode_ids"] == [e2, e4]
 
 
-def test_sort_by_mean_abs_td_error_of_a_model(client, runtime: Runtime, seeded) -> None:  # noqa: ANN001
+def test_sort_by_mean_abs_td_error_of_a_model(client, runtime: Runtime, seeded) -> None:
     e1, e2, e3, e4 = seeded
     casog, other = _model(runtime, "casog"), _model(runtime, "bc")
     with runtime.sessions() as db:  # as the worker stores them: keyed by the exported file name
@@ -110,13 +110,13 @@ def test_sort_by_mean_abs_td_error_of_a_model(client, runtime: Runtime, seeded) 
     ({"sort": "td_error", "td_model_id": str(MAX_ID)}, 404, "td_model_id"),
     ({"flagged": "maybe"}, 422, "query.flagged"),
 ])
-def test_bad_sorts_name_the_parameter(client, seeded, params: dict, status: int, field: str) -> None:  # noqa: ANN001
+def test_bad_sorts_name_the_parameter(client, seeded, params: dict, status: int, field: str) -> None:
     r = client.get("/api/v1/episodes", params=params)
     assert r.status_code == status, r.text
     assert r.json()["error"]["field"] == field
 
 
-def test_the_migration_fills_the_summaries_from_stored_td_errors(client, runtime: Runtime, seeded) -> None:  # noqa: ANN001
+def test_the_migration_fills_the_summaries_from_stored_td_errors(client, runtime: Runtime, seeded) -> None:
     e1, e2, *_ = seeded
     m = _model(runtime)
     with runtime.sessions() as db:  # per-step rows from before the summaries existed

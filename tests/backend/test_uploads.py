@@ -19,7 +19,7 @@ META = {"operator": {"anon_id": "volunteer-1", "display_name": "V1"}, "phantom_i
         "date": "2024-03-01", "robot": "bench", "device": "wire"}
 
 
-def post(client, files: list[tuple[str, bytes]], meta: dict | None = None, archive: bool = False):  # noqa: ANN001, ANN201
+def post(client, files: list[tuple[str, bytes]], meta: dict | None = None, archive: bool = False):
     if archive:
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w") as zf:
@@ -44,7 +44,7 @@ def two_episodes() -> list[tuple[str, bytes]]:
             ("ep1.npz", npz_bytes(make_episode([0, 2, 0], outcome="torque", seed=2)))]
 
 
-def test_upload_then_idempotent_reupload(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_upload_then_idempotent_reupload(client, runtime: Runtime) -> None:
     before = counts(runtime)
     r = post(client, two_episodes())
     assert r.status_code == 201, r.text
@@ -71,7 +71,7 @@ def test_upload_then_idempotent_reupload(client, runtime: Runtime) -> None:  # n
     assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_metadata_defaults_from_episodes(client) -> None:  # noqa: ANN001
+def test_metadata_defaults_from_episodes(client) -> None:
     r = post(client, two_episodes(), meta={})
     assert r.status_code == 201, r.text
     assert r.json()["operator"]["anon_id"] == "volunteer-1" and r.json()["phantom_id"] == "default"
@@ -104,7 +104,7 @@ def _bad_cases() -> dict[str, tuple[list[tuple[str, bytes]], dict, int, str, str
 
 
 @pytest.mark.parametrize("case", list(_bad_cases()))
-def test_malformed_upload_leaves_nothing(client, runtime: Runtime, case: str) -> None:  # noqa: ANN001
+def test_malformed_upload_leaves_nothing(client, runtime: Runtime, case: str) -> None:
     files, meta, status, file, field = _bad_cases()[case]
     before = counts(runtime)
     r = post(client, files, meta)
@@ -114,25 +114,25 @@ def test_malformed_upload_leaves_nothing(client, runtime: Runtime, case: str) ->
     assert counts(runtime) == before
 
 
-def test_oversize_body_refused_with_413(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_oversize_body_refused_with_413(client, runtime: Runtime) -> None:
     before = counts(runtime)
     r = post(client, [(f"ep{i}.npz", np.random.default_rng(i).bytes(900_000)) for i in range(5)])
     assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
     assert counts(runtime) == before
 
 
-def test_bad_metadata(client) -> None:  # noqa: ANN001
+def test_bad_metadata(client) -> None:
     r = post(client, two_episodes(), meta={"date": "not a date"})
     assert r.status_code == 422 and r.json()["error"]["field"].startswith("metadata.date")
 
 
-def test_failure_during_store_leaves_nothing(client, runtime: Runtime, monkeypatch) -> None:  # noqa: ANN001
+def test_failure_during_store_leaves_nothing(client, runtime: Runtime, monkeypatch) -> None:
     """The database work fails after the first episode's blob and rows were written: all rolled back."""
     before = counts(runtime)
     calls = []
     real = uploads._insert_steps
 
-    def fail_on_second(db, episode_id, ep):  # noqa: ANN001
+    def fail_on_second(db, episode_id, ep):
         calls.append(episode_id)
         if len(calls) == 2:
             raise RuntimeError("disk on fire")
@@ -144,7 +144,7 @@ def test_failure_during_store_leaves_nothing(client, runtime: Runtime, monkeypat
     assert len(calls) == 2 and counts(runtime) == before
 
 
-def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:
     """A process killed between writing blobs and committing leaves a journal; recovery removes its blobs."""
     import subprocess
     import sys
@@ -178,7 +178,7 @@ def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:
     assert len(removed) == 1 and counts(runtime) == before
 
 
-def test_duplicate_file_within_an_upload_is_refused(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_duplicate_file_within_an_upload_is_refused(client, runtime: Runtime) -> None:
     before = counts(runtime)
     files = two_episodes()
     r = post(client, [*files, ("copy.npz", files[0][1])])
@@ -186,7 +186,7 @@ def test_duplicate_file_within_an_upload_is_refused(client, runtime: Runtime) ->
     assert "same content" in r.json()["error"]["message"] and counts(runtime) == before
 
 
-def test_episode_stored_in_another_session_is_a_conflict(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_episode_stored_in_another_session_is_a_conflict(client, runtime: Runtime) -> None:
     """Other metadata (another session) with an episode that is already stored: 409, nothing added."""
     first = post(client, two_episodes())
     assert first.status_code == 201
@@ -200,7 +200,7 @@ def test_episode_stored_in_another_session_is_a_conflict(client, runtime: Runtim
 # Blobs are shared by content: a rolled-back upload must never delete a blob that another upload's
 # committed rows reference, or that another upload in flight is about to reference.
 
-def _batch(rt: Runtime):  # noqa: ANN202
+def _batch(rt: Runtime):
     from backend import models
     from backend.blobs import blob_batch
 
@@ -211,7 +211,7 @@ class _Abort(Exception):
     pass
 
 
-def test_rollback_keeps_a_shared_blob_that_a_committed_upload_references(client, runtime: Runtime) -> None:  # noqa: ANN001
+def test_rollback_keeps_a_shared_blob_that_a_committed_upload_references(client, runtime: Runtime) -> None:
     name, data = two_episodes()[0]
     key = uploads.sha256_hex(data)
     with pytest.raises(_Abort):
@@ -238,14 +238,14 @@ def test_rollback_keeps_a_blob_another_upload_is_storing(runtime: Runtime) -> No
     assert not runtime.blobs.exists(key) and list(runtime.journal_dir.glob("*.journal")) == []
 
 
-def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime, monkeypatch) -> None:  # noqa: ANN001
+def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime, monkeypatch) -> None:
     """Six sessions with the same episode files at once, half of them failing mid-store: the stored
     session keeps its blobs and no blob is left that no row references."""
     import threading
 
     real = uploads._insert_steps
 
-    def flaky(db, episode_id, ep):  # noqa: ANN001
+    def flaky(db, episode_id, ep):
         real(db, episode_id, ep)
         if db.get(models.Episode, episode_id).session.notes == "fail":
             raise RuntimeError("store failed")
@@ -279,7 +279,7 @@ def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime,
         assert client.get(f"/api/v1/episodes/{ep_id}/arrays.npz").content == data
 
 
-def test_frames_as_masks_or_as_the_camera_view_drawn_from_them(client) -> None:  # noqa: ANN001
+def test_frames_as_masks_or_as_the_camera_view_drawn_from_them(client) -> None:
     """The camera view is the library's camera model over the stored masks: the library's preprocessing
     takes it back to those masks."""
     import cv2

@@ -112,7 +112,7 @@ def store_td(rt: Runtime, model_id: int, per_episode: dict[int, list[float]]) ->
 
 
 @pytest.fixture
-def stored(client, runtime: Runtime) -> dict:  # noqa: ANN001
+def stored(client, runtime: Runtime) -> dict:
     """Two episodes of the default phantom, a model with TD errors on both, one model without any."""
     eps = [make_episode([0, 5, 5, 1, 3], operator="A", seed=1, name="a1"),
            make_episode([2, 2, 0], operator="B", seed=2, name="b1")]
@@ -171,7 +171,7 @@ def test_dataset_wide_heatmap_matches_a_hand_count(runtime: Runtime, stored: dic
 
 
 @pytest.fixture
-def auth_client(db_url: str, tmp_path: Path):  # noqa: ANN201
+def auth_client(db_url: str, tmp_path: Path):
     """A service requiring tokens; the viewer upstream is a closed port (nothing behind the door)."""
     from fastapi.testclient import TestClient
 
@@ -191,7 +191,7 @@ def bearer(token: str) -> dict:
     return {"Authorization": f"Bearer {token}"}
 
 
-def test_viewer_needs_a_ticket_or_cookie(auth_client) -> None:  # noqa: ANN001
+def test_viewer_needs_a_ticket_or_cookie(auth_client) -> None:
     from starlette.testclient import WebSocketDenialResponse
     from starlette.websockets import WebSocketDisconnect
 
@@ -246,7 +246,7 @@ def test_viewer_needs_a_ticket_or_cookie(auth_client) -> None:  # noqa: ANN001
     assert c.get(f"/viewer/episode/{ids[0]}/").status_code == 401
 
 
-def upload_as_admin(c) -> list[int]:  # noqa: ANN001
+def upload_as_admin(c) -> list[int]:
     import json
 
     from tests.backend.fakes import npz_bytes
@@ -281,10 +281,10 @@ HELLO = __import__("msgspec").msgpack.encode({
 class Tab:
     """A browser tab at the protocol level: viser's websocket, its decoded messages, and what a user sends."""
 
-    def __init__(self, ws) -> None:  # noqa: ANN001
+    def __init__(self, ws) -> None:
         self.ws, self.messages = ws, []
 
-    async def until(self, cond, limit_s: float = 90.0) -> list[dict]:  # noqa: ANN001
+    async def until(self, cond, limit_s: float = 90.0) -> list[dict]:
         """Read until ``cond(messages)`` holds (a generous limit only stops a hung test; the assertions
         after it decide)."""
         end = time.monotonic() + limit_s
@@ -297,7 +297,7 @@ class Tab:
                 self.messages.extend(decode_frame(frame))
         return self.messages
 
-    async def set(self, label: str, value) -> None:  # noqa: ANN001
+    async def set(self, label: str, value) -> None:
         """What the page sends when a user changes an input (or clicks a button: value true)."""
         import msgspec
 
@@ -306,7 +306,7 @@ class Tab:
                                                    "updates": {"value": value}}))
 
 
-async def open_tab(url: str, script, headers: dict | None = None):  # noqa: ANN001, ANN201
+async def open_tab(url: str, script, headers: dict | None = None):
     import viser
     from websockets.asyncio.client import connect
 
@@ -387,7 +387,7 @@ def api_server(runtime: Runtime, tmp_path: Path) -> Iterator[tuple[str, Runtime]
 
 
 @pytest.mark.parametrize("engine_kind", ["sqlite"])
-def test_viser_protocol_directly_and_through_the_proxy(client, runtime: Runtime, stored: dict,  # noqa: ANN001
+def test_viser_protocol_directly_and_through_the_proxy(client, runtime: Runtime, stored: dict,
                                                        api_server) -> None:
     import httpx
 

@@ -140,7 +140,7 @@ def browser() -> Iterator:
 
 
 @pytest.fixture
-def page(browser, live_server: LiveServer) -> Iterator:  # noqa: ANN001
+def page(browser, live_server: LiveServer) -> Iterator:
     context = browser.new_context(viewport=VIEWPORT, base_url=live_server.url)
     context.set_default_timeout(15_000)
     pg = context.new_page()
@@ -153,7 +153,7 @@ def page(browser, live_server: LiveServer) -> Iterator:  # noqa: ANN001
 
 
 @pytest.fixture
-def signed_in_page(page, live_server: LiveServer):  # noqa: ANN001, ANN201
+def signed_in_page(page, live_server: LiveServer):
     page.goto("/ui/signin.html")
     page.locator("html[data-ready=true]").wait_for(state="attached")
     page.get_by_label("API token").fill(live_server.token)
@@ -171,7 +171,7 @@ def artifacts_dir() -> Path:
 
 @pytest.fixture
 def shot(artifacts_dir: Path) -> Callable:
-    def take(page, name: str) -> Path:  # noqa: ANN001
+    def take(page, name: str) -> Path:
         path = artifacts_dir / f"{name}.png"
         page.screenshot(path=str(path), full_page=True)
         return path

@@ -19,7 +19,7 @@ def tab_to(page: Page, selector: str, limit: int = 60) -> None:
     raise AssertionError(f"{selector} was not reached with Tab in {limit} presses")
 
 
-def test_sign_in_filter_and_review_an_episode_with_the_keyboard_only(page: Page, live_server) -> None:  # noqa: ANN001
+def test_sign_in_filter_and_review_an_episode_with_the_keyboard_only(page: Page, live_server) -> None:
     goto(page, "/ui/signin.html")
     tab_to(page, "input#token")
     page.keyboard.type(live_server.token)

@@ -27,13 +27,13 @@ def no_script_errors(page: Page) -> Iterator[None]:
     assert not thrown, thrown
 
 
-def api_json(live_server, method: str, path: str, **kw):  # noqa: ANN001, ANN201
+def api_json(live_server, method: str, path: str, **kw):
     r = live_server.api(method, path, **kw)
     assert r.status_code < 400, r.text
     return r.json()
 
 
-def error_message(live_server, method: str, path: str, **kw) -> str:  # noqa: ANN001
+def error_message(live_server, method: str, path: str, **kw) -> str:
     r = live_server.api(method, path, **kw)
     assert r.status_code >= 400, r.text
     return r.json()["error"]["message"]
@@ -45,12 +45,12 @@ def goto(page: Page, url: str) -> None:
     page.locator("html[data-ready=true]").wait_for(state="attached")
 
 
-def banner(page: Page):  # noqa: ANN201
+def banner(page: Page):
     return page.get_by_role("alert")
 
 
 # ----------------------------------------------------------------------------- sign-in
-def test_sign_in_shows_name_and_scopes_and_a_bad_token_is_refused(page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_sign_in_shows_name_and_scopes_and_a_bad_token_is_refused(page: Page, live_server, shot) -> None:
     goto(page, "/ui/signin.html")
     page.get_by_label("API token").fill("casog_not-a-real-token")
     page.get_by_label("API token").press("Enter")  # the form submits on Enter
@@ -70,7 +70,7 @@ def test_sign_in_shows_name_and_scopes_and_a_bad_token_is_refused(page: Page, li
     expect(page).to_have_url(re.compile(r"/ui/episodes\.html"))
 
 
-def test_a_page_without_a_token_sends_to_sign_in_and_back(page: Page, live_server) -> None:  # noqa: ANN001
+def test_a_page_without_a_token_sends_to_sign_in_and_back(page: Page, live_server) -> None:
     goto(page, "/ui/operators.html")
     expect(page).to_have_url(re.compile(r"/ui/signin\.html\?next=operators\.html"))
     page.get_by_label("API token").fill(live_server.token)
@@ -81,7 +81,7 @@ def test_a_page_without_a_token_sends_to_sign_in_and_back(page: Page, live_serve
 
 
 # ----------------------------------------------------------------------------- episodes
-def test_filter_episodes_by_operator_and_page_through(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_filter_episodes_by_operator_and_page_through(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     goto(page, "/ui/episodes.html")
     everything = api_json(live_server, "GET", "/episodes", params={"limit": 1})["total"]
@@ -111,7 +111,7 @@ def test_filter_episodes_by_operator_and_page_through(signed_in_page: Page, live
     expect(page.locator("#episode-total")).to_have_attribute("data-total", str(none))
 
 
-def test_episode_page_scrubs_frames_and_saves_flags(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_episode_page_scrubs_frames_and_saves_flags(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     ep = api_json(live_server, "GET", "/episodes", params={"operator": "V5", "limit": 1})["items"][0]
     goto(page, f"/ui/episode.html?id={ep['id']}")
@@ -167,12 +167,12 @@ def test_episode_page_scrubs_frames_and_saves_flags(signed_in_page: Page, live_s
     expect(page.locator("#episodes tbody tr")).to_have_attribute("data-episode-id", str(ep["id"]))
 
 
-def test_replay_viewer_button_opens_the_link_or_shows_why_not(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
+def test_replay_viewer_button_opens_the_link_or_shows_why_not(signed_in_page: Page, live_server) -> None:
     page = signed_in_page
     ep = api_json(live_server, "GET", "/episodes", params={"limit": 1})["items"][0]
     asked: list[str] = []
 
-    def refuse(route) -> None:  # noqa: ANN001
+    def refuse(route) -> None:
         asked.append(route.request.url)
         route.fulfill(status=503, content_type="application/json",
                       body=json.dumps({"error": {"code": "unavailable", "message": "the replay viewer is not running"}}))
@@ -198,7 +198,7 @@ def test_replay_viewer_button_opens_the_link_or_shows_why_not(signed_in_page: Pa
     expect(banner(page)).to_have_count(0)
 
 
-def test_operators_table_matches_the_api(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_operators_table_matches_the_api(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     goto(page, "/ui/operators.html")
     stats = api_json(live_server, "GET", "/operators/stats")
@@ -214,7 +214,7 @@ def test_operators_table_matches_the_api(signed_in_page: Page, live_server, shot
 
 
 # ----------------------------------------------------------------------------- datasets
-def test_compose_a_dataset_from_a_filter_delete_and_freeze(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_compose_a_dataset_from_a_filter_delete_and_freeze(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     goto(page, "/ui/datasets.html")
     everything = api_json(live_server, "GET", "/episodes", params={"limit": 1})["total"]
@@ -253,7 +253,7 @@ def test_compose_a_dataset_from_a_filter_delete_and_freeze(signed_in_page: Page,
     assert ds["frozen_at"] is not None
 
 
-def test_failing_requests_show_the_servers_message(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
+def test_failing_requests_show_the_servers_message(signed_in_page: Page, live_server) -> None:
     page = signed_in_page
     goto(page, "/ui/datasets.html")
     expect(page.locator("#match-count")).to_have_attribute("data-count", re.compile(r"\d+"))
@@ -277,7 +277,7 @@ def test_failing_requests_show_the_servers_message(signed_in_page: Page, live_se
 
 
 # ----------------------------------------------------------------------------- jobs → models → deploy
-def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     name = f"smoke-{uuid.uuid4().hex[:6]}"
     ds = api_json(live_server, "POST", "/datasets", json={"name": name, "filter": {"operator": "V1"}})
@@ -348,7 +348,7 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     shot(page, "episode")
 
 
-def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, shot) -> None:
     """Pass (with the numbers), fail (with the threshold missed) and not evaluated, as the API judges them."""
     from backend import models
     from backend.services import registry
@@ -390,7 +390,7 @@ def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, 
     shot(page, "models-gate")
 
 
-def test_cancel_a_running_job(signed_in_page: Page, live_server) -> None:  # noqa: ANN001
+def test_cancel_a_running_job(signed_in_page: Page, live_server) -> None:
     page = signed_in_page
     ds = api_json(live_server, "POST", "/datasets", json={"name": f"cancel-{uuid.uuid4().hex[:6]}",
                                                            "filter": {"operator": "V4"}})

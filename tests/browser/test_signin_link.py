@@ -17,7 +17,7 @@ def csp_violations(page: Page) -> list[str]:
 
 
 @pytest.mark.parametrize("start", ["signin.html", "jobs.html"])
-def test_the_sign_in_link_opens_the_pages_in_one_click(page: Page, live_server, start: str) -> None:  # noqa: ANN001
+def test_the_sign_in_link_opens_the_pages_in_one_click(page: Page, live_server, start: str) -> None:
     page.goto(f"/ui/{start}#token={live_server.token}")
     landing = "episodes" if start == "signin.html" else "jobs"
     expect(page).to_have_url(re.compile(rf"/ui/{landing}\.html$"))  # the token left the address bar
@@ -38,7 +38,7 @@ def test_a_wrong_sign_in_link_says_so_and_stays_on_sign_in(page: Page) -> None:
 
 
 @pytest.mark.parametrize("name", PAGES)
-def test_every_page_runs_under_its_csp_without_a_violation(page: Page, live_server, name: str) -> None:  # noqa: ANN001
+def test_every_page_runs_under_its_csp_without_a_violation(page: Page, live_server, name: str) -> None:
     page.goto(f"/ui/episodes.html#token={live_server.token}")
     page.locator("html[data-ready=true]").wait_for(state="attached")
     response = page.goto(f"/ui/{name}.html")
@@ -51,10 +51,10 @@ def test_every_page_runs_under_its_csp_without_a_violation(page: Page, live_serv
     assert csp_violations(page) == [], page.casog_errors
 
 
-def test_docs_render_offline(page: Page, live_server) -> None:  # noqa: ANN001
+def test_docs_render_offline(page: Page, live_server) -> None:
     outside: list[str] = []
 
-    def only_the_service(route) -> None:  # noqa: ANN001
+    def only_the_service(route) -> None:
         if route.request.url.startswith(live_server.url):
             route.continue_()
         else:

@@ -18,7 +18,7 @@ def no_script_errors(page: Page) -> Iterator[None]:
     assert not thrown, thrown
 
 
-def test_select_a_span_on_a_chart_label_it_and_see_it_listed(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_select_a_span_on_a_chart_label_it_and_see_it_listed(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     r = live_server.api("GET", "/episodes", params={"operator": "V2", "min_length": 12, "limit": 1})
     assert r.status_code == 200, r.text

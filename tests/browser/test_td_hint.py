@@ -26,7 +26,7 @@ def no_script_errors(page: Page) -> Iterator[None]:
     assert not thrown, thrown
 
 
-def test_episode_without_td_errors_says_what_to_do_and_follows_the_job(signed_in_page: Page, live_server,  # noqa: ANN001
+def test_episode_without_td_errors_says_what_to_do_and_follows_the_job(signed_in_page: Page, live_server,
                                                                        shot) -> None:
     page, rt = signed_in_page, live_server.runtime
     tag = uuid.uuid4().hex[:8]

@@ -19,14 +19,14 @@ FAKE_GAMEPAD = """
 """
 
 
-def history(page) -> list[tuple[int, str]]:  # noqa: ANN001
+def history(page) -> list[tuple[int, str]]:
     """(action, device) of every step the page holds, from its action list."""
     items = page.locator("#history li")
     return [(int(items.nth(i).get_attribute("data-action")), items.nth(i).get_attribute("data-device"))
             for i in range(items.count())]
 
 
-def test_teleoperate_with_keyboard_and_gamepad_and_save(signed_in_page, live_server, shot) -> None:  # noqa: ANN001
+def test_teleoperate_with_keyboard_and_gamepad_and_save(signed_in_page, live_server, shot) -> None:
     page = signed_in_page
     page.add_init_script(FAKE_GAMEPAD)
     bad: list[str] = []

@@ -18,7 +18,7 @@ def no_script_errors(page: Page) -> Iterator[None]:
     assert not thrown, thrown
 
 
-def api_ids(live_server, **params) -> list[int]:  # noqa: ANN001
+def api_ids(live_server, **params) -> list[int]:
     r = live_server.api("GET", "/episodes", params={"limit": 20, **params})
     assert r.status_code == 200, r.text
     return [e["id"] for e in r.json()["items"]]
@@ -28,7 +28,7 @@ def row_ids(page: Page) -> list[int]:
     return [int(x) for x in page.locator("#episodes tbody tr").evaluate_all("rs => rs.map(r => r.dataset.episodeId)")]
 
 
-def test_sort_and_filter_the_episode_list_on_the_server(signed_in_page: Page, live_server, shot) -> None:  # noqa: ANN001
+def test_sort_and_filter_the_episode_list_on_the_server(signed_in_page: Page, live_server, shot) -> None:
     page = signed_in_page
     page.goto("/ui/episodes.html")
     page.locator("html[data-ready=true]").wait_for(state="attached")

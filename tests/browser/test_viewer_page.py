@@ -30,7 +30,7 @@ CHARTS = """() => Object.values(window.__viserTestpoints?.uplots ?? {})
     .map(t => [t.chart.data[0].length, t.chart.scales.x.min, t.chart.scales.x.max])"""
 
 
-def episode_to_open(live_server) -> tuple[int, int | None]:  # noqa: ANN001
+def episode_to_open(live_server) -> tuple[int, int | None]:
     """(episode, newest model with TD errors for it): the episode with the most TD errors of the newest model
     that has any (e.g. after the smoke job of test_pages.py), else the first episode and no model."""
     TD = models.TDError
@@ -65,7 +65,7 @@ def wait_for(tab: Page, check: Callable[[], T], what: str, timeout_s: float = SC
     return got
 
 
-def test_open_the_real_replay_viewer_from_the_episode_page(signed_in_page: Page, live_server, browser,  # noqa: ANN001
+def test_open_the_real_replay_viewer_from_the_episode_page(signed_in_page: Page, live_server, browser,
                                                            shot) -> None:
     page = signed_in_page
     episode_id, model_id = episode_to_open(live_server)
@@ -148,7 +148,7 @@ def test_open_the_real_replay_viewer_from_the_episode_page(signed_in_page: Page,
     assert not errors, errors
 
 
-def test_the_viewer_refuses_a_browser_without_its_cookie(browser, live_server) -> None:  # noqa: ANN001
+def test_the_viewer_refuses_a_browser_without_its_cookie(browser, live_server) -> None:
     context = browser.new_context(base_url=live_server.url)
     try:
         anon = context.new_page()

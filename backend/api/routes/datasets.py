@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
+from sqlalchemy.orm import Session
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
@@ -14,7 +15,7 @@ from backend.services import datasets
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 
 
-def public(db, ds: models.Dataset) -> DatasetPublic:  # noqa: ANN001
+def public(db: Session, ds: models.Dataset) -> DatasetPublic:
     ids = datasets.episode_ids(db, ds.id)
     return DatasetPublic(id=ds.id, name=ds.name, description=ds.description, filter=ds.filter,
                          frozen_at=ds.frozen_at, created_at=ds.created_at, n_episodes=len(ids), episode_ids=ids)

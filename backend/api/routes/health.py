@@ -20,7 +20,7 @@ def healthz() -> Health:
 
 
 @router.get("/readyz", response_model=Health, responses={503: {"model": Health, "description": "a check failed"}})
-def readyz(rt: RuntimeDep):  # noqa: ANN201
+def readyz(rt: RuntimeDep):
     """Database reachable, queue reachable, and the deployed policy loaded when one is deployed."""
     checks: dict[str, str] = {}
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
+from sqlalchemy.orm import Session
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
@@ -14,7 +15,7 @@ from backend.services import jobs
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 
-def public(db, job: models.TrainingJob) -> JobPublic:  # noqa: ANN001
+def public(db: Session, job: models.TrainingJob) -> JobPublic:
     return JobPublic.model_validate(job, from_attributes=True).model_copy(
         update={"model_id": jobs.model_id_of(db, job.id)})
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
+from sqlalchemy.orm import Session
 
 from backend import models
 from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep, TokenDep
@@ -40,7 +41,7 @@ def public(row: models.Model, deployed_id: int | None, limits: registry.GateThre
         update={"deployed": row.id == deployed_id, "gate": gate_public(registry.judge(row, limits), override)})
 
 
-def _deployed_id(db) -> int | None:  # noqa: ANN001
+def _deployed_id(db: Session) -> int | None:
     dep = registry.current_deployment(db)
     return dep.model_id if dep else None
 

@@ -23,7 +23,7 @@ def list_phantoms(db: SessionDep) -> list:
 
 @router.post("", dependencies=[UPLOAD], response_model=PhantomPublic, status_code=201,
              responses={200: {"model": PhantomPublic, "description": "registered before (same id): the stored one"}})
-def create_phantom(db: SessionDep, rt: RuntimeDep, body: PhantomCreate, response: Response):  # noqa: ANN201
+def create_phantom(db: SessionDep, rt: RuntimeDep, body: PhantomCreate, response: Response):
     """Register a phantom from the library's JSON (idempotent by id: an existing one is returned)."""
     definition = body.definition.model_dump()
     mask = None
@@ -37,7 +37,7 @@ def create_phantom(db: SessionDep, rt: RuntimeDep, body: PhantomCreate, response
 
 
 @router.get("/{phantom_id}", dependencies=[READ], response_model=PhantomPublic, responses=responses(404))
-def get_phantom(db: SessionDep, phantom_id: KeyPath):  # noqa: ANN201
+def get_phantom(db: SessionDep, phantom_id: KeyPath):
     """One phantom."""
     return phantoms.get_row(db, phantom_id)
 

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Request, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from backend import models
 from backend.api.deps import ROBOT, LimitsDep, RuntimeDep, SessionDep
 from backend.api.params import KeyPath
 from backend.errors import InvalidInput, TooLarge, responses
@@ -59,7 +60,7 @@ async def read_body(request: Request, limit: int) -> bytes:
     return bytes(buf)
 
 
-def _public(s, model_id: int | None, n_steps: int | None = None) -> PolicySessionPublic:  # noqa: ANN001
+def _public(s: models.PolicySession, model_id: int | None, n_steps: int | None = None) -> PolicySessionPublic:
     """``n_steps``: this process's count, pending steps included, when it serves the delivery."""
     return PolicySessionPublic(id=s.id, status=s.status, n_steps=max(s.n_steps, n_steps or 0), model_id=model_id,
                                created_at=s.created_at, episode_id=s.episode_id, outcome=s.outcome)
