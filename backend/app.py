@@ -16,6 +16,7 @@ from backend import __doc__ as backend_doc
 from backend.api.deps import require_token
 from backend.api.params import allowed_methods
 from backend.api.routes import (
+    algorithms,
     auth,
     datasets,
     episodes,
@@ -170,7 +171,8 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
                             status_code=exc.status_code, headers=headers)
 
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
-    for module in (auth, sessions, episodes, operators, datasets, jobs, models, policy, phantoms, tokens, teleop, viewer):
+    for module in (auth, sessions, episodes, operators, datasets, jobs, algorithms, models, policy, phantoms, tokens,
+                   teleop, viewer):
         api.include_router(module.router)
     api.include_router(models.deployments_router)
     app.include_router(api)

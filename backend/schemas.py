@@ -16,10 +16,12 @@ from pydantic import (
 )
 
 from casog.sim.actions import N_ACTIONS
+from casog.train.config import ALGOS, PRESETS
 
-ALGORITHMS = ("casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain")
-Algorithm = Literal["casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain"]
-Preset = Literal["smoke", "cpu", "paper"]
+# The library's vocabulary, never a copy of it: ``Literal[("a", "b")]`` is ``Literal["a", "b"]``, so the
+# OpenAPI schema still lists the allowed values as an enum.
+Algorithm = Literal[ALGOS]
+Preset = Literal[tuple(PRESETS)]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 
 T = TypeVar("T")
@@ -357,6 +359,31 @@ class JobCreate(BaseModel):
     seed: Count = 0
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"algorithm": "casog", "dataset_id": 1, "preset": "smoke", "overrides": {}, "seed": 0}]})
+
+
+class AlgorithmPublic(BaseModel):
+    name: str = Field(examples=["casog-no-per"])
+    family: str = Field(examples=["casog"], description="the algorithm class that runs it: casog, bc, bcq or cql")
+    description: str = Field(description="one line: the family's, and for an ablation the switches it changes")
+
+
+class PresetPublic(BaseModel):
+    name: str = Field(examples=["smoke"])
+    pretrain_steps: int = Field(description="imitation pretraining steps (CASOG's; BC, BCQ and the no-pretrain "
+                                            "ablation run the total in one loop)")
+    rl_steps: int = Field(description="offline RL steps")
+    batch_size: int
+    overrides: dict[str, Any] = Field(description="the preset's changes to the paper's defaults "
+                                                  "(``net.*``: the network's)")
+
+
+class AlgorithmCatalog(BaseModel):
+    """What ``POST /jobs`` accepts as ``algorithm`` and ``preset``, from the library (``casog.train``)."""
+
+    algorithms: list[AlgorithmPublic]
+    presets: list[PresetPublic]
+    default_algorithm: str = Field(description="what a job gets without ``algorithm``")
+    default_preset: str = Field(description="what a job gets without ``preset``")
 
 
 class JobPublic(Public):

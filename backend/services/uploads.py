@@ -25,7 +25,7 @@ from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas import OperatorCreate, SessionCreate
 from casog.data.episode import Episode, EpisodeFormatError, episode_from_npz
-from casog.sim.actions import ACTIONS
+from casog.data.stats import episode_stats
 
 
 @dataclass
@@ -153,14 +153,13 @@ def parse_episode(f: UploadedFile, max_unpacked: int) -> Episode:
         raise TooLarge("the server has not the memory to unpack this episode now", file=f.name) from None
 
 
-def episode_stats(ep: Episode) -> dict:
-    """The per-episode numbers of the paper's tables: backward steps and rotation counts by speed."""
-    acts = [ACTIONS[int(a)] for a in ep.actions]
-    return {
-        "backward_steps": sum(a.translation < 0 for a in acts),
-        "high_speed_rotations": sum(a.fast for a in acts),
-        "low_speed_rotations": sum(a.slow for a in acts),
-    }
+def stat_columns(ep: Episode) -> dict[str, int]:
+    """The episode row's columns of the paper's tables, counted by the library
+    (:func:`casog.data.stats.episode_stats`). The stored and served names keep the paper's table's words
+    ("high-speed rotation"); this is the one place that maps the library's ``fast``/``slow`` onto them."""
+    s = episode_stats(ep)
+    return {"backward_steps": s.backward_steps, "high_speed_rotations": s.fast_rotations,
+            "low_speed_rotations": s.slow_rotations}
 
 
 def _resolve(meta_value: str | None, checked: list[_Checked], key: str) -> str:
@@ -272,7 +271,7 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
                     operator_id=op_row.id, phantom_id=phantom_id, date=date,
                     outcome=str(ep.meta["outcome"]), success=ep.success, length=ep.length,
                     episode_reward=ep.total_reward, terminated=ep.terminated, truncated=ep.truncated,
-                    height=ep.image_shape[0], width=ep.image_shape[1], meta=ep.meta, **episode_stats(ep))
+                    height=ep.image_shape[0], width=ep.image_shape[1], meta=ep.meta, **stat_columns(ep))
                 db.add(row)
                 db.flush()
                 _insert_steps(db, row.id, ep)

@@ -1,5 +1,6 @@
-// jobs.html: start a training job, follow the list (status, stage, progress), a live chart of the losses
-// and TD error from the selected job's metrics history, cancel. Polls every 1.5 s while a job is live.
+// jobs.html: start a training job (its algorithm and preset choices from GET /algorithms), follow the list
+// (status, stage, progress), a live chart of the losses and TD error from the selected job's metrics history,
+// cancel. Polls every 1.5 s while a job is live.
 import {
   api, clear, clearError, el, fmtAgo, fmtDateTime, fmtInt, param, renderNav, requireSignIn, setParams, showError,
   showNotice,
@@ -170,6 +171,25 @@ async function loadDatasets() {
   if (want && state.datasets.has(Number(want))) sel.value = want;
 }
 
+/** The algorithm and preset choices come from the server (GET /algorithms: the library's lists), never a copy. */
+async function loadAlgorithms() {
+  const cat = await api("/algorithms");
+  const f = form.elements;
+  const describe = () => {
+    const a = cat.algorithms.find((x) => x.name === f.algorithm.value);
+    document.getElementById("algorithm-help").textContent = a ? `${a.name}: ${a.description}` : "";
+  };
+  clear(f.algorithm, cat.algorithms.map((a) => el("option", { value: a.name, title: a.description }, a.name)));
+  clear(f.preset, cat.presets.map((p) => el("option", { value: p.name }, p.name)));
+  f.algorithm.value = cat.default_algorithm;
+  f.preset.value = cat.default_preset;
+  f.algorithm.addEventListener("change", describe);
+  describe();
+  document.getElementById("preset-help").textContent = cat.presets.map((p) =>
+    `${p.name}: ${fmtInt(p.pretrain_steps)} + ${fmtInt(p.rl_steps)} steps, batch ${p.batch_size}`).join(" · ")
+    + " (pretraining + offline RL).";
+}
+
 form.addEventListener("submit", async (ev) => {
   ev.preventDefault();
   clearError();
@@ -205,7 +225,7 @@ document.getElementById("prev").addEventListener("click", () => { state.offset =
 document.getElementById("next").addEventListener("click", () => { state.offset += PAGE; refresh(); });
 
 try {
-  await loadDatasets();
+  await Promise.all([loadAlgorithms(), loadDatasets()]);
 } catch (err) {
   showError(err);
 }
