@@ -99,6 +99,9 @@ class Session:
 
     def _build_gui(self, query: dict[str, int], default_model: int | None) -> None:
         gui = self.client.gui
+        # Docked, the panel takes its width from the canvas instead of floating over the scene's right part,
+        # where episode B and its label are drawn.
+        gui.main_panel.dock_right()
         want_a, want_b = query.get("episode"), query.get("compare")
         model = query.get("model", default_model)
         self._add_episode(want_a)
@@ -242,8 +245,9 @@ class Session:
                         for t, w in enumerate(ep.wire)]
         s.nodes["tip"] = scene.add_icosphere(f"{root}/tip", radius=2.0 * data.PX, color=(255, 40, 40),
                                              position=tuple(world(ep.tip[:1], 0.006)[0]))
-        top = world(np.array([[ep.shape[1] / 2, -6.0]]), 0.01)[0]
-        s.nodes["label"] = scene.add_label(f"{root}/label", f"{s.key.upper()}: {ep.label}", position=tuple(top))
+        top = world(np.array([[ep.shape[1] / 2, -2.0]]), 0.01)[0]  # centred above its phantom
+        s.nodes["label"] = scene.add_label(f"{root}/label", f"{s.key.upper()}: {ep.label}", position=tuple(top),
+                                           anchor="bottom-center")
 
     def _frame_camera(self) -> None:
         if not self.shown:

@@ -49,10 +49,35 @@ let timer = null;
 form.querySelector("#filter-fields").addEventListener("input", () => { clearTimeout(timer); timer = setTimeout(updateCount, 250); });
 form.querySelector("#filter-fields").addEventListener("change", () => { clearTimeout(timer); updateCount(); });
 
+/** Sorted ids as runs ("1–42, 50, 53–60"): a dataset of explicit episodes lists thousands of them. */
+function idRuns(ids) {
+  const sorted = [...ids].sort((a, b) => a - b);
+  const runs = [];
+  for (const id of sorted) {
+    const last = runs[runs.length - 1];
+    if (last && id === last[1] + 1) last[1] = id;
+    else runs.push([id, id]);
+  }
+  return runs.map(([a, b]) => (a === b ? `${a}` : `${a}–${b}`));
+}
+
+const MAX_RUNS_SHOWN = 4;
+
+/** The cell that says which episodes a dataset holds: its filter, or its explicit episode ids as runs
+ * (the first few, all of them in the title). The filter column is one of eight: it must wrap, never
+ * widen the table past its panel. */
 function describe(filter) {
+  const ids = filter?.episode_ids;
+  if (Array.isArray(ids)) { // a dataset of explicit episodes (POST /datasets with episode_ids)
+    const runs = idRuns(ids);
+    const shown = runs.length > MAX_RUNS_SHOWN ? [...runs.slice(0, MAX_RUNS_SHOWN), "…"] : runs;
+    return el("td", { class: "small filter", title: `episodes ${runs.join(", ")}` },
+      `${ids.length} episode${ids.length === 1 ? "" : "s"} by id: `,
+      shown.flatMap((r, i) => [i ? ", " : "", el("span", { class: "nowrap" }, r)]));
+  }
   const parts = Object.entries(filter || {}).filter(([, v]) => v !== null && v !== undefined && v !== "")
     .map(([k, v]) => `${k}=${v}`);
-  return parts.length ? parts.join(", ") : "all episodes";
+  return el("td", { class: "small filter" }, parts.length ? parts.join(", ") : "all episodes");
 }
 
 async function exportZip(ds, btn) {
@@ -106,18 +131,18 @@ async function loadList() {
       el("td", {}, el("strong", {}, ds.name)),
       el("td", { class: "muted" }, ds.description || ""),
       el("td", { class: "num" }, ds.n_episodes),
-      el("td", { class: "small" }, describe(ds.filter)),
+      describe(ds.filter),
       el("td", { class: "nowrap" }, fmtDateTime(ds.created_at)),
       el("td", {}, ds.frozen_at
         ? el("span", { class: "pill info", title: `frozen since ${fmtDateTime(ds.frozen_at)}` }, "frozen")
         : el("span", { class: "pill" }, "editable")),
-      el("td", { class: "row nowrap" },
+      el("td", {}, el("div", { class: "row" },
         el("a", { class: "button", href: `jobs.html?dataset_id=${ds.id}` }, "Train…"),
         exportBtn,
         ds.frozen_at ? null : el("button", { type: "button", "aria-label": `Freeze dataset ${ds.name}`,
           on: { click: () => freeze(ds) } }, "Freeze"),
         ds.frozen_at ? null : el("button", { type: "button", class: "danger", "aria-label": `Delete dataset ${ds.name}`,
-          on: { click: () => remove(ds) } }, "Delete")),
+          on: { click: () => remove(ds) } }, "Delete"))),
     );
   }) : el("tr", {}, el("td", { colspan: 8, class: "empty-state" }, "No datasets yet: compose one above.")));
 }

@@ -97,12 +97,34 @@ function sessionMatches(s, f) {
   return true;
 }
 
-function renderSessions() {
+// Filters on what an episode is, not on its session: a session is listed when one of its episodes matches
+// them, which only the server knows (it applies them to the episode list).
+const EPISODE_FILTERS = ["outcome", "flag", "label", "flagged"];
+const PAGE_MAX = 1000; // the API's largest page
+
+/** session id -> how many of its episodes match the episode filters of `f`; null when none is set. */
+async function matchingPerSession(f) {
+  if (!EPISODE_FILTERS.some((k) => f[k] !== undefined)) return null;
+  const query = Object.fromEntries(Object.entries(f).filter(([k]) => !["session_id", "sort", "order", "td_model_id"].includes(k)));
+  const counts = new Map();
+  for (let offset = 0; ; offset += PAGE_MAX) {
+    const page = await api("/episodes", { query: { ...query, limit: PAGE_MAX, offset } });
+    for (const e of page.items) counts.set(e.session_id, (counts.get(e.session_id) ?? 0) + 1);
+    if (!page.items.length || offset + page.items.length >= page.total) return counts;
+  }
+}
+
+let sessionsSeq = 0;
+async function renderSessions() {
   const f = current();
+  const seq = ++sessionsSeq;
+  const matching = await matchingPerSession(f);
+  if (seq !== sessionsSeq) return; // a newer filter is being shown
   const body = document.querySelector("#sessions tbody");
-  const shown = sessions.filter((s) => sessionMatches(s, f));
+  const shown = sessions.filter((s) => sessionMatches(s, f) && (!matching || matching.has(s.id)));
   clear(body, shown.length ? shown.map((s) => {
     const on = String(s.id) === f.session_id;
+    const n = s.episode_ids.length;
     return el("tr", { class: on ? "selected" : null, dataset: { sessionId: s.id } },
       el("td", {}, el("button", { type: "button", class: "link", "aria-pressed": on ? "true" : "false",
         title: on ? "Show all sessions again" : `Show only the episodes of session ${s.id}`,
@@ -110,7 +132,8 @@ function renderSessions() {
       el("td", {}, s.operator.anon_id),
       el("td", {}, s.phantom_id),
       el("td", { class: "nowrap" }, fmtDate(s.date)),
-      el("td", { class: "num" }, s.episode_ids.length));
+      matching ? el("td", { class: "num nowrap", title: `${matching.get(s.id)} of the session's ${n} episodes match the filters` },
+        `${matching.get(s.id)} / ${n}`) : el("td", { class: "num" }, n));
   }) : el("tr", {}, el("td", { colspan: 5, class: "empty-state" }, "No sessions match.")));
   const label = document.getElementById("session-filter");
   clear(label, f.session_id ? ["Only session ", f.session_id, " — ",
@@ -133,7 +156,7 @@ async function loadEpisodes() {
   const body = document.querySelector("#episodes tbody");
   clear(body, page.items.length ? page.items.map((e) => el("tr", { dataset: { episodeId: e.id, operator: operators.get(e.operator_id) ?? "" } },
     el("td", {}, el("a", { href: `episode.html?id=${e.id}` }, e.id)),
-    el("td", {}, el("a", { href: `episode.html?id=${e.id}` }, e.name)),
+    el("td", {}, el("a", { href: `episode.html?id=${e.id}`, ...shortName(e.name) })),
     el("td", { class: "operator" }, operators.get(e.operator_id) ?? `#${e.operator_id}`),
     el("td", {}, e.phantom_id),
     el("td", { class: "nowrap" }, fmtDate(e.date)),
@@ -168,6 +191,17 @@ async function loadEpisodes() {
   document.getElementById("episodes").classList.toggle("no-td", !form.elements.td_model_id.value);
 }
 
+// An autonomous delivery is named after its policy session ("policy-<UUID>"): 43 characters that wrap to
+// five lines in a narrow column. Its first 8 hex digits tell the deliveries of a page apart.
+const UUID_TAIL = /([0-9a-f]{8})-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$/i;
+
+/** The link attributes for an episode name: a UUID tail shortened (one line), the whole name in the title. */
+function shortName(name) {
+  const m = UUID_TAIL.exec(name);
+  if (!m) return { text: name };
+  return { text: `${name.slice(0, m.index)}${m[1]}…`, title: name, class: "nowrap", "aria-label": name };
+}
+
 function spanTitle(e, label) {
   return e.spans.filter((sp) => sp.label === label).map((sp) => `${sp.t_start}–${sp.t_end}`).join(", ");
 }
@@ -175,9 +209,8 @@ function spanTitle(e, label) {
 async function refresh() {
   clearError();
   setParams({ ...current(), limit: state.limit === 20 ? null : state.limit, offset: state.offset || null });
-  renderSessions();
   try {
-    await loadEpisodes();
+    await Promise.all([renderSessions(), loadEpisodes()]);
   } catch (err) {
     showError(err, { retry: refresh });
   }
