@@ -70,3 +70,13 @@ def test_the_cli_gets_the_service_commands_from_the_entry_point_group(monkeypatc
     gone = EntryPoint("gone", "casog_gone_service.cli:register", casog.cli.ENTRY_POINT_GROUP)
     monkeypatch.setattr(casog.cli, "entry_points", lambda group: [gone])
     assert casog.cli._entry_point_commands() == {}  # its package is not installed: no commands, no error
+
+
+def test_the_run_config_and_the_service_schemas_import_without_torch() -> None:
+    """The service validates job requests with the library's config and vocabularies: that must not
+    load torch into the API process (seconds and ~300 MB per process)."""
+    code = ("import casog.train, casog.train.config, backend.schemas; import sys; "
+            "from casog.train import make_config; make_config('casog', 'cpu'); "
+            "assert 'torch' not in sys.modules, 'torch loaded'")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
