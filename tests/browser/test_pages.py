@@ -87,7 +87,10 @@ def test_filter_episodes_by_operator_and_page_through(signed_in_page: Page, live
     everything = api_json(live_server, "GET", "/episodes", params={"limit": 1})["total"]
     expect(page.locator("#episode-total")).to_have_attribute("data-total", str(everything))
     expect(page.locator("#episodes tbody tr")).to_have_count(min(everything, 20))
-    expect(page.locator("#sessions tbody tr")).to_have_count(len(api_json(live_server, "GET", "/sessions")))
+    # the page's default kind is "demonstration", for the sessions as for the episodes (other tests of
+    # this server store autonomous deliveries too)
+    demos = [s for s in api_json(live_server, "GET", "/sessions") if s["kind"] == "demonstration"]
+    expect(page.locator("#sessions tbody tr")).to_have_count(len(demos))
     shot(page, "episodes")
 
     page.get_by_role("button", name="Next →").click()
