@@ -92,3 +92,15 @@ def npz_with_member(arrays: dict[str, np.ndarray], name: str, header: bytes, pay
         for start in range(0, payload_bytes, chunk_bytes):
             m.write(chunk[:min(chunk_bytes, payload_bytes - start)])
     return buf.getvalue()
+
+
+def add_model(rt, name: str = "casog") -> int:
+    """A registered model row with placeholder blobs (for tests that only need a model id), → its id."""
+    from backend import models
+
+    with rt.sessions() as db:
+        row = models.Model(name=name, version=1, algorithm=name, checkpoint_blob="0" * 64, config_blob="1" * 64,
+                           config={}, metrics={})
+        db.add(row)
+        db.commit()
+        return row.id

@@ -12,7 +12,7 @@ from backend import migrate, models
 from backend.runtime import Runtime
 from backend.schemas import MAX_ID
 from backend.services import registry
-from tests.backend.fakes import make_episode, upload
+from tests.backend.fakes import add_model, make_episode, upload
 
 
 @pytest.fixture
@@ -32,15 +32,6 @@ def listed(client, **params) -> list[int]:
     r = client.get("/api/v1/episodes", params=params)
     assert r.status_code == 200, r.text
     return [e["id"] for e in r.json()["items"]]
-
-
-def _model(runtime: Runtime, name: str = "casog") -> int:
-    with runtime.sessions() as db:
-        m = models.Model(name=name, version=1, algorithm=name, checkpoint_blob="0" * 64, config_blob="0" * 64,
-                         config={}, metrics={})
-        db.add(m)
-        db.commit()
-        return m.id
 
 
 def test_sort_by_each_column_both_ways(client, seeded) -> None:
@@ -77,7 +68,7 @@ def test_sorted_pages_and_filters(client, seeded) -> None:
 
 def test_sort_by_mean_abs_td_error_of_a_model(client, runtime: Runtime, seeded) -> None:
     e1, e2, e3, e4 = seeded
-    casog, other = _model(runtime, "casog"), _model(runtime, "bc")
+    casog, other = add_model(runtime, "casog"), add_model(runtime, "bc")
     with runtime.sessions() as db:  # as the worker stores them: keyed by the exported file name
         registry.store_td_errors(db, casog, {f"{e1:06d}-e1.npz": [0.1, -0.3], f"{e2:06d}-e2.npz": [-1.0],
                                              f"{e3:06d}-e3.npz": [0.5, 0.5, -0.5]})
@@ -118,7 +109,7 @@ def test_bad_sorts_name_the_parameter(client, seeded, params: dict, status: int,
 
 def test_the_migration_fills_the_summaries_from_stored_td_errors(client, runtime: Runtime, seeded) -> None:
     e1, e2, *_ = seeded
-    m = _model(runtime)
+    m = add_model(runtime)
     with runtime.sessions() as db:  # per-step rows from before the summaries existed
         db.add_all([models.TDError(model_id=m, episode_id=e1, t=t, td_error=v) for t, v in enumerate([1.0, -3.0])])
         db.add(models.TDError(model_id=m, episode_id=e2, t=0, td_error=-0.5))

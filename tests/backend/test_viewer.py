@@ -13,12 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend import models
 from backend.runtime import Runtime
 from backend.services import registry
 from backend.viewer import data, proxy
 from tests.backend.conftest import make_settings
-from tests.backend.fakes import make_episode, upload
+from tests.backend.fakes import add_model, make_episode, upload
 
 ADMIN = "viewer-admin-token-" + "x" * 24
 
@@ -95,15 +94,6 @@ def test_signed_values() -> None:
 
 
 # ---- on stored episodes (SQLite and PostgreSQL) -------------------------------------------------------
-
-
-def add_model(rt: Runtime, name: str = "casog") -> int:
-    with rt.sessions() as db:
-        row = models.Model(name=name, version=1, algorithm=name, checkpoint_blob="0" * 64, config_blob="1" * 64,
-                           config={}, metrics={})
-        db.add(row)
-        db.commit()
-        return row.id
 
 
 def store_td(rt: Runtime, model_id: int, per_episode: dict[int, list[float]]) -> None:

@@ -152,14 +152,19 @@ def page(browser, live_server: LiveServer) -> Iterator:
     context.close()
 
 
-@pytest.fixture
-def signed_in_page(page, live_server: LiveServer):
+def sign_in(page, token: str):
+    """Sign ``page`` in on the sign-in page with ``token`` (the admin token of the test server)."""
     page.goto("/ui/signin.html")
     page.locator("html[data-ready=true]").wait_for(state="attached")
-    page.get_by_label("API token").fill(live_server.token)
+    page.get_by_label("API token").fill(token)
     page.get_by_role("button", name="Sign in").click()
     page.locator("#who-name").filter(has_text="admin").wait_for()
     return page
+
+
+@pytest.fixture
+def signed_in_page(page, live_server: LiveServer):
+    return sign_in(page, live_server.token)
 
 
 @pytest.fixture(scope="session")

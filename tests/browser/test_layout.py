@@ -23,6 +23,7 @@ from backend import models
 from backend.schemas import OperatorCreate, SessionCreate
 from backend.services import uploads
 from casog.data.episode import load_episode
+from tests.browser.conftest import sign_in
 
 LAPTOP = {"width": 1280, "height": 800}
 SCENE_TIMEOUT_MS = 30_000  # as test_viewer_page.py: the first websocket message is big on a busy machine
@@ -34,13 +35,7 @@ def laptop(browser, live_server) -> Iterator[Page]:
     """A page at 1280×800, signed in with the admin token (the ``signed_in_page`` steps, another size)."""
     context = browser.new_context(viewport=LAPTOP, base_url=live_server.url)
     context.set_default_timeout(15_000)
-    page = context.new_page()
-    page.goto("/ui/signin.html")
-    page.locator("html[data-ready=true]").wait_for(state="attached")
-    page.get_by_label("API token").fill(live_server.token)
-    page.get_by_role("button", name="Sign in").click()
-    page.locator("#who-name").filter(has_text="admin").wait_for()
-    yield page
+    yield sign_in(context.new_page(), live_server.token)
     context.close()
 
 
