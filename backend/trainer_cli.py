@@ -1,13 +1,15 @@
 """The worker's default trainer executable: ``python -m backend.trainer_cli {train,eval,td} ...``.
 
 A thin command line over the library's Python API (``casog.train.make_config``/``train``,
-``casog.evaluate.evaluate_model``/``table_row``, ``casog.train.td_errors``) with the contract the worker
+``casog.evaluate.evaluate_model``/``table_row``, ``casog.train.td.episode_report``) with the contract the worker
 relies on (and ``tests/backend/fake_trainer.py`` imitates):
 
 - ``train --algo A --data DIR --preset P --seed S --out OUT [--set key=JSON ...] [--resume]`` writes
   ``OUT/config.json``, ``OUT/metrics.jsonl`` (``step`` per line), ``OUT/checkpoint/``, ``OUT/model.safetensors``.
 - ``eval MODEL --episodes N --seed S [--seed S2 ...] --json FILE``: one results-table row as JSON.
-- ``td --model MODEL --data DIR --json FILE``: ``{"episodes": {"<file>.npz": [|δ_t|, ...]}}``.
+- ``td --model MODEL --data DIR --json FILE``: ``{"episodes": {"<file>.npz": [|δ_t|, ...]}, "policy":
+  {"<file>.npz": {"greedy": [a_t, ...], "probs": [[π_t(0..9)], ...]}}}`` (``casog.train.td.episode_report``;
+  no ``episodes`` for a model without Q).
 
 It runs in its own process, so torch never loads into the API or the worker's watcher, and the worker can
 stop it. Set ``CASOG_TRAINER_COMMAND`` to use another executable with the same contract.
@@ -60,21 +62,9 @@ def _eval(a: argparse.Namespace) -> int:
 
 
 def _td(a: argparse.Namespace) -> int:
-    import numpy as np
+    from casog.train.td import episode_report
 
-    from casog.data import load_dataset
-    from casog.train import td_errors
-    from casog.train.trainer import load_transitions
-
-    ds = load_dataset(a.data)
-    t = load_transitions(ds)
-    td = td_errors(a.model, t, device="auto")
-    out: dict[str, list[float]] = {}
-    for i, path in enumerate(ds.paths):
-        sel = np.flatnonzero(t.episode == i)
-        order = np.argsort(t.step[sel])
-        out[path.name] = [float(v) for v in td[sel][order]]
-    Path(a.json).write_text(json.dumps({"episodes": out}))
+    Path(a.json).write_text(json.dumps(episode_report(a.model, a.data, device="auto")))
     return 0
 
 
