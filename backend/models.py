@@ -398,3 +398,37 @@ def committed_reference_check(bind: Engine) -> Callable[[str], bool]:
             return blob_referenced(db, key)
 
     return check
+
+
+# ---- model vs human (issue 11, item 1) -----------------------------------------------------------------
+
+
+class PolicyAction(Base):
+    """What a model's policy would have done at step t of an episode: π(·|o_t) over the 10 actions and its
+    greedy action, computed by the worker in the TD pass (``casog td``) and stored, never per page view.
+    ``agrees``: the greedy action is the recorded a_t (a volunteer's, or what the endpoint sent)."""
+
+    __tablename__ = "policy_actions"
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"), primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True,
+                                            index=True)
+    t: Mapped[int] = mapped_column(Integer, primary_key=True)
+    greedy: Mapped[int] = mapped_column(Integer)
+    probs: Mapped[list[Any]]
+    """π(a|o_t) for a = 0..9 (6 decimals)."""
+    agrees: Mapped[bool] = mapped_column(Boolean)
+
+
+class EpisodePolicySummary(Base):
+    """A model's agreement with an episode's recorded actions: ``agreement`` = share of its steps where the
+    greedy action is the recorded one (the episode list sorts by disagreement = 1 − agreement through the
+    (model, agreement) index). Written with the per-step rows (``registry.store_policy_actions``)."""
+
+    __tablename__ = "episode_policy_summaries"
+    __table_args__ = (Index("ix_episode_policy_summaries_model_agreement", "model_id", "agreement"),)
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"), primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True,
+                                            index=True)
+    agreement: Mapped[float] = mapped_column(Float)
+    n_steps: Mapped[int] = mapped_column(Integer)
+    n_disagree: Mapped[int] = mapped_column(Integer)
