@@ -6,9 +6,9 @@ above 10k steps/s, so a 200-step replay costs milliseconds). Any API process can
 and nothing is stored until the operator saves.
 
 The rollout and the episode are the library's (:func:`casog.demos.generate.record_episode`, the same
-path the synthetic volunteers' demonstrations take); a save goes through
-:func:`backend.services.uploads.ingest_session`, so it is validated and stored like an upload, all or
-nothing.
+path the synthetic volunteers' demonstrations take); a save hands the episode to
+:func:`backend.services.uploads.ingest_episodes`, so it is checked with the rules an upload passes and
+stored the same way, all or nothing.
 
 Controls, as the paper's data collection ("Offline data collection"): the left stick's up/down is
 forward/backward translation, the right stick's left/right is clockwise/counterclockwise rotation, R2
@@ -21,7 +21,6 @@ from __future__ import annotations
 import base64
 import datetime as dt
 import hashlib
-import io
 import json
 import re
 from collections.abc import Iterable, Sequence
@@ -206,10 +205,7 @@ def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limit
             "input_device": _input_device(body.devices), "step_devices": body.devices,
             "control_period_s": CONTROL_PERIOD_S, "undos": body.undos}
     _, ep = replay(phantom, body.seed, body.actions, meta)
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **ep.to_arrays())
     session_meta = SessionCreate(operator=OperatorCreate(anon_id=operator), phantom_id=body.phantom_id,
                                  date=now.date(), robot=ROBOT, notes=body.notes)
-    return uploads.ingest_session(db, blobs, journal_dir, session_meta,
-                                  [uploads.UploadedFile(f"{name}.npz", buf.getvalue())], limits,
-                                  kind="demonstration")
+    return uploads.ingest_episodes(db, blobs, journal_dir, session_meta, [ep], [f"{name}.npz"], limits,
+                                   kind="demonstration")

@@ -1,15 +1,24 @@
-"""Uploading a demonstration session: validate every file with the library, then store all or nothing.
+"""Storing a session of episodes: checked with the library's rules, then stored all or nothing.
 
-Validation is the library's (:func:`casog.data.episode.episode_from_npz`), never a copy of it. The
-session is idempotent by content hash: the same metadata with the same files returns the stored ids.
+Two doors, one store. An upload's files are bounded and parsed at the edge (:func:`parse_upload`, the
+library's :func:`casog.data.episode.episode_from_npz`); episodes built in this process — teleoperation,
+a served delivery, the demo seed — are checked as objects (:func:`check_episodes`, the library's
+:func:`casog.data.episode.check_episode`, the same rules field by field) and never pass through bytes to
+be parsed again. Both give :class:`CheckedEpisode` objects that :func:`ingest` stores: the session's own
+rules (operator, phantom, image shape, duplicates) and the rows are written once, for both.
+
+The session is idempotent by content hash: the same metadata with the same episodes returns the stored
+ids (an episode's ``.npz`` is the same bytes each time it is written, :func:`casog.data.episode.episode_bytes`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import io
 import math
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -24,7 +33,7 @@ from backend import models
 from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas import OperatorCreate, SessionCreate
-from casog.data.episode import Episode, EpisodeFormatError, episode_from_npz
+from casog.data.episode import Episode, EpisodeFormatError, check_episode, episode_bytes, episode_from_npz
 from casog.data.stats import episode_stats
 
 
@@ -41,11 +50,19 @@ class Limits:
     max_total_bytes: int
 
 
-@dataclass
-class _Checked:
-    file: UploadedFile
+@dataclass(frozen=True)
+class CheckedEpisode:
+    """One episode that passed the library's rules, ready for :func:`ingest`: made by :func:`parse_upload`
+    or :func:`check_episodes`, never by hand."""
+
+    name: str
+    """The file name errors and the episode row's name come from (``<name>.npz``)."""
+    data: bytes
+    """The episode's ``.npz``, stored as its blob."""
     sha: str
+    """``sha256`` of ``data``: the blob key."""
     episode: Episode
+    """The checked episode without its masks (``wire`` is (0, H, W)): they stay in ``data``."""
 
 
 def files_from_archive(archive: UploadedFile, limits: Limits) -> list[UploadedFile]:
@@ -162,7 +179,7 @@ def stat_columns(ep: Episode) -> dict[str, int]:
             "low_speed_rotations": s.slow_rotations}
 
 
-def _resolve(meta_value: str | None, checked: list[_Checked], key: str) -> str:
+def _resolve(meta_value: str | None, checked: list[CheckedEpisode], key: str) -> str:
     """The session's operator/phantom: the metadata's, which every episode must match, or the episodes'."""
     for c in checked:
         v = str(c.episode.meta[key])
@@ -170,7 +187,7 @@ def _resolve(meta_value: str | None, checked: list[_Checked], key: str) -> str:
             meta_value = v
         elif v != meta_value:
             raise InvalidInput(f"episode names {v!r} but the session is {meta_value!r}",
-                               file=c.file.name, field=f"meta.{key}")
+                               file=c.name, field=f"meta.{key}")
     assert meta_value is not None
     return meta_value
 
@@ -190,12 +207,12 @@ def _get_or_create_operator(db: Session, op: OperatorCreate) -> models.Operator:
     return row
 
 
-def _clash(db: Session, checked: list[_Checked]) -> Conflict | None:
+def _clash(db: Session, checked: list[CheckedEpisode]) -> Conflict | None:
     """A conflict if one of these episode files is stored already (in another session)."""
     clash = db.scalars(select(models.Episode).where(models.Episode.blob_key.in_([c.sha for c in checked]))).first()
     if clash is None:
         return None
-    name = next(c.file.name for c in checked if c.sha == clash.blob_key)
+    name = next(c.name for c in checked if c.sha == clash.blob_key)
     return Conflict(f"this episode is already stored (episode {clash.id} of session {clash.session_id})", file=name)
 
 
@@ -211,39 +228,93 @@ def _insert_steps(db: Session, episode_id: int, ep: Episode) -> None:
     db.execute(insert(models.Step), rows)
 
 
+def _bound_count(n: int, limits: Limits) -> None:
+    if not n:
+        raise InvalidInput("no episode files in the upload", field="files")
+    if n > limits.max_files:
+        raise TooLarge(f"{n} files, more than the limit of {limits.max_files}")
+
+
+def _bound_bytes(name: str, data: bytes, limits: Limits, seen: dict[str, str]) -> str:
+    """Bound an episode's stored bytes and refuse a second copy in one session; returns their ``sha256``."""
+    if len(data) > limits.max_episode_bytes:
+        raise TooLarge(f"{len(data)} bytes, more than the limit of {limits.max_episode_bytes}", file=name)
+    sha = sha256_hex(data)
+    if sha in seen:
+        raise InvalidInput(f"same content as {seen[sha]!r}", file=name, field="<file>")
+    seen[sha] = name
+    return sha
+
+
+def _without_masks(ep: Episode) -> Episode:
+    """The masks stay in the stored bytes: one decoded episode in memory at a time."""
+    return dataclasses.replace(ep, wire=np.empty((0, *ep.image_shape), dtype=bool))
+
+
+def parse_upload(files: list[UploadedFile], limits: Limits) -> list[CheckedEpisode]:
+    """The edge: bound an upload's files and parse each with the library; errors name the file and field."""
+    _bound_count(len(files), limits)
+    seen: dict[str, str] = {}
+    out = []
+    for f in files:
+        sha = _bound_bytes(f.name, f.data, limits, seen)  # before the file is parsed
+        out.append(CheckedEpisode(f.name, f.data, sha, _without_masks(parse_episode(f, limits.max_episode_bytes))))
+    return out
+
+
+def check_episodes(episodes: Sequence[Episode], names: Sequence[str], limits: Limits) -> list[CheckedEpisode]:
+    """Episodes built in this process, each with its file name (``<name>.npz``): checked with the library's
+    rules (:func:`casog.data.episode.check_episode`, the ones a file passes) and written once, as the blob
+    to store. The same limits as an upload's; errors name the file and field as an upload's do."""
+    if len(names) != len(episodes):
+        raise ValueError(f"{len(names)} names for {len(episodes)} episodes")
+    _bound_count(len(episodes), limits)
+    seen: dict[str, str] = {}
+    out = []
+    for name, ep in zip(names, episodes, strict=True):
+        try:
+            ep = check_episode(ep, name)
+        except EpisodeFormatError as e:
+            raise InvalidInput(e.problem, file=name, field=e.field) from None
+        data = episode_bytes(ep)
+        out.append(CheckedEpisode(name, data, _bound_bytes(name, data, limits, seen), _without_masks(ep)))
+    return out
+
+
 def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
                    files: list[UploadedFile], limits: Limits, kind: str = "demonstration",
                    ) -> tuple[models.DemoSession, bool]:
-    """Validate and store a session; returns (session, created). Nothing is stored unless all of it is."""
-    if not files:
-        raise InvalidInput("no episode files in the upload", field="files")
-    if len(files) > limits.max_files:
-        raise TooLarge(f"{len(files)} files, more than the limit of {limits.max_files}")
-    checked: list[_Checked] = []
-    seen: dict[str, str] = {}
-    for f in files:
-        if len(f.data) > limits.max_episode_bytes:
-            raise TooLarge(f"{len(f.data)} bytes, more than the limit of {limits.max_episode_bytes}", file=f.name)
-        sha = sha256_hex(f.data)
-        if sha in seen:
-            raise InvalidInput(f"same content as {seen[sha]!r}", file=f.name, field="<file>")
-        seen[sha] = f.name
-        ep = parse_episode(f, limits.max_episode_bytes)
-        # The masks stay in the file's bytes (stored as they are): one decoded episode in memory at a time.
-        ep.wire = np.empty((0, *ep.image_shape), dtype=bool)
-        checked.append(_Checked(f, sha, ep))
+    """An upload: :func:`parse_upload`, then :func:`ingest`."""
+    return ingest(db, blobs, journal_dir, meta, parse_upload(files, limits), kind)
 
+
+def ingest_episodes(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
+                    episodes: Sequence[Episode], names: Sequence[str], limits: Limits,
+                    kind: str = "demonstration") -> tuple[models.DemoSession, bool]:
+    """Episodes built in this process (teleoperation, a served delivery, the demo seed, an import), each
+    with its file name: :func:`check_episodes`, then :func:`ingest` — no bytes parsed back."""
+    return ingest(db, blobs, journal_dir, meta, check_episodes(episodes, names, limits), kind)
+
+
+def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, checked: list[CheckedEpisode],
+           kind: str = "demonstration") -> tuple[models.DemoSession, bool]:
+    """Store a session of checked episodes; returns (session, created). Nothing is stored unless all of it is.
+
+    The session's rules are checked here, for every door: one operator and one phantom (the metadata's,
+    which every episode must name, or the episodes'), a registered phantom of the episodes' image shape."""
+    if not checked:  # parse_upload and check_episodes refuse an empty session (422) before this
+        raise ValueError("ingest needs at least one checked episode")
     operator = meta.operator or OperatorCreate(anon_id=_resolve(None, checked, "operator_id"))
     _resolve(operator.anon_id, checked, "operator_id")
     phantom_id = _resolve(meta.phantom_id, checked, "phantom_id")
     phantom = db.get(models.Phantom, phantom_id)
     if phantom is None:
         raise InvalidInput(f"phantom {phantom_id!r} is not registered on this server", field="phantom_id",
-                           file=checked[0].file.name if meta.phantom_id is None else None)
+                           file=checked[0].name if meta.phantom_id is None else None)
     for c in checked:
         if c.episode.image_shape != (phantom.height, phantom.width):
             raise InvalidInput(f"image shape {c.episode.image_shape} differs from phantom {phantom_id!r} "
-                               f"{(phantom.height, phantom.width)}", file=c.file.name, field="image_shape")
+                               f"{(phantom.height, phantom.width)}", file=c.name, field="image_shape")
     date = meta.date or _episode_date(checked) or dt.date.today()
     resolved = {"operator": operator.model_dump(), "phantom_id": phantom_id, "date": date.isoformat(),
                 "robot": meta.robot, "device": meta.device, "notes": meta.notes, "kind": kind}
@@ -264,10 +335,10 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
             db.add(session)
             db.flush()
             for i, c in enumerate(checked):
-                key = batch.put(c.file.data)
+                key = batch.put(c.data)
                 ep = c.episode
                 row = models.Episode(
-                    session_id=session.id, index=i, name=PurePosixPath(c.file.name).stem, blob_key=key,
+                    session_id=session.id, index=i, name=PurePosixPath(c.name).stem, blob_key=key,
                     operator_id=op_row.id, phantom_id=phantom_id, date=date,
                     outcome=str(ep.meta["outcome"]), success=ep.success, length=ep.length,
                     episode_reward=ep.total_reward, terminated=ep.terminated, truncated=ep.truncated,
@@ -293,7 +364,7 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
     return session, True
 
 
-def _episode_date(checked: list[_Checked]) -> dt.date | None:
+def _episode_date(checked: list[CheckedEpisode]) -> dt.date | None:
     raw = checked[0].episode.meta.get("date")
     try:
         return dt.date.fromisoformat(str(raw)[:10]) if raw else None

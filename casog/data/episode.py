@@ -8,6 +8,7 @@ field's shape, dtype and value range, raising :class:`EpisodeFormatError` naming
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zipfile
@@ -92,13 +93,35 @@ class Episode:
         }
 
 
+def episode_bytes(episode: Episode) -> bytes:
+    """The episode's ``.npz`` file as bytes (``np.savez_compressed``: the same episode gives the same bytes,
+    its zip members carry no clock time)."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **episode.to_arrays())
+    return buf.getvalue()
+
+
 def save_episode(episode: Episode, path: str | os.PathLike) -> Path:
     """Write atomically: a temporary file in the same folder, then rename over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    data = episode_bytes(episode)
     with atomic_open(path, fsync=True, mode=0o600) as f:
-        np.savez_compressed(f, **episode.to_arrays())
+        f.write(data)
     return path
+
+
+# ------------------------------------------------------------------------------------------- the rules
+# One function per field's rule, shared by the file loader (:func:`episode_from_npz`) and the check of an
+# episode built in memory (:func:`check_episode`), so that a file and an object pass the same rules.
+
+
+def _kind(path: Path, name: str, a: np.ndarray, dtype_kind: str, ndim: int) -> np.ndarray:
+    if a.dtype.kind not in dtype_kind:
+        raise EpisodeFormatError(path, name, f"dtype {a.dtype} not allowed (expected kind {dtype_kind!r})")
+    if a.ndim != ndim:
+        raise EpisodeFormatError(path, name, f"expected {ndim} dimensions, got shape {a.shape}")
+    return a
 
 
 def _get(z: Any, path: Path, name: str, dtype_kind: str, ndim: int) -> np.ndarray:
@@ -108,11 +131,58 @@ def _get(z: Any, path: Path, name: str, dtype_kind: str, ndim: int) -> np.ndarra
         a = z[name]
     except ValueError as e:  # object arrays refused by allow_pickle=False
         raise EpisodeFormatError(path, name, f"unreadable ({e})") from None
-    if a.dtype.kind not in dtype_kind:
-        raise EpisodeFormatError(path, name, f"dtype {a.dtype} not allowed (expected kind {dtype_kind!r})")
-    if a.ndim != ndim:
-        raise EpisodeFormatError(path, name, f"expected {ndim} dimensions, got shape {a.shape}")
+    return _kind(path, name, a, dtype_kind, ndim)
+
+
+def _actions(path: Path, actions: np.ndarray) -> np.ndarray:
+    t = actions.shape[0]
+    if not 1 <= t <= MAX_STEPS:
+        raise EpisodeFormatError(path, "actions", f"length {t} outside [1, {MAX_STEPS}]")
+    if actions.min() < 0 or actions.max() >= N_ACTIONS:
+        raise EpisodeFormatError(path, "actions", f"values must lie in [0, {N_ACTIONS})")
+    return actions.astype(np.int64)
+
+
+def _floats(path: Path, name: str, a: np.ndarray, expected: tuple[int, ...]) -> np.ndarray:
+    """A float field as stored: float32, checked finite after the cast (1e39 is finite in float64)."""
+    a = _kind(path, name, a, "f", len(expected))
+    if a.shape != expected:
+        raise EpisodeFormatError(path, name, f"expected shape {expected}, got {a.shape}")
+    with np.errstate(over="ignore"):
+        a = a.astype(np.float32)
+    if not np.isfinite(a).all():
+        raise EpisodeFormatError(path, name, "contains NaN or infinity")
     return a
+
+
+def _tip(path: Path, tip: np.ndarray, h: int, w: int) -> np.ndarray:
+    if tip.min() < -1 or tip[:, 0].max() > w or tip[:, 1].max() > h:
+        raise EpisodeFormatError(path, "tip", f"positions must lie inside the {w}x{h} image")
+    return tip
+
+
+def _torque(path: Path, torque: np.ndarray) -> np.ndarray:
+    if torque.min() < 0:
+        raise EpisodeFormatError(path, "torque", "must be non-negative")
+    return torque
+
+
+def _on_path(path: Path, on_path: np.ndarray, t: int) -> np.ndarray:
+    on_path = _kind(path, "on_path", on_path, "b", 1)
+    if on_path.shape != (t + 1,):
+        raise EpisodeFormatError(path, "on_path", f"expected shape {(t + 1,)}, got {on_path.shape}")
+    return on_path.astype(bool)
+
+
+def _meta(path: Path, meta: Any) -> dict[str, Any]:
+    if not isinstance(meta, dict):
+        raise EpisodeFormatError(path, "meta", "must be a JSON object")
+    for key in REQUIRED_META:
+        if key not in meta:
+            raise EpisodeFormatError(path, f"meta.{key}", "missing")
+    if meta["outcome"] not in OUTCOMES:
+        raise EpisodeFormatError(path, "meta.outcome", f"{meta['outcome']!r} not one of {OUTCOMES}")
+    return meta
 
 
 def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
@@ -125,12 +195,8 @@ def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
     if shape.shape != (2,) or not (1 <= shape.min() and shape.max() <= MAX_SIDE):
         raise EpisodeFormatError(path, "image_shape", f"expected two sides in [1, {MAX_SIDE}], got {shape}")
     h, w = int(shape[0]), int(shape[1])
-    actions = _get(z, path, "actions", "iu", 1)
+    actions = _actions(path, _get(z, path, "actions", "iu", 1))
     t = actions.shape[0]
-    if not 1 <= t <= MAX_STEPS:
-        raise EpisodeFormatError(path, "actions", f"length {t} outside [1, {MAX_STEPS}]")
-    if actions.min() < 0 or actions.max() >= N_ACTIONS:
-        raise EpisodeFormatError(path, "actions", f"values must lie in [0, {N_ACTIONS})")
     packed = _get(z, path, "wire_packed", "u", 2)
     nbytes = (h * w + 7) // 8
     if packed.dtype != np.uint8 or packed.shape != (t + 1, nbytes):
@@ -139,25 +205,10 @@ def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
         )
     # 0/1 bytes viewed as bool: no second copy of the largest array
     wire = np.unpackbits(packed, axis=1, count=h * w).reshape(t + 1, h, w).view(bool)
-
-    def floats(name: str, expected: tuple[int, ...]) -> np.ndarray:
-        a = _get(z, path, name, "f", len(expected))
-        if a.shape != expected:
-            raise EpisodeFormatError(path, name, f"expected shape {expected}, got {a.shape}")
-        if not np.isfinite(a).all():
-            raise EpisodeFormatError(path, name, "contains NaN or infinity")
-        return a.astype(np.float32)
-
-    rewards = floats("rewards", (t,))
-    tip = floats("tip", (t + 1, 2))
-    if tip.min() < -1 or tip[:, 0].max() > w or tip[:, 1].max() > h:
-        raise EpisodeFormatError(path, "tip", f"positions must lie inside the {w}x{h} image")
-    torque = floats("torque", (t + 1,))
-    if torque.min() < 0:
-        raise EpisodeFormatError(path, "torque", "must be non-negative")
-    on_path = _get(z, path, "on_path", "b", 1)
-    if on_path.shape != (t + 1,):
-        raise EpisodeFormatError(path, "on_path", f"expected shape {(t + 1,)}, got {on_path.shape}")
+    rewards = _floats(path, "rewards", _get(z, path, "rewards", "f", 1), (t,))
+    tip = _tip(path, _floats(path, "tip", _get(z, path, "tip", "f", 2), (t + 1, 2)), h, w)
+    torque = _torque(path, _floats(path, "torque", _get(z, path, "torque", "f", 1), (t + 1,)))
+    on_path = _on_path(path, _get(z, path, "on_path", "b", 1), t)
     terminated = bool(_get(z, path, "terminated", "b", 0))
     truncated = bool(_get(z, path, "truncated", "b", 0))
     raw = _get(z, path, "meta", "u", 1)
@@ -165,24 +216,39 @@ def episode_from_npz(z: Any, path: str | os.PathLike = "<memory>") -> Episode:
         meta = json.loads(raw.tobytes().decode())
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise EpisodeFormatError(path, "meta", f"not valid JSON ({e})") from None
-    if not isinstance(meta, dict):
-        raise EpisodeFormatError(path, "meta", "must be a JSON object")
-    for key in REQUIRED_META:
-        if key not in meta:
-            raise EpisodeFormatError(path, f"meta.{key}", "missing")
-    if meta["outcome"] not in OUTCOMES:
-        raise EpisodeFormatError(path, "meta.outcome", f"{meta['outcome']!r} not one of {OUTCOMES}")
-    return Episode(
-        wire,
-        actions.astype(np.int64),
-        rewards,
-        tip,
-        torque,
-        on_path.astype(bool),
-        terminated,
-        truncated,
-        meta,
-    )
+    return Episode(wire, actions, rewards, tip, torque, on_path, terminated, truncated, _meta(path, meta))
+
+
+def check_episode(episode: Episode, path: str | os.PathLike = "<memory>") -> Episode:
+    """Apply the file format's rules to an episode built in memory (teleoperation, a served delivery,
+    the synthetic volunteers): the rules :func:`episode_from_npz` applies to a file, field by field,
+    raising :class:`EpisodeFormatError` naming ``path`` and the field. The masks are ``wire``, bool
+    (T+1, H, W); ``meta`` must be JSON (``to_arrays`` writes it so).
+
+    Returns the episode as its file loads back: int64 actions, float32 rewards, tip and torque, bool
+    flags, and ``meta`` as JSON gives it (tuples become lists) — so what is stored from the object is
+    what a reader of its file gets.
+    """
+    path = Path(path)
+    wire = _kind(path, "wire", np.asarray(episode.wire), "b", 3)
+    n, h, w = wire.shape
+    if not (1 <= min(h, w) and max(h, w) <= MAX_SIDE):
+        raise EpisodeFormatError(path, "wire", f"expected two image sides in [1, {MAX_SIDE}], got {(h, w)}")
+    actions = _actions(path, _kind(path, "actions", np.asarray(episode.actions), "iu", 1))
+    t = actions.shape[0]
+    if n != t + 1:
+        raise EpisodeFormatError(path, "wire", f"expected {t + 1} masks for {t} actions, got {n}")
+    rewards = _floats(path, "rewards", np.asarray(episode.rewards), (t,))
+    tip = _tip(path, _floats(path, "tip", np.asarray(episode.tip), (t + 1, 2)), h, w)
+    torque = _torque(path, _floats(path, "torque", np.asarray(episode.torque), (t + 1,)))
+    on_path = _on_path(path, np.asarray(episode.on_path), t)
+    terminated = bool(_kind(path, "terminated", np.asarray(episode.terminated), "b", 0))
+    truncated = bool(_kind(path, "truncated", np.asarray(episode.truncated), "b", 0))
+    try:
+        meta = json.loads(json.dumps(episode.meta, sort_keys=True))
+    except (TypeError, ValueError) as e:
+        raise EpisodeFormatError(path, "meta", f"not JSON ({e})") from None
+    return Episode(wire, actions, rewards, tip, torque, on_path, terminated, truncated, _meta(path, meta))
 
 
 def load_episode(path: str | os.PathLike) -> Episode:
