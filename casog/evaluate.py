@@ -172,5 +172,76 @@ def results_csv(rows: list[TableRow]) -> str:
     return "\n".join(out) + "\n"
 
 
-def seed_results_json(results: list[SeedResult]) -> str:
-    return json.dumps([asdict(r) for r in results], indent=1)
+def _finite(v: float | None) -> float | None:
+    """JSON has no NaN (and PostgreSQL's JSON refuses it): a figure with no value is null."""
+    return None if v is None or math.isnan(v) else float(v)
+
+
+def _nan(v: float | None) -> float:
+    return math.nan if v is None else float(v)
+
+
+@dataclass(frozen=True)
+class EvalReport:
+    """One model's evaluation: the one JSON schema of ``casog eval --json``, of each (method, seed)
+    result that ``casog reproduce`` keeps in ``results/``, and of the service's evaluation rows.
+
+    The summary is the model's row of the paper's table (:func:`table_row`) without the spread over
+    seeds, except for the success rate's; ``per_seed`` holds every seed's result with its deliveries.
+    """
+
+    n_episodes: int
+    """Deliveries over all seeds."""
+    seeds: list[int]
+    success_rate: float
+    """Mean over the seeds of each seed's success rate."""
+    success_rate_std: float | None
+    """Standard deviation over the seeds (0 for one seed)."""
+    backward_steps_mean: float | None
+    """Mean over the seeds of each seed's mean backward steps of a successful delivery (None: none)."""
+    backward_steps_std: float | None
+    """Mean over the seeds of each seed's within-seed STD of them."""
+    episode_reward_mean: float
+    episode_reward_std: float
+    """Mean over the seeds of each seed's within-seed STD of the episode reward."""
+    torque_stop_rate: float
+    """Share of all deliveries that ended in a torque stop (the deployment gate reads it)."""
+    outcomes: dict[str, int]
+    """Deliveries by how they ended (success, torque, ...)."""
+    per_seed: list[SeedResult]
+    training_hours: float | None = None
+    """Training wall time, when the writer knows it (``casog reproduce``, the service's worker)."""
+
+    @classmethod
+    def of(cls, results: list[SeedResult], training_hours: float | None = None) -> EvalReport:
+        row = table_row("", results)
+        ends = [d.outcome for r in results for d in r.deliveries]
+        return cls(n_episodes=len(ends), seeds=[r.seed for r in results], success_rate=row.success[0],
+                   success_rate_std=_finite(row.success[1]),
+                   backward_steps_mean=_finite(row.backward_mean[0]), backward_steps_std=_finite(row.backward_std[0]),
+                   episode_reward_mean=row.reward_mean[0], episode_reward_std=_finite(row.reward_std[0]) or 0.0,
+                   torque_stop_rate=ends.count("torque") / max(1, len(ends)),
+                   outcomes={o: ends.count(o) for o in sorted(set(ends))}, per_seed=list(results),
+                   training_hours=training_hours)
+
+    def to_dict(self) -> dict:
+        """JSON-ready: NaN as None; ``training_hours`` only when known."""
+        d = asdict(self)
+        d["per_seed"] = [{**asdict(r), **{k: _finite(getattr(r, k)) for k in _SEED_FIGURES}} for r in self.per_seed]
+        if self.training_hours is None:
+            del d["training_hours"]
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> EvalReport:
+        d = dict(d)
+        d["per_seed"] = [SeedResult(**{**r, **{k: _nan(r[k]) for k in _SEED_FIGURES},
+                                       "deliveries": [Delivery(**x) for x in r.get("deliveries", [])]})
+                         for r in d.get("per_seed", [])]
+        return cls(**d)
+
+
+_SEED_FIGURES = ("backward_mean", "backward_std", "reward_mean", "reward_std", "success_rate")

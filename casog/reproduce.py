@@ -19,13 +19,13 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from casog.evaluate import (
     Delivery,
+    EvalReport,
     SeedResult,
     TableRow,
     evaluate_model,
@@ -74,15 +74,18 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
 
 
 def _save_result(path: Path, result: SeedResult, hours: float) -> None:
-    d = asdict(result) | {"hours": hours}
-    atomic_write_text(path, json.dumps(d, indent=1))
+    atomic_write_text(path, EvalReport.of([result], training_hours=hours).to_json())
 
 
 def _load_result(path: Path) -> tuple[SeedResult, float]:
     d = json.loads(path.read_text())
-    hours = d.pop("hours")
-    d["deliveries"] = [Delivery(**x) for x in d["deliveries"]]
-    return SeedResult(**d), hours
+    if "per_seed" not in d:  # written before results were EvalReports: the SeedResult's fields + "hours"
+        hours = d.pop("hours")
+        d["deliveries"] = [Delivery(**x) for x in d["deliveries"]]
+        return SeedResult(**d), hours
+    report = EvalReport.from_dict(d)
+    [result] = report.per_seed
+    return result, float(report.training_hours or 0.0)
 
 
 def _result_path(out: Path, algo: str, seed: int, sample: bool) -> Path:

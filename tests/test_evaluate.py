@@ -71,3 +71,28 @@ def test_table_row_mean_and_std_over_seeds():
     row = table_row("back", res, hours=[1.0, 2.0, 3.0])
     assert row.seeds == 3 and row.success == (0.0, 0.0)
     assert row.hours[0] == pytest.approx(2.0) and row.hours[1] == pytest.approx(np.std([1, 2, 3]))
+
+
+def test_eval_report_is_one_json_schema_that_round_trips():
+    """``casog eval --json``, reproduce's results/ and the service's evaluation rows share EvalReport."""
+    import json
+
+    from casog.evaluate import EvalReport
+
+    res = evaluate(always(action_index(-1, 0)), n=2, seeds=(0, 1))  # never succeeds: no backward-steps figure
+    report = EvalReport.of(res)
+    row = table_row("back", res)
+    assert (report.n_episodes, report.seeds, report.success_rate) == (4, [0, 1], row.success[0])
+    assert report.backward_steps_mean is None and report.episode_reward_mean == pytest.approx(row.reward_mean[0])
+    assert sum(report.outcomes.values()) == 4 and report.torque_stop_rate == report.outcomes.get("torque", 0) / 4
+    text = report.to_json()
+    assert "NaN" not in text  # PostgreSQL's JSON refuses NaN
+    d = json.loads(text)
+    assert "training_hours" not in d  # unknown here; the service adds its own
+    assert {"n_episodes", "seeds", "success_rate", "backward_steps_mean", "backward_steps_std", "episode_reward_mean",
+            "episode_reward_std", "torque_stop_rate"} <= set(d)  # what the service's evaluation row reads
+    back = EvalReport.from_dict(d)
+    assert back.to_dict() == d and [len(r.deliveries) for r in back.per_seed] == [2, 2]
+    assert table_row("back", back.per_seed) == row  # the per-seed results give the same table row
+    timed = EvalReport.from_dict(json.loads(EvalReport.of(res[:1], training_hours=0.5).to_json()))
+    assert timed.training_hours == 0.5 and timed.per_seed[0].deliveries == res[0].deliveries

@@ -406,3 +406,32 @@ def test_imitation_learning_rate_drives_bc_and_bcq_policy_heads_only():
         if algo.uses_pretraining:
             assert {g["name"]: g["lr"] for g in algo.imitation_optimizer.param_groups} == {"actor": 3e-3}
     assert cfg.lr_imitation == 3e-3
+
+
+def test_cli_trains_from_a_run_spec_and_evaluates_to_the_report_schema(dataset_dir, tmp_path):
+    """One run spec: the config saved as JSON is the config `casog train --spec` runs (config.json); `casog
+    eval --json` writes an EvalReport."""
+    from casog.cli import app
+    from casog.evaluate import EvalReport
+    from casog.train import TrainConfig
+
+    runner = CliRunner()
+    spec = make_config("bc", "smoke", {"pretrain_steps": 4, "net.hidden": 32}, seed=3)
+    spec.save(tmp_path / "run.json")
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["train", "--spec", str(tmp_path / "run.json"), "--data", str(dataset_dir),
+                              "--out", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    ran = TrainConfig.load(out / "config.json")
+    resolved = dataclasses.replace(ran.net, image_shape=spec.net.image_shape, bf16=False, channels_last=False)
+    assert dataclasses.replace(ran, net=resolved) == spec  # image shape and precision resolved, nothing else
+    assert TrainConfig.load(tmp_path / "run.json") == spec
+    res = runner.invoke(app, ["train", "--spec", str(tmp_path / "run.json"), "--algo", "casog",
+                              "--data", str(dataset_dir), "--out", str(out)])
+    assert res.exit_code != 0 and "--set" in res.output  # the spec holds the whole config
+
+    res = runner.invoke(app, ["eval", str(out), "--n", "2", "--seeds", "0,1", "--device", "auto",
+                              "--json", str(tmp_path / "eval.json")])
+    assert res.exit_code == 0, res.output
+    report = EvalReport.from_dict(json.loads((tmp_path / "eval.json").read_text()))
+    assert report.n_episodes == 4 and report.seeds == [0, 1] and len(report.per_seed[1].deliveries) == 2

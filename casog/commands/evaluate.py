@@ -11,20 +11,24 @@ def eval_command(
     model: Path = typer.Argument(..., help="A trained model folder (model.safetensors + config.json)."),
     n: int = typer.Option(50, "--n", help="Deliveries per seed (paper: 50)."),
     seeds: str = typer.Option("0,1,2", "--seeds", help="Comma-separated evaluation seeds (paper: 3)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
-    out: Path | None = typer.Option(None, "--out", help="Also write the per-seed results as JSON here."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:N, or auto (CUDA when present)."),
+    json_out: Path | None = typer.Option(None, "--json", "--out", help="Also write the evaluation as JSON here "
+                                         "(casog.evaluate.EvalReport: the summary and every seed's deliveries)."),
     sample: bool = typer.Option(False, "--sample", help="Sample actions from the policy instead of the greedy argmax."),
 ) -> None:
     """Run N deliveries per seed with the model's policy (greedy by default); print the results-table row."""
-    from casog.evaluate import evaluate_model, format_results, seed_results_json, table_row
+    from casog.evaluate import EvalReport, evaluate_model, format_results, table_row
+    from casog.files import atomic_write_text
 
+    if device == "auto":
+        from casog.train.runtime import resolve_device
+
+        device = str(resolve_device(device))
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
     results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, sample=sample)
     typer.echo(format_results([table_row(model.name, results)]))
-    if out is not None:
-        out.write_text(seed_results_json(results))
-
-
+    if json_out is not None:
+        atomic_write_text(json_out, EvalReport.of(results).to_json())
 
 
 def reproduce_command(

@@ -6,38 +6,67 @@ from pathlib import Path
 
 import typer
 
-from casog.train.config import ALGOS, PRESETS
+from casog.train.config import ALGOS, PRESETS, TrainConfig
 
 
 def train_command(
-    algo: str = typer.Option("casog", "--algo", help=f"One of: {', '.join(ALGOS)}."),
+    algo: str | None = typer.Option(None, "--algo", help=f"One of: {', '.join(ALGOS)} (default casog)."),
     data: Path = typer.Option(..., "--data", help="Dataset folder (phantoms/ and *.npz episodes)."),
-    preset: str = typer.Option("paper", "--preset", help=f"Hyperparameter preset: {', '.join(PRESETS)}."),
-    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, sampling and A-LIX shifts."),
+    preset: str | None = typer.Option(None, "--preset", help=f"Hyperparameter preset: {', '.join(PRESETS)} "
+                                      "(default paper)."),
+    spec: Path | None = typer.Option(None, "--spec", help="The whole config as JSON (a run spec, or a run's "
+                                     "config.json) instead of --algo/--preset; --seed/--device/--set apply on top."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of initialisation, sampling and A-LIX shifts "
+                                    "(default 0)."),
     out: Path = typer.Option(..., "--out", help="Run folder: model.safetensors, config.json, metrics.jsonl."),
     set_: list[str] = typer.Option([], "--set", help="Override a config field, e.g. --set rl_steps=1000 "
                                    "--set net.downsample=2 --set valid_fraction=0.2 (repeatable)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint with its saved config."),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    device: str | None = typer.Option(None, "--device", help="auto (CUDA when present; the default), cpu, cuda, "
+                                      "cuda:N."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Train one model. Presets: paper (40k imitation + 50k offline RL steps, the paper's table),
     cpu (about 10 minutes on 2 CPU cores), smoke (seconds)."""
-    from casog.train import make_config, train
-    from casog.train.config import parse_set
+    from casog.train import train
 
+    cfg = resolve_config(algo, preset, spec, seed, device, set_)
+    result = train(cfg, data, out, resume=resume, progress=not quiet)
+    last = next((m for m in reversed(result.metrics) if m["kind"] == "eval"), {})
+    summary = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float))
+    typer.echo(f"{cfg.algo}: {result.step} steps → {out}" + (f" ({summary})" if summary else ""))
+
+
+def resolve_config(algo: str | None, preset: str | None, spec: Path | None, seed: int | None,
+                   device: str | None, set_: list[str]) -> TrainConfig:
+    """The run's config from ``--spec`` or from ``--algo``/``--preset``, then ``--seed``, ``--device``
+    and the ``--set`` overrides (typed by the fields: ``--set rl_steps=1000``)."""
+    from casog.train.config import apply_overrides, make_config, parse_set
+
+    given = {k: v for k, v in (("seed", seed), ("device", device)) if v is not None}
+    try:
+        overrides = given | parse_set(set_)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--set") from e
+    if spec is not None:
+        if algo is not None or preset is not None:
+            raise typer.BadParameter("the spec holds the whole config; change a field with --set",
+                                     param_hint="--algo/--preset")
+        try:
+            cfg = apply_overrides(TrainConfig.load(spec), overrides)
+            cfg.validate()
+        except (OSError, ValueError, TypeError) as e:
+            raise typer.BadParameter(str(e), param_hint="--spec") from e
+        return cfg
+    algo, preset = algo or "casog", preset or "paper"
     if algo not in ALGOS:
         raise typer.BadParameter(f"must be one of {', '.join(ALGOS)}", param_hint="--algo")
     if preset not in PRESETS:
         raise typer.BadParameter(f"must be one of {', '.join(PRESETS)}", param_hint="--preset")
     try:
-        cfg = make_config(algo, preset, {"seed": seed, "device": device, **parse_set(set_)})
+        return make_config(algo, preset, {"seed": 0, "device": "auto", **overrides})
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--set") from e
-    result = train(cfg, data, out, resume=resume, progress=not quiet)
-    last = next((m for m in reversed(result.metrics) if m["kind"] == "eval"), {})
-    summary = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float))
-    typer.echo(f"{cfg.algo}: {result.step} steps → {out}" + (f" ({summary})" if summary else ""))
 
 
 def td_command(

@@ -1,17 +1,27 @@
 """Training configuration: one dataclass for every algorithm, presets, and ``key=value`` overrides.
 
 One vocabulary everywhere: ``gamma``, ``beta``, ``w``, ``target_ema``... as in the paper's table.
-A run's config is written beside its weights as config.json, and read back by ``casog.train.load``.
+
+The resolved ``TrainConfig`` is the run spec: it crosses a process boundary once, serialised whole
+(:meth:`TrainConfig.save` → ``casog train --spec FILE`` → :meth:`TrainConfig.load`), as the service's job
+row keeps it and hands it to its worker's trainer. A run writes the config it ran beside its weights as
+``config.json`` (the same schema, with the model format marker), which is a spec again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
+from casog.files import atomic_write_text
 from casog.netconfig import NetConfig
+
+MODEL_FORMAT_KEY = "format"
+"""The key a run's ``config.json`` adds to the config (``casog-model-v1``); not a config field."""
 
 ALGOS = ("casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain")
 
@@ -159,6 +169,19 @@ class TrainConfig:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the run spec (atomically): what ``casog train --spec`` reads."""
+        atomic_write_text(path, self.to_json() + "\n")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TrainConfig:
+        """A run spec (:meth:`save`) or a run's ``config.json``; unknown keys are refused."""
+        d = json.loads(Path(path).read_text())
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: a run spec is a JSON object, not {type(d).__name__}")
+        d.pop(MODEL_FORMAT_KEY, None)
+        return cls.from_dict(d)
 
     def validate(self) -> None:
         if self.algo not in ALGOS:
