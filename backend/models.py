@@ -148,6 +148,11 @@ class Episode(Base):
     notes: Mapped[str | None] = mapped_column(Text)
     meta: Mapped[dict[str, Any]]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    start_episode_id: Mapped[int | None] = mapped_column(Integer, index=True)
+    """A demonstration begun at a stored state ("Demonstrate here"): the episode at whose step ``start_t`` it
+    started (null: the simulator's usual start). A plain number, no foreign key: the record outlives that
+    episode, and adding a foreign key would rebuild ``episodes`` on SQLite (cascading away its steps)."""
+    start_t: Mapped[int | None] = mapped_column(Integer)
 
     session: Mapped[DemoSession] = relationship(back_populates="episodes")
     operator: Mapped[Operator] = relationship()
@@ -222,6 +227,10 @@ class TrainingJob(Base):
     preset: Mapped[str] = mapped_column(String(40))
     overrides: Mapped[dict[str, Any]]
     seed: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict[str, Any] | None]
+    """The run spec: algorithm, preset, overrides and seed resolved once into a ``TrainConfig``
+    (``to_dict``), what the trainer runs (``casog train --spec``). None only on jobs queued before it was
+    stored (migration 0008); those are resolved when they run (``jobs.run_spec``)."""
     status: Mapped[str] = mapped_column(String(20), index=True)  # queued running succeeded failed canceled
     stage: Mapped[str | None] = mapped_column(String(40))  # training evaluating td
     progress: Mapped[float] = mapped_column(Float, default=0.0)

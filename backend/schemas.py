@@ -215,6 +215,9 @@ class EpisodePublic(Public):
     flags: list[str] = []
     notes: str | None
     spans: list[SpanPublic] = Field([], description="the reviewers' labelled time ranges, by t_start")
+    start_episode_id: int | None = Field(None, description="a demonstration begun at a stored state (Demonstrate "
+                                         "here): the episode it started from (null: the simulator's usual start)")
+    start_t: int | None = Field(None, description="... and the step of that episode it started at")
 
     @field_validator("flags", mode="before")
     @classmethod
@@ -251,6 +254,8 @@ class StepPublic(Public):
 class EpisodeListItem(EpisodePublic):
     mean_abs_td_error: float | None = Field(None, description="mean |TD error| over the episode's steps under "
                                             "the model ``td_model_id`` (null: none given, or none stored)")
+    agreement: float | None = Field(None, description="share of the steps where the greedy action of the model "
+                                    "``td_model_id`` is the recorded one (null: none given, or none stored)")
 
 
 class EpisodeDetail(EpisodePublic):
@@ -296,12 +301,13 @@ class EpisodeFilter(BaseModel):
     kind: FilterText | None = Field("demonstration", description="demonstration, autonomous, or null for both")
 
 
-SortKey = Literal["id", "length", "episode_reward", "backward_steps", "flags", "td_error"]
+SortKey = Literal["id", "length", "episode_reward", "backward_steps", "flags", "td_error", "disagreement"]
 
 
 class EpisodeSort(BaseModel):
     """The order of the episode list: by ``key`` (``flags``: how many; ``td_error``: mean |TD error| under
-    the model ``td_model_id``, episodes without one last), ``asc`` or ``desc``, then by id."""
+    the model ``td_model_id``; ``disagreement``: 1 − that model's agreement with the recorded actions;
+    episodes without a value last), ``asc`` or ``desc``, then by id."""
 
     key: SortKey = "id"
     order: Literal["asc", "desc"] = "asc"
@@ -393,6 +399,9 @@ class JobPublic(Public):
     preset: str
     overrides: dict[str, Any]
     seed: int
+    config: dict[str, Any] | None = Field(
+        None, description="the run spec: algorithm, preset, overrides and seed resolved into the library's "
+                          "TrainConfig, what the trainer runs (null: a job queued before it was stored)")
     status: JobStatus
     stage: str | None
     progress: float
@@ -598,6 +607,7 @@ class TeleopStep(BaseModel):
     actions: list[ActionId] = Field([], max_length=TELEOP_MAX_ACTIONS, examples=[[0, 0, 1]])
     action: ActionId | None = Field(None, description="append this action (the page's action buttons)")
     input: TeleopInput | None = Field(None, description="append the action this control sample maps to, if any")
+    start: TeleopStart | None = Field(None, description="start at this stored state instead of the seed's start")
 
 
 class TeleopState(BaseModel):
@@ -620,6 +630,7 @@ class TeleopState(BaseModel):
     done: bool
     outcome: str | None = Field(description="success, torque, exit or truncated once done; null before")
     frame: str = Field(description="the camera frame, data:image/png;base64,...")
+    start: TeleopStart | None = Field(None, description="the stored state the delivery started at (null: the seed's)")
 
 
 class TeleopSave(BaseModel):
@@ -632,6 +643,7 @@ class TeleopSave(BaseModel):
     undos: int = Field(0, ge=0, description="how many steps the operator took back while delivering")
     operator_id: str | None = Field(None, min_length=1, max_length=100,
                                     description="only without a token (authentication off): who operated")
+    start: TeleopStart | None = Field(None, description="the stored state the delivery started at (as in step)")
 
 
 class TeleopSaved(BaseModel):
@@ -652,3 +664,125 @@ class TeleopControls(BaseModel):
     max_actions: int
     actions: list[dict[str, Any]]
     keys: dict[str, str]
+
+
+# ---- model vs human (issue 11, item 1) -----------------------------------------------------------------
+
+
+class PolicyModelPublic(Public):
+    """A model version with π stored for an episode (``GET /episodes/{id}/policy?model_id=`` choices)."""
+
+    id: int
+    name: str
+    version: int
+    algorithm: str
+    n_steps: int
+    agreement: float = Field(description="share of the steps where its greedy action is the recorded one")
+    n_disagree: int
+
+
+class PolicyStepPublic(Public):
+    t: int
+    action: int | None = Field(description="the recorded a_t (the volunteer's, or what the endpoint sent)")
+    greedy: int = Field(description="argmax π(·|o_t): the model's greedy action")
+    greedy_name: str
+    probs: list[float] = Field(description="π(a|o_t) for a = 0..9")
+    agrees: bool
+
+
+class EpisodePolicy(BaseModel):
+    """A model's π and greedy action at each step of an episode beside the recorded actions (computed by
+    the worker in the TD pass and stored)."""
+
+    episode_id: int
+    model: PolicyModelPublic
+    disagree_steps: list[int] = Field(description="the steps t where the greedy action is not the recorded one")
+    steps: list[PolicyStepPublic]
+
+
+class ServedStepPublic(Public):
+    t: int
+    model_id: int | None
+    action: int = Field(description="what the endpoint answered (the retract on a safety event)")
+    action_name: str
+    probs: list[float] = Field(description="the served policy's distribution over the 10 actions")
+    safety: bool = Field(description="the torque was over the threshold and the answer was a retract")
+    torque: float
+
+
+class EpisodeServed(BaseModel):
+    """What the policy endpoint served at each step of an autonomous delivery (``policy_steps``); no
+    policy session and no steps for a demonstration."""
+
+    episode_id: int
+    policy_session: str | None
+    safety_steps: list[int]
+    steps: list[ServedStepPublic]
+
+
+# ----------------------------------------------------------------------------- demonstrate here (issue 11, item 4)
+class TeleopStart(BaseModel):
+    """A stored state to start a teleoperated delivery at: step ``t`` of episode ``episode_id``, reached by
+    replaying its first ``t`` actions from its seed (``backend.services.teleop.start_of``)."""
+
+    episode_id: RowId
+    t: Annotated[int, NotBool, Field(ge=0, le=MAX_ID, description="the step o_t, from 0")]
+
+
+TeleopStep.model_rebuild()
+TeleopState.model_rebuild()
+TeleopSave.model_rebuild()
+
+HOTSPOT_MAX_STATES = 200
+
+
+class HotspotState(BaseModel):
+    """A step o_t of a stored episode ranked by its TD error under the model."""
+
+    episode_id: int
+    episode_name: str
+    t: int
+    td_error: float = Field(description="δ_TD at o_t as stored (the ranking is by |δ|)")
+    tip_x: float
+    tip_y: float
+    region_id: int
+    seed: int | None = Field(description="the episode's simulator seed, when the simulator can be put here")
+    replayable: bool = Field(description="the simulator can be put at this state (Demonstrate here)")
+    why_not: str | None = Field(description="why it cannot, when it cannot")
+    n_demonstrations: int = Field(description="demonstrations already started at this state")
+
+
+class HotspotRegion(BaseModel):
+    """A piece of one branch of the phantom's centreline tree and the TD errors of the steps whose tip lies on it."""
+
+    id: int
+    branch: int
+    on_path: bool
+    depth_start: float = Field(description="arc length from the outset where it starts (px)")
+    depth_end: float
+    label: str
+    points: list[tuple[float, float]] = Field(description="(x, y) of its centreline nodes in order (px)")
+    n_steps: int
+    mean_abs_td_error: float | None = Field(description="mean |δ| over its steps (null: no stored step lies on it)")
+    max_abs_td_error: float | None
+    worst: HotspotState | None = Field(description="its step of largest |δ|")
+    n_demonstrations: int = Field(description="demonstrations begun at a stored state whose start lies on it")
+
+
+class HotspotsPublic(BaseModel):
+    model_id: int
+    phantom_id: str
+    region_px: float
+    n_steps: int = Field(description="the model's stored TD errors on this phantom's episodes")
+    regions: list[HotspotRegion] = Field(description="largest mean |δ| first; regions without steps last")
+    states: list[HotspotState] = Field(description="largest |δ| first, at most per_episode from one episode")
+
+
+class HotspotModel(Public):
+    """A model version with TD errors stored on a phantom's episodes (the page's model choices)."""
+
+    id: int
+    name: str
+    version: int
+    algorithm: str
+    n_steps: int

@@ -4,10 +4,11 @@ While it runs the watcher sends heartbeats with the progress read from ``OUT/met
 the trainer when the job is canceled, when another worker took the job over (our heartbeat went stale),
 or when this worker shuts down (the job goes back to the queue and resumes with ``--resume``). After a
 successful run: register the model version, evaluate it in the simulator (``casog eval``) and store the
-per-step TD errors of the dataset's episodes (``casog td``).
+per-step TD errors of the dataset's episodes with the model's π and greedy action at each step, which the
+review compares with the recorded actions (``casog td``).
 
-:func:`run_episode_td` is the second queue task: the TD errors of one closed autonomous delivery for
-each model that served it, so the delivery is reviewed with its heatmap like a demonstration.
+:func:`run_episode_td` is the second queue task: the TD errors (and π) of one closed autonomous delivery
+for each model that served it, so the delivery is reviewed with its heatmap like a demonstration.
 """
 
 from __future__ import annotations
@@ -302,11 +303,27 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
     td_json = work / "td.json"
     rc = _watch(rt, job_id, worker, td_command(trainer, model_dir, data_dir, td_json), work / "td.log", stop, "td")
     if rc == 0 and td_json.is_file():
-        per_file = json.loads(td_json.read_text())
-        with session_scope(rt.sessions) as db:
-            registry.store_td_errors(db, model_id, per_file.get("episodes", per_file))
+        warnings.extend(_store_td_output(rt, model_id, json.loads(td_json.read_text())))
     else:
         warnings.append(f"TD errors failed (exit {rc}): {_tail(work / 'td.log')[-500:]}")
+    return warnings
+
+
+def _store_td_output(rt: Runtime, model_id: int, out: dict) -> list[str]:
+    """Store what the trainer's ``td`` wrote: TD errors (``"episodes"``; absent for a model without Q, and the
+    whole file in the oldest format) and π with the greedy action (``"policy"``) with their agreement.
+    Returns warnings: π that does not fit the episodes is not stored, and does not undo the TD errors."""
+    warnings = []
+    if "policy" not in out or "episodes" in out:
+        with session_scope(rt.sessions) as db:
+            registry.store_td_errors(db, model_id, out.get("episodes", out))
+    if "policy" in out:
+        try:
+            with session_scope(rt.sessions) as db:
+                registry.store_policy_actions(db, model_id, out["policy"])
+        except ValueError as e:
+            log.warning("model %s: π and greedy actions not stored: %s", model_id, e)
+            warnings.append(f"π and greedy actions not stored: {e}"[:500])
     return warnings
 
 
@@ -337,10 +354,8 @@ def run_episode_td(rt: Runtime, episode_id: int, stop: threading.Event) -> None:
                 log.warning("episode %s, model %s: TD errors failed (exit %s): %s", episode_id, model_id, rc,
                             _tail(log_path)[-500:])
                 continue
-            per_file = json.loads(out.read_text())
-            with session_scope(rt.sessions) as db:
-                n = registry.store_td_errors(db, model_id, per_file.get("episodes", per_file))
-            log.info("episode %s: %d TD errors of model %s", episode_id, n, model_id)
+            _store_td_output(rt, model_id, json.loads(out.read_text()))
+            log.info("episode %s: TD errors and π of model %s stored", episode_id, model_id)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

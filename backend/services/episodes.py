@@ -55,32 +55,35 @@ def filtered(f: EpisodeFilter) -> Select:
     return q
 
 
-def list_page(db: Session, f: EpisodeFilter, limit: int, offset: int,
-              sort: EpisodeSort | None = None) -> tuple[list[tuple[models.Episode, float | None]], int]:
-    """One page of the filtered episodes in the sort's order, each with its mean |TD error| under the
-    sort's ``td_model_id`` (None without one), and how many match in all."""
+def list_page(db: Session, f: EpisodeFilter, limit: int, offset: int, sort: EpisodeSort | None = None,
+              ) -> tuple[list[tuple[models.Episode, float | None, float | None]], int]:
+    """One page of the filtered episodes in the sort's order, each with its mean |TD error| and its
+    agreement under the sort's ``td_model_id`` (None without one), and how many match in all."""
     sort = sort or EpisodeSort()
-    E, SUM = models.Episode, models.EpisodeTDSummary
-    if sort.key == "td_error" and sort.td_model_id is None:
-        raise InvalidInput("sorting by td_error needs the model: give td_model_id", field="td_model_id")
+    E, SUM, PSUM = models.Episode, models.EpisodeTDSummary, models.EpisodePolicySummary
+    if sort.key in ("td_error", "disagreement") and sort.td_model_id is None:
+        raise InvalidInput(f"sorting by {sort.key} needs the model: give td_model_id", field="td_model_id")
     if sort.td_model_id is not None and db.get(models.Model, sort.td_model_id) is None:
         raise NotFound(f"model {sort.td_model_id} not found", field="td_model_id")
     q = filtered(f)
     total = db.scalar(select(func.count()).select_from(q.subquery())) or 0
     if sort.td_model_id is not None:
-        q = q.outerjoin(SUM, (SUM.episode_id == E.id) & (SUM.model_id == sort.td_model_id)).add_columns(
-            SUM.mean_abs_td_error)
+        q = (q.outerjoin(SUM, (SUM.episode_id == E.id) & (SUM.model_id == sort.td_model_id))
+             .outerjoin(PSUM, (PSUM.episode_id == E.id) & (PSUM.model_id == sort.td_model_id))
+             .add_columns(SUM.mean_abs_td_error, PSUM.agreement))
     else:
-        q = q.add_columns(cast(null(), Float).label("mean_abs_td_error"))
+        q = q.add_columns(cast(null(), Float).label("mean_abs_td_error"), cast(null(), Float).label("agreement"))
     n_flags = select(func.count()).where(models.EpisodeFlag.episode_id == E.id).correlate(E).scalar_subquery()
     key = {"id": E.id, "length": E.length, "episode_reward": E.episode_reward, "backward_steps": E.backward_steps,
-           "flags": n_flags, "td_error": SUM.mean_abs_td_error}[sort.key]
-    first = key.desc() if sort.order == "desc" else key.asc()
-    q = q.order_by(first.nulls_last() if sort.key == "td_error" else first)
+           "flags": n_flags, "td_error": SUM.mean_abs_td_error, "disagreement": PSUM.agreement}[sort.key]
+    # disagreement = 1 − agreement: its order is agreement's reversed (and reads the (model, agreement) index)
+    desc = (sort.order == "desc") != (sort.key == "disagreement")
+    first = key.desc() if desc else key.asc()
+    q = q.order_by(first.nulls_last() if sort.key in ("td_error", "disagreement") else first)
     if sort.key != "id":
         q = q.order_by(E.id)  # ties in a fixed order, so pages neither repeat nor skip an episode
     rows = db.execute(q.options(*ANNOTATIONS).limit(limit).offset(offset)).all()
-    return [(ep, None if td is None else float(td)) for ep, td in rows], total
+    return [(ep, None if td is None else float(td), None if ag is None else float(ag)) for ep, td, ag in rows], total
 
 
 def ids(db: Session, f: EpisodeFilter) -> list[int]:
@@ -113,6 +116,43 @@ def td_models(db: Session, episode_id: int) -> list[tuple[models.Model, int]]:
     n = (select(TD.model_id, func.count().label("n")).where(TD.episode_id == episode_id)
          .group_by(TD.model_id).subquery())
     return [(m, k) for m, k in db.execute(select(M, n.c.n).join(n, n.c.model_id == M.id).order_by(M.id))]
+
+
+def policy_models(db: Session, episode_id: int) -> list[tuple[models.Model, models.EpisodePolicySummary]]:
+    """The model versions with π stored for this episode, each with its agreement summary, by model id."""
+    get(db, episode_id)
+    M, PSUM = models.Model, models.EpisodePolicySummary
+    return [(m, p) for m, p in db.execute(select(M, PSUM).join(PSUM, PSUM.model_id == M.id)
+                                          .where(PSUM.episode_id == episode_id).order_by(M.id))]
+
+
+def policy(db: Session, episode_id: int, model_id: int) -> tuple[models.Model, models.EpisodePolicySummary,
+                                                                  list[tuple[models.PolicyAction, int | None]]]:
+    """A model's stored π and greedy action at each step of the episode, with the recorded action."""
+    get(db, episode_id)
+    m = db.get(models.Model, model_id)
+    if m is None:
+        raise NotFound(f"model {model_id} not found", field="model_id")
+    summary = db.get(models.EpisodePolicySummary, (model_id, episode_id))
+    if summary is None:
+        raise NotFound(f"model {model_id} has no π stored for episode {episode_id} (the worker computes it with "
+                       "the TD errors, after training on a dataset holding the episode)", field="model_id")
+    PA, S = models.PolicyAction, models.Step
+    q = (select(PA, S.action).outerjoin(S, (S.episode_id == PA.episode_id) & (S.t == PA.t))
+         .where(PA.episode_id == episode_id, PA.model_id == model_id).order_by(PA.t))
+    return m, summary, [(pa, a) for pa, a in db.execute(q)]
+
+
+def served(db: Session, episode_id: int) -> tuple[str | None, list[models.PolicyStep]]:
+    """An autonomous delivery's served steps (``policy_steps``: action, probabilities, safety flag), by t;
+    (None, []) for an episode no policy session made."""
+    ep = get(db, episode_id)
+    sid = (ep.meta or {}).get("policy_session")  # written when the delivery closed into this episode
+    sess = db.get(models.PolicySession, sid) if isinstance(sid, str) else None
+    if sess is None or sess.episode_id != episode_id:
+        return None, []
+    P = models.PolicyStep
+    return sess.id, list(db.scalars(select(P).where(P.session_id == sess.id, P.t <= ep.length).order_by(P.t)))
 
 
 def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str | None) -> models.Episode:

@@ -1,5 +1,5 @@
 """The model registry: versions, checkpoints (safetensors + JSON config in the blob store), evaluations,
-per-step TD errors, deployments — and the deployment gate in front of them.
+per-step TD errors and π (model vs human), deployments — and the deployment gate in front of them.
 
 The gate (docs/api.md, "Deployment gate"): a model is deployed only if its latest evaluation in the
 simulator shows at least ``min_success`` success over at least ``min_episodes`` deliveries, with at
@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session, selectinload
 from backend import models
 from backend.blobs import BlobStore, blob_batch
 from backend.errors import Conflict, InvalidInput, NotFound
+from casog.sim.actions import N_ACTIONS
 
 if TYPE_CHECKING:
     from backend.settings import Settings
@@ -133,6 +134,78 @@ def store_td_errors(db: Session, model_id: int, per_file: dict[str, list[float]]
                               "mean_abs_td_error": sum(abs(v) for v in deltas) / len(deltas)})
     if rows:
         db.execute(insert(TD), rows)
+        db.execute(insert(SUM), summaries)
+    db.commit()
+    return len(rows)
+
+
+def policy_agreement(greedy: list[int], actions: list[int]) -> tuple[float, list[int]]:
+    """Agreement of a model with an episode: the share of steps whose greedy action is the recorded a_t,
+    and the steps where they differ. ``greedy`` and ``actions`` cover the same steps t = 0..T−1."""
+    if len(greedy) != len(actions):
+        raise ValueError(f"{len(greedy)} greedy actions for {len(actions)} recorded ones")
+    if not actions:
+        raise ValueError("no steps to compare")
+    disagree = [t for t, (g, a) in enumerate(zip(greedy, actions, strict=True)) if g != a]
+    return 1.0 - len(disagree) / len(actions), disagree
+
+
+def _checked_policy(fname: str, entry: Any) -> tuple[list[int], list[list[float]]]:
+    """A file's ``{"greedy": [...], "probs": [[10 floats], ...]}`` from the trainer, checked."""
+    if not isinstance(entry, dict) or not isinstance(entry.get("greedy"), list) or not isinstance(
+            entry.get("probs"), list):
+        raise ValueError(f"{fname}: policy output needs lists 'greedy' and 'probs'")
+    greedy, probs = entry["greedy"], entry["probs"]
+    if len(greedy) != len(probs):
+        raise ValueError(f"{fname}: {len(greedy)} greedy actions but {len(probs)} distributions")
+    if not all(isinstance(a, int) and not isinstance(a, bool) and 0 <= a < N_ACTIONS for a in greedy):
+        raise ValueError(f"{fname}: a greedy action outside 0..{N_ACTIONS - 1}")
+    rows = []
+    for p in probs:
+        if not isinstance(p, list) or len(p) != N_ACTIONS or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 <= v <= 1
+                for v in p):
+            raise ValueError(f"{fname}: π must be {N_ACTIONS} probabilities per step")
+        rows.append([float(v) for v in p])
+    return list(greedy), rows
+
+
+def store_policy_actions(db: Session, model_id: int, per_file: dict[str, Any]) -> int:
+    """π and greedy action per step (the trainer's ``td`` output, ``"policy"``: ``{file: {"greedy": [...],
+    "probs": [[...]]}}``, files named as for :func:`store_td_errors`) with the agreement against the
+    episode's recorded actions (``models.Step.action``), per step and per episode; returns steps stored.
+
+    Everything is checked before anything is written; an episode's earlier rows of the same model are
+    replaced. A file that does not match its episode's recorded steps is an error (``ValueError``)."""
+    PA, SUM, S = models.PolicyAction, models.EpisodePolicySummary, models.Step
+    rows, summaries, episode_ids = [], [], []
+    for fname, entry in per_file.items():
+        m = _EPISODE_FILE.match(Path(fname).name)
+        if not m:
+            continue
+        episode_id = int(m.group(1))
+        greedy, probs = _checked_policy(fname, entry)
+        if not greedy:
+            continue  # an episode without a step has nothing to compare
+        actions = list(db.scalars(select(S.action).where(S.episode_id == episode_id, S.action.is_not(None))
+                                  .order_by(S.t)))
+        if not actions and db.get(models.Episode, episode_id) is None:
+            continue  # deleted meanwhile
+        try:
+            agreement, disagree = policy_agreement(greedy, actions)
+        except ValueError as e:
+            raise ValueError(f"{fname} (episode {episode_id}): {e}") from e
+        wrong = set(disagree)
+        episode_ids.append(episode_id)
+        rows.extend({"model_id": model_id, "episode_id": episode_id, "t": t, "greedy": g, "probs": p,
+                     "agrees": t not in wrong} for t, (g, p) in enumerate(zip(greedy, probs, strict=True)))
+        summaries.append({"model_id": model_id, "episode_id": episode_id, "agreement": agreement,
+                          "n_steps": len(actions), "n_disagree": len(disagree)})
+    for episode_id in episode_ids:
+        db.execute(delete(PA).where(PA.model_id == model_id, PA.episode_id == episode_id))
+        db.execute(delete(SUM).where(SUM.model_id == model_id, SUM.episode_id == episode_id))
+    if rows:
+        db.execute(insert(PA), rows)
         db.execute(insert(SUM), summaries)
     db.commit()
     return len(rows)

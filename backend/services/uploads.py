@@ -290,18 +290,22 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
 
 def ingest_episodes(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
                     episodes: Sequence[Episode], names: Sequence[str], limits: Limits,
-                    kind: str = "demonstration") -> tuple[models.DemoSession, bool]:
+                    kind: str = "demonstration", start: tuple[int, int] | None = None,
+                    ) -> tuple[models.DemoSession, bool]:
     """Episodes built in this process (teleoperation, a served delivery, the demo seed, an import), each
-    with its file name: :func:`check_episodes`, then :func:`ingest` — no bytes parsed back."""
-    return ingest(db, blobs, journal_dir, meta, check_episodes(episodes, names, limits), kind)
+    with its file name: :func:`check_episodes`, then :func:`ingest` — no bytes parsed back. ``start``: see
+    :func:`ingest`."""
+    return ingest(db, blobs, journal_dir, meta, check_episodes(episodes, names, limits), kind, start=start)
 
 
 def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, checked: list[CheckedEpisode],
-           kind: str = "demonstration") -> tuple[models.DemoSession, bool]:
+           kind: str = "demonstration", start: tuple[int, int] | None = None) -> tuple[models.DemoSession, bool]:
     """Store a session of checked episodes; returns (session, created). Nothing is stored unless all of it is.
 
     The session's rules are checked here, for every door: one operator and one phantom (the metadata's,
-    which every episode must name, or the episodes'), a registered phantom of the episodes' image shape."""
+    which every episode must name, or the episodes'), a registered phantom of the episodes' image shape.
+    ``start``: (episode id, step) of the stored state a demonstration began at (teleoperation's
+    "Demonstrate here", checked by ``teleop.start_of``), kept on its episode rows."""
     if not checked:  # parse_upload and check_episodes refuse an empty session (422) before this
         raise ValueError("ingest needs at least one checked episode")
     operator = meta.operator or OperatorCreate(anon_id=_resolve(None, checked, "operator_id"))
@@ -342,7 +346,8 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
                     operator_id=op_row.id, phantom_id=phantom_id, date=date,
                     outcome=str(ep.meta["outcome"]), success=ep.success, length=ep.length,
                     episode_reward=ep.total_reward, terminated=ep.terminated, truncated=ep.truncated,
-                    height=ep.image_shape[0], width=ep.image_shape[1], meta=ep.meta, **stat_columns(ep))
+                    height=ep.image_shape[0], width=ep.image_shape[1], meta=ep.meta, **stat_columns(ep),
+                    start_episode_id=start[0] if start else None, start_t=start[1] if start else None)
                 db.add(row)
                 db.flush()
                 _insert_steps(db, row.id, ep)

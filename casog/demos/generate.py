@@ -18,15 +18,17 @@ DELIVERIES_PER_VOLUNTEER = 6
 
 
 def record_episode(
-    env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int | None], seed: int, meta: dict
+    env: GuidewireDeliveryEnv, act: Callable[[np.ndarray], int | None], seed: int, meta: dict,
+    options: dict | None = None,
 ) -> Episode:
     """Run one delivery with ``act(obs) -> action`` and record it in the episode format.
 
     ``act`` may return ``None`` to stop before the env ends the delivery (an operator who stops, e.g.
-    browser teleoperation replaying its actions); the outcome is then ``"stopped"``.
+    browser teleoperation replaying its actions); the outcome is then ``"stopped"``. ``options`` go to
+    ``env.reset`` (``{"start_actions": [...]}``: the delivery starts where those actions lead).
     """
-    obs, info = env.reset(seed=seed)
-    wires, tips, torques, on_path = [obs[1].astype(bool)], [info["tip"]], [0.0], [info["on_path"]]
+    obs, info = env.reset(seed=seed, options=options)
+    wires, tips, torques, on_path = [obs[1].astype(bool)], [info["tip"]], [info["torque"]], [info["on_path"]]
     actions, rewards = [], []
     terminated = truncated = False
     while not (terminated or truncated):

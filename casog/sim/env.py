@@ -48,6 +48,11 @@ class GuidewireDeliveryEnv(gym.Env):
 
     ## Starting state
     Tip 10–15 px from the outset along the correct path; tip roll uniformly random.
+    ``reset(seed=s, options={"start_actions": a})`` starts instead at the state a delivery reaches after
+    the actions ``a`` from ``reset(seed=s)`` — the whole hidden state (tip, rolls, backlash, pressure,
+    carried travel) and the random stream as that delivery has them there, so that the same actions go
+    on exactly as they would have; only the step count restarts at 0 (a new episode with its own
+    200 steps). ``docs/simulator.md``, "Starting at a stored state".
 
     ## Episode end
     Terminated on success (tip on the correct path within 5 px of the target), on the torque limit,
@@ -88,6 +93,11 @@ class GuidewireDeliveryEnv(gym.Env):
         super().reset(seed=seed)
         self.state = reset_state(self.phantom, self.params, self.np_random)
         options = options or {}
+        still = self._still()
+        if "start_actions" in options:
+            if "tip_node" in options or "tip_roll" in options:
+                raise ValueError("give start_actions or tip_node/tip_roll, not both")
+            still = self._advance(options["start_actions"])
         if "tip_node" in options or "tip_roll" in options:  # constructed situations (tests, figures)
             self.place(
                 int(options.get("tip_node", self.state.tip)),
@@ -95,7 +105,30 @@ class GuidewireDeliveryEnv(gym.Env):
             )
         self._redraw()
         self._outcome = ""
-        return self._obs(), self._info(self._still(), {})
+        return self._obs(), self._info(still, {})
+
+    def _advance(self, actions) -> Events:
+        """Apply ``actions`` silently (the same :func:`transition`, the same random stream) and restart the
+        step count; returns the resting events of the state reached (its torque and distance).
+
+        Raises ``ValueError`` when an action is not in the action space or the delivery ends before the
+        last one: a start state is one that a delivery goes on from."""
+        actions = [int(a) for a in actions]
+        ev = None
+        for k, a in enumerate(actions):
+            if not 0 <= a < N_ACTIONS:
+                raise ValueError(f"start_actions[{k}] = {a} is not an action (0 to {N_ACTIONS - 1})")
+            self.state, ev = transition(self.phantom, self.params, self.state, a, self.np_random)
+            ended = ("success" if ev.success else "torque" if ev.over_torque
+                     else "exit" if ev.exited and self.params.exit_terminates
+                     else "truncated" if self.state.steps >= self.params.max_steps else "")
+            if ended:
+                raise ValueError(f"start_actions[{k}] ends the delivery ({ended}): a start state must be one "
+                                 "that a delivery goes on from")
+        self.state.steps = 0
+        if ev is None:
+            return self._still()
+        return Events(0, False, False, False, False, ev.torque, False, False, ev.distance, 0.0)
 
     def place(self, tip_node: int, tip_roll: float, motor_roll: float | None = None) -> np.ndarray:
         """Put the tip at ``tip_node`` (the shaft on the tree path to it) with the given roll; returns

@@ -62,12 +62,18 @@ def evaluate(args: argparse.Namespace) -> int:
 
 
 def td(args: argparse.Namespace) -> int:
-    out = {}
+    """|δ_t| = 0.1·(t+1); π puts 0.91 on the model's ``fake.action`` (``--set action=N`` when trained; else
+    the model folder's own, 0 for a model without one) and 0.01 on each other action: greedy = that action."""
+    cfg = Path(args.model) / "config.json"
+    action = int(json.loads(cfg.read_text()).get("fake", {}).get("action", 0)) if cfg.is_file() else 0
+    pi = [0.91 if a == action else 0.01 for a in range(10)]
+    out, policy = {}, {}
     for p in sorted(Path(args.data).glob("*.npz")):
         with np.load(p) as z:
             n = int(z["actions"].shape[0])
         out[p.name] = [0.1 * (t + 1) for t in range(n)]
-    Path(args.json).write_text(json.dumps({"episodes": out}))
+        policy[p.name] = {"greedy": [action] * n, "probs": [pi] * n}
+    Path(args.json).write_text(json.dumps({"episodes": out, "policy": policy}))
     return 0
 
 

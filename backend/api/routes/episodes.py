@@ -1,4 +1,5 @@
-"""Reviewing episodes: filter and page, per-step data, frames, raw arrays, flags and notes, spans."""
+"""Reviewing episodes: filter and page, per-step data, frames, raw arrays, flags and notes, spans, and a
+model's π and greedy action beside the recorded actions (what the endpoint served, for a delivery)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from backend import models
 from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep, TokenDep
 from backend.api.params import (
     IdPath,
+    IdQuery,
     Limit,
     Offset,
     OptionalCountQuery,
@@ -24,10 +26,15 @@ from backend.schemas import (
     EpisodeDetail,
     EpisodeFilter,
     EpisodeListItem,
+    EpisodePolicy,
     EpisodePublic,
+    EpisodeServed,
     EpisodeSort,
     IsoDate,
     Page,
+    PolicyModelPublic,
+    PolicyStepPublic,
+    ServedStepPublic,
     SortKey,
     SpanCreate,
     SpanPublic,
@@ -62,7 +69,9 @@ def public(row: models.Episode) -> EpisodePublic:
 
 
 def episode_sort(sort: Annotated[SortKey, Query(description="id | length | episode_reward | backward_steps | "
-                                                 "flags (how many) | td_error (mean |TD error|, needs td_model_id)")]
+                                                 "flags (how many) | td_error (mean |TD error|, needs td_model_id) | "
+                                                 "disagreement (1 − agreement of td_model_id's greedy actions "
+                                                 "with the recorded ones, needs td_model_id)")]
                  = "id",
                  order: Annotated[Literal["asc", "desc"], Query(description="asc | desc")] = "asc",
                  td_model_id: OptionalIdQuery = None) -> EpisodeSort:
@@ -74,7 +83,8 @@ def list_episodes(db: SessionDep, f: FilterDep, sort: Annotated[EpisodeSort, Dep
                   limit: Limit = 50, offset: Offset = 0) -> Page[EpisodeListItem]:
     """Episodes matching the filter, sorted (by id unless told), one page at a time."""
     rows, total = episodes.list_page(db, f, limit, offset, sort)
-    items = [EpisodeListItem.model_validate(r).model_copy(update={"mean_abs_td_error": td}) for r, td in rows]
+    items = [EpisodeListItem.model_validate(r).model_copy(update={"mean_abs_td_error": td, "agreement": ag})
+             for r, td, ag in rows]
     return Page[EpisodeListItem](items=items, total=total, limit=limit, offset=offset)
 
 
@@ -94,6 +104,38 @@ def episode_td_models(db: SessionDep, episode_id: IdPath) -> list[TDModelPublic]
     """The models with per-step TD errors for this episode (the choices for ``?td_model_id=``)."""
     return [TDModelPublic(id=m.id, name=m.name, version=m.version, algorithm=m.algorithm, n_steps=n)
             for m, n in episodes.td_models(db, episode_id)]
+
+
+def _policy_model(m: models.Model, p: models.EpisodePolicySummary) -> PolicyModelPublic:
+    return PolicyModelPublic(id=m.id, name=m.name, version=m.version, algorithm=m.algorithm, n_steps=p.n_steps,
+                             agreement=p.agreement, n_disagree=p.n_disagree)
+
+
+@router.get("/{episode_id}/policy-models", dependencies=[READ], response_model=list[PolicyModelPublic],
+            responses=responses(404))
+def episode_policy_models(db: SessionDep, episode_id: IdPath) -> list[PolicyModelPublic]:
+    """The models with π stored for this episode and their agreement (the choices for ``/policy``)."""
+    return [_policy_model(m, p) for m, p in episodes.policy_models(db, episode_id)]
+
+
+@router.get("/{episode_id}/policy", dependencies=[READ], response_model=EpisodePolicy, responses=responses(404))
+def episode_policy(db: SessionDep, episode_id: IdPath, model_id: IdQuery) -> EpisodePolicy:
+    """A model's π over the 10 actions and greedy action at each step beside the recorded action."""
+    m, summary, rows = episodes.policy(db, episode_id, model_id)
+    steps = [PolicyStepPublic(t=pa.t, action=a, greedy=pa.greedy, greedy_name=ACTION_NAMES[pa.greedy],
+                              probs=pa.probs, agrees=pa.agrees) for pa, a in rows]
+    return EpisodePolicy(episode_id=episode_id, model=_policy_model(m, summary), steps=steps,
+                         disagree_steps=[s.t for s in steps if not s.agrees])
+
+
+@router.get("/{episode_id}/served", dependencies=[READ], response_model=EpisodeServed, responses=responses(404))
+def episode_served(db: SessionDep, episode_id: IdPath) -> EpisodeServed:
+    """For an autonomous delivery: what the endpoint served at each step (probabilities, safety events)."""
+    sess, rows = episodes.served(db, episode_id)
+    steps = [ServedStepPublic(t=r.t, model_id=r.model_id, action=r.action, action_name=ACTION_NAMES[r.action],
+                              probs=r.probs, safety=r.safety, torque=r.torque) for r in rows]
+    return EpisodeServed(episode_id=episode_id, policy_session=sess, steps=steps,
+                         safety_steps=[s.t for s in steps if s.safety])
 
 
 @router.patch("/{episode_id}", dependencies=[UPLOAD], response_model=EpisodePublic, responses=responses(404))
