@@ -21,6 +21,7 @@ from backend.api.routes import (
     datasets,
     episodes,
     health,
+    hotspots,
     jobs,
     models,
     operators,
@@ -142,7 +143,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
     app = FastAPI(title="casog", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description=(backend_doc or "").strip() + "\n\nThe robot-bridge contract: docs/bridge-contract.md.",
                   openapi_tags=[{"name": n} for n in ("sessions", "episodes", "operators", "datasets", "jobs",
-                                                       "models", "deployments", "policy", "phantoms", "tokens", "auth", "viewer",
+                                                       "models", "deployments", "policy", "phantoms", "tokens", "auth", "viewer", "hotspots",
                                                        "health")])
 
     @app.exception_handler(ServiceError)
@@ -172,7 +173,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
 
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
     for module in (auth, sessions, episodes, operators, datasets, jobs, algorithms, models, policy, phantoms, tokens,
-                   teleop, viewer):
+                   teleop, viewer, hotspots):
         api.include_router(module.router)
     api.include_router(models.deployments_router)
     app.include_router(api)

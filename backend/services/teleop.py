@@ -14,6 +14,13 @@ Controls, as the paper's data collection ("Offline data collection"): the left s
 forward/backward translation, the right stick's left/right is clockwise/counterclockwise rotation, R2
 held makes the rotation fast. The keyboard emulates the sticks (:func:`sticks_for_keys`), and
 :func:`action_for_sticks` is the one mapping onto the library's action table.
+
+"Demonstrate here" (issue 11 item 4): a delivery may start at a stored state — step ``t`` of a stored
+episode — instead of the seed's start (``start`` on every request, :func:`start_of`). The simulator is
+put there by replaying that episode's first ``t`` actions from its seed
+(``reset(options={"start_actions": ...})``, ``docs/simulator.md``), checked against the tip the episode
+stored at ``t``; the saved demonstration holds only the volunteer's own actions, from that state on, and
+keeps where it started (``start_episode_id``/``start_t`` on its row, ``start`` in its meta).
 """
 
 from __future__ import annotations
@@ -29,20 +36,22 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend import models
 from backend.blobs import BlobStore
-from backend.errors import Conflict, InvalidInput
+from backend.errors import Conflict, InvalidInput, NotFound
 from backend.schemas import (
     TELEOP_MAX_ACTIONS,
     OperatorCreate,
     SessionCreate,
     TeleopInput,
     TeleopSave,
+    TeleopStart,
     TeleopStep,
 )
-from backend.services import phantoms, uploads
+from backend.services import hotspots, phantoms, uploads
 from casog.data.episode import Episode
 from casog.demos.generate import record_episode
 from casog.sim.actions import ACTION_NAMES, ACTIONS, action_index
@@ -115,16 +124,67 @@ def controls() -> dict:
 
 
 # ----------------------------------------------------------------------------- replay
+@dataclass(frozen=True)
+class Start:
+    """A stored state to start at, checked: step ``t`` of episode ``episode_id``, reached by replaying
+    ``actions`` (its first ``t``) from ``seed``, where the episode stored its tip at ``tip``."""
+
+    episode_id: int
+    t: int
+    seed: int
+    actions: list[int]
+    tip: tuple[float, float]
+
+
+TIP_TOLERANCE_PX = 1e-3  # the stored tip is float32: a replay that reaches it agrees to about 1e-5 px
+
+
+def start_of(db: Session, phantom_id: str, seed: int, start: TeleopStart) -> Start:
+    """Check that the simulator can be put at ``start`` on ``phantom_id`` with ``seed``: the episode is on
+    that phantom, carries that simulator seed, and ``t`` is one of its steps with an action. Whether the
+    replay reaches the stored tip is checked by :func:`replay`."""
+    row = db.get(models.Episode, start.episode_id)
+    if row is None:
+        raise NotFound(f"episode {start.episode_id} does not exist", field="start.episode_id")
+    if row.phantom_id != phantom_id:
+        raise InvalidInput(f"episode {row.id} was recorded on phantom {row.phantom_id!r}, not {phantom_id!r}",
+                           field="phantom_id")
+    why = hotspots.replayable(row, start.t)
+    if why is not None:
+        raise Conflict(f"the simulator cannot be put at step {start.t} of episode {row.id}: {why}",
+                       field="start.episode_id" if hotspots.simulator_seed(row) is None else "start.t")
+    if seed != row.meta["seed"]:
+        raise InvalidInput(f"episode {row.id} was recorded with seed {row.meta['seed']}: send that seed to start "
+                           "at one of its states", field="seed")
+    steps = db.execute(select(models.Step.t, models.Step.action, models.Step.tip_x, models.Step.tip_y)
+                       .where(models.Step.episode_id == row.id, models.Step.t <= start.t)
+                       .order_by(models.Step.t)).all()
+    tip = (float(steps[-1].tip_x), float(steps[-1].tip_y))
+    return Start(row.id, start.t, seed, [int(s.action) for s in steps[:-1]], tip)
+
+
 def replay(phantom: Phantom, seed: int, actions: Sequence[int], meta: dict | None = None,
-           ) -> tuple[GuidewireDeliveryEnv, Episode]:
-    """The env after ``actions`` from ``reset(seed=seed)``, and the delivery recorded as an episode.
+           start: Start | None = None) -> tuple[GuidewireDeliveryEnv, Episode]:
+    """The env after ``actions`` from ``reset(seed=seed)`` (or from ``start``), and the delivery recorded
+    as an episode.
 
     Raises :class:`Conflict` (naming the first action that cannot be applied) when the delivery ends
-    before the last action: an ended delivery takes no more actions.
+    before the last action: an ended delivery takes no more actions; and when ``start`` does not replay
+    to the tip its episode stored (recorded with other simulator parameters, or outside the simulator).
     """
     env = GuidewireDeliveryEnv(phantom)
     queue = iter(actions)
-    episode = record_episode(env, lambda _obs: next(queue, None), seed, meta or {})
+    options = None if start is None else {"start_actions": start.actions}
+    try:
+        episode = record_episode(env, lambda _obs: next(queue, None), seed, meta or {}, options=options)
+    except ValueError as e:  # the start's own actions end the delivery: not a simulator episode
+        raise Conflict(f"episode {start.episode_id} does not replay in this simulator to step {start.t}: {e}",
+                       field="start.episode_id") from None
+    if start is not None and not np.allclose(episode.tip[0], start.tip, rtol=0, atol=TIP_TOLERANCE_PX):
+        x, y = (float(v) for v in episode.tip[0])
+        raise Conflict(f"episode {start.episode_id} does not replay in this simulator to step {start.t}: its tip "
+                       f"there was ({start.tip[0]:.2f}, {start.tip[1]:.2f}), the replay's is ({x:.2f}, {y:.2f}) "
+                       "(recorded with other simulator parameters or software)", field="start.episode_id")
     if episode.length < len(actions):
         t = episode.length
         raise Conflict(f"the delivery ended at step {t} ({episode.meta['outcome']}): action {t} and later "
@@ -141,7 +201,7 @@ def frame_data_url(env: GuidewireDeliveryEnv) -> str:
 
 
 def _state(phantom_id: str, seed: int, env: GuidewireDeliveryEnv, ep: Episode, appended: int | None,
-           note: str | None) -> dict:
+           note: str | None, start: Start | None = None) -> dict:
     done = bool(ep.terminated or ep.truncated)
     t = ep.length
     return {"phantom_id": phantom_id, "seed": seed, "actions": [int(a) for a in ep.actions],
@@ -150,7 +210,8 @@ def _state(phantom_id: str, seed: int, env: GuidewireDeliveryEnv, ep: Episode, a
             "reward": float(ep.rewards[-1]) if t else None, "total_reward": ep.total_reward,
             "torque": float(ep.torque[-1]), "tip_x": float(ep.tip[-1, 0]), "tip_y": float(ep.tip[-1, 1]),
             "on_path": bool(ep.on_path[-1]), "terminated": bool(ep.terminated), "truncated": bool(ep.truncated),
-            "done": done, "outcome": ep.meta["outcome"] if done else None, "frame": frame_data_url(env)}
+            "done": done, "outcome": ep.meta["outcome"] if done else None, "frame": frame_data_url(env),
+            "start": None if start is None else {"episode_id": start.episode_id, "t": start.t}}
 
 
 def step(db: Session, blobs: BlobStore, body: TeleopStep) -> dict:
@@ -165,8 +226,9 @@ def step(db: Session, blobs: BlobStore, body: TeleopStep) -> dict:
                     "translating")
     actions = [*body.actions, *([] if appended is None else [appended])]
     phantom = phantoms.load(db, blobs, body.phantom_id)
-    env, ep = replay(phantom, body.seed, actions)
-    return _state(body.phantom_id, body.seed, env, ep, appended, note)
+    start = None if body.start is None else start_of(db, body.phantom_id, body.seed, body.start)
+    env, ep = replay(phantom, body.seed, actions, start=start)
+    return _state(body.phantom_id, body.seed, env, ep, appended, note, start)
 
 
 # ----------------------------------------------------------------------------- save
@@ -197,15 +259,21 @@ def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limit
         raise InvalidInput(f"{len(body.devices)} devices for {len(body.actions)} actions: give one per action",
                            field="devices")
     phantom = phantoms.load(db, blobs, body.phantom_id)
+    start = None if body.start is None else start_of(db, body.phantom_id, body.seed, body.start)
     now = dt.datetime.now(dt.UTC)
     # Named by content, not by the clock: a retried save stores nothing new and answers the same ids.
-    digest = hashlib.sha256(json.dumps([body.actions, body.devices, body.undos]).encode()).hexdigest()[:10]
-    name = re.sub(r"[^A-Za-z0-9_-]+", "-", f"teleop-{operator}-{body.phantom_id}-s{body.seed}-{digest}").strip("-")
+    where = [] if start is None else [start.episode_id, start.t]
+    digest = hashlib.sha256(json.dumps([body.actions, body.devices, body.undos, *where]).encode()).hexdigest()[:10]
+    begun = "" if start is None else f"-from{start.episode_id}t{start.t}"
+    name = re.sub(r"[^A-Za-z0-9_-]+", "-",
+                  f"teleop-{operator}-{body.phantom_id}-s{body.seed}{begun}-{digest}").strip("-")
     meta = {"operator_id": operator, "name": name, "date": now.date().isoformat(), "source": SOURCE,
             "input_device": _input_device(body.devices), "step_devices": body.devices,
             "control_period_s": CONTROL_PERIOD_S, "undos": body.undos}
-    _, ep = replay(phantom, body.seed, body.actions, meta)
+    if start is not None:
+        meta["start"] = {"episode_id": start.episode_id, "t": start.t, "tip": list(start.tip)}
+    _, ep = replay(phantom, body.seed, body.actions, meta, start)
     session_meta = SessionCreate(operator=OperatorCreate(anon_id=operator), phantom_id=body.phantom_id,
                                  date=now.date(), robot=ROBOT, notes=body.notes)
     return uploads.ingest_episodes(db, blobs, journal_dir, session_meta, [ep], [f"{name}.npz"], limits,
-                                   kind="demonstration")
+                                   kind="demonstration", start=None if start is None else (start.episode_id, start.t))
