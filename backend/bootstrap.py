@@ -64,31 +64,29 @@ def sign_in_token(rt: Runtime) -> str | None:
 
 def seed_demo(rt: Runtime) -> None:
     """Generate the synthetic volunteers' demonstrations and store them, and the dataset ``DEMO_DATASET`` of
-    them (idempotent: same content, and a dataset of that name is made only once)."""
-    import tempfile
-
+    them (idempotent: same content, and a dataset of that name is made only once). The episodes go to
+    ``uploads.ingest_episodes`` as they are recorded: no file is written to be read back."""
     from backend.schemas import SessionCreate
     from backend.services import uploads
-    from casog.data.episode import load_episode
-    from casog.demos.generate import generate_dataset
+    from casog.data.episode import Episode
+    from casog.demos.generate import volunteer_episodes
+    from casog.sim.phantom import Phantom
 
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = generate_dataset(tmp, seed=0, progress=True)
-        groups: dict[tuple[str, str], list[uploads.UploadedFile]] = {}
-        for p in paths:
-            ep = load_episode(p)
-            key = (str(ep.meta["operator_id"]), str(ep.meta["phantom_id"]))
-            groups.setdefault(key, []).append(uploads.UploadedFile(p.name, p.read_bytes()))
-        s = rt.settings
-        limits = uploads.Limits(s.max_episode_bytes, s.max_files_per_upload, s.max_upload_bytes)
-        episode_ids: list[int] = []
-        for (operator, phantom), files in sorted(groups.items()):
-            with rt.sessions() as db:
-                sess, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir,
-                                                       SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
-                                                       files, limits)
-                episode_ids += [e.id for e in sess.episodes]
-                typer.echo(f"{operator}: session {sess.id} ({len(files)} episodes{'' if created else ', existed'})")
+    groups: dict[tuple[str, str], list[tuple[str, Episode]]] = {}
+    for i, ep in enumerate(volunteer_episodes(seed=0, phantom=Phantom.default(), progress=True)):
+        key = (str(ep.meta["operator_id"]), str(ep.meta["phantom_id"]))
+        name = ep.meta.get("name") or f"ep{i:04d}"  # casog.data.dataset.write_dataset's file name
+        groups.setdefault(key, []).append((f"{name}.npz", ep))
+    s = rt.settings
+    limits = uploads.Limits(s.max_episode_bytes, s.max_files_per_upload, s.max_upload_bytes)
+    episode_ids: list[int] = []
+    for (operator, phantom), named in sorted(groups.items()):
+        with rt.sessions() as db:
+            sess, created = uploads.ingest_episodes(db, rt.blobs, rt.journal_dir,
+                                                    SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
+                                                    [ep for _, ep in named], [n for n, _ in named], limits)
+            episode_ids += [e.id for e in sess.episodes]
+            typer.echo(f"{operator}: session {sess.id} ({len(named)} episodes{'' if created else ', existed'})")
     _demo_dataset(rt, episode_ids)
 
 

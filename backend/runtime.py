@@ -59,10 +59,10 @@ class Runtime:
         return threading.BoundedSemaphore(1)
 
     @cached_property
-    def recorder(self):  # -> backend.services.policy_sessions.StepRecorder
+    def recorder(self):  # -> backend.services.step_recorder.StepRecorder
         """The policy sessions this process serves: o_{t-1}, a_{t-1} and the served steps, written to the
         database by a background thread (checked against it on every request)."""
-        from backend.services.policy_sessions import StepRecorder
+        from backend.services.step_recorder import StepRecorder
 
         return StepRecorder(self.sessions)
 

@@ -13,6 +13,7 @@ from backend.runtime import Runtime
 from backend.schemas import SessionCreate
 from backend.services import policy_sessions as ps
 from backend.services import uploads
+from backend.services.frames import Observation
 from tests.backend.fakes import make_episode, npz_bytes
 from tests.backend.test_policy import add_model, masks, packed
 
@@ -40,7 +41,7 @@ def test_every_served_step_is_in_the_stored_episode_under_uploads(client, runtim
             served[sid] = []
             for t in range(12):
                 with runtime.sessions() as db:
-                    obs = ps.Observation(*masks(k * 100 + t), torque=0.95 if t == 6 else 0.1)
+                    obs = Observation(*masks(k * 100 + t), torque=0.95 if t == 6 else 0.1)
                     out = ps.act(db, loaded, sid, obs, s.torque_threshold, s.retract_action, time.perf_counter(),
                                  runtime.recorder)
                 served[sid].append(out["action"])

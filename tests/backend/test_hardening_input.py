@@ -168,7 +168,7 @@ def test_png_bomb_is_refused_from_its_header_in_a_child_that_stays_small(tmp_pat
         import json, sys
         sys.path.insert(0, {str(ROOT)!r})
         import cv2, numpy as np
-        from backend.services import policy_sessions
+        from backend.services import frames
         from backend.errors import ServiceError
 
         def kib(key):
@@ -181,7 +181,7 @@ def test_png_bomb_is_refused_from_its_header_in_a_child_that_stays_small(tmp_pat
             f.write("5")  # the peak RSS (VmHWM) starts again from the current RSS
         rss0 = kib("VmRSS")
         try:
-            policy_sessions.decode_frame(body, 0.1, (140, 140), int(sys.argv[1]))
+            frames.decode_frame(body, 0.1, (140, 140), int(sys.argv[1]))
             out = {{"status": 200}}
         except ServiceError as e:
             out = {{"status": e.status, "message": e.message}}
@@ -286,7 +286,7 @@ def jpeg(width: int, height: int) -> bytes:
 
 
 def test_jpeg_size_is_read_from_its_frame_header(client, delivery: str) -> None:
-    from backend.services.policy_sessions import image_size
+    from backend.services.frames import image_size
 
     assert image_size(jpeg(1200, 900)) == ("jpeg", 1200, 900)
     r = act(client, delivery, params={"torque": 0.1}, content=jpeg(1200, 900), headers={"Content-Type": "image/jpeg"})

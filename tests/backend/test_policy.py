@@ -230,7 +230,7 @@ def _recording(loaded) -> list[tuple[np.ndarray, np.ndarray, int]]:
 
 
 def _obs(seed: int, torque: float = 0.1):
-    from backend.services.policy_sessions import Observation
+    from backend.services.frames import Observation
 
     v, w = masks(seed)
     return Observation(v, w, torque)

@@ -20,7 +20,7 @@ from backend.schemas import (
     PolicySessionCreate,
     PolicySessionPublic,
 )
-from backend.services import policy_sessions
+from backend.services import frames, policy_sessions
 
 router = APIRouter(prefix="/policy", tags=["policy"])
 
@@ -42,7 +42,7 @@ def _query_tip(request: Request) -> tuple[float, float] | None:
     if "tip_x" not in q and "tip_y" not in q:
         return None
     try:
-        return float(q["tip_x"]), float(q["tip_y"])  # finite and in the frame: policy_sessions.check_reading
+        return float(q["tip_x"]), float(q["tip_y"])  # finite and in the frame: frames.check_reading
     except (KeyError, ValueError):
         raise InvalidInput("tip_x and tip_y go together, as numbers (pixels)", field="tip_x") from None
 
@@ -102,8 +102,8 @@ async def act(request: Request, rt: RuntimeDep, session_id: KeyPath) -> Response
                 except (KeyError, ValueError):
                     raise InvalidInput("an image body needs ?torque=<measured torque>", field="torque") from None
                 tip = _query_tip(request)
-                policy_sessions.check_reading(torque, tip, loaded.shape)  # before the frame is decoded
-                obs = policy_sessions.decode_frame(body, torque, loaded.shape, s.max_frame_pixels)
+                frames.check_reading(torque, tip, loaded.shape)  # before the frame is decoded
+                obs = frames.decode_frame(body, torque, loaded.shape, s.max_frame_pixels)
                 obs.tip = tip
             elif ctype == "application/json":
                 try:
@@ -113,8 +113,8 @@ async def act(request: Request, rt: RuntimeDep, session_id: KeyPath) -> Response
                     raise InvalidInput(first["msg"] if body else "the body is empty",
                                        field=".".join(str(p) for p in first["loc"]) or "body") from None
                 tip = (packed.tip_x, packed.tip_y) if packed.tip_x is not None and packed.tip_y is not None else None
-                policy_sessions.check_reading(packed.torque, tip, (packed.height, packed.width))
-                obs = policy_sessions.decode_packed(packed)
+                frames.check_reading(packed.torque, tip, (packed.height, packed.width))
+                obs = frames.decode_packed(packed)
             else:
                 raise InvalidInput(f"unsupported content type {ctype!r}: send image/png, image/jpeg or "
                                    "application/json (packed masks)", field="content-type")
