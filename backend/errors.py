@@ -56,6 +56,13 @@ class Forbidden(ServiceError):
     code = "forbidden"
 
 
+class NotInstalled(ServiceError):
+    """A feature whose optional packages this server lacks (e.g. the ``interchange`` extra): 501."""
+
+    status = 501
+    code = "not_installed"
+
+
 class Unavailable(ServiceError):
     status = 503
     code = "unavailable"
@@ -79,6 +86,7 @@ ERROR_DESCRIPTIONS = {
     409: "conflicts with the resource's state",
     413: "the request (or what it unpacks to) exceeds a size limit",
     422: "invalid input: the body names the field (and the file) at fault",
+    501: "this server lacks the optional packages the request needs (the message says which extra)",
     503: "unavailable now (nothing deployed, or not the memory for this request): retry later",
 }
 

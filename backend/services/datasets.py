@@ -3,9 +3,6 @@ dataset folder (``phantoms/<id>.json`` + ``.png``, ``*.npz``)."""
 
 from __future__ import annotations
 
-import io
-import tempfile
-import zipfile
 from pathlib import Path
 
 from sqlalchemy import func, insert, select
@@ -98,7 +95,7 @@ def delete(db: Session, dataset_id: int) -> None:
     db.commit()
 
 
-def _members(db: Session, dataset_id: int) -> list[models.Episode]:
+def members(db: Session, dataset_id: int) -> list[models.Episode]:
     E, DE = models.Episode, models.DatasetEpisode
     return list(db.scalars(select(E).join(DE, DE.episode_id == E.id).where(DE.dataset_id == dataset_id)
                            .order_by(E.id)))
@@ -111,7 +108,7 @@ def file_name(ep: models.Episode) -> str:
 def export_folder(db: Session, blobs: BlobStore, dataset_id: int, folder: Path) -> Path:
     """Write the dataset as the folder the library trains on (``casog.data.load_dataset``)."""
     folder.mkdir(parents=True, exist_ok=True)
-    eps = _members(db, dataset_id)
+    eps = members(db, dataset_id)
     for pid in sorted({e.phantom_id for e in eps}):
         phantoms_service.load(db, blobs, pid).save(folder / "phantoms")
     for ep in eps:
@@ -119,16 +116,3 @@ def export_folder(db: Session, blobs: BlobStore, dataset_id: int, folder: Path) 
         if not target.exists():
             atomic_write_bytes(target, blobs.get(ep.blob_key), mode=0o600)
     return folder
-
-
-def export_zip(db: Session, blobs: BlobStore, dataset_id: int) -> bytes:
-    """The dataset folder as a zip (episodes are stored, not recompressed: ``.npz`` already is)."""
-    get(db, dataset_id)
-    buf = io.BytesIO()
-    with tempfile.TemporaryDirectory() as tmp:
-        root = export_folder(db, blobs, dataset_id, Path(tmp))
-        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-            for p in sorted(root.rglob("*")):
-                if p.is_file():
-                    zf.write(p, p.relative_to(root).as_posix())
-    return buf.getvalue()

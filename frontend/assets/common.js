@@ -26,8 +26,8 @@
  *                                    redirects to signin.html?next=<this page> (and never resolves)
  *   hasScope(who, scope)             true when `who` carries the scope or admin
  *   renderNav(active)                the top bar with links to every page (active = "episodes", "operators",
- *                                    "datasets", "jobs", "models", "teleop", "signin"), the signed-in name and
- *                                    a sign-out button; inserted at the top of <body> (or into #nav)
+ *                                    "datasets", "jobs", "models", "teleop", "demonstrate", "signin"), the
+ *                                    signed-in name and a sign-out button; inserted at the top of <body> (or into #nav)
  *   showError(err, {retry}) / clearError()
  *                                    the error banner (role="alert") at the top of <main>: a readable message
  *                                    for an ApiError or any Error/string; a 401 offers a sign-in link
@@ -38,6 +38,8 @@
  *   clear(node, ...children)         empty a node (and append children)
  *   blobUrl(path, previous)          GET a binary resource with the token (an <img src> cannot send it) →
  *                                    object URL; revokes `previous`
+ *   download(path, filename, query) GET a resource with the token and save it as `filename` (a plain link
+ *                                    cannot send the token)
  *   param(name) / setParams(obj)     read the page's query string / replace it (history.replaceState)
  *   formValues(form)                 {name: trimmed value} of a form's named fields ("" → omitted)
  *   enterSubmits(form)               Enter in a <select>/checkbox/radio submits the form as in a text field
@@ -58,6 +60,7 @@ export const PAGES = [
   { key: "jobs", href: "jobs.html", label: "Jobs" },
   { key: "models", href: "models.html", label: "Models" },
   { key: "teleop", href: "teleop.html", label: "Teleoperation" },
+  { key: "demonstrate", href: "demonstrate.html", label: "Demonstrate" },
 ];
 
 // ----------------------------------------------------------------------------- errors and requests
@@ -305,6 +308,15 @@ export async function blobUrl(path, previous) {
   const blob = await api(path, { as: "blob" });
   if (previous && previous.startsWith("blob:")) URL.revokeObjectURL(previous);
   return URL.createObjectURL(blob);
+}
+
+export async function download(path, filename, query) {
+  const blob = await api(path, { as: "blob", query });
+  const a = el("a", { href: URL.createObjectURL(blob), download: filename });
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(a.href), 10_000);
 }
 
 export function param(name) {

@@ -1,7 +1,8 @@
 // datasets.html: compose a dataset from an episode filter (with the number of matching episodes shown
-// before creating it), list datasets with their frozen state, export, delete the ones not frozen.
+// before creating it), list datasets with their frozen state, export (npz, LeRobot, Minari), delete the ones
+// not frozen.
 import {
-  api, clear, clearError, el, fmtDateTime, formValues, renderNav, requireSignIn, showError, showNotice,
+  api, clear, clearError, download, el, fmtDateTime, formValues, renderNav, requireSignIn, showError, showNotice,
   enterSubmits,
   pageReady,
 } from "./common.js";
@@ -80,15 +81,13 @@ function describe(filter) {
   return el("td", { class: "small filter" }, parts.length ? parts.join(", ") : "all episodes");
 }
 
-async function exportZip(ds, btn) {
+// Export formats (GET /datasets/{id}/export.zip?format=…): our .npz folder, LeRobotDataset v3, Minari.
+const EXPORT_FORMATS = [["npz", ".npz folder"], ["lerobot", "LeRobot v3"], ["minari", "Minari"]];
+
+async function exportZip(ds, btn, format) {
   btn.disabled = true;
   try {
-    const blob = await api(`/datasets/${ds.id}/export.zip`, { as: "blob" });
-    const a = el("a", { href: URL.createObjectURL(blob), download: `${ds.name}.zip` });
-    document.body.append(a);
-    a.click();
-    a.remove();
-    setTimeout(() => URL.revokeObjectURL(a.href), 10_000);
+    await download(`/datasets/${ds.id}/export.zip`, `${ds.name}${format === "npz" ? "" : "-" + format}.zip`, { format });
   } catch (err) {
     showError(err);
   } finally {
@@ -124,8 +123,10 @@ async function loadList() {
   const list = await api("/datasets");
   const body = document.querySelector("#datasets tbody");
   clear(body, list.length ? list.slice().reverse().map((ds) => {
-    const exportBtn = el("button", { type: "button", "aria-label": `Export dataset ${ds.name} as a zip` }, "Export .zip");
-    exportBtn.addEventListener("click", () => exportZip(ds, exportBtn));
+    const exportFmt = el("select", { "aria-label": `Export format of dataset ${ds.name}` },
+      EXPORT_FORMATS.map(([v, label]) => el("option", { value: v }, label)));
+    const exportBtn = el("button", { type: "button", "aria-label": `Export dataset ${ds.name} as a zip` }, "Export");
+    exportBtn.addEventListener("click", () => exportZip(ds, exportBtn, exportFmt.value));
     return el("tr", { dataset: { datasetId: ds.id, name: ds.name } },
       el("td", {}, ds.id),
       el("td", {}, el("strong", {}, ds.name)),
@@ -138,7 +139,7 @@ async function loadList() {
         : el("span", { class: "pill" }, "editable")),
       el("td", {}, el("div", { class: "row" },
         el("a", { class: "button", href: `jobs.html?dataset_id=${ds.id}` }, "Train…"),
-        exportBtn,
+        el("span", { class: "row nowrap" }, exportFmt, exportBtn),
         ds.frozen_at ? null : el("button", { type: "button", "aria-label": `Freeze dataset ${ds.name}`,
           on: { click: () => freeze(ds) } }, "Freeze"),
         ds.frozen_at ? null : el("button", { type: "button", class: "danger", "aria-label": `Delete dataset ${ds.name}`,

@@ -1,8 +1,8 @@
 // jobs.html: start a training job (its algorithm and preset choices from GET /algorithms), follow the list
 // (status, stage, progress), a live chart of the losses and TD error from the selected job's metrics history,
-// cancel. Polls every 1.5 s while a job is live.
+// cancel, download its TensorBoard event files. Polls every 1.5 s while a job is live.
 import {
-  api, clear, clearError, el, fmtAgo, fmtDateTime, fmtInt, param, renderNav, requireSignIn, setParams, showError,
+  api, clear, clearError, download, el, fmtAgo, fmtDateTime, fmtInt, param, renderNav, requireSignIn, setParams, showError,
   showNotice,
   enterSubmits,
   pageReady,
@@ -111,6 +111,17 @@ function renderList(page) {
   document.getElementById("next").disabled = to >= page.total;
 }
 
+async function tensorboard(job, btn) {
+  btn.disabled = true;
+  try {
+    await download(`/jobs/${job.id}/tensorboard.zip`, `job-${job.id}-tensorboard.zip`);
+  } catch (err) {
+    showError(err);
+  } finally {
+    btn.disabled = false;
+  }
+}
+
 function renderDetail(job) {
   document.getElementById("detail-empty").classList.toggle("hidden", !!job);
   document.getElementById("detail-body").classList.toggle("hidden", !job);
@@ -126,6 +137,10 @@ function renderDetail(job) {
     el("dt", {}, "heartbeat"), el("dd", {}, fmtAgo(job.heartbeat_at)),
     el("dt", {}, "created · finished"), el("dd", {}, `${fmtDateTime(job.created_at)} · ${fmtDateTime(job.finished_at)}`),
     el("dt", {}, "model"), el("dd", {}, job.model_id ? el("a", { href: `models.html#model-${job.model_id}` }, `model ${job.model_id} (deploy it on Models)`) : "—"),
+    el("dt", {}, "TensorBoard"), el("dd", {}, job.status === "queued" ? "—" : el("button", {
+      type: "button", "aria-label": `Download the TensorBoard event files of job ${job.id}`,
+      title: "a zip: unpack it and run tensorboard --logdir .",
+      on: { click: (e) => tensorboard(job, e.currentTarget) } }, "Event files (.zip)")),
   );
   clear(document.getElementById("detail-error"), job.error
     ? el("div", { class: `banner ${job.status === "failed" ? "banner-error" : "banner-notice"}`, style: { paddingRight: "0.9rem" } },

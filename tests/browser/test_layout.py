@@ -79,8 +79,8 @@ def test_a_dataset_of_episode_ids_keeps_its_actions_on_screen(laptop: Page, live
     wrap = laptop.locator("#datasets").locator("xpath=..")  # .table-wrap
     box = wrap.bounding_box()
     screen = {"x": 0, "y": 0, "width": LAPTOP["width"], "height": 10_000}  # across: below the fold is fine
-    actions = row.locator("a.button, button")
-    assert actions.count() == 4  # Train…, Export .zip, Freeze, Delete
+    actions = row.locator("a.button, button, select")
+    assert actions.count() == 5  # Train…, the export format, Export, Freeze, Delete
     for i in range(actions.count()):
         b = actions.nth(i).bounding_box()
         assert inside(b, box) and inside(b, screen), (actions.nth(i).inner_text(), b, box)

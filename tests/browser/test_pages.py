@@ -256,6 +256,29 @@ def test_compose_a_dataset_from_a_filter_delete_and_freeze(signed_in_page: Page,
     assert ds["frozen_at"] is not None
 
 
+def test_export_a_dataset_as_lerobot_from_the_page(signed_in_page: Page, live_server, tmp_path) -> None:
+    pytest.importorskip("pyarrow", reason="the interchange extra")
+    page = signed_in_page
+    name = f"export-{uuid.uuid4().hex[:6]}"
+    ids = [e["id"] for e in api_json(live_server, "GET", "/episodes", params={"limit": 3})["items"]]
+    assert live_server.api("POST", "/datasets", json={"name": name, "episode_ids": ids}).status_code == 201
+    goto(page, "/ui/datasets.html")
+    row = page.locator(f'#datasets tbody tr[data-name="{name}"]')
+    row.get_by_label(f"Export format of dataset {name}").select_option("lerobot")
+    with page.expect_download() as info:
+        row.get_by_role("button", name=f"Export dataset {name} as a zip").click()
+    download = info.value
+    assert download.suggested_filename == f"{name}-lerobot.zip"
+    path = tmp_path / "ds.zip"
+    download.save_as(path)
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        names = set(zf.namelist())
+        info_json = json.loads(zf.read("meta/info.json"))
+    assert "annotations.json" in names and info_json["total_episodes"] == len(ids)
+
+
 def test_failing_requests_show_the_servers_message(signed_in_page: Page, live_server) -> None:
     page = signed_in_page
     goto(page, "/ui/datasets.html")

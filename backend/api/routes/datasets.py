@@ -1,16 +1,24 @@
-"""Datasets: build from a filter, inspect, export as the library's dataset folder (zip)."""
+"""Datasets: build from a filter, inspect, export (the library's folder, LeRobot or Minari; zipped)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Response
+from fastapi.responses import FileResponse
 from sqlalchemy.orm import Session
+from starlette.background import BackgroundTask
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
 from backend.api.params import IdPath, content_disposition
 from backend.errors import responses
 from backend.schemas import DatasetCreate, DatasetPublic
-from backend.services import datasets
+from backend.services import datasets, interchange
+from backend.services.interchange import EXPORT_FORMATS
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 
@@ -54,10 +62,22 @@ def delete_dataset(db: SessionDep, dataset_id: IdPath) -> Response:
     return Response(status_code=204)
 
 
-@router.get("/{dataset_id}/export.zip", dependencies=[READ], response_class=Response,
-            responses={200: {"content": {"application/zip": {}}}, **responses(404)})
-def export_dataset(db: SessionDep, rt: RuntimeDep, dataset_id: IdPath) -> Response:
-    """The dataset as the ``.npz`` folder the library trains on (``casog train --data``), zipped."""
+@router.get("/{dataset_id}/export.zip", dependencies=[READ], response_class=FileResponse,
+            responses={200: {"content": {"application/zip": {}}}, **responses(404, 501)})
+def export_dataset(db: SessionDep, rt: RuntimeDep, dataset_id: IdPath,
+                   format: Annotated[Literal[EXPORT_FORMATS], Query(
+                       description="npz: the folder `casog train --data` reads; lerobot: LeRobotDataset v3; "
+                                   "minari: a Minari dataset (both need the server's `interchange` extra)")] = "npz",
+                   ) -> FileResponse:
+    """The dataset zipped in a format, with ``annotations.json`` (flags, notes, spans per episode file)."""
     ds = datasets.get(db, dataset_id)
-    return Response(datasets.export_zip(db, rt.blobs, dataset_id), media_type="application/zip",
-                    headers={"Content-Disposition": content_disposition(f"{ds.name}.zip")})
+    work = Path(tempfile.mkdtemp(prefix="casog-export-"))
+    try:
+        archive = interchange.export_archive(db, rt.blobs, dataset_id, format, work)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    suffix = "" if format == "npz" else f"-{format}"
+    return FileResponse(archive, media_type="application/zip",
+                        headers={"Content-Disposition": content_disposition(f"{ds.name}{suffix}.zip")},
+                        background=BackgroundTask(shutil.rmtree, work, ignore_errors=True))

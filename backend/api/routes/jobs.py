@@ -1,16 +1,16 @@
-"""Training jobs: queue, follow, cancel."""
+"""Training jobs: queue, follow, cancel, download the TensorBoard event files."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Response
 from sqlalchemy.orm import Session
 
 from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
-from backend.api.params import IdPath, Limit, Offset, OptionalIdQuery
+from backend.api.params import IdPath, Limit, Offset, OptionalIdQuery, content_disposition
 from backend.errors import responses
 from backend.schemas import JobCreate, JobPublic, JobStatus, Page
-from backend.services import jobs
+from backend.services import interchange, jobs
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -24,7 +24,7 @@ def public(db: Session, job: models.TrainingJob) -> JobPublic:
              responses=responses(404, descriptions={404: "no such dataset"}))
 def create_job(db: SessionDep, rt: RuntimeDep, body: JobCreate) -> JobPublic:
     """Queue a training job on a dataset (which is frozen from now on)."""
-    job = jobs.create(db, body, validate=not rt.settings.trainer_command)  # a custom trainer checks its own
+    job = jobs.create(db, body)
     rt.queue.enqueue(job.id)  # if this fails the job stays queued and maintenance dispatches it later
     return public(db, job)
 
@@ -48,3 +48,13 @@ def get_job(db: SessionDep, job_id: IdPath) -> JobPublic:
 def cancel_job(db: SessionDep, job_id: IdPath) -> JobPublic:
     """Cancel: a queued job at once, a running one as soon as its watcher sees it (its trainer is killed)."""
     return public(db, jobs.cancel(db, job_id))
+
+
+@router.get("/{job_id}/tensorboard.zip", dependencies=[READ], response_class=Response,
+            responses={200: {"content": {"application/zip": {}}}, **responses(404)})
+def job_tensorboard(db: SessionDep, rt: RuntimeDep, job_id: IdPath) -> Response:
+    """The job's TensorBoard event files, zipped: unpack and run ``tensorboard --logdir .``."""
+    jobs.get(db, job_id)
+    return Response(interchange.tensorboard_archive(rt.settings.resolved_work_dir, job_id),
+                    media_type="application/zip",
+                    headers={"Content-Disposition": content_disposition(f"job-{job_id}-tensorboard.zip")})

@@ -15,7 +15,7 @@ from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep
 from backend.api.params import IdPath, Limit, Offset
 from backend.errors import InvalidInput, TooLarge, responses
 from backend.schemas import ErrorBody, SessionCreate, SessionPublic
-from backend.services import uploads
+from backend.services import interchange, uploads
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -79,6 +79,57 @@ async def upload_session(request: Request, response: Response, rt: RuntimeDep, l
             return _public(session, created)
 
     out = await run_in_threadpool(ingest)  # validation and the database work stay off the event loop
+    if not out.created:
+        response.status_code = 200
+    return out
+
+
+IMPORT_BODY = {
+    "requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "required": ["format", "archive"],
+        "properties": {
+            "metadata": {"type": "string", "description": "SessionCreate as JSON (optional: operator and "
+                                                          "phantom default to the episodes')"},
+            "format": {"type": "string", "enum": list(interchange.IMPORT_FORMATS)},
+            "archive": {"type": "string", "format": "binary",
+                        "description": "one .zip of the LeRobotDataset v3 or Minari dataset folder"},
+        }}}}}}
+
+
+@router.post("/import", dependencies=[UPLOAD], response_model=SessionPublic, status_code=201,
+             openapi_extra=IMPORT_BODY,
+             responses={200: {"model": SessionPublic, "description": "already stored (same content)"},
+                        **responses(409, 413, 501)})
+async def import_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
+    """Import a LeRobot or Minari dataset (zipped) as one session; all of it is stored, or nothing."""
+    try:
+        form = await request.form(max_files=1, max_fields=10)
+    except MultiPartException as e:
+        raise InvalidInput(f"unreadable multipart body: {e}", field="body") from None
+    raw, fmt, item = form.get("metadata"), form.get("format"), form.get("archive")
+    if raw is not None and not isinstance(raw, str):
+        raise InvalidInput("'metadata' must be a text field", field="metadata")
+    try:
+        meta = SessionCreate.model_validate_json(raw) if raw else SessionCreate()
+    except ValidationError as e:
+        first = e.errors()[0]
+        raise InvalidInput(f"metadata: {first['msg']}",
+                           field="metadata." + ".".join(str(p) for p in first["loc"])) from None
+    if fmt not in interchange.IMPORT_FORMATS:
+        raise InvalidInput(f"'format' must be one of {', '.join(interchange.IMPORT_FORMATS)}", field="format")
+    if not isinstance(item, UploadFile):
+        raise InvalidInput("the form needs an 'archive' file part (a .zip of the dataset folder)", field="archive")
+    if item.size is not None and item.size > limits.max_total_bytes:
+        raise TooLarge(f"{item.size} bytes, more than {limits.max_total_bytes}", field="archive")
+    data = await item.read()
+    await form.close()
+
+    def ingest() -> SessionPublic:
+        with rt.ingest_slots, rt.sessions() as db:
+            session, created = interchange.import_session(db, rt.blobs, rt.journal_dir, meta, fmt, data, limits)
+            return _public(session, created)
+
+    out = await run_in_threadpool(ingest)
     if not out.created:
         response.status_code = 200
     return out
