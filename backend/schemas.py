@@ -696,6 +696,7 @@ class EpisodePolicy(BaseModel):
 
     episode_id: int
     model: PolicyModelPublic
+    action_names: list[str] = Field(description="the names of the actions 0..9 (the indices of ``probs``)")
     disagree_steps: list[int] = Field(description="the steps t where the greedy action is not the recorded one")
     steps: list[PolicyStepPublic]
 
@@ -716,6 +717,7 @@ class EpisodeServed(BaseModel):
 
     episode_id: int
     policy_session: str | None
+    action_names: list[str] = Field(description="the names of the actions 0..9 (the indices of ``probs``)")
     safety_steps: list[int]
     steps: list[ServedStepPublic]
 

@@ -13,12 +13,16 @@
  *                              // optional shaded x ranges (both ends included: half a step beyond each)
  *     onSelect: (x0, x1) => {}, // optional: dragging across the plot selects the x range (x0 <= x1);
  *                              // a click without a drag still picks (onPick)
+ *     marks: [{ x: 3, kind: "disagree", color: "#b3261e", label: "model: forward" }],
+ *                              // optional ticks at single x values (a thin line and a triangle on top)
  *   });
  *   c.update({ series: [...] });   // re-render with changed options
  *   c.setMarker(13);               // move the marker only
  *   c.setBands([...]);             // redraw the bands only
+ *   c.setMarks([...]);             // redraw the marks only
  *
- * Points with a null/NaN y leave a gap. `step: true` draws a staircase (for discrete actions).
+ * Points with a null/NaN y leave a gap. `step: true` draws a staircase (for discrete actions), `dash: "4 3"`
+ * a dashed line.
  * The SVG is role="img" with an aria-label naming the series and their last values.
  */
 
@@ -68,7 +72,7 @@ export function lineChart(container, options) {
   const wrap = document.createElement("div");
   wrap.className = "chart-wrap";
   container.append(wrap);
-  let svg = null, geom = null, markerLine = null, bandLayer = null;
+  let svg = null, geom = null, markerLine = null, bandLayer = null, markLayer = null;
 
   function render() {
     const width = Math.max(wrap.clientWidth || container.clientWidth || 600, 240);
@@ -123,13 +127,14 @@ export function lineChart(container, options) {
       }
       if (sr.step && pen && prevY !== null) d += `H${(X(x1)).toFixed(1)}`;
       root.append(s("path", { d, fill: "none", stroke: sr.color, "stroke-width": sr.width || 1.6,
-        "stroke-linejoin": "round", "data-series": sr.name }));
+        "stroke-linejoin": "round", "stroke-dasharray": sr.dash ?? null, "data-series": sr.name }));
       if (sr.dots || sr.points.length <= 2) {
         for (const [x, y] of sr.points) if (finite(y)) root.append(s("circle", { cx: X(x), cy: Y(y), r: 2.5, fill: sr.color }));
       }
     }
+    markLayer = s("g", { class: "marks" });
     markerLine = s("line", { class: "marker", y1: m.top, y2: m.top + ih, visibility: "hidden" });
-    root.append(markerLine);
+    root.append(markLayer, markerLine);
 
     const xAt = (ev) => {
       const r = root.getBoundingClientRect();
@@ -191,6 +196,24 @@ export function lineChart(container, options) {
     svg = root;
     setMarker(opts.marker);
     setBands(opts.bands);
+    setMarks(opts.marks);
+  }
+
+  function setMarks(marks) {
+    opts.marks = marks;
+    if (!markLayer || !geom) return;
+    markLayer.replaceChildren();
+    const { X, m, ih, x0, x1 } = geom;
+    for (const mk of marks || []) {
+      if (!finite(mk.x) || mk.x < x0 || mk.x > x1) continue;
+      const px = X(mk.x), color = mk.color || "#b3261e";
+      const g = s("g", { class: `mark ${mk.kind || ""}`.trim(), "data-x": mk.x, "data-kind": mk.kind ?? null });
+      g.append(s("line", { x1: px, x2: px, y1: m.top, y2: m.top + ih, stroke: color, "stroke-opacity": 0.35,
+        "stroke-width": 1 }));
+      g.append(s("path", { d: `M${(px - 4).toFixed(1)},${m.top - 6}h8l-4,6z`, fill: color }));
+      if (mk.label) g.append(s("title", {}, `${mk.label} (t = ${mk.x})`));
+      markLayer.append(g);
+    }
   }
 
   /** [left, width] in pixels of the steps x0..x1, half a step beyond each end, inside the plot. */
@@ -252,6 +275,7 @@ export function lineChart(container, options) {
     update(next) { opts = { ...opts, ...next }; render(); },
     setMarker,
     setBands,
+    setMarks,
     destroy() { if (ro) ro.disconnect(); wrap.remove(); },
   };
 }

@@ -1,6 +1,8 @@
 // episode.html?id=N: frame scrubber, per-step charts (action, reward, torque, TD error), flags and notes,
-// spans (drag across a chart to select steps, label them; shaded on the charts), and the link into the
-// replay viewer.
+// spans (drag across a chart to select steps, label them; shaded on the charts), the link into the
+// replay viewer, and model vs human: a chosen model's greedy action and π at each step beside the recorded
+// action, its agreement, the steps where they differ marked on the charts (stored by the worker with the
+// TD errors); for an autonomous delivery, what the endpoint served and its safety events.
 import {
   api, blobUrl, clear, clearError, el, fmtDate, fmtInt, fmtNum, param, renderNav, requireSignIn, setParams,
   showError, showNotice, fmtPct,
@@ -18,6 +20,9 @@ const frames = new Map(); // "view:t" -> object URL (frames never change)
 let episode = null, t = 0, layer = "frame", maskUrl = null, charts = {}, playing = null, wanted = 0;
 let selection = null; // [t_start, t_end] chosen for a new span, shaded until it is saved or cleared
 let tdModelCount = 0, hintTimer = null; // models with TD errors for this episode; the TD hint's next look
+let policy = null, policyByT = new Map(); // the chosen model's π and greedy actions (GET /episodes/{id}/policy)
+let served, servedByT = new Map(); // an autonomous delivery's served steps (undefined: not asked yet; null: none)
+const DISAGREE = "#b3261e", SAFETY = "#c2571a";
 
 if (!Number.isInteger(id) || id < 1) {
   showError("No episode chosen: open this page as episode.html?id=N (from the episode list).");
@@ -82,21 +87,140 @@ function renderStep() {
     el("dt", {}, "tip (x, y)"), el("dd", {}, `${fmtNum(s.tip_x, 1)}, ${fmtNum(s.tip_y, 1)} px`),
     el("dt", {}, "on the path"), el("dd", {}, s.on_path ? "yes" : el("strong", {}, "no")),
     el("dt", {}, "TD error"), el("dd", {}, fmtNum(s.td_error, 3)),
+    ...policyDetails(s), ...servedDetails(),
   );
+}
+
+// ----------------------------------------------------------------------------- model vs human
+const modelName = (m) => `${m.name}:v${m.version}`;
+
+/** π over the 10 actions as bars; the recorded action and the argmax named beside theirs. */
+function probBars(probs, names, recorded, greedy, kind) {
+  return el("div", { class: "pi-bars", dataset: { kind } }, probs.map((p, a) => el("div", {
+    class: "pi-row", dataset: { a: String(a), p: p.toFixed(3) }, style: { display: "flex", alignItems: "center", gap: "0.4rem",
+      fontWeight: a === greedy ? "600" : "400", lineHeight: "1.25" } },
+    el("span", { style: { width: "9.5rem", overflow: "hidden", textOverflow: "ellipsis", whiteSpace: "nowrap" } }, `${a} ${names[a] ?? ""}`),
+    el("i", { "aria-hidden": "true", style: { display: "inline-block", height: "0.55rem", width: `${Math.max(p, 0) * 6}rem`,
+      minWidth: "1px", background: a === recorded ? "var(--ink, #222)" : "#7a8b94" } }),
+    el("span", { class: "muted small" }, p.toFixed(3)),
+    a === recorded ? el("span", { class: "small" }, "◀ recorded") : null,
+  )));
+}
+
+function policyDetails(s) {
+  if (!policy) return [];
+  const p = policyByT.get(s.t);
+  const who = modelName(policy.model);
+  if (!p) return [el("dt", {}, `${who} greedy`), el("dd", {}, "— (last observation)")];
+  return [
+    el("dt", {}, `${who} greedy`), el("dd", { id: "greedy-at-t", dataset: { agrees: String(p.agrees) } },
+      `${p.greedy_name} (${p.greedy}) `, p.agrees ? el("span", { class: "muted" }, "= recorded")
+        : el("strong", { style: { color: DISAGREE } }, "≠ recorded")),
+    el("dt", {}, `π(·|o_t) of ${who}`), el("dd", {}, probBars(p.probs, policy.action_names, s.action, p.greedy, "model")),
+  ];
+}
+
+function servedDetails() {
+  if (!served) return [];
+  const sv = servedByT.get(t);
+  if (!sv) return [el("dt", {}, "served"), el("dd", {}, "—")];
+  const argmax = sv.probs.indexOf(Math.max(...sv.probs));
+  return [
+    el("dt", {}, "served"), el("dd", { id: "served-at-t", dataset: { safety: String(sv.safety) } },
+      `${sv.action_name} (${sv.action}) by model #${sv.model_id ?? "?"}`,
+      sv.safety ? el("strong", { style: { color: SAFETY } }, " — safety event: torque over the threshold, retract sent") : null),
+    el("dt", {}, "served probabilities"), el("dd", {}, probBars(sv.probs, served.action_names, sv.action, argmax, "served")),
+  ];
+}
+
+function chartMarks() {
+  const out = [];
+  for (const p of policy?.steps ?? []) {
+    if (!p.agrees) out.push({ x: p.t, kind: "disagree", color: DISAGREE,
+      label: `${modelName(policy.model)}: ${p.greedy_name}, recorded ${episode.steps.find((x) => x.t === p.t)?.action_name ?? "?"}` });
+  }
+  for (const x of served?.safety_steps ?? []) out.push({ x, kind: "safety", color: SAFETY, label: "safety event: retract sent" });
+  return out;
+}
+
+const stepButtons = (ts, max = 30) => [
+  ...ts.slice(0, max).flatMap((x, i) => [i ? ", " : "", el("button", { type: "button", class: "link", title: `go to step ${x}`,
+    on: { click: () => seek(x) } }, String(x))]),
+  ts.length > max ? ` … (${ts.length - max} more)` : "",
+];
+
+function renderAgreement() {
+  const box = $("#agreement");
+  if (!policy) { box.classList.add("hidden"); delete box.dataset.agreement; return; }
+  const m = policy.model;
+  box.dataset.agreement = String(m.agreement);
+  box.dataset.disagree = policy.disagree_steps.join(",");
+  clear(box, el("strong", {}, modelName(m)), ` (${m.algorithm}) agrees with the recorded action at `,
+    el("strong", { id: "agreement-pct" }, fmtPct(m.agreement, 1)), ` of the steps (${m.n_steps - m.n_disagree} of ${m.n_steps})`,
+    m.n_disagree ? [el("span", {}, "; its greedy action differs at "),
+      el("i", { "aria-hidden": "true", style: { color: DISAGREE, fontStyle: "normal" } }, "▼ "), "t = ", ...stepButtons(policy.disagree_steps)] : "",
+    ".");
+  box.classList.remove("hidden");
+}
+
+function renderServedSummary() {
+  const box = $("#served-summary");
+  if (!served) { box.classList.add("hidden"); return; }
+  const models = [...new Set(served.steps.map((x) => x.model_id).filter((x) => x !== null))];
+  clear(box, "Autonomous delivery (policy session ", el("code", {}, served.policy_session), `), served by model ${models.map((x) => `#${x}`).join(", ") || "?"}; `,
+    served.safety_steps.length ? [el("i", { "aria-hidden": "true", style: { color: SAFETY, fontStyle: "normal" } }, "▼ "),
+      "safety events at t = ", ...stepButtons(served.safety_steps)] : "no safety events", ".");
+  box.dataset.safety = served.safety_steps.join(",");
+  box.classList.remove("hidden");
+}
+
+async function loadPolicyModels() {
+  const list = await api(`/episodes/${id}/policy-models`);
+  const sel = $("#policy-model");
+  const had = sel.value;
+  clear(sel, el("option", { value: "" }, "no model"));
+  for (const m of list) sel.append(el("option", { value: m.id }, `${modelName(m)} (${fmtPct(m.agreement)} agree)`));
+  const want = had || param("policy_model");
+  if (want && list.some((m) => String(m.id) === want)) sel.value = want;
+  else if (list.length) sel.value = String(list[list.length - 1].id); // the newest model
+  sel.disabled = list.length === 0;
+  sel.title = list.length ? "" : "no model has π for this episode yet (the worker stores it with the TD errors)";
+}
+
+async function loadPolicy() {
+  const mid = $("#policy-model").value;
+  policy = mid ? await api(`/episodes/${id}/policy`, { query: { model_id: mid } }) : null;
+  policyByT = new Map((policy?.steps ?? []).map((p) => [p.t, p]));
+}
+
+async function loadServed() {
+  served = episode.meta?.policy_session ? await api(`/episodes/${id}/served`) : null;
+  if (served && !served.steps.length) served = null;
+  servedByT = new Map((served?.steps ?? []).map((x) => [x.t, x]));
 }
 
 // ----------------------------------------------------------------------------- charts
 function renderCharts() {
   const box = $("#charts");
   for (const c of Object.values(charts)) c.destroy();
+  charts = {};
   clear(box);
   const rows = episode.steps;
   const pts = (key) => rows.map((s) => [s.t, s[key] ?? null]);
   const pick = (x) => seek(x);
   const xDomain = [0, Math.max(episode.length, 1)];
-  const common = { height: 118, onPick: pick, onSelect: select, bands: spanBands(), xDomain, marker: t };
+  const common = { height: 118, onPick: pick, onSelect: select, bands: spanBands(), xDomain, marker: t, marks: chartMarks() };
+  const who = policy ? modelName(policy.model) : null;
   charts.action = lineChart(box, { ...common, title: "Action a_t (0–4 forward, 5–9 backward; rotation within)",
-    series: [{ name: "action", points: pts("action"), step: true }], yDomain: [-0.5, 9.5] });
+    series: [{ name: "recorded action", points: pts("action"), step: true },
+      ...(policy ? [{ name: `${who} greedy`, points: rows.map((s) => [s.t, policyByT.get(s.t)?.greedy ?? null]), step: true,
+        color: DISAGREE, dash: "4 3", width: 1.3 }] : [])], yDomain: [-0.5, 9.5] });
+  if (policy || served) {
+    const recordedProb = (m, s) => (s.action === null ? null : m.get(s.t)?.probs[s.action] ?? null);
+    charts.pi = lineChart(box, { ...common, title: "Probability of the recorded action a_t", yDomain: [0, 1],
+      series: [...(policy ? [{ name: `π of ${who}`, points: rows.map((s) => [s.t, recordedProb(policyByT, s)]), color: "#7b4fa0" }] : []),
+        ...(served ? [{ name: "served π", points: rows.map((s) => [s.t, recordedProb(servedByT, s)]), color: "#3c6e9e" }] : [])] });
+  }
   charts.reward = lineChart(box, { ...common, title: "Reward r_t", series: [{ name: "reward", points: pts("reward"), color: "#5b8c2a" }] });
   charts.torque = lineChart(box, { ...common, title: "Motor torque", series: [{ name: "torque", points: pts("torque"), color: "#c2571a" }] });
   const tdName = $("#td-model").selectedOptions[0]?.textContent;
@@ -212,7 +336,10 @@ function renderAnnotations() {
 async function loadEpisode() {
   const td = $("#td-model").value;
   episode = await api(`/episodes/${id}`, { query: { td_model_id: td || null } });
+  if (served === undefined) await loadServed().catch((err) => { served = null; showError(err); });
   renderInfo();
+  renderAgreement();
+  renderServedSummary();
   renderCharts();
   renderSpans();
 }
@@ -280,7 +407,12 @@ async function renderTdHint() {
 async function followJobs() {
   try {
     await loadTdModels();
-    if (tdModelCount) { await loadEpisode(); seek(t); } // a job has stored them: draw them
+    if (tdModelCount) { // a job has stored them (and π with them): draw them
+      await loadPolicyModels();
+      await loadPolicy();
+      await loadEpisode();
+      seek(t);
+    }
     await renderTdHint();
   } catch {
     hintTimer = setTimeout(followJobs, 4 * HINT_POLL_MS); // the server is busy or restarting: later
@@ -318,10 +450,22 @@ document.querySelectorAll('input[name="layer"]').forEach((r) => r.addEventListen
   layer = r.value;
   showFrame();
 }));
+const keepParams = () => setParams({ id, td_model: $("#td-model").value || null,
+  policy_model: $("#policy-model").value || null });
 $("#td-model").addEventListener("change", async () => {
   clearError();
-  setParams({ id, td_model: $("#td-model").value || null });
+  keepParams();
   try { await loadEpisode(); seek(t); } catch (err) { showError(err); }
+});
+$("#policy-model").addEventListener("change", async () => {
+  clearError();
+  keepParams();
+  try {
+    await loadPolicy();
+    renderAgreement();
+    renderCharts();
+    seek(t);
+  } catch (err) { showError(err); }
 });
 
 $("#annotate").addEventListener("submit", async (ev) => {
@@ -399,6 +543,7 @@ $("#open-viewer").addEventListener("click", async () => {
 
 try {
   await loadTdModels().catch((err) => showError(err)); // the page works without TD errors
+  await loadPolicyModels().then(loadPolicy).catch((err) => showError(err)); // ... and without π
   await loadEpisode();
   renderTdHint().catch(() => {}); // only a hint: the page works without it
   renderAnnotations();

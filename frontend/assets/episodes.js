@@ -1,7 +1,8 @@
 // episodes.html: sessions and a filtered, sorted, paged episode list (GET /sessions, GET /episodes): the
-// server filters, sorts (id, steps, reward, backward steps, flags, mean |TD error| of a model) and pages.
+// server filters, sorts (id, steps, reward, backward steps, flags, mean |TD error| of a model, disagreement of
+// a model's greedy actions with the recorded ones) and pages.
 import {
-  api, clear, el, fmtDate, fmtInt, fmtNum, formValues, param, renderNav, requireSignIn, setParams, showError, clearError,
+  api, clear, el, fmtDate, fmtInt, fmtNum, fmtPct, formValues, param, renderNav, requireSignIn, setParams, showError, clearError,
   enterSubmits,
   pageReady,
 } from "./common.js";
@@ -13,7 +14,9 @@ const FILTERS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag
   "session_id", "sort", "order", "td_model_id"];
 const DEFAULTS = { sort: "id", order: "asc" }; // left out of the address
 const SORT_NAMES = { id: "episode #", length: "steps", episode_reward: "episode reward", backward_steps: "backward steps",
-  flags: "number of flags", td_error: "mean |TD error|" };
+  flags: "number of flags", td_error: "mean |TD error|", disagreement: "disagreement with the model" };
+const NEEDS_MODEL = { td_error: "choose the model whose TD errors to sort by",
+  disagreement: "choose the model whose disagreement to sort by" };
 const form = document.getElementById("filters");
 enterSubmits(form);
 const state = { offset: Number(param("offset")) || 0, limit: Number(param("limit")) || 20 };
@@ -38,9 +41,9 @@ function fillForm() {
   form.elements.limit.value = String(state.limit);
 }
 
-function checkSort() { // sorting by TD error needs a model: say so before asking the server
-  const needsModel = form.elements.sort.value === "td_error" && !form.elements.td_model_id.value;
-  form.elements.td_model_id.setCustomValidity(needsModel ? "choose the model whose TD errors to sort by" : "");
+function checkSort() { // sorting by TD error or disagreement needs a model: say so before asking the server
+  const why = NEEDS_MODEL[form.elements.sort.value];
+  form.elements.td_model_id.setCustomValidity(why && !form.elements.td_model_id.value ? why : "");
 }
 
 function renderSortHeaders() {
@@ -67,7 +70,7 @@ function sortBy(key) {
   form.elements.sort.value = key;
   form.elements.order.value = same ? (form.elements.order.value === "asc" ? "desc" : "asc")
     : key === "id" ? "asc" : "desc"; // a new column starts with its largest: what triage looks at first
-  if (key === "td_error" && !form.elements.td_model_id.value && form.elements.td_model_id.options.length > 1) {
+  if (key in NEEDS_MODEL && !form.elements.td_model_id.value && form.elements.td_model_id.options.length > 1) {
     form.elements.td_model_id.selectedIndex = form.elements.td_model_id.options.length - 1; // the newest model
   }
   checkSort();
@@ -166,10 +169,11 @@ async function loadEpisodes() {
     el("td", { class: "num" }, fmtInt(e.backward_steps)),
     el("td", { class: "num" }, `${e.high_speed_rotations} / ${e.low_speed_rotations}`),
     el("td", { class: "num td" }, fmtNum(e.mean_abs_td_error, 3)),
+    el("td", { class: "num td agree" }, fmtPct(e.agreement)),
     el("td", { class: "flags" }, e.flags.map((fl) => el("span", { class: "flag" }, fl)),
       [...new Set(e.spans.map((sp) => sp.label))].map((l) =>
         el("span", { class: "flag span-label", title: `span: ${spanTitle(e, l)}` }, l))),
-  )) : el("tr", {}, el("td", { colspan: 12, class: "empty-state" }, "No episodes match these filters.")));
+  )) : el("tr", {}, el("td", { colspan: 13, class: "empty-state" }, "No episodes match these filters.")));
 
   const total = document.getElementById("episode-total");
   total.dataset.total = String(page.total);

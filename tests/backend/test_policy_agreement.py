@@ -66,7 +66,9 @@ def test_stored_and_served_by_the_api(client, runtime: Runtime) -> None:
     assert client.get(f"/api/v1/episodes/{e1}/policy").status_code == 422
     assert client.get("/api/v1/episodes/999999/policy-models").status_code == 404
     served = client.get(f"/api/v1/episodes/{e1}/served").json()  # a demonstration: nothing was served
-    assert served == {"episode_id": e1, "policy_session": None, "safety_steps": [], "steps": []}
+    assert {k: served[k] for k in ("policy_session", "safety_steps", "steps")} == {
+        "policy_session": None, "safety_steps": [], "steps": []}
+    assert len(body["action_names"]) == 10 and body["action_names"][5] == "backward"
 
     with runtime.sessions() as db:  # stored again (a task that ran twice): replaced, not added
         assert registry.store_policy_actions(db, m, _file(e1, [1, 1, 2, 4])) == 4

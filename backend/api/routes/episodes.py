@@ -42,7 +42,7 @@ from backend.schemas import (
     TDModelPublic,
 )
 from backend.services import episodes, spans
-from casog.sim.actions import ACTION_NAMES
+from casog.sim.actions import ACTION_NAMES, N_ACTIONS
 
 router = APIRouter(prefix="/episodes", tags=["episodes"])
 
@@ -106,6 +106,9 @@ def episode_td_models(db: SessionDep, episode_id: IdPath) -> list[TDModelPublic]
             for m, n in episodes.td_models(db, episode_id)]
 
 
+NAMES = list(ACTION_NAMES[:N_ACTIONS])
+
+
 def _policy_model(m: models.Model, p: models.EpisodePolicySummary) -> PolicyModelPublic:
     return PolicyModelPublic(id=m.id, name=m.name, version=m.version, algorithm=m.algorithm, n_steps=p.n_steps,
                              agreement=p.agreement, n_disagree=p.n_disagree)
@@ -124,7 +127,7 @@ def episode_policy(db: SessionDep, episode_id: IdPath, model_id: IdQuery) -> Epi
     m, summary, rows = episodes.policy(db, episode_id, model_id)
     steps = [PolicyStepPublic(t=pa.t, action=a, greedy=pa.greedy, greedy_name=ACTION_NAMES[pa.greedy],
                               probs=pa.probs, agrees=pa.agrees) for pa, a in rows]
-    return EpisodePolicy(episode_id=episode_id, model=_policy_model(m, summary), steps=steps,
+    return EpisodePolicy(episode_id=episode_id, model=_policy_model(m, summary), steps=steps, action_names=NAMES,
                          disagree_steps=[s.t for s in steps if not s.agrees])
 
 
@@ -134,7 +137,7 @@ def episode_served(db: SessionDep, episode_id: IdPath) -> EpisodeServed:
     sess, rows = episodes.served(db, episode_id)
     steps = [ServedStepPublic(t=r.t, model_id=r.model_id, action=r.action, action_name=ACTION_NAMES[r.action],
                               probs=r.probs, safety=r.safety, torque=r.torque) for r in rows]
-    return EpisodeServed(episode_id=episode_id, policy_session=sess, steps=steps,
+    return EpisodeServed(episode_id=episode_id, policy_session=sess, steps=steps, action_names=NAMES,
                          safety_steps=[s.t for s in steps if s.safety])
 
 
