@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from casog.data import EpisodeFormatError, Transitions, load_dataset, load_episode, save_episode
-from casog.data.episode import Episode
+from casog.data.episode import Episode, check_episode, episode_bytes
 from casog.data.stats import volunteer_table
 from casog.demos.generate import generate_dataset, volunteer_episodes
 from casog.sim.actions import START_ACTION
@@ -72,6 +72,7 @@ def write_arrays(tmp_path, **changes) -> object:
         ("wire_packed", np.zeros((6, 10), dtype=np.uint8), "expected uint8"),
         ("tip", np.full((6, 2), 500.0, dtype=np.float32), "inside"),
         ("torque", -np.ones(6, dtype=np.float32), "non-negative"),
+        ("torque", np.full(6, 1e39), "NaN or infinity"),  # finite as float64, infinite as stored (float32)
         ("meta", np.frombuffer(b"{not json", dtype=np.uint8), "not valid JSON"),
         ("meta", np.frombuffer(json.dumps({"operator_id": "V1"}).encode(), dtype=np.uint8), "missing"),
         ("format_version", np.array(99), "unsupported version"),
@@ -82,6 +83,23 @@ def test_malformed_fields_are_named(tmp_path, field, value, problem):
     with pytest.raises(EpisodeFormatError, match=problem) as err:
         load_episode(path)
     assert err.value.field.startswith(field) and str(path) in str(err.value)
+
+
+def test_an_episode_in_memory_passes_the_rules_a_file_does(tmp_path):
+    """``check_episode`` gives what loading the episode's file gives; a rule broken names the field."""
+    ep = small_episode()
+    ep.rewards, ep.meta["pair"] = ep.rewards.astype(np.float64), (1, 2)
+    checked, back = check_episode(ep, "e.npz"), load_episode(save_episode(ep, tmp_path / "e.npz"))
+    for name in ("wire", "actions", "rewards", "tip", "torque", "on_path"):
+        a, b = getattr(checked, name), getattr(back, name)
+        assert a.dtype == b.dtype and (a == b).all(), name
+    assert checked.meta == back.meta and checked.meta["pair"] == [1, 2]
+    assert episode_bytes(checked) == episode_bytes(ep) == (tmp_path / "e.npz").read_bytes()
+    ep.actions = ep.actions.copy()
+    ep.actions[0] = 10
+    with pytest.raises(EpisodeFormatError, match="values must lie") as err:
+        check_episode(ep, "e.npz")
+    assert err.value.field == "actions" and err.value.path == "e.npz"
 
 
 def test_unknown_outcome(tmp_path):
