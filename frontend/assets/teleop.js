@@ -6,9 +6,14 @@
  * The page never maps controls to actions itself: it sends what the operator did (held keys, or the
  * gamepad's sticks and R2) and the server maps it with the one function over the library's action
  * table (backend/services/teleop.py). The action buttons send an action index directly.
+ *
+ * Demonstrate here (demonstrate.html): teleop.html?phantom=…&seed=…&start_episode=E&start_t=T starts the
+ * delivery at step T of stored episode E instead of the seed's start — every request carries
+ * start {episode_id, t} and the server replays E's first T actions from its seed first; the saved
+ * demonstration holds the operator's actions from there and keeps where it started.
  */
 import {
-  api, clear, clearError, el, fmtNum, getToken, hasScope, param, renderNav, requireSignIn, showError,
+  api, clear, clearError, el, fmtNum, getToken, hasScope, param, renderNav, requireSignIn, setParams, showError,
   showNotice,
 } from "./common.js";
 
@@ -16,7 +21,9 @@ const $ = (id) => document.getElementById(id);
 
 let controls = null; // GET /teleop/controls: control period, deadzone, action table, keys
 let who = null; // whoami
-const delivery = { phantomId: null, seed: null, actions: [], devices: [], undos: 0, state: null, savedFor: null };
+const delivery = { phantomId: null, seed: null, actions: [], devices: [], undos: 0, state: null, savedFor: null,
+  start: null };
+let chosenStart = null; // {episode_id, t} from the address (Demonstrate here) until "Use the usual start"
 let started = false;
 let chain = Promise.resolve(); // requests run one at a time, in the order the operator acted
 let inFlight = 0;
@@ -42,7 +49,8 @@ function sendStep(extra, device) {
     const before = delivery.actions.length;
     const state = await api("/teleop/step", {
       method: "POST",
-      json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions: delivery.actions, ...extra },
+      json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions: delivery.actions, start: delivery.start,
+        ...extra },
     });
     if (state.actions.length === before + 1) delivery.devices.push(device);
     delivery.actions = state.actions;
@@ -57,14 +65,15 @@ function sendStep(extra, device) {
 const STORE_KEY = "casog.teleop.delivery";
 
 function remember() {
-  const { phantomId, seed, actions, devices, undos, savedFor } = delivery;
-  sessionStorage.setItem(STORE_KEY, JSON.stringify({ phantomId, seed, actions, devices, undos, savedFor }));
+  const { phantomId, seed, actions, devices, undos, savedFor, start } = delivery;
+  sessionStorage.setItem(STORE_KEY, JSON.stringify({ phantomId, seed, actions, devices, undos, savedFor, start }));
 }
 
 function recalled() {
   try {
     const d = JSON.parse(sessionStorage.getItem(STORE_KEY) || "null");
-    return d && typeof d.phantomId === "string" && Number.isInteger(d.seed) && Array.isArray(d.actions) ? d : null;
+    if (!(d && typeof d.phantomId === "string" && Number.isInteger(d.seed) && Array.isArray(d.actions))) return null;
+    return { ...d, start: validStart(d.start) };
   } catch {
     return null;
   }
@@ -75,7 +84,7 @@ function undo() {
   enqueue(async () => {
     const actions = delivery.actions.slice(0, -1);
     const state = await api("/teleop/step", {
-      method: "POST", json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions },
+      method: "POST", json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions, start: delivery.start },
     });
     delivery.actions = state.actions;
     delivery.devices = delivery.devices.slice(0, actions.length);
@@ -106,7 +115,8 @@ async function start() {
   }
   armedRestart = false;
   $("start").textContent = "Start";
-  Object.assign(delivery, { phantomId, seed, actions: [], devices: [], undos: 0, state: null, savedFor: null });
+  Object.assign(delivery, { phantomId, seed, actions: [], devices: [], undos: 0, state: null, savedFor: null,
+    start: chosenStart });
   started = true;
   $("saved").classList.add("hidden");
   setActiveDevice(null);
@@ -120,7 +130,7 @@ async function save(ev) {
   if (!started || !delivery.actions.length) return;
   const body = {
     phantom_id: delivery.phantomId, seed: delivery.seed, actions: delivery.actions, devices: delivery.devices,
-    undos: delivery.undos, notes: $("notes").value.trim() || null,
+    undos: delivery.undos, notes: $("notes").value.trim() || null, start: delivery.start,
   };
   if (!getToken()) {
     const op = $("operator-id").value.trim();
@@ -141,9 +151,10 @@ async function save(ev) {
     delivery.savedFor = savingKey;
     remember();
     const link = el("a", { href: `episode.html?id=${out.episode_id}`, id: "saved-link" }, `episode ${out.episode_id}`);
+    const from = body.start ? ` from step ${body.start.t} of episode ${body.start.episode_id}` : "";
     clear($("saved"), "Saved ", out.created ? "" : "(it was already stored) ",
       `as session ${out.session_id}, `, link,
-      ` — ${out.length} steps, outcome ${out.outcome}, operator ${out.operator}.`);
+      ` — ${out.length} steps${from}, outcome ${out.outcome}, operator ${out.operator}.`);
     $("saved").dataset.episodeId = String(out.episode_id);
     $("saved").dataset.sessionId = String(out.session_id);
     $("saved").classList.remove("hidden");
@@ -153,7 +164,36 @@ async function save(ev) {
 }
 
 // ----------------------------------------------------------------------------- rendering
-const key = () => `${delivery.phantomId}|${delivery.seed}|${delivery.actions.join(",")}`;
+const key = () => `${delivery.phantomId}|${delivery.seed}|${startKey(delivery.start)}|${delivery.actions.join(",")}`;
+const startKey = (s) => (s ? `${s.episode_id}@${s.t}` : "");
+
+/** {episode_id, t} when both are whole numbers in range (an id ≥ 1, a step ≥ 0), else null. */
+function validStart(s) {
+  const ok = s && Number.isInteger(s.episode_id) && s.episode_id >= 1 && s.episode_id <= 2147483647
+    && Number.isInteger(s.t) && s.t >= 0 && s.t <= 2147483647;
+  return ok ? { episode_id: s.episode_id, t: s.t } : null;
+}
+
+function startFromAddress() {
+  const e = param("start_episode");
+  const t = param("start_t");
+  if (e === null && t === null) return null;
+  const s = validStart({ episode_id: /^\d+$/.test(e || "") ? Number(e) : NaN, t: /^\d+$/.test(t || "") ? Number(t) : NaN });
+  if (!s) showError("The address names no valid start state (start_episode and start_t must be whole numbers).");
+  return s;
+}
+
+/** The Delivery panel while a start state is chosen: where, and the seed and phantom fixed to its episode's. */
+function showStart() {
+  const s = chosenStart;
+  $("start-box").classList.toggle("hidden", !s);
+  for (const id of ["seed", "new-seed", "phantom"]) $(id).disabled = !!s;
+  if (!s) return;
+  clear($("start-text"), "Starts at step ", el("strong", {}, String(s.t)), " of ",
+    el("a", { href: `episode.html?id=${s.episode_id}&t=${s.t}`, id: "start-episode-link" }, `episode ${s.episode_id}`),
+    " — a state where a model's TD error is large (Demonstrate here). The simulator replays that episode to it; ",
+    "the seed and the phantom are the episode's, and the saved demonstration keeps where it started.");
+}
 const actionName = (i) => (controls ? controls.actions[i].name.replaceAll("_", " ") : String(i));
 
 function render(state) {
@@ -286,6 +326,8 @@ async function init() {
     return;
   }
   $("seed").value = param("seed") ?? String(Math.floor(Math.random() * 100000));
+  chosenStart = startFromAddress();
+  showStart();
   $("period").textContent = String(controls.control_period_s);
   $("deadzone").textContent = String(controls.deadzone);
   $("max-steps").textContent = String(controls.max_steps);
@@ -294,6 +336,12 @@ async function init() {
   $("setup").addEventListener("submit", (ev) => { ev.preventDefault(); start(); });
   $("new-seed").addEventListener("click", () => { $("seed").value = String(Math.floor(Math.random() * 100000)); });
   $("undo").addEventListener("click", undo);
+  $("clear-start").addEventListener("click", () => {
+    chosenStart = null;
+    showStart();
+    setParams({ phantom: $("phantom").value });
+    showNotice("The next Start begins at the seed's usual start.");
+  });
   $("save-form").addEventListener("submit", save);
   document.addEventListener("keydown", onKeyDown);
   document.addEventListener("keyup", onKeyUp);
@@ -301,10 +349,18 @@ async function init() {
   window.addEventListener("gamepadconnected", pollGamepad);
   setInterval(pollGamepad, controls.control_period_s * 1000);
   const previous = recalled();
-  if (previous && previous.actions.length && [...$("phantom").options].some((o) => o.value === previous.phantomId)) {
+  const sameStart = (p) => startKey(p.start) === startKey(chosenStart) && (!chosenStart || p.seed === Number($("seed").value));
+  if (chosenStart && !(previous && previous.actions.length && sameStart(previous))) {
+    if (previous && previous.actions.length && previous.savedFor === null) {
+      showNotice(`This tab's unsaved delivery (${previous.actions.length} steps) was set aside for the chosen start.`);
+    }
+    await start(); // Demonstrate here: straight to the state
+  } else if (previous && previous.actions.length && [...$("phantom").options].some((o) => o.value === previous.phantomId)) {
     $("phantom").value = previous.phantomId;
     $("seed").value = String(previous.seed);
     Object.assign(delivery, { devices: [], undos: 0, savedFor: null }, previous, { state: null });
+    chosenStart = delivery.start; // a delivery begun at a stored state goes on from it
+    showStart();
     started = true;
     await sendStep({}, null); // replays the recalled actions
     showNotice(`Resumed the delivery of this tab (${delivery.actions.length} steps).`);
