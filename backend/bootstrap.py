@@ -133,7 +133,7 @@ def queue_demo_job(rt: Runtime) -> int | None:
                        + (f" (job {first.id}, {first.status})" if first is not None else "") + "; not again")
             return None
         body = JobCreate(algorithm="casog", dataset_id=ds.id, preset=DEMO_PRESET, seed=0)
-        job = jobs.create(db, body, validate=not rt.settings.trainer_command)  # a custom trainer checks its own
+        job = jobs.create(db, body)
         job_id = job.id
     rt.queue.enqueue(job_id)  # if this fails the job stays queued and maintenance dispatches it later
     typer.echo(f"demo training job {job_id} queued (casog, preset {DEMO_PRESET}, dataset {DEMO_DATASET!r}): "

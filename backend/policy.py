@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from backend.errors import InvalidInput, Unavailable
 from backend.services import registry
 from casog.sim.actions import N_ACTIONS, START_ACTION
+from casog.train.config import TrainConfig
 
 if TYPE_CHECKING:
     from backend import models
@@ -40,9 +41,11 @@ def resolve(spec: str):
     return getattr(importlib.import_module(module), name)
 
 
-def _config_shape(config: dict) -> tuple[int, int] | None:
-    shape = config.get("image_shape") or (config.get("net") or {}).get("image_shape")
-    return (int(shape[0]), int(shape[1])) if shape else None
+def input_shape(policy: Any, config: dict) -> tuple[int, int]:
+    """(H, W) of the masks the policy takes: its own ``image_shape``, else its run's config (``config.json``,
+    a ``TrainConfig``)."""
+    shape = getattr(policy, "image_shape", None) or TrainConfig.from_dict(config).net.image_shape
+    return int(shape[0]), int(shape[1])
 
 
 def _limit_torch_threads(n: int) -> None:
@@ -91,13 +94,13 @@ class PolicyServer:
         try:
             policy = resolve(self.rt.settings.policy_loader)(folder)
             _limit_torch_threads(self.rt.settings.policy_threads)
-            shape = tuple(getattr(policy, "image_shape", None) or _config_shape(row.config) or (140, 140))
+            shape = input_shape(policy, row.config)
             obs = np.zeros((2, *shape), dtype=np.uint8)
             check_answer(*policy.act(obs, obs, START_ACTION))
         except Exception as e:
             raise InvalidInput(f"model {registry.label(row)} failed to load or to answer a test inference: "
                                f"{type(e).__name__}: {e}", field="model_id") from None
-        return Loaded(row.id, registry.label(row), deployment_id, policy, (int(shape[0]), int(shape[1])))
+        return Loaded(row.id, registry.label(row), deployment_id, policy, shape)
 
     def deploy(self, db: Session, model_id: int, decision: registry.GateDecision) -> models.Deployment:
         """Load and test, record the deployment with how it passed the gate (``registry.decide``), then

@@ -68,8 +68,8 @@ class Settings(BaseSettings):
     """Largest camera frame (width x height, read from the PNG/JPEG header) decoded on ``/act``."""
 
     trainer_command: list[str] = Field(default_factory=list)
-    """The executable the worker runs with ``train``/``eval``/``td`` sub-commands (contract in
-    ``backend/trainer_cli.py``); default ``[python, -m, backend.trainer_cli]``. Tests pass a fake here."""
+    """The executable the worker runs with the ``casog`` CLI's ``train --spec``, ``eval --json`` and
+    ``td --json`` (``backend/worker.py``); default ``[python, -m, casog.cli]``. Tests pass a fake here."""
     heartbeat_interval_s: float = 2.0
     stale_after_s: float = 60.0
     """A running job whose heartbeat is older than this is taken as dead and re-queued (resumed)."""
@@ -162,7 +162,7 @@ class Settings(BaseSettings):
 
     @property
     def resolved_trainer_command(self) -> list[str]:
-        return self.trainer_command or [sys.executable, "-m", "backend.trainer_cli"]
+        return self.trainer_command or [sys.executable, "-m", "casog.cli"]
 
     @property
     def is_sqlite(self) -> bool:

@@ -37,6 +37,8 @@ if TYPE_CHECKING:
 log = logging.getLogger("casog.worker")
 
 METRICS_FILE = "metrics.jsonl"
+SPEC_FILE = "run.json"
+"""The job's run spec beside its run folder: what ``casog train --spec`` reads."""
 MAX_METRICS_HISTORY = 1000
 LOG_TAIL_CHARS = 4000
 EPISODE_TD_TIMEOUT_S = 600.0
@@ -74,20 +76,16 @@ def worker_gone(worker: str) -> bool:
     return not _pid_alive(pid)
 
 
-def train_command(trainer: list[str], job: models.TrainingJob, data_dir: Path, out_dir: Path,
-                  resume: bool) -> list[str]:
-    cmd = [*trainer, "train", "--algo", job.algorithm, "--data", str(data_dir), "--preset", job.preset,
-           "--seed", str(job.seed), "--out", str(out_dir)]
-    for key, value in sorted(job.overrides.items()):
-        cmd += ["--set", f"{key}={json.dumps(value)}"]
-    return cmd + (["--resume"] if resume else [])
+def train_command(trainer: list[str], spec: Path, data_dir: Path, out_dir: Path, resume: bool) -> list[str]:
+    """``casog train --spec``: the job's run spec, written whole to ``spec`` (``TrainConfig.save``)."""
+    return [*trainer, "train", "--spec", str(spec), "--data", str(data_dir), "--out", str(out_dir),
+            *(["--resume"] if resume else [])]
 
 
 def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], out: Path) -> list[str]:
-    cmd = [*trainer, "eval", str(model_dir), "--episodes", str(episodes), "--json", str(out)]
-    for s in seeds:
-        cmd += ["--seed", str(s)]
-    return cmd
+    """``casog eval --json``: writes a ``casog.evaluate.EvalReport`` (a GPU worker evaluates on its GPU)."""
+    return [*trainer, "eval", str(model_dir), "--n", str(episodes), "--seeds", ",".join(str(s) for s in seeds),
+            "--device", "auto", "--json", str(out)]
 
 
 def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -> list[str]:
@@ -96,11 +94,14 @@ def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -
 
 @dataclass
 class _Progress:
+    """The trainer's ``metrics.jsonl`` as it grows: the step of its last line against the spec's total."""
+
     path: Path
+    total: int
+    """``TrainConfig.total_steps`` of the job's run spec."""
     offset: int = 0
     history: list[dict] = field(default_factory=list)
     step: int = 0
-    total: int | None = None
 
     def read(self) -> bool:
         """Take in the complete new lines of the metrics file; true if there were any."""
@@ -125,27 +126,12 @@ class _Progress:
             self.history.append(rec)
             if isinstance(rec.get("step"), int):
                 self.step = rec["step"]
-            if isinstance(rec.get("total_steps"), int):
-                self.total = rec["total_steps"]
         del self.history[:-MAX_METRICS_HISTORY]
         return changed
 
-    def total_from_config(self) -> None:
-        """The real trainer's lines carry no total: take it from ``OUT/config.json`` when it is there."""
-        if self.total is not None:
-            return
-        try:
-            cfg = json.loads((self.path.parent / "config.json").read_text())
-            self.total = int(cfg["pretrain_steps"]) + int(cfg["rl_steps"]) or None
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-
     def values(self) -> dict:
-        v: dict = {"current_step": self.step, "metrics": list(self.history)}
-        if self.total:
-            v["total_steps"] = self.total
-            v["progress"] = min(1.0, self.step / self.total)
-        return v
+        return {"current_step": self.step, "metrics": list(self.history), "total_steps": self.total,
+                "progress": min(1.0, self.step / self.total)}
 
 
 class _Stopped(Exception):
@@ -211,7 +197,6 @@ def _watch(rt: Runtime, job_id: int, worker: str, cmd: list[str], log_path: Path
             values: dict = {"stage": stage, "log_tail": _tail(log_path)}
             if progress is not None:
                 progress.read()
-                progress.total_from_config()
                 values.update(progress.values())
             with session_scope(rt.sessions) as db:
                 ours, cancel = jobs.heartbeat(db, job_id, worker, **values)
@@ -238,9 +223,12 @@ def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None 
         db.expunge(job)
     s = rt.settings
     work = s.resolved_work_dir / f"job-{job_id}"
-    data_dir, out_dir, log_path = work / "data", work / "run", work / "train.log"
+    data_dir, out_dir, log_path, spec_path = work / "data", work / "run", work / "train.log", work / SPEC_FILE
     trainer = s.resolved_trainer_command
     try:
+        spec = jobs.run_spec(job)
+        work.mkdir(parents=True, exist_ok=True)
+        spec.save(spec_path)
         if not (work / "data.complete").exists():
             with session_scope(rt.sessions) as db:
                 datasets.export_folder(db, rt.blobs, job.dataset_id, data_dir)
@@ -248,8 +236,8 @@ def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None 
         resume = out_dir.is_dir() and any(out_dir.iterdir())
         out_dir.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
-        progress = _Progress(out_dir / METRICS_FILE)
-        rc = _watch(rt, job_id, worker, train_command(trainer, job, data_dir, out_dir, resume), log_path,
+        progress = _Progress(out_dir / METRICS_FILE, spec.total_steps)
+        rc = _watch(rt, job_id, worker, train_command(trainer, spec_path, data_dir, out_dir, resume), log_path,
                     stop, "training", progress)
         if rc != 0:
             with session_scope(rt.sessions) as db:

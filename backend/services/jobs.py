@@ -1,5 +1,6 @@
-"""Training-job state. The jobs table is the truth (status, progress, heartbeat, worker, error); the
-queue only carries job ids, so a job dispatched twice runs once (claiming is a compare-and-set)."""
+"""Training-job state. The jobs table is the truth (status, progress, heartbeat, worker, error, and the run
+spec: the resolved ``TrainConfig`` the trainer runs); the queue only carries job ids, so a job dispatched
+twice runs once (claiming is a compare-and-set)."""
 
 from __future__ import annotations
 
@@ -14,30 +15,38 @@ from backend import models
 from backend.errors import Conflict, InvalidInput, NotFound
 from backend.schemas import JobCreate
 from backend.services import datasets as datasets_service
+from casog.train.config import TrainConfig, make_config
 
 ACTIVE = ("queued", "running")
 
 
-def validate_config(body: JobCreate) -> None:
-    """Refuse overrides the library's trainer would refuse, before anything is queued."""
-    from casog.train import make_config
-
+def resolve_spec(body: JobCreate) -> TrainConfig:
+    """The job's run spec: the library's config of the algorithm under the preset, with the overrides and
+    the seed — resolved once, here, and refused before anything is queued if the trainer would refuse it."""
     try:
-        make_config(body.algorithm, body.preset, body.overrides, seed=body.seed)
+        return make_config(body.algorithm, body.preset, body.overrides, seed=body.seed)
     except (ValueError, TypeError, KeyError, AttributeError) as e:
         raise InvalidInput(f"the trainer refuses this configuration: {e}", field="overrides") from None
 
 
-def create(db: Session, body: JobCreate, validate: bool = True) -> models.TrainingJob:
-    if validate:
-        validate_config(body)
+def create(db: Session, body: JobCreate) -> models.TrainingJob:
+    spec = resolve_spec(body)
     ds = datasets_service.get(db, body.dataset_id)
     datasets_service.freeze(db, ds)
     job = models.TrainingJob(algorithm=body.algorithm, dataset_id=ds.id, preset=body.preset,
-                             overrides=body.overrides, seed=body.seed, status="queued", metrics=[])
+                             overrides=body.overrides, seed=body.seed, config=spec.to_dict(), status="queued",
+                             metrics=[])
     db.add(job)
     db.commit()
     return job
+
+
+def run_spec(job: models.TrainingJob) -> TrainConfig:
+    """What the job trains: its stored run spec. A job queued before the spec was stored (migration 0008)
+    is resolved from its preset and overrides, as it was validated then."""
+    if job.config is not None:
+        return TrainConfig.from_dict(job.config)
+    return make_config(job.algorithm, job.preset, job.overrides, seed=job.seed)
 
 
 def get(db: Session, job_id: int) -> models.TrainingJob:

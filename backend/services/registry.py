@@ -103,7 +103,7 @@ def add_evaluation(db: Session, model_id: int, result: dict) -> models.Evaluatio
         backward_steps_std=num("backward_steps_std"), episode_reward_mean=float(result["episode_reward_mean"]),
         episode_reward_std=float(result.get("episode_reward_std", 0.0)), training_hours=num("training_hours"),
         torque_stop_rate=num("torque_stop_rate"),
-        details={k: v for k, v in result.items() if isinstance(v, (int, float, str, list, dict, bool))})
+        details={k: v for k, v in result.items() if v is None or isinstance(v, (int, float, str, list, dict, bool))})
     db.add(row)
     db.commit()
     return row

@@ -1,10 +1,19 @@
 #!/usr/bin/env python3
 """A stand-in for the ``casog`` CLI's ``train``/``eval``/``td`` commands, for queue tests that must be fast.
 
-It follows the same contract as the real CLI the worker runs (see ``backend/worker.py``): ``train`` writes
-``OUT/metrics.jsonl`` (one JSON object per logged step with ``step`` and ``total_steps``), a checkpoint
-it can ``--resume`` from, and at the end ``model.safetensors`` + ``config.json``. Behaviour comes from
-``--set`` overrides: ``steps``, ``sleep`` (seconds per step), ``fail`` (exit 3 at step 2).
+It follows the same contract as the real CLI the worker runs (see ``backend/worker.py``):
+
+- ``train --spec FILE --data DIR --out OUT [--resume]`` reads the run spec as the real trainer does
+  (``TrainConfig.load``) and runs its ``total_steps`` (a job's ``pretrain_steps``/``rl_steps`` overrides
+  set them: :func:`tests.backend.fakes.spec_steps`). It writes ``OUT/metrics.jsonl`` (one JSON object per step
+  with ``step`` and, like the real trainer's lines, no total: the worker takes it from the spec), a
+  checkpoint it can ``--resume`` from, and at the end ``model.safetensors`` + ``config.json`` (the config
+  it ran, with the model format marker, and ``fake.action`` for the fake policy).
+- ``eval MODEL --n N --seeds S,... --device D --json FILE`` writes a fixed ``casog.evaluate.EvalReport``.
+
+What no config field says comes from the environment, which the worker's trainer inherits:
+``FAKE_TRAINER_SLEEP`` (seconds per step, default 0.05), ``FAKE_TRAINER_FAIL`` (non-empty: exit 3 at
+step 2), ``FAKE_TRAINER_ACTION`` (the trained fake policy's action, default 0).
 Every invocation is appended to ``OUT/invocations.jsonl`` so tests can check ``--resume``.
 """
 
@@ -17,13 +26,20 @@ from pathlib import Path
 
 import numpy as np
 
+from casog.evaluate import EvalReport
+from casog.train.config import MODEL_FORMAT_KEY, TrainConfig
 
-def train(args: argparse.Namespace, sets: dict) -> int:
+SLEEP, FAIL, ACTION = "FAKE_TRAINER_SLEEP", "FAKE_TRAINER_FAIL", "FAKE_TRAINER_ACTION"
+
+
+def train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with (out / "invocations.jsonl").open("a") as f:
         f.write(json.dumps({"argv": sys.argv[1:], "pid": os.getpid(), "resume": args.resume}) + "\n")
-    steps, sleep = int(sets.get("steps", 5)), float(sets.get("sleep", 0.05))
+    cfg = TrainConfig.load(args.spec)
+    cfg.validate()
+    steps, sleep = cfg.total_steps, float(os.environ.get(SLEEP, 0.05))
     start = 0
     ckpt = out / "checkpoint.json"
     if args.resume and ckpt.exists():
@@ -36,11 +52,11 @@ def train(args: argparse.Namespace, sets: dict) -> int:
     assert data and (Path(args.data) / "phantoms").is_dir(), "dataset folder without episodes/phantoms"
     for step in range(start + 1, steps + 1):
         time.sleep(sleep)
-        if sets.get("fail") and step == 2:
+        if os.environ.get(FAIL) and step == 2:
             print("fake trainer: failing on purpose", file=sys.stderr)
             return 3
         with (out / "metrics.jsonl").open("a") as f:
-            f.write(json.dumps({"step": step, "total_steps": steps, "loss": 1.0 / step}) + "\n")
+            f.write(json.dumps({"step": step, "loss": 1.0 / step}) + "\n")
         tmp = out / ".checkpoint.tmp"
         tmp.write_text(json.dumps({"step": step}))
         os.replace(tmp, ckpt)  # atomic, as a real checkpoint must be
@@ -48,16 +64,18 @@ def train(args: argparse.Namespace, sets: dict) -> int:
     from safetensors.numpy import save_file
 
     save_file({"w": np.arange(4, dtype=np.float32)}, str(out / "model.safetensors"))
-    (out / "config.json").write_text(json.dumps({"algo": args.algo, "image_shape": [140, 140],
-                                                 "fake": {"action": int(sets.get("action", 0))}}))
+    (out / "config.json").write_text(json.dumps({MODEL_FORMAT_KEY: "casog-model-v1", **cfg.to_dict(),
+                                                 "fake": {"action": int(os.environ.get(ACTION, 0))}}))
     return 0
 
 
 def evaluate(args: argparse.Namespace) -> int:
-    Path(args.json).write_text(json.dumps({
-        "n_episodes": args.episodes, "seeds": args.seed or [0], "success_rate": 0.9, "torque_stop_rate": 0.0,
-        "backward_steps_mean": 14.0, "backward_steps_std": 2.0, "episode_reward_mean": 120.0,
-        "episode_reward_std": 10.0}))
+    seeds = [int(s) for s in args.seeds.split(",")]
+    n = args.n * len(seeds)
+    report = EvalReport(n_episodes=n, seeds=seeds, success_rate=0.9, success_rate_std=0.0, backward_steps_mean=14.0,
+                        backward_steps_std=2.0, episode_reward_mean=120.0, episode_reward_std=10.0,
+                        torque_stop_rate=0.0, outcomes={"success": n}, per_seed=[])
+    Path(args.json).write_text(report.to_json())
     return 0
 
 
@@ -81,17 +99,15 @@ def main() -> int:
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train")
-    t.add_argument("--algo", required=True)
+    t.add_argument("--spec", required=True)
     t.add_argument("--data", required=True)
-    t.add_argument("--preset", required=True)
-    t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", required=True)
-    t.add_argument("--set", action="append", default=[])
     t.add_argument("--resume", action="store_true")
     e = sub.add_parser("eval")
     e.add_argument("model")
-    e.add_argument("--episodes", type=int, default=50)
-    e.add_argument("--seed", type=int, action="append")
+    e.add_argument("--n", type=int, default=50)
+    e.add_argument("--seeds", default="0,1,2")
+    e.add_argument("--device", default="cpu")
     e.add_argument("--json", required=True)
     d = sub.add_parser("td")
     d.add_argument("--model", required=True)
@@ -99,8 +115,7 @@ def main() -> int:
     d.add_argument("--json", required=True)
     args = p.parse_args()
     if args.cmd == "train":
-        sets = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
-        return train(args, sets)
+        return train(args)
     return evaluate(args) if args.cmd == "eval" else td(args)
 
 

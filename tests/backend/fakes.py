@@ -44,7 +44,16 @@ def npz_bytes(ep: Episode, **replace: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def spec_steps(n: int) -> dict:
+    """A job's overrides that make its run spec ``n`` steps long (``TrainConfig.total_steps``: what the
+    fake trainer runs and the worker's progress counts to)."""
+    return {"pretrain_steps": n, "rl_steps": 0}
+
+
 class FakePolicy:
+    image_shape = (140, 140)
+    """(H, W) it takes, as the library's ``Policy`` says."""
+
     def __init__(self, cfg: dict):
         self.cfg = cfg
         self.calls = 0

@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from tests.backend.conftest import FAKE_POLICY_LOADER, FAKE_TRAINER
-from tests.backend.fakes import make_episode
+from tests.backend.fakes import make_episode, spec_steps
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -103,8 +103,9 @@ def test_killed_worker_job_is_requeued_and_resumed(db_url: str, tmp_path: Path, 
         with TestClient(create_app(runtime=rt)) as client:
             upload(client, [make_episode([0, 5, 0], seed=1)])
             ds = client.post("/api/v1/datasets", json={"name": "d"}).json()["id"]
-            job = client.post("/api/v1/jobs", json={"dataset_id": ds, "overrides": {"steps": 30, "sleep": 0.1}}).json()
+            job = client.post("/api/v1/jobs", json={"dataset_id": ds, "overrides": spec_steps(30)}).json()
             env = env_for(**values, trainer_command=json.dumps(FAKE_TRAINER), policy_loader=FAKE_POLICY_LOADER)
+            env["FAKE_TRAINER_SLEEP"] = "0.1"
             worker = subprocess.Popen([sys.executable, "-m", "casog.cli", "worker"], env=env, cwd=tmp_path,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
             deadline = time.monotonic() + 60
@@ -328,7 +329,7 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
         assert page["total"] == 42
         assert [p["id"] for p in httpx.get(f"{url}/api/v1/phantoms", headers=auth).json()] == ["default"]
         ds = httpx.post(f"{url}/api/v1/datasets", json={"name": "demo"}, headers=auth).json()["id"]
-        job = httpx.post(f"{url}/api/v1/jobs", json={"dataset_id": ds, "overrides": {"steps": 2, "sleep": 0.01}},
+        job = httpx.post(f"{url}/api/v1/jobs", json={"dataset_id": ds, "overrides": spec_steps(2)},
                          headers=auth).json()
         while (job := httpx.get(f"{url}/api/v1/jobs/{job['id']}", headers=auth).json())["status"] in ("queued",
                                                                                                        "running"):

@@ -30,7 +30,7 @@ from backend.runtime import Runtime
 from backend.services import jobs
 from backend.settings import Settings
 from tests.backend.conftest import make_settings
-from tests.backend.fakes import make_episode, upload
+from tests.backend.fakes import make_episode, spec_steps, upload
 
 ADMIN = "instances-admin-token-" + "x" * 24
 NEVER_STALE = 3600.0
@@ -115,9 +115,9 @@ def test_a_job_whose_worker_process_is_gone_is_requeued_when_a_consumer_starts(s
 
     c, rt, ds = service
     host = socket.gethostname()
-    orphan = queue_job(c, ds, steps=3, sleep=0.01)
+    orphan = queue_job(c, ds, **spec_steps(3))
     left_running(rt, orphan, f"{host}:{gone_pid()}:0badc0de:140000")
-    earlier_me = queue_job(c, ds, steps=3, sleep=0.01)  # this pid, an earlier incarnation (container restart)
+    earlier_me = queue_job(c, ds, **spec_steps(3))  # this pid, an earlier incarnation (container restart)
     left_running(rt, earlier_me, f"{host}:{os.getpid()}:0badc0de:140000")
     elsewhere = queue_job(c, ds)  # another machine's worker: only its heartbeat going stale can tell
     left_running(rt, elsewhere, f"other-host-{uuid.uuid4().hex[:4]}:{gone_pid()}:0badc0de:1")
@@ -149,7 +149,7 @@ def test_a_job_whose_worker_process_is_gone_is_requeued_when_a_consumer_starts(s
 def test_a_job_interrupted_by_shutdown_is_resumed_by_the_next_start(service, db_url: str,
                                                                     tmp_path: Path) -> None:
     c, rt, ds = service
-    job_id = queue_job(c, ds, steps=40, sleep=0.05)
+    job_id = queue_job(c, ds, **spec_steps(40))  # 0.05 s a step
     rt.queue.start_consumer()
     job = wait_job(rt, job_id, lambda j: j.status == "running" and j.current_step >= 2)
     assert job.status == "running", job.status

@@ -17,7 +17,7 @@ from backend import models
 from backend.runtime import Runtime
 from backend.services import jobs
 from tests.backend.conftest import make_settings
-from tests.backend.fakes import make_episode, upload
+from tests.backend.fakes import make_episode, spec_steps, upload
 
 
 @pytest.fixture
@@ -55,14 +55,15 @@ def done(job: dict) -> bool:
     return job["status"] not in ("queued", "running")
 
 
-def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int) -> None:
-    job = queue_job(client, dataset_id, steps=4, sleep=0.02)
+def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int, monkeypatch) -> None:
+    monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.02")
+    job = queue_job(client, dataset_id, **spec_steps(4))
     assert client.get(f"/api/v1/datasets/{dataset_id}").json()["frozen_at"] is not None
     assert client.delete(f"/api/v1/datasets/{dataset_id}").status_code == 409
     runtime.queue.start_consumer()
     job = wait(client, job["id"], done)
     assert job["status"] == "succeeded", job
-    assert job["progress"] == 1.0 and job["current_step"] == 4 and job["error"] is None
+    assert job["progress"] == 1.0 and job["current_step"] == job["total_steps"] == 4 and job["error"] is None
     assert [m["step"] for m in job["metrics"]] == [1, 2, 3, 4] and job["attempts"] == 1
     model = client.get(f"/api/v1/models/{job['model_id']}").json()
     assert (model["name"], model["version"], model["algorithm"], model["job_id"]) == ("casog", 1, "casog", job["id"])
@@ -75,8 +76,10 @@ def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: in
     assert [s["td_error"] for s in steps] == pytest.approx([0.1, 0.2, 0.3, 0.4, None])
 
 
-def test_failing_trainer_marks_the_job_failed(client, runtime: Runtime, dataset_id: int) -> None:
-    job = queue_job(client, dataset_id, fail=True, sleep=0.01)
+def test_failing_trainer_marks_the_job_failed(client, runtime: Runtime, dataset_id: int, monkeypatch) -> None:
+    monkeypatch.setenv("FAKE_TRAINER_FAIL", "1")
+    monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.01")
+    job = queue_job(client, dataset_id)
     runtime.queue.start_consumer()
     job = wait(client, job["id"], done)
     assert job["status"] == "failed" and "exited with code 3" in job["error"]
@@ -93,7 +96,7 @@ def test_cancel_queued_job(client, runtime: Runtime, dataset_id: int) -> None:
 
 
 def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_id: int) -> None:
-    job = queue_job(client, dataset_id, steps=1000, sleep=0.05)
+    job = queue_job(client, dataset_id, **spec_steps(1000))  # 0.05 s a step
     runtime.queue.start_consumer()
     wait(client, job["id"], lambda j: j["status"] == "running" and j["current_step"] >= 2)
     assert client.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 200
@@ -104,9 +107,10 @@ def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_
         os.kill(pid, 0)
 
 
-def test_stale_heartbeat_requeues_and_resumes(client, runtime: Runtime, dataset_id: int) -> None:
+def test_stale_heartbeat_requeues_and_resumes(client, runtime: Runtime, dataset_id: int, monkeypatch) -> None:
     """A worker died mid-run (its heartbeat stopped); maintenance re-queues, the next run resumes."""
-    job = queue_job(client, dataset_id, steps=6, sleep=0.01)
+    monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.01")
+    job = queue_job(client, dataset_id, **spec_steps(6))
     job_id = job["id"]
     runtime.queue.huey.flush()  # the dispatch died with the worker
     with runtime.sessions() as db:
@@ -140,7 +144,7 @@ def test_stale_job_gives_up_after_max_attempts(client, runtime: Runtime, dataset
     assert job["status"] == "failed" and "gave up" in job["error"]
 
 
-def test_redis_queue_dispatches_to_a_consumer(db_url: str, tmp_path: Path, redis_url: str) -> None:
+def test_redis_queue_dispatches_to_a_consumer(db_url: str, tmp_path: Path, redis_url: str, monkeypatch) -> None:
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
@@ -153,7 +157,8 @@ def test_redis_queue_dispatches_to_a_consumer(db_url: str, tmp_path: Path, redis
             assert client.get("/readyz").json()["checks"]["queue"] == "ok (redis)"
             upload(client, [make_episode([0, 5, 0], seed=3)])
             ds = client.post("/api/v1/datasets", json={"name": "r"}).json()["id"]
-            job = queue_job(client, ds, steps=3, sleep=0.01)
+            monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.01")
+            job = queue_job(client, ds, **spec_steps(3))
             assert api_rt.queue.pending() == 1
             worker_rt.queue.start_consumer()
             job = wait(client, job["id"], done)
@@ -168,3 +173,47 @@ def test_redis_queue_dispatches_to_a_consumer(db_url: str, tmp_path: Path, redis
 def test_job_rows_count(runtime: Runtime) -> None:
     with runtime.sessions() as db:
         assert db.scalar(select(func.count()).select_from(models.TrainingJob)) == 0  # each test owns its data
+
+
+def test_the_run_spec_is_resolved_once_and_is_what_the_trainer_runs(client, runtime: Runtime, dataset_id: int,
+                                                                    monkeypatch) -> None:
+    """The job row keeps the resolved TrainConfig; the worker hands it whole to ``train --spec``, and the
+    model's config.json is that config (the fake trainer writes what it read, as the real one does)."""
+    from casog.train import TrainConfig, make_config
+
+    monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.01")
+    overrides = {**spec_steps(3), "gamma": 0.95, "net.downsample": 2}
+    job = queue_job(client, dataset_id, **overrides)
+    expected = make_config("casog", "smoke", overrides, seed=1)
+    assert TrainConfig.from_dict(job["config"]) == expected and job["total_steps"] is None
+    with runtime.sessions() as db:
+        assert jobs.run_spec(jobs.get(db, job["id"])) == expected
+    runtime.queue.start_consumer()
+    job = wait(client, job["id"], done)
+    assert job["status"] == "succeeded" and job["total_steps"] == 3, job
+    work = runtime.settings.resolved_work_dir / f"job-{job['id']}"
+    [inv] = invocations(runtime, job["id"])
+    assert inv["argv"][:3] == ["train", "--spec", str(work / "run.json")]
+    assert TrainConfig.load(work / "run.json") == expected
+    model = client.get(f"/api/v1/models/{job['model_id']}").json()
+    assert TrainConfig.from_dict({k: v for k, v in model["config"].items() if k != "fake"}) == expected
+
+
+def test_a_job_queued_before_the_spec_was_stored_is_resolved_from_preset_and_overrides(
+        client, runtime: Runtime, dataset_id: int) -> None:
+    from casog.train import make_config
+
+    job_id = queue_job(client, dataset_id, **spec_steps(2))["id"]
+    with runtime.sessions() as db:  # a row from before migration 0008
+        db.execute(update(models.TrainingJob).where(models.TrainingJob.id == job_id).values(config=None))
+        db.commit()
+        assert jobs.run_spec(jobs.get(db, job_id)) == make_config("casog", "smoke", spec_steps(2), seed=1)
+    runtime.queue.start_consumer()
+    assert wait(client, job_id, done)["status"] == "succeeded"
+
+
+def test_overrides_the_trainer_refuses_are_refused_before_queueing(client, dataset_id: int) -> None:
+    for overrides in ({"steps": 4}, {"net.depth": 2}, {"rl_steps": "many"}, {"checkpoint_every": 3}):
+        r = client.post("/api/v1/jobs", json={"dataset_id": dataset_id, "preset": "smoke", "overrides": overrides})
+        assert r.status_code == 422 and r.json()["error"]["field"] == "overrides", (overrides, r.text)
+    assert client.get("/api/v1/jobs").json()["total"] == 0

@@ -1,16 +1,21 @@
 """The real library trainer end to end, on SQLite and PostgreSQL: a job with the ``smoke`` preset goes
-queued → running → succeeded, its model is registered, evaluated in the simulator, its TD errors stored
+queued → running → succeeded (``casog train --spec``: the config it ran is the job's run spec), its model
+is registered, evaluated in the simulator (``casog eval --json``: an ``EvalReport``), its TD errors stored
 → deployed → the policy endpoint answers with it."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from backend import models
 from backend.runtime import Runtime
+from casog.evaluate import EvalReport
+from casog.train import TrainConfig, make_config
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import upload
 
@@ -47,8 +52,16 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             assert job["stage"] == "done" and job["attempts"] == 1 and job["heartbeat_at"] is not None
             assert job["total_steps"] == 12 and job["current_step"] == 12 and job["progress"] == 1.0
             model = client.get(f"/api/v1/models/{job['model_id']}").json()
+            # one run spec: the config the trainer ran is the job's, but for what it resolves on the machine
+            ran, spec = TrainConfig.from_dict(model["config"]), TrainConfig.from_dict(job["config"])
+            assert spec == make_config("casog", "smoke", seed=0) and ran.total_steps == job["total_steps"]
+            assert dataclasses.replace(ran, net=dataclasses.replace(ran.net, bf16=False, channels_last=False)) == spec
             [ev] = model["evaluations"]
             assert ev["n_episodes"] == 2 and 0 <= ev["success_rate"] <= 1
+            with rt.sessions() as db:  # one eval schema: the row holds the EvalReport `casog eval --json` wrote
+                report = EvalReport.from_dict(db.get(models.Evaluation, ev["id"]).details)
+            assert report.n_episodes == 2 and len(report.per_seed[0].deliveries) == 2
+            assert report.success_rate == ev["success_rate"] and report.training_hours == ev["training_hours"]
             ep_id = client.get("/api/v1/episodes").json()["items"][0]["id"]
             steps = client.get(f"/api/v1/episodes/{ep_id}", params={"td_model_id": model["id"]}).json()["steps"]
             tds = [s["td_error"] for s in steps]

@@ -8,7 +8,7 @@ uniquely and look it up by that name).
     A real uvicorn server in a background thread on a free ``127.0.0.1`` port, built by
     ``backend.app.create_app``: SQLite database and data folder in a temporary directory,
     ``CASOG_REQUIRE_AUTH=true`` with a random admin token, the embedded queue consumer ON with the REAL
-    trainer (the default ``python -m backend.trainer_cli``), ``eval_episodes=3``, and the synthetic
+    trainer (the default ``python -m casog.cli``), ``eval_episodes=3``, and the synthetic
     volunteers' 42 demonstrations stored (``backend.bootstrap.prepare``, as ``casog serve --seed-demo``
     does, but without its demo training job: no model has TD errors until a test trains one), and the replay viewer (``backend.viewer.app.ReplayViewer``, viser) on another free port on the same runtime and settings,
     reached through the server's ``/viewer/`` proxy as in ``casog serve`` (docs/viewer.md). It is a
