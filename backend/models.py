@@ -231,10 +231,6 @@ class TrainingJob(Base):
     """The run spec: algorithm, preset, overrides and seed resolved once into a ``TrainConfig``
     (``to_dict``), what the trainer runs (``casog train --spec``). None only on jobs queued before it was
     stored (migration 0008); those are resolved when they run (``jobs.run_spec``)."""
-    config: Mapped[dict[str, Any] | None]
-    """The run spec: algorithm, preset, overrides and seed resolved once into a ``TrainConfig``
-    (``to_dict``), what the trainer runs (``casog train --spec``). None only on jobs queued before it was
-    stored (migration 0008); those are resolved when they run (``jobs.run_spec``)."""
     status: Mapped[str] = mapped_column(String(20), index=True)  # queued running succeeded failed canceled
     stage: Mapped[str | None] = mapped_column(String(40))  # training evaluating td
     progress: Mapped[float] = mapped_column(Float, default=0.0)

@@ -159,7 +159,10 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
+        """The inverse of :meth:`to_dict`; a run's ``config.json`` is read as it is (its model format
+        marker is not a field). Unknown keys are refused."""
         d = dict(d)
+        d.pop(MODEL_FORMAT_KEY, None)
         net = NetConfig.from_dict(d.pop("net", {}))
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
@@ -180,7 +183,6 @@ class TrainConfig:
         d = json.loads(Path(path).read_text())
         if not isinstance(d, dict):
             raise ValueError(f"{path}: a run spec is a JSON object, not {type(d).__name__}")
-        d.pop(MODEL_FORMAT_KEY, None)
         return cls.from_dict(d)
 
     def validate(self) -> None:
