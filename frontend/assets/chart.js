@@ -13,8 +13,9 @@
  *                              // optional shaded x ranges (both ends included: half a step beyond each)
  *     onSelect: (x0, x1) => {}, // optional: dragging across the plot selects the x range (x0 <= x1);
  *                              // a click without a drag still picks (onPick)
- *     marks: [{ x: 3, kind: "disagree", color: "#b3261e", label: "model: forward" }],
- *                              // optional ticks at single x values (a thin line and a triangle on top)
+ *     marks: [{ x: 3, kind: "disagree", color: "#b3261e", label: "model: forward", at: "top" }],
+ *                              // optional ticks at single x values: a thin line and a triangle at the
+ *                              // top (pointing down) or at the bottom (at: "bottom", pointing up)
  *   });
  *   c.update({ series: [...] });   // re-render with changed options
  *   c.setMarker(13);               // move the marker only
@@ -210,7 +211,8 @@ export function lineChart(container, options) {
       const g = s("g", { class: `mark ${mk.kind || ""}`.trim(), "data-x": mk.x, "data-kind": mk.kind ?? null });
       g.append(s("line", { x1: px, x2: px, y1: m.top, y2: m.top + ih, stroke: color, "stroke-opacity": 0.35,
         "stroke-width": 1 }));
-      g.append(s("path", { d: `M${(px - 4).toFixed(1)},${m.top - 6}h8l-4,6z`, fill: color }));
+      const tri = mk.at === "bottom" ? `M${(px - 4).toFixed(1)},${m.top + ih}h8l-4,-6z` : `M${(px - 4).toFixed(1)},${m.top - 6}h8l-4,6z`;
+      g.append(s("path", { d: tri, fill: color }));
       if (mk.label) g.append(s("title", {}, `${mk.label} (t = ${mk.x})`));
       markLayer.append(g);
     }

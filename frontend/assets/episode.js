@@ -89,22 +89,42 @@ function renderStep() {
     el("dt", {}, "TD error"), el("dd", {}, fmtNum(s.td_error, 3)),
     ...policyDetails(s), ...servedDetails(),
   );
+  renderPiTable();
 }
 
 // ----------------------------------------------------------------------------- model vs human
 const modelName = (m) => `${m.name}:v${m.version}`;
 
-/** π over the 10 actions as bars; the recorded action and the argmax named beside theirs. */
-function probBars(probs, names, recorded, greedy, kind) {
-  return el("div", { class: "pi-bars", dataset: { kind } }, probs.map((p, a) => el("div", {
-    class: "pi-row", dataset: { a: String(a), p: p.toFixed(3) }, style: { display: "flex", alignItems: "center", gap: "0.4rem",
-      fontWeight: a === greedy ? "600" : "400", lineHeight: "1.25" } },
-    el("span", { style: { width: "9.5rem", overflow: "hidden", textOverflow: "ellipsis", whiteSpace: "nowrap" } }, `${a} ${names[a] ?? ""}`),
-    el("i", { "aria-hidden": "true", style: { display: "inline-block", height: "0.55rem", width: `${Math.max(p, 0) * 6}rem`,
-      minWidth: "1px", background: a === recorded ? "var(--ink, #222)" : "#7a8b94" } }),
-    el("span", { class: "muted small" }, p.toFixed(3)),
-    a === recorded ? el("span", { class: "small" }, "◀ recorded") : null,
-  )));
+/** A probability as a bar and its value (one cell of the π table). */
+function probCell(p, strong) {
+  return el("td", { class: "num nowrap", dataset: { p: p.toFixed(3) } },
+    el("i", { "aria-hidden": "true", style: { display: "inline-block", height: "0.6rem", width: `${Math.max(p, 0) * 8}rem`,
+      minWidth: "1px", marginRight: "0.35rem", verticalAlign: "middle", background: strong ? DISAGREE : "#7a8b94" } }),
+    strong ? el("strong", {}, p.toFixed(3)) : p.toFixed(3));
+}
+
+/** π(·|o_t) of the chosen model and the served probabilities at step t, one row per action, the recorded
+ *  action marked and each distribution's argmax in bold. */
+function renderPiTable() {
+  const box = $("#pi-at-t");
+  const s = episode.steps.find((x) => x.t === t);
+  const p = policyByT.get(t), sv = servedByT.get(t);
+  if (!s || (!p && !sv)) { box.classList.add("hidden"); clear(box); return; }
+  const names = policy?.action_names ?? served?.action_names ?? [];
+  const argmax = (probs) => probs.indexOf(Math.max(...probs));
+  const svMax = sv ? argmax(sv.probs) : null;
+  clear(box, el("table", { class: "compact pi-table", "aria-label": `action probabilities at step ${t}` },
+    el("caption", { class: "small", style: { textAlign: "left", captionSide: "top" } }, `At t = ${t}: `,
+      p ? [`${modelName(policy.model)} would take `, el("strong", {}, p.greedy_name), p.agrees ? " (as recorded)" : el("strong", { style: { color: DISAGREE } }, " (not the recorded action)")] : "",
+      sv?.safety ? el("strong", { style: { color: SAFETY } }, " · safety event: retract sent") : ""),
+    el("thead", {}, el("tr", {}, el("th", {}, "action"), p ? el("th", { class: "num" }, `π of ${modelName(policy.model)}`) : null,
+      sv ? el("th", { class: "num" }, "served") : null)),
+    el("tbody", {}, names.map((name, a) => el("tr", { class: "pi-row", dataset: { a: String(a) },
+      style: a === s.action ? { background: "var(--warn-soft, #fff6e0)" } : {} },
+      el("td", { class: "nowrap" }, `${a} ${name}`, a === s.action ? el("span", { class: "small" }, " ◀ recorded") : ""),
+      p ? probCell(p.probs[a], a === p.greedy) : null,
+      sv ? probCell(sv.probs[a], a === svMax) : null)))));
+  box.classList.remove("hidden");
 }
 
 function policyDetails(s) {
@@ -116,7 +136,6 @@ function policyDetails(s) {
     el("dt", {}, `${who} greedy`), el("dd", { id: "greedy-at-t", dataset: { agrees: String(p.agrees) } },
       `${p.greedy_name} (${p.greedy}) `, p.agrees ? el("span", { class: "muted" }, "= recorded")
         : el("strong", { style: { color: DISAGREE } }, "≠ recorded")),
-    el("dt", {}, `π(·|o_t) of ${who}`), el("dd", {}, probBars(p.probs, policy.action_names, s.action, p.greedy, "model")),
   ];
 }
 
@@ -124,12 +143,10 @@ function servedDetails() {
   if (!served) return [];
   const sv = servedByT.get(t);
   if (!sv) return [el("dt", {}, "served"), el("dd", {}, "—")];
-  const argmax = sv.probs.indexOf(Math.max(...sv.probs));
   return [
     el("dt", {}, "served"), el("dd", { id: "served-at-t", dataset: { safety: String(sv.safety) } },
-      `${sv.action_name} (${sv.action}) by model #${sv.model_id ?? "?"}`,
-      sv.safety ? el("strong", { style: { color: SAFETY } }, " — safety event: torque over the threshold, retract sent") : null),
-    el("dt", {}, "served probabilities"), el("dd", {}, probBars(sv.probs, served.action_names, sv.action, argmax, "served")),
+      `${sv.action_name} (${sv.action})`,
+      sv.safety ? [" ", el("strong", { style: { color: SAFETY } }, "safety event")] : null),
   ];
 }
 
@@ -139,7 +156,9 @@ function chartMarks() {
     if (!p.agrees) out.push({ x: p.t, kind: "disagree", color: DISAGREE,
       label: `${modelName(policy.model)}: ${p.greedy_name}, recorded ${episode.steps.find((x) => x.t === p.t)?.action_name ?? "?"}` });
   }
-  for (const x of served?.safety_steps ?? []) out.push({ x, kind: "safety", color: SAFETY, label: "safety event: retract sent" });
+  for (const x of served?.safety_steps ?? []) {
+    out.push({ x, kind: "safety", color: SAFETY, at: "bottom", label: "safety event: retract sent" });
+  }
   return out;
 }
 
