@@ -181,3 +181,26 @@ def test_sort_by_disagreement(client, runtime: Runtime, seeded) -> None:
     assert all(e["agreement"] is None for e in client.get("/api/v1/episodes").json()["items"])
     r = client.get("/api/v1/episodes", params={"sort": "disagreement"})
     assert r.status_code == 422 and r.json()["error"]["field"] == "td_model_id"
+
+
+def test_what_the_worker_stores_from_each_kind_of_td_output(client, runtime: Runtime) -> None:
+    """A model without Q (BC) writes π only; π that does not fit is a warning and leaves the TD errors stored;
+    the formats from before π (``{"episodes": ...}``, and a bare ``{file: [...]}``) still store TD errors."""
+    from backend.worker import _store_td_output
+
+    [eid] = upload(client, [make_episode([0, 5], seed=1, name="e1")])["episode_ids"]
+    fname = f"{eid:06d}-e1.npz"
+    bc, casog, old, oldest = (add_model(runtime, n) for n in ("bc", "casog", "old", "oldest"))
+    assert _store_td_output(runtime, bc, {"policy": _file(eid, [0, 0])}) == []
+    warnings = _store_td_output(runtime, casog, {"episodes": {fname: [0.1, 0.2]}, "policy": _file(eid, [0])})
+    assert len(warnings) == 1 and "1 greedy actions for 2" in warnings[0]
+    assert _store_td_output(runtime, old, {"episodes": {fname: [0.3, 0.4]}}) == []
+    assert _store_td_output(runtime, oldest, {fname: [0.5, 0.6]}) == []
+
+    def td(m: int) -> list:
+        return [s["td_error"] for s in client.get(f"/api/v1/episodes/{eid}", params={"td_model_id": m}).json()["steps"]]
+
+    assert td(bc) == [None, None, None] and td(casog) == pytest.approx([0.1, 0.2, None])
+    assert td(old) == pytest.approx([0.3, 0.4, None]) and td(oldest) == pytest.approx([0.5, 0.6, None])
+    assert [m["id"] for m in client.get(f"/api/v1/episodes/{eid}/policy-models").json()] == [bc]
+    assert client.get(f"/api/v1/episodes/{eid}/policy", params={"model_id": bc}).json()["model"]["agreement"] == 0.5
