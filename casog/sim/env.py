@@ -128,7 +128,7 @@ class GuidewireDeliveryEnv(gym.Env):
         self.state.steps = 0
         if ev is None:
             return self._still()
-        return Events(0, False, False, False, False, ev.torque, False, False, ev.distance, 0.0)
+        return Events.still(ev.torque, ev.distance)
 
     def place(self, tip_node: int, tip_roll: float, motor_roll: float | None = None) -> np.ndarray:
         """Put the tip at ``tip_node`` (the shaft on the tree path to it) with the given roll; returns
@@ -150,7 +150,7 @@ class GuidewireDeliveryEnv(gym.Env):
         self._tip_px = tip_pixels(self.phantom, self.params, self.state)
 
     def _still(self) -> Events:
-        return Events(0, False, False, False, False, 0.0, False, False, self.state.last_on_path_distance, 0.0)
+        return Events.still(0.0, self.state.last_on_path_distance)
 
     def step(self, action):
         assert self.state is not None, "call reset() first"

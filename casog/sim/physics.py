@@ -116,6 +116,12 @@ class Events:
     distance: float  # Dijkstra distance of the tip pixel to the target
     progress: float  # decrease of distance while on the correct path
 
+    @classmethod
+    def still(cls, torque: float, distance: float) -> Events:
+        """Nothing happened (a reset, a start state): no motion, no event, the tip's torque and distance."""
+        return cls(moved=0, blocked=False, left_path=False, returned=False, exited=False, torque=torque,
+                   over_torque=False, success=False, distance=distance, progress=0.0)
+
 
 def wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
