@@ -255,18 +255,9 @@ def transition(
     tx, ty = phantom.nodes[s.tip]
     gx, gy = phantom.nodes[phantom.target_node]
     success = on_path and math.hypot(tx - gx, ty - gy) <= params.success_radius_px
-    return s, Events(
-        moved,
-        blocked,
-        was_on_path and not on_path,
-        (not was_on_path) and on_path,
-        exited,
-        torque,
-        torque > params.torque_limit,
-        success,
-        dist,
-        progress,
-    )
+    return s, Events(moved=moved, blocked=blocked, left_path=was_on_path and not on_path,
+                     returned=(not was_on_path) and on_path, exited=exited, torque=torque,
+                     over_torque=torque > params.torque_limit, success=success, distance=dist, progress=progress)
 
 
 def reward(params: SimParams, ev: Events) -> dict[str, float]:
