@@ -205,20 +205,24 @@ def _top_states(db: Session, model_id: int, phantom_id: str, limit: int, per_epi
     return list(db.execute(q))
 
 
-def _demonstration_starts(db: Session, phantom_id: str) -> tuple[list, dict[tuple[int, int], int]]:
-    """Where the demonstrations begun at a stored state started: (tip cell x, y, count) of their first
-    steps, and the count per (start_episode_id, start_t)."""
+def _start_cells(db: Session, phantom_id: str) -> list:
+    """Where the demonstrations begun at a stored state started: (tip cell x, y, count) of their first steps."""
     E, S = models.Episode, models.Step
     dialect = db.get_bind().dialect.name
-    started = E.start_episode_id.is_not(None)
     px, py = _cell(S.tip_x, dialect), _cell(S.tip_y, dialect)
-    pixels = list(db.execute(
+    return list(db.execute(
         select(px, py, func.count()).select_from(E).join(S, and_(S.episode_id == E.id, S.t == 0))
-        .where(E.phantom_id == phantom_id, started).group_by(px, py)))
-    per_state = {(int(e), int(t)): int(c) for e, t, c in db.execute(
-        select(E.start_episode_id, E.start_t, func.count()).where(E.phantom_id == phantom_id, started)
-        .group_by(E.start_episode_id, E.start_t))}
-    return pixels, per_state
+        .where(E.phantom_id == phantom_id, E.start_episode_id.is_not(None)).group_by(px, py)))
+
+
+def _starts_at(db: Session, episode_ids: set[int]) -> dict[tuple[int, int], int]:
+    """How many demonstrations began at each (episode, t) of these episodes."""
+    if not episode_ids:
+        return {}
+    E = models.Episode
+    q = (select(E.start_episode_id, E.start_t, func.count()).where(E.start_episode_id.in_(episode_ids))
+         .group_by(E.start_episode_id, E.start_t))
+    return {(int(e), int(t)): int(c) for e, t, c in db.execute(q)}
 
 
 def simulator_seed(row: models.Episode) -> int | None:
@@ -253,11 +257,24 @@ def rank(db: Session, blobs: BlobStore, model_id: int, phantom_id: str, limit: i
     regs, node_region = regions(phantom, region_px)
     locate = _Locator(phantom, node_region)
 
-    pix = _per_cell(db, model_id, phantom_id)
+    cells = _per_cell(db, model_id, phantom_id)
+    best: dict[int, tuple] = {}  # region id -> (sort key, the cell row of its largest |δ|)
+    for r, rid in zip(cells, locate(_xy(cells, "px", "py", 1 / CELLS_PER_PX)), strict=True):
+        reg = regs[int(rid)]
+        reg.n_steps += int(r.n)
+        reg.sum_abs += float(r.s)
+        key = (-abs(float(r.td_error)), int(r.episode_id), int(r.step))
+        if reg.id not in best or key < best[reg.id][0]:
+            best[reg.id] = (key, r)
+    start_cells = _start_cells(db, phantom_id)
+    for (_, _, c), rid in zip(start_cells, locate(_xy(start_cells, 0, 1, 1 / CELLS_PER_PX)), strict=True):
+        regs[int(rid)].n_demonstrations += int(c)
     top = _top_states(db, model_id, phantom_id, limit, per_episode)
-    start_cells, per_state = _demonstration_starts(db, phantom_id)
-    ep_ids = {int(r.episode_id) for r in (*pix, *top)}
+
+    # the episode rows of the states shown: at most one per region and ``limit`` more
+    ep_ids = {int(r.episode_id) for r in (*(r for _, r in best.values()), *top)}
     rows = {e.id: e for e in db.scalars(select(models.Episode).where(models.Episode.id.in_(ep_ids)))} if ep_ids else {}
+    per_state = _starts_at(db, ep_ids)
 
     def state(r, region_id: int) -> State:
         row = rows[int(r.episode_id)]
@@ -267,18 +284,8 @@ def rank(db: Session, blobs: BlobStore, model_id: int, phantom_id: str, limit: i
                      seed=row.meta["seed"] if why is None else None, replayable=why is None, why_not=why,
                      n_demonstrations=per_state.get((row.id, int(r.step)), 0))
 
-    best: dict[int, tuple] = {}
-    for r, rid in zip(pix, locate(_xy(pix, "px", "py", 1 / CELLS_PER_PX)), strict=True):
-        reg = regs[int(rid)]
-        reg.n_steps += int(r.n)
-        reg.sum_abs += float(r.s)
-        key = (-abs(float(r.td_error)), int(r.episode_id), int(r.step))
-        if reg.id not in best or key < best[reg.id][0]:
-            best[reg.id] = (key, r)
     for rid, (key, r) in best.items():
         regs[rid].max_abs, regs[rid].worst = -key[0], state(r, rid)
-    for (_, _, c), rid in zip(start_cells, locate(_xy(start_cells, 0, 1, 1 / CELLS_PER_PX)), strict=True):
-        regs[int(rid)].n_demonstrations += int(c)
     states = [state(r, int(rid)) for r, rid in zip(top, locate(_xy(top, "tip_x", "tip_y")), strict=True)]
 
     ranked = sorted(regs, key=lambda g: (g.mean_abs is None, -(g.mean_abs or 0.0), g.id))
