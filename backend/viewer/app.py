@@ -202,6 +202,10 @@ class Session:
             self.gui_step.max = max(last, 1)
             legend = (f"TD colours: 0 (violet) … {self.td_vmax:.3g} and above (yellow); grey: none"
                       if model_id is not None else "No TD model chosen: trajectory grey")
+            agree = [f"{s.key.upper()} {100 * s.ep.agreement:.0f} %" for s in self.shown.values()
+                     if s.ep.agreement is not None]
+            if agree:  # the model's greedy actions against the recorded ones (≠ in the table above)
+                legend += "\n\nThe model's greedy action is the recorded one at: " + ", ".join(agree) + " of the steps"
             self.gui_legend.content = f"{legend}\n\n{note}" if note else legend
             self._frame_camera()
             if self.shown:
@@ -339,11 +343,14 @@ class Session:
             a = ep.action[ts]
             act = "—" if np.isnan(a) else ACTION_NAMES[int(a)]
             fmt = lambda v: "—" if np.isnan(v) else f"{v:.3g}"  # noqa: E731
-            rows.append(f"| {s.key.upper()} | {ts}/{ep.length} | {act} | {fmt(ep.reward[ts])} | {fmt(ep.torque[ts])} "
-                        f"| {fmt(ep.td_error[ts])} |")
+            g = np.nan if ep.greedy is None else ep.greedy[ts]
+            model = "—" if np.isnan(g) else ACTION_NAMES[int(g)] + ("" if np.isnan(a) or int(g) == int(a) else " ≠")
+            rows.append(f"| {s.key.upper()} | {ts}/{ep.length} | {act} | {model} | {fmt(ep.reward[ts])} "
+                        f"| {fmt(ep.torque[ts])} | {fmt(ep.td_error[ts])} |")
         if not rows:
             return "No episode chosen."
-        return "| | step | action | reward | torque | TD |\n|---|---|---|---|---|---|\n" + "\n".join(rows)
+        return ("| | step | action | model's greedy | reward | torque | TD |\n|---|---|---|---|---|---|---|\n"
+                + "\n".join(rows))
 
     def set_playing(self, playing: bool) -> None:
         with self.lock:

@@ -53,6 +53,8 @@ class EpisodeData:
     torque: np.ndarray  # (T+1,) float
     td_error: np.ndarray  # (T+1,) float, NaN where the model has none
     wire: tuple[np.ndarray, ...]  # T+1 arrays (K_t, 2) int pixel (x, y) of the guidewire mask
+    greedy: np.ndarray | None = None  # (T+1,) float: the model's greedy action, NaN where none is stored
+    agreement: float | None = None  # share of the steps where it is the recorded action (None: not stored)
 
     @property
     def length(self) -> int:
@@ -242,11 +244,27 @@ def no_td_errors_note(db: Session, episode_id: int) -> str:
             "finished, press Refresh lists and choose its model under TD model.")
 
 
+def model_greedy(db: Session, episode_id: int, model_id: int | None, n: int) -> tuple[np.ndarray | None, float | None]:
+    """The model's stored greedy action at each of the ``n`` observations (NaN where none: the last one) and
+    its agreement with the recorded actions — what the worker stored with the TD errors; (None, None) without."""
+    summary = None if model_id is None else db.get(models.EpisodePolicySummary, (model_id, episode_id))
+    if summary is None:
+        return None, None
+    PA = models.PolicyAction
+    out = np.full(n, np.nan)
+    for t, g in db.execute(select(PA.t, PA.greedy).where(PA.model_id == model_id, PA.episode_id == episode_id)):
+        if 0 <= t < n:
+            out[t] = g
+    return out, float(summary.agreement)
+
+
 def load_episode(db: Session, blobs: BlobStore, episode_id: int, model_id: int | None) -> EpisodeData:
-    """An episode's per-step rows (with ``model_id``'s TD errors) and its wire masks (from its arrays)."""
+    """An episode's per-step rows (with ``model_id``'s TD errors and greedy actions) and its wire masks
+    (from its arrays)."""
     row = episodes.get(db, episode_id)
     steps = episodes.steps(db, episode_id, model_id)
     arrays = episodes.load_arrays(blobs, row)
+    greedy, agreement = model_greedy(db, episode_id, model_id, len(steps))
 
     def col(get) -> np.ndarray:
         return np.array([np.nan if (v := get(s, td)) is None else float(v) for s, td in steps], dtype=np.float64)
@@ -257,7 +275,8 @@ def load_episode(db: Session, blobs: BlobStore, episode_id: int, model_id: int |
         phantom_id=row.phantom_id, shape=(row.height, row.width),
         tip=np.array([[s.tip_x, s.tip_y] for s, _ in steps], dtype=np.float64).reshape(-1, 2),
         action=col(lambda s, td: s.action), reward=col(lambda s, td: s.reward),
-        torque=col(lambda s, td: s.torque), td_error=col(lambda s, td: td), wire=wire)
+        torque=col(lambda s, td: s.torque), td_error=col(lambda s, td: td), wire=wire, greedy=greedy,
+        agreement=agreement)
 
 
 def load_phantom(db: Session, blobs: BlobStore, phantom_id: str) -> PhantomData:

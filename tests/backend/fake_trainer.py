@@ -80,8 +80,8 @@ def evaluate(args: argparse.Namespace) -> int:
 
 
 def td(args: argparse.Namespace) -> int:
-    """|δ_t| = 0.1·(t+1); π puts 0.91 on the model's ``fake.action`` (``--set action=N`` when trained; else
-    the model folder's own, 0 for a model without one) and 0.01 on each other action: greedy = that action."""
+    """|δ_t| = 0.1·(t+1); π puts 0.91 on the model's ``fake.action`` (its ``config.json``'s, as the fake
+    policy serves it; 0 for a model without one) and 0.01 on each other action: greedy = that action."""
     cfg = Path(args.model) / "config.json"
     action = int(json.loads(cfg.read_text()).get("fake", {}).get("action", 0)) if cfg.is_file() else 0
     pi = [0.91 if a == action else 0.01 for a in range(10)]

@@ -9,12 +9,13 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from backend import models
 from backend.runtime import Runtime
 from backend.services import registry
-from tests.backend.fakes import add_model, make_episode, upload
+from tests.backend.fakes import add_model, make_episode, spec_steps, upload
 from tests.backend.test_policy import add_model as add_served_model
 from tests.backend.test_policy import masks, packed
 
@@ -102,14 +103,15 @@ def wait_job(client, job_id: int, timeout: float = 30.0) -> dict:
     return job
 
 
-def test_the_worker_stores_pi_with_the_td_errors(client, runtime: Runtime) -> None:
+def test_the_worker_stores_pi_with_the_td_errors(client, runtime: Runtime, monkeypatch) -> None:
     """A job through the queue with the fake trainer, whose ``td`` gives greedy = the model's ``action``
     (here 0) at every step: e1 (0, 0, 5) agrees at 2 of 3 steps, e2 (0, 1, 0, 0) at 3 of 4."""
     e1, e2 = upload(client, [make_episode([0, 0, 5], seed=1, name="e1"),
                              make_episode([0, 1, 0, 0], seed=2, name="e2")])["episode_ids"]
+    monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.01")
     ds = client.post("/api/v1/datasets", json={"name": f"ds-{uuid.uuid4().hex[:6]}"}).json()["id"]
     r = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": ds, "preset": "smoke",
-                                          "overrides": {"steps": 2, "sleep": 0.01}, "seed": 1})
+                                          "overrides": spec_steps(2), "seed": 1})
     assert r.status_code == 202, r.text
     runtime.queue.start_consumer()
     job = wait_job(client, r.json()["id"])
@@ -204,3 +206,17 @@ def test_what_the_worker_stores_from_each_kind_of_td_output(client, runtime: Run
     assert td(old) == pytest.approx([0.3, 0.4, None]) and td(oldest) == pytest.approx([0.5, 0.6, None])
     assert [m["id"] for m in client.get(f"/api/v1/episodes/{eid}/policy-models").json()] == [bc]
     assert client.get(f"/api/v1/episodes/{eid}/policy", params={"model_id": bc}).json()["model"]["agreement"] == 0.5
+
+
+def test_the_viewer_reads_the_stored_greedy_actions(client, runtime: Runtime) -> None:
+    from backend.viewer import data
+
+    [eid] = upload(client, [make_episode([1, 1, 2, 4], seed=1, name="e1")])["episode_ids"]
+    m, bare = add_model(runtime), add_model(runtime, "bc")
+    with runtime.sessions() as db:
+        registry.store_policy_actions(db, m, _file(eid, [1, 1, 2, 3]))
+        got = data.load_episode(db, runtime.blobs, eid, m)
+        without = data.load_episode(db, runtime.blobs, eid, bare)
+    np.testing.assert_array_equal(got.greedy[:4], [1, 1, 2, 3])
+    assert np.isnan(got.greedy[4]) and got.agreement == 0.75  # the final observation has no action
+    assert without.greedy is None and without.agreement is None
