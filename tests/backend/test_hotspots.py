@@ -55,7 +55,8 @@ def _episode(tips: list[tuple[float, float]], name: str) -> Episode:
     return ep
 
 
-def _node(ph: Phantom, region: hotspots.Region, k: int = 1) -> tuple[float, float]:
+def _node(region: hotspots.Region, k: int) -> tuple[float, float]:
+    """The k-th centreline node of the region (its points start with the node before it)."""
     return region.points[min(k, len(region.points) - 1)]
 
 
@@ -65,8 +66,8 @@ def test_ranking_of_two_regions_with_known_td_errors(client, runtime: Runtime) -
     regs, _ = hotspots.regions(ph)
     trunk = next(g for g in regs if g.branch == 0 and g.depth_start == 0.0)  # the first 10 px from the outset
     side = next(g for g in regs if not g.on_path and g.depth_start > 30)  # somewhere on a side branch
-    a = _episode([_node(ph, trunk, 1), _node(ph, trunk, 3), _node(ph, side, 2)], "a")
-    b = _episode([_node(ph, side, 1), _node(ph, side, 2), _node(ph, trunk, 2), _node(ph, trunk, 4)], "b")
+    a = _episode([_node(trunk, 1), _node(trunk, 3), _node(side, 2)], "a")
+    b = _episode([_node(side, 1), _node(side, 2), _node(trunk, 2), _node(trunk, 4)], "b")
     ea, eb = upload(client, [a, b])["episode_ids"]
     model = add_model(runtime)
     with runtime.sessions() as db:  # |δ| on the trunk: 1, 3 (a) and 0.5 (b); on the side branch: 0.5, 0.25 (b)
@@ -90,7 +91,7 @@ def test_ranking_of_two_regions_with_known_td_errors(client, runtime: Runtime) -
     # states: largest |δ| first, one per episode unless told; ties by episode, then t
     s = h["states"]
     assert [(x["episode_id"], x["t"], x["td_error"]) for x in s] == [(ea, 1, -3.0), (eb, 0, 0.5)]
-    assert (s[0]["tip_x"], s[0]["tip_y"]) == pytest.approx(_node(ph, trunk, 3)) and s[0]["region_id"] == trunk.id
+    assert (s[0]["tip_x"], s[0]["tip_y"]) == pytest.approx(_node(trunk, 3)) and s[0]["region_id"] == trunk.id
     assert s[1]["region_id"] == side.id
     assert not s[0]["replayable"] and s[0]["seed"] is None and "no simulator seed" in s[0]["why_not"]
     three = client.get(HOT, params={"model_id": model, "per_episode": 3}).json()["states"]
