@@ -220,3 +220,37 @@ def test_the_viewer_reads_the_stored_greedy_actions(client, runtime: Runtime) ->
     np.testing.assert_array_equal(got.greedy[:4], [1, 1, 2, 3])
     assert np.isnan(got.greedy[4]) and got.agreement == 0.75  # the final observation has no action
     assert without.greedy is None and without.agreement is None
+
+
+def test_real_td_output_is_stored_as_the_policy_serves_it(client, runtime: Runtime, tmp_path: Path) -> None:
+    """The library's ``casog td --json`` report of a real (smoke) model on the service's exported dataset fits
+    the registry's checks, and what is stored is what ``casog.train.policy.Policy`` would have answered."""
+    from backend.services import datasets, phantoms
+    from backend.worker import _store_td_output
+    from casog.demos.generate import volunteer_episodes
+    from casog.demos.volunteers import VOLUNTEERS
+    from casog.train import load_policy, make_config, train
+    from casog.train.td import episode_report
+
+    eps = volunteer_episodes(seed=0, volunteers=VOLUNTEERS[:1], deliveries=2)
+    ids = upload(client, eps)["episode_ids"]
+    ds = client.post("/api/v1/datasets", json={"name": "real", "episode_ids": ids}).json()["id"]
+    with runtime.sessions() as db:
+        folder = datasets.export_folder(db, runtime.blobs, ds, tmp_path / "data")
+    train(make_config("casog", "smoke", rl_steps=4), folder, tmp_path / "model", progress=False)
+    m = add_model(runtime)
+    assert _store_td_output(runtime, m, episode_report(tmp_path / "model", folder, device="cpu")) == []
+
+    policy = load_policy(tmp_path / "model")
+    for eid, ep in zip(ids, eps, strict=True):
+        got = client.get(f"/api/v1/episodes/{eid}/policy", params={"model_id": m}).json()
+        with runtime.sessions() as db:
+            vessel = phantoms.vessel_mask(runtime.blobs, phantoms.get_row(db, ep.meta["phantom_id"]))
+        obs = np.stack([np.broadcast_to(vessel, ep.wire.shape), ep.wire], 1).astype(np.uint8)  # (T+1, 2, H, W)
+        actions, probs = policy.act_batch(obs[:-1], np.concatenate([obs[:1], obs[:-2]]),
+                                          np.concatenate([[-1], ep.actions[:-1]]))
+        assert [s["greedy"] for s in got["steps"]] == actions.tolist()
+        np.testing.assert_allclose([s["probs"] for s in got["steps"]], probs, atol=1e-5)
+        agree = float(np.mean(actions == ep.actions))
+        assert got["model"]["agreement"] == pytest.approx(agree)
+        assert got["disagree_steps"] == np.flatnonzero(actions != ep.actions).tolist()
