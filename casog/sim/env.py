@@ -119,9 +119,7 @@ class GuidewireDeliveryEnv(gym.Env):
             if not 0 <= a < N_ACTIONS:
                 raise ValueError(f"start_actions[{k}] = {a} is not an action (0 to {N_ACTIONS - 1})")
             self.state, ev = transition(self.phantom, self.params, self.state, a, self.np_random)
-            ended = ("success" if ev.success else "torque" if ev.over_torque
-                     else "exit" if ev.exited and self.params.exit_terminates
-                     else "truncated" if self.state.steps >= self.params.max_steps else "")
+            ended = self._ending(ev)
             if ended:
                 raise ValueError(f"start_actions[{k}] ends the delivery ({ended}): a start state must be one "
                                  "that a delivery goes on from")
@@ -160,17 +158,23 @@ class GuidewireDeliveryEnv(gym.Env):
         self._tip_px = tip_pixels(self.phantom, self.params, self.state)
         terms = reward(self.params, ev)
         r = float(sum(terms.values()))
-        terminated = ev.success or ev.over_torque or (ev.exited and self.params.exit_terminates)
-        truncated = not terminated and self.state.steps >= self.params.max_steps
-        if ev.success:
-            self._outcome = "success"
-        elif ev.over_torque:
-            self._outcome = "torque"
-        elif ev.exited and self.params.exit_terminates:
-            self._outcome = "exit"
-        elif truncated:
-            self._outcome = "truncated"
+        ended = self._ending(ev)
+        truncated = ended == "truncated"
+        terminated = bool(ended) and not truncated
+        if ended:
+            self._outcome = ended
         return self._obs(), r, terminated, truncated, self._info(ev, terms)
+
+    def _ending(self, ev: Events) -> str:
+        """How the delivery ends after the action that gave ``ev``: ``success``, ``torque`` or ``exit``
+        (terminated), ``truncated`` (the step limit), or ``""`` (it goes on)."""
+        if ev.success:
+            return "success"
+        if ev.over_torque:
+            return "torque"
+        if ev.exited and self.params.exit_terminates:
+            return "exit"
+        return "truncated" if self.state.steps >= self.params.max_steps else ""
 
     def render(self):
         if self.render_mode == "rgb_array":
