@@ -43,6 +43,24 @@ def test_reproduce_jobs_runs_in_worker_processes_and_gives_the_same_results(tmp_
     assert names == ["bc-s0.json", "bc-s1.json", "cql-s0.json", "cql-s1.json"]
     for name in names:
         a, b = (json.loads((tmp_path / d / "results" / name).read_text()) for d in ("seq", "par"))
-        a.pop("hours"), b.pop("hours")
-        assert a == b
+        a.pop("training_hours"), b.pop("training_hours")  # an EvalReport each, with its run's hours
+        assert a == b and [len(r["deliveries"]) for r in a["per_seed"]] == [2]
     assert [r.success for r in seq] == [r.success for r in par]
+
+
+def test_results_are_eval_reports_and_older_result_files_still_read(tmp_path):
+    """results/*.json are EvalReports (the one evaluation schema); files from before (a SeedResult's
+    fields + "hours") are read too, so a reproduction resumed across the change keeps its runs."""
+    import json
+    from dataclasses import asdict
+
+    from casog.evaluate import Delivery, EvalReport, summarise_seed
+    from casog.reproduce import _load_result, _save_result
+
+    result = summarise_seed(3, [Delivery(3, True, "success", 40, 2, 120.0), Delivery(3, False, "torque", 9, 0, -90.0)])
+    _save_result(tmp_path / "new.json", result, 0.25)
+    report = EvalReport.from_dict(json.loads((tmp_path / "new.json").read_text()))
+    assert report.per_seed == [result] and report.training_hours == 0.25 and report.torque_stop_rate == 0.5
+    assert _load_result(tmp_path / "new.json") == (result, 0.25)
+    (tmp_path / "old.json").write_text(json.dumps(asdict(result) | {"hours": 0.25}))
+    assert _load_result(tmp_path / "old.json") == (result, 0.25)
