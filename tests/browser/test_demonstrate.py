@@ -55,7 +55,7 @@ def test_demonstrate_here_starts_teleoperation_at_a_ranked_state(signed_in_page,
     shot(page, "demonstrate")
 
     link = first.get_by_role("link", name="Demonstrate here")
-    assert "start_episode=%d" % a in link.get_attribute("href") and "start_t=5" in link.get_attribute("href")
+    assert f"start_episode={a}" in link.get_attribute("href") and "start_t=5" in link.get_attribute("href")
     link.click()
     page.locator("body[data-ready='true']").wait_for()
     expect(page.locator("#start-box")).to_be_visible()
