@@ -187,7 +187,7 @@ function renderServedSummary() {
   if (!served) { box.classList.add("hidden"); return; }
   const models = [...new Set(served.steps.map((x) => x.model_id).filter((x) => x !== null))];
   clear(box, "Autonomous delivery (policy session ", el("code", {}, served.policy_session), `), served by model ${models.map((x) => `#${x}`).join(", ") || "?"}; `,
-    served.safety_steps.length ? [el("i", { "aria-hidden": "true", style: { color: SAFETY, fontStyle: "normal" } }, "▼ "),
+    served.safety_steps.length ? [el("i", { "aria-hidden": "true", style: { color: SAFETY, fontStyle: "normal" } }, "▲ "),
       "safety events at t = ", ...stepButtons(served.safety_steps)] : "no safety events", ".");
   box.dataset.safety = served.safety_steps.join(",");
   box.classList.remove("hidden");
