@@ -24,7 +24,9 @@ COMMAND_MODULES = (
     "casog.commands.dataset",
     "casog.commands.evaluate",
     "casog.commands.interchange",
+    "casog.commands.reproduce",
     "casog.commands.train",
+    "casog.commands.td",
 )
 
 
