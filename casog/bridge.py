@@ -231,8 +231,9 @@ def post_step(client: httpx.Client, session_id: str, reading: Reading) -> dict:
 
 
 @dataclass
-class Delivery:
-    """One finished delivery, as the bridge saw it."""
+class BridgeDelivery:
+    """One finished delivery on the robot, as the bridge saw it (the simulator's counterpart in an
+    evaluation is :class:`casog.evaluate.SimDelivery`)."""
 
     session_id: str
     outcome: str
@@ -251,7 +252,7 @@ class Delivery:
 
 
 def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | None = "default",
-                 max_steps: int = 200, robot: str | None = None, notes: str | None = None) -> Delivery:
+                 max_steps: int = 200, robot: str | None = None, notes: str | None = None) -> BridgeDelivery:
     """One delivery through the policy endpoint; the robot is always stopped when this returns or raises.
 
     Raises :class:`BridgeError` (after stopping the robot and closing the session as ``aborted``)
@@ -289,7 +290,7 @@ def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | No
         raise
     _stop(driver)
     closed = _call(client, "POST", f"/policy/sessions/{sid}/close", "close the delivery", json={"outcome": outcome})
-    return Delivery(sid, outcome, steps, int(safety), closed.get("episode_id"), sorted(model_ids))
+    return BridgeDelivery(sid, outcome, steps, int(safety), closed.get("episode_id"), sorted(model_ids))
 
 
 def _robot_outcome(ended: str | None) -> str | None:
@@ -315,7 +316,7 @@ def _close_quietly(client: httpx.Client, sid: str) -> str | None:
 
 @dataclass
 class Summary:
-    deliveries: list[Delivery]
+    deliveries: list[BridgeDelivery]
 
     @property
     def successes(self) -> int:
@@ -341,9 +342,9 @@ class Summary:
                 f"episodes for review: {episodes}")
 
 
-def run_deliveries(client: httpx.Client, driver: RobotDriver, n: int, phantom_id: str | None = "default",
+def drive_deliveries(client: httpx.Client, driver: RobotDriver, n: int, phantom_id: str | None = "default",
                    max_steps: int = 200, robot: str | None = None, progress: bool = True,
-                   done: list[Delivery] | None = None) -> Summary:
+                   done: list[BridgeDelivery] | None = None) -> Summary:
     """``n`` deliveries one after another, with a progress bar; stops at the first error (raised).
 
     Finished deliveries are appended to ``done`` as they end, so a caller still has them after an error.

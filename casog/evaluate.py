@@ -31,7 +31,10 @@ BatchPolicy = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.nd
 
 
 @dataclass(frozen=True)
-class Delivery:
+class SimDelivery:
+    """One delivery in the simulator under the evaluated policy (:func:`simulate_deliveries`); the robot's
+    counterpart, as the bridge sees it, is :class:`casog.bridge.BridgeDelivery`."""
+
     seed: int
     success: bool
     outcome: str
@@ -48,11 +51,11 @@ class SeedResult:
     backward_std: float
     reward_mean: float
     reward_std: float
-    deliveries: list[Delivery] = field(default_factory=list, repr=False)
+    deliveries: list[SimDelivery] = field(default_factory=list, repr=False)
 
 
-def run_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | None = None,
-                   params: SimParams | None = None) -> list[Delivery]:
+def simulate_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | None = None,
+                   params: SimParams | None = None) -> list[SimDelivery]:
     """``n`` deliveries from the env's random initial states (seeded ``seed``), the policy batched."""
     phantom = phantom or Phantom.default()
     envs = [GuidewireDeliveryEnv(phantom, params) for _ in range(n)]
@@ -79,11 +82,11 @@ def run_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | None 
             if term or trunc:
                 active[i] = False
                 outcome[i] = info["outcome"]
-    return [Delivery(seed, outcome[i] == "success", outcome[i], int(steps[i]), int(backward[i]), float(rewards[i]))
+    return [SimDelivery(seed, outcome[i] == "success", outcome[i], int(steps[i]), int(backward[i]), float(rewards[i]))
             for i in range(n)]
 
 
-def summarise_seed(seed: int, deliveries: list[Delivery]) -> SeedResult:
+def summarise_seed(seed: int, deliveries: list[SimDelivery]) -> SeedResult:
     ok = [d.backward_steps for d in deliveries if d.success]
     rew = [d.reward for d in deliveries]
     return SeedResult(seed, float(np.mean([d.success for d in deliveries])),
@@ -93,7 +96,7 @@ def summarise_seed(seed: int, deliveries: list[Delivery]) -> SeedResult:
 
 def evaluate(act: BatchPolicy, n: int = 50, seeds: Sequence[int] = (0, 1, 2), phantom: Phantom | None = None,
              params: SimParams | None = None) -> list[SeedResult]:
-    return [summarise_seed(s, run_deliveries(act, n, s, phantom, params)) for s in seeds]
+    return [summarise_seed(s, simulate_deliveries(act, n, s, phantom, params)) for s in seeds]
 
 
 def evaluate_model(model_dir: str, n: int = 50, seeds: Sequence[int] = (0, 1, 2), device: str = "cpu",
@@ -239,7 +242,7 @@ class EvalReport:
     def from_dict(cls, d: dict) -> EvalReport:
         d = dict(d)
         d["per_seed"] = [SeedResult(**{**r, **{k: _nan(r[k]) for k in _SEED_FIGURES},
-                                       "deliveries": [Delivery(**x) for x in r.get("deliveries", [])]})
+                                       "deliveries": [SimDelivery(**x) for x in r.get("deliveries", [])]})
                          for r in d.get("per_seed", [])]
         return cls(**d)
 

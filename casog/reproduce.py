@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from casog.evaluate import (
-    Delivery,
     EvalReport,
     SeedResult,
+    SimDelivery,
     TableRow,
     evaluate_model,
     format_results,
@@ -81,7 +81,7 @@ def _load_result(path: Path) -> tuple[SeedResult, float]:
     d = json.loads(path.read_text())
     if "per_seed" not in d:  # written before results were EvalReports: the SeedResult's fields + "hours"
         hours = d.pop("hours")
-        d["deliveries"] = [Delivery(**x) for x in d["deliveries"]]
+        d["deliveries"] = [SimDelivery(**x) for x in d["deliveries"]]
         return SeedResult(**d), hours
     report = EvalReport.from_dict(d)
     [result] = report.per_seed

@@ -16,8 +16,8 @@ from casog.bridge import (
     Reading,
     RobotDriver,
     SimulatedRobot,
+    drive_deliveries,
     load_driver,
-    run_deliveries,
     run_delivery,
 )
 
@@ -162,7 +162,7 @@ def test_safety_flag_stops_the_delivery(client, runtime: Runtime, tmp_path: Path
 def test_max_steps_truncates_and_summary(client, runtime: Runtime, tmp_path: Path) -> None:
     deploy(client, runtime, tmp_path, BACKWARD)  # backing out never ends a delivery
     robot = SimulatedRobot(seed=1)
-    summary = run_deliveries(client, robot, n=2, max_steps=4, progress=False)
+    summary = drive_deliveries(client, robot, n=2, max_steps=4, progress=False)
     assert [(d.outcome, d.steps, d.safety_stops) for d in summary.deliveries] == [("truncated", 4, 0)] * 2
     assert robot.stops == 2 and summary.steps == 8 and summary.successes == 0
     assert "2 deliveries: 0 successful (truncated 2); 8 steps" in summary.text()

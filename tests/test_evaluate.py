@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from casog.data.episode import Episode
-from casog.evaluate import evaluate, format_results, human_row, results_csv, run_deliveries, table_row
+from casog.evaluate import evaluate, format_results, human_row, results_csv, simulate_deliveries, table_row
 from casog.sim.actions import action_index
 
 
@@ -17,7 +17,7 @@ def always(a):
 
 
 def test_always_forward_fails_at_the_triple_bifurcation():
-    deliveries = run_deliveries(always(action_index(1, 0)), n=6, seed=0)
+    deliveries = simulate_deliveries(always(action_index(1, 0)), n=6, seed=0)
     assert len(deliveries) == 6
     assert all(d.backward_steps == 0 for d in deliveries)
     assert all(d.outcome in {"success", "torque", "exit", "truncated"} for d in deliveries)
@@ -40,7 +40,7 @@ def test_first_step_gets_no_previous_observation():
         calls.append((prev_obs is None, prev_action is None))
         return np.full(len(obs), action_index(-1, 0))
 
-    run_deliveries(policy, n=2, seed=0)
+    simulate_deliveries(policy, n=2, seed=0)
     assert calls[0] == (True, True) and all(c == (False, False) for c in calls[1:])
 
 

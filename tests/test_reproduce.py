@@ -54,10 +54,10 @@ def test_results_are_eval_reports_and_older_result_files_still_read(tmp_path):
     import json
     from dataclasses import asdict
 
-    from casog.evaluate import Delivery, EvalReport, summarise_seed
+    from casog.evaluate import EvalReport, SimDelivery, summarise_seed
     from casog.reproduce import _load_result, _save_result
 
-    result = summarise_seed(3, [Delivery(3, True, "success", 40, 2, 120.0), Delivery(3, False, "torque", 9, 0, -90.0)])
+    result = summarise_seed(3, [SimDelivery(3, True, "success", 40, 2, 120.0), SimDelivery(3, False, "torque", 9, 0, -90.0)])
     _save_result(tmp_path / "new.json", result, 0.25)
     report = EvalReport.from_dict(json.loads((tmp_path / "new.json").read_text()))
     assert report.per_seed == [result] and report.training_hours == 0.25 and report.torque_stop_rate == 0.5

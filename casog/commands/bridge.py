@@ -32,13 +32,13 @@ def bridge(
     Ctrl-C stops the robot and closes the running delivery as `aborted`.
     """
     from casog.bridge import (
+        BridgeDelivery,
         BridgeError,
-        Delivery,
         SimulatedRobot,
         Summary,
         connect,
+        drive_deliveries,
         load_driver,
-        run_deliveries,
     )
 
     try:
@@ -52,10 +52,10 @@ def bridge(
     except (ValueError, TypeError, ImportError, OSError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
-    done: list[Delivery] = []
+    done: list[BridgeDelivery] = []
     try:
         with connect(url, token, timeout) as client:
-            run_deliveries(client, robot_driver, n, phantom_id, max_steps, robot, progress=not quiet, done=done)
+            drive_deliveries(client, robot_driver, n, phantom_id, max_steps, robot, progress=not quiet, done=done)
     except BridgeError as e:
         typer.echo(f"error: {e}", err=True)
         _partial(done)
