@@ -38,6 +38,7 @@ from backend.runtime import Runtime
 from backend.security import HostOriginGuard, SecurityHeaders, mount_docs
 from backend.settings import Settings, get_settings
 from backend.viewer import proxy as viewer_proxy
+from backend.viewer import tickets as viewer_tickets
 
 log = logging.getLogger("casog.app")
 
@@ -179,7 +180,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
     app.include_router(api)
     app.include_router(health.router)
     app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)
-    viewer_proxy.keep_tickets_out_of_access_logs()
+    viewer_tickets.keep_tickets_out_of_access_logs()
     mount_docs(app)  # Swagger UI from local files: the CDN is unreachable offline
     mount_pages(app, settings)
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)

@@ -31,17 +31,17 @@ class ViewerStartError(RuntimeError):
 def start(settings: Settings, timeout_s: float = 120.0, env: dict[str, str] | None = None) -> subprocess.Popen:
     """``casog viewer`` as a child process with this process's settings (``env``, default this
     process's environment, from which ``settings`` were built), returned once it answers on
-    ``CASOG_VIEWER_HOST:PORT`` *as this deployment's viewer* (``proxy.probe``).
+    ``CASOG_VIEWER_HOST:PORT`` *as this deployment's viewer* (``identity.probe``).
 
     A viewer that cannot bind its port exits; that is an error here (:class:`ViewerStartError`) rather
     than a service that goes on advertising a port another instance's viewer holds. (Moving to a free
     port instead would silently break API processes that proxy to the configured one.)"""
-    from backend.viewer import proxy
+    from backend.viewer import identity
 
     host, port = settings.viewer_host, settings.viewer_port
     proc = subprocess.Popen([sys.executable, "-m", "casog.cli", "viewer", "--host", host, "--port", str(port)],
                             env=os.environ.copy() if env is None else env, preexec_fn=_die_with_parent)
-    key, upstream = proxy.instance_key(settings), settings.resolved_viewer_upstream
+    key, upstream = identity.instance_key(settings), settings.resolved_viewer_upstream
     deadline = time.monotonic() + timeout_s
     seen = "down"
     while True:
@@ -52,7 +52,7 @@ def start(settings: Settings, timeout_s: float = 120.0, env: dict[str, str] | No
                 f"the replay viewer could not start on {host}:{port} (it exited with code {rc}; its message is "
                 f"above): the port is taken{held} or unusable. Set CASOG_VIEWER_PORT to a free port, or run "
                 "with --no-viewer and point CASOG_VIEWER_UPSTREAM at this deployment's viewer")
-        seen = proxy.probe(upstream, key, timeout_s=10.0)  # a busy machine answers slowly
+        seen = identity.probe(upstream, key, timeout_s=10.0)  # a busy machine answers slowly
         if seen == "ours":
             return proc
         if time.monotonic() > deadline:

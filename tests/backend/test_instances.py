@@ -205,13 +205,13 @@ def test_the_proxy_shows_its_own_viewer_and_refuses_another_deployments(runtime:
                                                                        db_url: str, tmp_path: Path) -> None:
     from starlette.testclient import WebSocketDenialResponse
 
-    from backend.viewer import proxy
+    from backend.viewer import identity
 
     upstream = f"http://127.0.0.1:{viewer.port}"
-    assert proxy.probe(upstream, proxy.instance_key(runtime.settings)) == "ours"
+    assert identity.probe(upstream, identity.instance_key(runtime.settings)) == "ours"
     # the same deployment (its settings: database, data folder): the viewer's page comes through
     ours = service_settings(db_url, tmp_path, viewer_upstream=upstream)
-    assert proxy.instance_key(ours) == proxy.instance_key(runtime.settings)
+    assert identity.instance_key(ours) == identity.instance_key(runtime.settings)
     with proxy_client(ours) as c:
         page = open_viewer(c)
         assert page.status_code == 200 and "<title>Viser</title>" in page.text
@@ -220,7 +220,7 @@ def test_the_proxy_shows_its_own_viewer_and_refuses_another_deployments(runtime:
     other_db = f"sqlite:///{tmp_path / 'other' / 'casog.db'}"
     (tmp_path / "other").mkdir()
     theirs = service_settings(other_db, tmp_path / "other", viewer_upstream=upstream)
-    assert proxy.probe(upstream, proxy.instance_key(theirs)) == "foreign"
+    assert identity.probe(upstream, identity.instance_key(theirs)) == "foreign"
     with proxy_client(theirs) as c:
         page = open_viewer(c)
         assert page.status_code == 502 and page.json()["error"]["code"] == "viewer_mismatch", page.text
@@ -295,7 +295,7 @@ def test_casog_serves_viewer_must_bind_its_port_and_prove_itself(runtime: Runtim
                                                                  tmp_path: Path) -> None:
     """The second instance's viewer cannot bind the port the first one's holds: an error, not a proxy to
     the first one's; with a free port it starts and proves itself with the key the service derives."""
-    from backend.viewer import process, proxy
+    from backend.viewer import identity, process
     from tests.backend.test_cli import free_port
 
     (tmp_path / "second").mkdir()
@@ -309,7 +309,7 @@ def test_casog_serves_viewer_must_bind_its_port_and_prove_itself(runtime: Runtim
     proc = process.start(free, env=child_env(free))
     try:
         assert proc.poll() is None
-        assert proxy.probe(free.resolved_viewer_upstream, proxy.instance_key(free)) == "ours"
-        assert proxy.probe(free.resolved_viewer_upstream, proxy.instance_key(runtime.settings)) == "foreign"
+        assert identity.probe(free.resolved_viewer_upstream, identity.instance_key(free)) == "ours"
+        assert identity.probe(free.resolved_viewer_upstream, identity.instance_key(runtime.settings)) == "foreign"
     finally:
         process.stop(proc)

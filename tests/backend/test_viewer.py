@@ -9,13 +9,14 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import parse_qsl
 
 import numpy as np
 import pytest
 
 from backend.runtime import Runtime
 from backend.services import registry
-from backend.viewer import data, proxy
+from backend.viewer import data, paths, proxy, tickets
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import add_model, make_episode, upload
 
@@ -73,24 +74,31 @@ def test_chart_values_hold_instead_of_nan() -> None:
 
 
 def test_preselection_path_round_trip() -> None:
-    assert proxy.preselect_path({"episode": 3, "model": 1, "compare": None}) == "episode/3/model/1/"
-    assert proxy.parse_preselect_path("episode/3/model/1/") == {"episode": 3, "model": 1}
-    assert proxy.parse_preselect_path("") == {}
+    assert paths.preselect_path({"episode": 3, "model": 1, "compare": None}) == "episode/3/model/1/"
+    assert paths.parse_preselect_path("episode/3/model/1/") == {"episode": 3, "model": 1}
+    assert paths.parse_preselect_path("") == {}
     for bad in ("episode/x", "episode", "style.css", "episode/1/episode/2", "other/1"):
-        assert proxy.parse_preselect_path(bad) is None, bad
+        assert paths.parse_preselect_path(bad) is None, bad
+    # the websocket's query, as the proxy writes it upstream and the viewer reads it back
+    assert paths.upstream_query({}) == ""
+    query = paths.upstream_query({"episode": 3, "compare": 4})
+    assert query == "?episode=3&compare=4"
+    assert paths.query_preselect(dict(parse_qsl(query[1:]))) == {"episode": 3, "compare": 4}
+    assert paths.query_preselect({"episode": "3", "model": "x", "other": "1"}) == {"episode": 3}
+    assert paths.link("T", 3, None, 4) == "/viewer/?ticket=T&episode=3&compare=4"
 
 
 def test_signed_values() -> None:
     key, other = b"k" * 32, b"o" * 32
-    t = proxy.sign(key, proxy.TICKET, 7, ttl_s=60, now=1000.0)
-    assert proxy.verify(key, t, proxy.TICKET, now=1059.0) == proxy.Grant(7, 1060)
-    assert proxy.verify(key, t, proxy.TICKET, now=1060.0) is None  # expired
-    assert proxy.verify(key, t, proxy.SESSION, now=1000.0) is None  # a ticket is not a cookie
-    assert proxy.verify(other, t, proxy.TICKET, now=1000.0) is None  # another key
+    t = tickets.sign(key, tickets.TICKET, 7, ttl_s=60, now=1000.0)
+    assert tickets.verify(key, t, tickets.TICKET, now=1059.0) == tickets.Grant(7, 1060)
+    assert tickets.verify(key, t, tickets.TICKET, now=1060.0) is None  # expired
+    assert tickets.verify(key, t, tickets.SESSION, now=1000.0) is None  # a ticket is not a cookie
+    assert tickets.verify(other, t, tickets.TICKET, now=1000.0) is None  # another key
     kind, exp, tok, nonce, mac = t.split(".")
-    assert proxy.verify(key, ".".join([kind, exp, "1", nonce, mac]), proxy.TICKET, now=1000.0) is None  # forged
-    assert proxy.verify(key, "garbage", proxy.TICKET) is None
-    assert proxy.verify(key, proxy.sign(key, proxy.SESSION, None, 60, now=0), proxy.SESSION, now=1).token_id is None
+    assert tickets.verify(key, ".".join([kind, exp, "1", nonce, mac]), tickets.TICKET, now=1000.0) is None  # forged
+    assert tickets.verify(key, "garbage", tickets.TICKET) is None
+    assert tickets.verify(key, tickets.sign(key, tickets.SESSION, None, 60, now=0), tickets.SESSION, now=1).token_id is None
 
 
 # ---- on stored episodes (SQLite and PostgreSQL) -------------------------------------------------------
@@ -196,15 +204,15 @@ def test_viewer_needs_a_ticket_or_cookie(auth_client) -> None:
     assert c.get("/api/v1/viewer/link", params={"episode_id": 999999}, headers=bearer(reader)).status_code == 404
 
     # no ticket, a forged one, an expired one, a cookie value used as a ticket: 401, no cookie
-    key = proxy.secret_key(rt.settings)
-    forged = proxy.sign(b"not the key" * 3, proxy.TICKET, reader_id, 60)
-    expired = proxy.sign(key, proxy.TICKET, reader_id, ttl_s=-1)
-    wrong_kind = proxy.sign(key, proxy.SESSION, reader_id, 60)
+    key = tickets.secret_key(rt.settings)
+    forged = tickets.sign(b"not the key" * 3, tickets.TICKET, reader_id, 60)
+    expired = tickets.sign(key, tickets.TICKET, reader_id, ttl_s=-1)
+    wrong_kind = tickets.sign(key, tickets.SESSION, reader_id, 60)
     for params in ({}, {"ticket": forged}, {"ticket": expired}, {"ticket": wrong_kind}, {"ticket": "x"}):
         r = c.get("/viewer/", params=params, follow_redirects=False)
         assert r.status_code == 401, params
         assert r.json()["error"]["code"] == "unauthorized" and proxy.COOKIE not in c.cookies
-    c.cookies.set(proxy.COOKIE, proxy.sign(b"not the key" * 3, proxy.SESSION, reader_id, 60), path="/viewer")
+    c.cookies.set(proxy.COOKIE, tickets.sign(b"not the key" * 3, tickets.SESSION, reader_id, 60), path="/viewer")
     assert c.get("/viewer/").status_code == 401
     c.cookies.clear()
     with pytest.raises(WebSocketDenialResponse) as denied:

@@ -9,7 +9,7 @@ from backend.api.params import IdQuery, OptionalIdQuery
 from backend.errors import responses
 from backend.schemas import ViewerLink
 from backend.services import episodes, registry
-from backend.viewer import proxy
+from backend.viewer import paths, tickets
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
 
@@ -23,5 +23,5 @@ def viewer_link(db: SessionDep, settings: SettingsDep, token: TokenDep, episode_
             episodes.get(db, eid)
     if model_id is not None:
         registry.get(db, model_id)
-    return ViewerLink(url=proxy.link(settings, token, episode_id, model_id, compare_id),
+    return ViewerLink(url=paths.link(tickets.issue_ticket(settings, token), episode_id, model_id, compare_id),
                       expires_in_s=settings.viewer_ticket_ttl_s)
