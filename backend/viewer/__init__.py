@@ -1,6 +1,8 @@
 """The replay viewer: a viser server in its own process (``casog viewer``), reached through the service's
-``/viewer/`` proxy.
+``/viewer/`` proxy (docs/architecture.md lists the modules, docs/viewer.md the whole).
 
-``data`` assembles what it shows (no viser), ``app`` is the viser process, ``proxy`` the service side
-(tickets, cookie, HTTP and websocket relay), ``process`` starts it beside ``casog serve``.
+The service's side: ``tickets`` (who may open it), ``paths`` (what an address preselects), ``identity``
+(the challenge that proves the viewer is this deployment's, both sides), ``proxy`` (the HTTP and websocket
+relay), ``process`` (starts it beside ``casog serve``). What it shows: ``data`` (no viser). The viser
+process: ``app`` (server, one session per tab: GUI and reload), ``scene``, ``charts``, ``playback``.
 """

@@ -73,6 +73,29 @@ def test_chart_values_hold_instead_of_nan() -> None:
     np.testing.assert_array_equal(data.plot_values(np.array([2.0, 5.0, 7.0]), 2), [2, 5])
 
 
+def test_step_table_marks_where_the_models_greedy_action_differs() -> None:
+    from backend.viewer.charts import step_table
+    from backend.viewer.scene import Shown
+
+    def ep(eid: int, action: list[float], greedy: list[float] | None) -> data.EpisodeData:
+        n = len(action)
+        return data.EpisodeData(eid, f"e{eid}", "vol-1", "success", "demonstration", "p", (10, 10),
+                                tip=np.zeros((n, 2)), action=np.array(action),
+                                reward=np.array([1.0] * (n - 1) + [np.nan]), torque=np.full(n, 0.25),
+                                td_error=np.full(n, np.nan), wire=(np.zeros((0, 2)),) * n,
+                                greedy=None if greedy is None else np.array(greedy))
+
+    a = Shown(ep(1, [0, 5, np.nan], [0, 0, np.nan]), "a", (0.0, 0.0))  # T = 2: the model differs at t = 1
+    b = Shown(ep(2, [1, np.nan], None), "b", (0.0, 0.0))  # T = 1, no greedy actions stored
+    rows = step_table([a, b], 1).splitlines()
+    assert rows[0] == "| | step | action | model's greedy | reward | torque | TD |"
+    assert rows[2] == "| A | 1/2 | backward | forward ≠ | 1 | 0.25 | — |"
+    assert rows[3] == "| B | 1/1 | — | — | — | 0.25 | — |"
+    assert step_table([a], 0).splitlines()[2] == "| A | 0/2 | forward | forward | 1 | 0.25 | — |"
+    assert step_table([a, b], 2).splitlines()[3].startswith("| B | 1/1 |")  # B holds its last step
+    assert step_table([], 0) == "No episode chosen."
+
+
 def test_preselection_path_round_trip() -> None:
     assert paths.preselect_path({"episode": 3, "model": 1, "compare": None}) == "episode/3/model/1/"
     assert paths.parse_preselect_path("episode/3/model/1/") == {"episode": 3, "model": 1}
@@ -98,7 +121,8 @@ def test_signed_values() -> None:
     kind, exp, tok, nonce, mac = t.split(".")
     assert tickets.verify(key, ".".join([kind, exp, "1", nonce, mac]), tickets.TICKET, now=1000.0) is None  # forged
     assert tickets.verify(key, "garbage", tickets.TICKET) is None
-    assert tickets.verify(key, tickets.sign(key, tickets.SESSION, None, 60, now=0), tickets.SESSION, now=1).token_id is None
+    cookie = tickets.sign(key, tickets.SESSION, None, 60, now=0)
+    assert tickets.verify(key, cookie, tickets.SESSION, now=1).token_id is None
 
 
 # ---- on stored episodes (SQLite and PostgreSQL) -------------------------------------------------------
