@@ -66,7 +66,7 @@ def seed_demo(rt: Runtime) -> None:
     """Generate the synthetic volunteers' demonstrations and store them, and the dataset ``DEMO_DATASET`` of
     them (idempotent: same content, and a dataset of that name is made only once). The episodes go to
     ``uploads.ingest_episodes`` as they are recorded: no file is written to be read back."""
-    from backend.schemas import SessionCreate
+    from backend.schemas.sessions import SessionCreate
     from backend.services import uploads
     from casog.data.episode import Episode
     from casog.demos.generate import volunteer_episodes
@@ -92,7 +92,7 @@ def seed_demo(rt: Runtime) -> None:
 
 def _demo_dataset(rt: Runtime, episode_ids: list[int]) -> None:
     from backend.errors import Conflict
-    from backend.schemas import DatasetCreate
+    from backend.schemas.datasets import DatasetCreate
     from backend.services import datasets
 
     with rt.sessions() as db:
@@ -117,7 +117,7 @@ def queue_demo_job(rt: Runtime) -> int | None:
     from sqlalchemy import select, update
 
     from backend import models
-    from backend.schemas import JobCreate
+    from backend.schemas.jobs import JobCreate
     from backend.services import datasets, jobs
 
     D, J = models.Dataset, models.TrainingJob

@@ -100,7 +100,7 @@ def responses(*codes: int, descriptions: dict[int, str] | None = None) -> dict[i
     """OpenAPI ``responses`` for error codes, each with the error body: ``responses(404, 409)``, with a
     route's own wording where it helps (``descriptions={503: "no model deployed"}``). The app declares
     :data:`API_ROUTE` once on the API router; each route adds the codes of its own."""
-    from backend.schemas import ErrorBody
+    from backend.schemas.common import ErrorBody
 
     descriptions = descriptions or {}
     return {c: {"model": ErrorBody, "description": descriptions.get(c, ERROR_DESCRIPTIONS[c])} for c in codes}

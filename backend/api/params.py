@@ -1,7 +1,7 @@
 """What crosses the HTTP edge in a path, a query or a header, bounded once here and used by every router.
 
 Every integer id column is a 32-bit ``INTEGER`` (``migrations/``), so an id is ``1 ≤ id ≤ 2^31 − 1``
-(:data:`backend.schemas.MAX_ID`): a larger one would overflow SQLite's driver or PostgreSQL's column
+(:data:`backend.schemas.common.MAX_ID`): a larger one would overflow SQLite's driver or PostgreSQL's column
 before it could be looked up. Pages are ``offset ≥ 0`` and ``1 ≤ limit ≤`` :data:`MAX_PAGE`. A route reads
 ``def get_job(db: SessionDep, job_id: IdPath)`` and FastAPI answers anything out of range with a 422
 that names the parameter — and the bounds appear in the OpenAPI schema.
@@ -17,7 +17,7 @@ from urllib.parse import quote
 
 from fastapi import Path, Query
 
-from backend.schemas import MAX_ID, NO_CONTROL_CHARS
+from backend.schemas.common import MAX_ID, NO_CONTROL_CHARS
 
 MAX_PAGE = 1000
 """The most rows one page answers (``limit``)."""

@@ -10,7 +10,8 @@ import inspect
 import re
 from functools import cache
 
-from backend.schemas import AlgorithmCatalog, AlgorithmPublic, JobCreate, PresetPublic
+from backend.schemas.algorithms import AlgorithmCatalog, AlgorithmPublic, PresetPublic
+from backend.schemas.jobs import JobCreate
 
 _SENTENCE_END = re.compile(r"(?<! al)(?<! e\.g)(?<! i\.e)\.(?:\s|$)")  # "Kumar et al. 2020" goes on
 

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from backend import models
 from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound
-from backend.schemas import DatasetCreate
+from backend.schemas.datasets import DatasetCreate
 from backend.services import episodes as episodes_service
 from backend.services import phantoms as phantoms_service
 from casog.files import atomic_write_bytes

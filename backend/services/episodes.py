@@ -12,7 +12,8 @@ from sqlalchemy.orm import Session, selectinload
 from backend import models
 from backend.blobs import BlobStore
 from backend.errors import InvalidInput, NotFound
-from backend.schemas import EpisodeFilter, EpisodeSort, OperatorStats, OperatorStatsTable
+from backend.schemas.episodes import EpisodeFilter, EpisodeSort
+from backend.schemas.operators import OperatorStats, OperatorStatsTable
 from backend.services import phantoms
 from casog.data.episode import Episode, episode_from_npz
 

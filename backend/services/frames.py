@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 
 from backend.errors import InvalidInput, TooLarge
-from backend.schemas import PackedObservation
+from backend.schemas.policy import PackedObservation
+from casog.sim.preprocess import preprocess
 
 
 @dataclass
@@ -70,8 +71,6 @@ def decode_frame(body: bytes, torque: float, size: tuple[int, int], max_pixels: 
     """A PNG/JPEG camera frame -> masks with the library's ``casog.sim.preprocess``.
 
     The frame's pixels are bounded from its header before ``cv2.imdecode`` allocates them."""
-    from casog.sim.preprocess import preprocess
-
     kind, w, h = image_size(body)
     if w < 1 or h < 1:
         raise InvalidInput(f"a {w}x{h} {kind.upper()} has no pixels", field="body")

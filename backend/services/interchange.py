@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from backend import models
 from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, NotInstalled, TooLarge
-from backend.schemas import SessionCreate
+from backend.schemas.sessions import SessionCreate
 from backend.services import datasets as datasets_service
 from backend.services import phantoms as phantoms_service
 from backend.services import uploads

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from backend import models
 from backend.errors import Conflict, InvalidInput, NotFound
-from backend.schemas import JobCreate
+from backend.schemas.jobs import JobCreate
 from backend.services import datasets as datasets_service
 from casog.train.config import TrainConfig, make_config
 

@@ -6,7 +6,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.schemas import EpisodeFilter, OperatorStatsTable
+from backend.schemas.episodes import EpisodeFilter
+from backend.schemas.operators import OperatorStatsTable
 from backend.services import episodes
 
 

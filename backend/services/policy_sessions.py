@@ -19,7 +19,9 @@ from backend import models
 from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.policy import Loaded
-from backend.schemas import OperatorCreate, PolicySessionCreate, SessionCreate
+from backend.schemas.operators import OperatorCreate
+from backend.schemas.policy import PolicySessionCreate
+from backend.schemas.sessions import SessionCreate
 from backend.services import phantoms as phantoms_service
 from backend.services import uploads
 from backend.services.frames import MAX_TORQUE, Observation, unpack_mask

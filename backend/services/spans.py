@@ -7,7 +7,7 @@ from sqlalchemy.orm import Session
 
 from backend import models
 from backend.errors import InvalidInput, NotFound
-from backend.schemas import SpanCreate
+from backend.schemas.episodes import SpanCreate
 from backend.services import episodes
 
 NO_TOKEN_AUTHOR = "no token (authentication off)"

@@ -42,13 +42,15 @@ from sqlalchemy.orm import Session
 from backend import models
 from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound
-from backend.schemas import (
+from backend.schemas.operators import OperatorCreate
+from backend.schemas.sessions import SessionCreate
+from backend.schemas.teleop import (
     TELEOP_MAX_ACTIONS,
-    OperatorCreate,
-    SessionCreate,
+    TeleopControls,
     TeleopInput,
     TeleopSave,
     TeleopStart,
+    TeleopState,
     TeleopStep,
 )
 from backend.services import hotspots, phantoms, uploads
@@ -111,16 +113,17 @@ def action_for_input(inp: TeleopInput, deadzone: float = DEADZONE) -> int | None
     return action_for_sticks(s.left_y, s.right_x, s.r2, deadzone)
 
 
-def controls() -> dict:
+def controls() -> TeleopControls:
     """What the page needs to know: the control period, the deadzone, the action table and the keys."""
     keys = {k: role for role, ks in (("forward", FORWARD_KEYS), ("backward", BACKWARD_KEYS),
                                      ("rotate clockwise", LEFT_KEYS), ("rotate counterclockwise", RIGHT_KEYS),
                                      ("fast rotation (held)", FAST_KEYS)) for k in ks}
-    return {"control_period_s": CONTROL_PERIOD_S, "deadzone": DEADZONE,
-            "max_steps": SimParams().max_steps, "max_actions": TELEOP_MAX_ACTIONS,
-            "actions": [{"index": a.index, "name": a.name, "translation": a.translation, "rotation": a.rotation}
-                        for a in ACTIONS],
-            "keys": keys}
+    return TeleopControls(
+        control_period_s=CONTROL_PERIOD_S, deadzone=DEADZONE, max_steps=SimParams().max_steps,
+        max_actions=TELEOP_MAX_ACTIONS,
+        actions=[{"index": a.index, "name": a.name, "translation": a.translation, "rotation": a.rotation}
+                 for a in ACTIONS],
+        keys=keys)
 
 
 # ----------------------------------------------------------------------------- replay
@@ -201,20 +204,20 @@ def frame_data_url(env: GuidewireDeliveryEnv) -> str:
 
 
 def _state(phantom_id: str, seed: int, env: GuidewireDeliveryEnv, ep: Episode, appended: int | None,
-           note: str | None, start: Start | None = None) -> dict:
+           note: str | None, start: Start | None = None) -> TeleopState:
     done = bool(ep.terminated or ep.truncated)
     t = ep.length
-    return {"phantom_id": phantom_id, "seed": seed, "actions": [int(a) for a in ep.actions],
-            "appended": appended, "note": note, "step": t, "max_steps": env.params.max_steps,
-            "last_action_name": ACTION_NAMES[int(ep.actions[-1])] if t else None,
-            "reward": float(ep.rewards[-1]) if t else None, "total_reward": ep.total_reward,
-            "torque": float(ep.torque[-1]), "tip_x": float(ep.tip[-1, 0]), "tip_y": float(ep.tip[-1, 1]),
-            "on_path": bool(ep.on_path[-1]), "terminated": bool(ep.terminated), "truncated": bool(ep.truncated),
-            "done": done, "outcome": ep.meta["outcome"] if done else None, "frame": frame_data_url(env),
-            "start": None if start is None else {"episode_id": start.episode_id, "t": start.t}}
+    return TeleopState(
+        phantom_id=phantom_id, seed=seed, actions=[int(a) for a in ep.actions], appended=appended, note=note,
+        step=t, max_steps=env.params.max_steps, last_action_name=ACTION_NAMES[int(ep.actions[-1])] if t else None,
+        reward=float(ep.rewards[-1]) if t else None, total_reward=ep.total_reward, torque=float(ep.torque[-1]),
+        tip_x=float(ep.tip[-1, 0]), tip_y=float(ep.tip[-1, 1]), on_path=bool(ep.on_path[-1]),
+        terminated=bool(ep.terminated), truncated=bool(ep.truncated), done=done,
+        outcome=ep.meta["outcome"] if done else None, frame=frame_data_url(env),
+        start=None if start is None else TeleopStart(episode_id=start.episode_id, t=start.t))
 
 
-def step(db: Session, blobs: BlobStore, body: TeleopStep) -> dict:
+def step(db: Session, blobs: BlobStore, body: TeleopStep) -> TeleopState:
     """Replay the delivery (plus the requested action, if any) and describe where it stands."""
     if body.action is not None and body.input is not None:
         raise InvalidInput("send either an action or a control input, not both", field="input")

@@ -32,7 +32,8 @@ from sqlalchemy.orm import Session
 from backend import models
 from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
-from backend.schemas import OperatorCreate, SessionCreate
+from backend.schemas.operators import OperatorCreate
+from backend.schemas.sessions import SessionCreate
 from casog.data.episode import Episode, EpisodeFormatError, check_episode, episode_bytes, episode_from_npz
 from casog.data.stats import episode_stats
 

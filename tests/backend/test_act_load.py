@@ -10,7 +10,7 @@ from pathlib import Path
 from sqlalchemy import text
 
 from backend.runtime import Runtime
-from backend.schemas import SessionCreate
+from backend.schemas.sessions import SessionCreate
 from backend.services import policy_sessions as ps
 from backend.services import uploads
 from backend.services.frames import Observation

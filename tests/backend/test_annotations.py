@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.schemas import MAX_ID
+from backend.schemas.common import MAX_ID
 from tests.backend.fakes import make_episode, npz_bytes, upload
 
 

@@ -153,7 +153,7 @@ def test_every_api_route_declares_one_scope() -> None:
     import backend.api.routes as routes_pkg
     from backend.api.deps import Scope
     from backend.app import create_app
-    from backend.schemas import Scope as ScopeLiteral
+    from backend.schemas.tokens import Scope as ScopeLiteral
     from backend.services.tokens import SCOPES
 
     assert set(typing.get_args(ScopeLiteral)) == set(SCOPES)

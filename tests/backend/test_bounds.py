@@ -21,7 +21,7 @@ from sqlalchemy.engine import make_url
 from backend.api.params import MAX_PAGE, content_disposition
 from backend.db import DatabaseUnavailable, check_reachable, make_engine
 from backend.errors import API_ROUTE
-from backend.schemas import MAX_ID
+from backend.schemas.common import MAX_ID
 from casog.sim.phantom import Phantom
 from tests.backend.conftest import PG_ADMIN_URL
 from tests.backend.fakes import make_episode, upload

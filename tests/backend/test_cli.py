@@ -191,7 +191,7 @@ def test_seed_demo_loads_the_synthetic_volunteers(tmp_path: Path) -> None:
     from backend.app import startup
     from backend.bootstrap import seed_demo
     from backend.runtime import Runtime
-    from backend.schemas import EpisodeFilter
+    from backend.schemas.episodes import EpisodeFilter
     from backend.services import episodes
     from tests.backend.conftest import make_settings
 

@@ -12,7 +12,7 @@ import pytest
 
 from backend import models
 from backend.runtime import Runtime
-from backend.schemas import SessionCreate
+from backend.schemas.sessions import SessionCreate
 from backend.services import uploads
 from casog.data.episode import Episode, episode_bytes, episode_from_npz
 from tests.backend.fakes import make_episode

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from backend.runtime import Runtime
-from backend.schemas import TeleopInput
+from backend.schemas.teleop import TeleopInput
 from backend.services import phantoms, teleop, tokens, uploads
 from casog.data.episode import episode_from_npz
 from casog.sim.actions import ACTION_NAMES

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from backend import migrate, models
 from backend.runtime import Runtime
-from backend.schemas import MAX_ID
+from backend.schemas.common import MAX_ID
 from backend.services import registry
 from tests.backend.fakes import add_model, make_episode, upload
 

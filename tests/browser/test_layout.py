@@ -20,7 +20,8 @@ from playwright.sync_api import Page, expect
 from sqlalchemy import select
 
 from backend import models
-from backend.schemas import OperatorCreate, SessionCreate
+from backend.schemas.operators import OperatorCreate
+from backend.schemas.sessions import SessionCreate
 from backend.services import uploads
 from casog.data.episode import load_episode
 from tests.browser.conftest import sign_in

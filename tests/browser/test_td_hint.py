@@ -52,7 +52,7 @@ def test_episode_without_td_errors_says_what_to_do_and_follows_the_job(signed_in
     # future, so no maintenance pass takes it for stale or orphaned): named, with its progress, followed.
     name = f"td-hint-{tag}"
     with rt.sessions() as db:
-        from backend.schemas import DatasetCreate
+        from backend.schemas.datasets import DatasetCreate
 
         ds_id = datasets.create(db, DatasetCreate(name=name, episode_ids=[episode_id])).id
         job = models.TrainingJob(algorithm="casog", dataset_id=ds_id, preset="smoke", overrides={}, seed=0,

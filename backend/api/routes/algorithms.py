@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from backend.api.deps import READ
-from backend.schemas import AlgorithmCatalog
+from backend.schemas.algorithms import AlgorithmCatalog
 from backend.services import algorithms
 
 router = APIRouter(prefix="/algorithms", tags=["jobs"])

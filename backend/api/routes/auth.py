@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from backend.api.deps import SettingsDep, TokenDep
-from backend.schemas import WhoAmI
+from backend.schemas.tokens import WhoAmI
 from backend.services import tokens
 
 router = APIRouter(prefix="/auth", tags=["auth"])

@@ -16,7 +16,7 @@ from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
 from backend.api.params import IdPath, content_disposition
 from backend.errors import responses
-from backend.schemas import DatasetCreate, DatasetPublic
+from backend.schemas.datasets import DatasetCreate, DatasetPublic
 from backend.services import datasets, interchange
 from backend.services.interchange import EXPORT_FORMATS
 

@@ -21,7 +21,8 @@ from backend.api.params import (
     content_disposition,
 )
 from backend.errors import responses
-from backend.schemas import (
+from backend.schemas.common import IsoDate, Page
+from backend.schemas.episodes import (
     EpisodeAnnotate,
     EpisodeDetail,
     EpisodeFilter,
@@ -30,8 +31,6 @@ from backend.schemas import (
     EpisodePublic,
     EpisodeServed,
     EpisodeSort,
-    IsoDate,
-    Page,
     PolicyModelPublic,
     PolicyStepPublic,
     ServedStepPublic,

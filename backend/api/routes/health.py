@@ -8,7 +8,7 @@ from sqlalchemy import text
 
 from backend.api.deps import RuntimeDep
 from backend.errors import EVERY_ROUTE, responses
-from backend.schemas import Health
+from backend.schemas.health import Health
 
 router = APIRouter(tags=["health"], responses=responses(*EVERY_ROUTE))
 

@@ -9,9 +9,9 @@ from fastapi import APIRouter, Query
 from backend.api.deps import READ, RuntimeDep, SessionDep
 from backend.api.params import IdQuery
 from backend.errors import responses
-from backend.schemas import (
+from backend.schemas.common import KEY_PATTERN
+from backend.schemas.hotspots import (
     HOTSPOT_MAX_STATES,
-    KEY_PATTERN,
     HotspotModel,
     HotspotRegion,
     HotspotsPublic,

@@ -9,7 +9,8 @@ from backend import models
 from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
 from backend.api.params import IdPath, Limit, Offset, OptionalIdQuery, content_disposition
 from backend.errors import responses
-from backend.schemas import JobCreate, JobPublic, JobStatus, Page
+from backend.schemas.common import Page
+from backend.schemas.jobs import JobCreate, JobPublic, JobStatus
 from backend.services import interchange, jobs
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])

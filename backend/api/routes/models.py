@@ -9,10 +9,10 @@ from backend import models
 from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep, TokenDep
 from backend.api.params import IdPath
 from backend.errors import responses
-from backend.schemas import (
+from backend.schemas.common import ErrorBody
+from backend.schemas.models import (
     DeploymentCreate,
     DeploymentPublic,
-    ErrorBody,
     GateOverridePublic,
     GatePublic,
     ModelPublic,

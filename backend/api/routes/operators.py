@@ -6,7 +6,7 @@ from fastapi import APIRouter
 
 from backend.api.deps import READ, SessionDep
 from backend.api.routes.episodes import FilterDep
-from backend.schemas import OperatorPublic, OperatorStatsTable
+from backend.schemas.operators import OperatorPublic, OperatorStatsTable
 from backend.services import operators
 
 router = APIRouter(prefix="/operators", tags=["operators"])

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Response
 from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
 from backend.api.params import KeyPath
 from backend.errors import responses
-from backend.schemas import PhantomCreate, PhantomPublic
+from backend.schemas.phantoms import PhantomCreate, PhantomPublic
 from backend.services import phantoms
 
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])

@@ -12,9 +12,9 @@ from backend import models
 from backend.api.deps import ROBOT, LimitsDep, RuntimeDep, SessionDep
 from backend.api.params import KeyPath
 from backend.errors import InvalidInput, TooLarge, responses
-from backend.schemas import (
+from backend.schemas.common import ErrorBody
+from backend.schemas.policy import (
     ActPublic,
-    ErrorBody,
     PackedObservation,
     PolicySessionClose,
     PolicySessionCreate,

@@ -14,7 +14,8 @@ from backend import models
 from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep
 from backend.api.params import IdPath, Limit, Offset
 from backend.errors import InvalidInput, TooLarge, responses
-from backend.schemas import ErrorBody, SessionCreate, SessionPublic
+from backend.schemas.common import ErrorBody
+from backend.schemas.sessions import SessionCreate, SessionPublic
 from backend.services import interchange, uploads
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])

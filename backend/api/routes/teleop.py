@@ -5,7 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep, TokenDep
-from backend.schemas import ErrorBody, TeleopControls, TeleopSave, TeleopSaved, TeleopState, TeleopStep
+from backend.schemas.common import ErrorBody
+from backend.schemas.teleop import TeleopControls, TeleopSave, TeleopSaved, TeleopState, TeleopStep
 from backend.services import teleop
 
 router = APIRouter(prefix="/teleop", tags=["teleop"])
@@ -16,13 +17,13 @@ ERRORS = {404: {"model": ErrorBody, "description": "unknown phantom"},
 
 
 @router.get("/controls", dependencies=[READ], response_model=TeleopControls)
-def get_controls() -> dict:
+def get_controls() -> TeleopControls:
     """The control period, the gamepad deadzone, the action table and the keyboard keys."""
     return teleop.controls()
 
 
 @router.post("/step", dependencies=[READ], response_model=TeleopState, responses=ERRORS)
-def step(db: SessionDep, rt: RuntimeDep, body: TeleopStep) -> dict:
+def step(db: SessionDep, rt: RuntimeDep, body: TeleopStep) -> TeleopState:
     """Replay ``actions`` from ``seed`` (plus ``action`` or the one ``input`` maps to) and return the frame."""
     return teleop.step(db, rt.blobs, body)
 

@@ -8,7 +8,7 @@ from backend import models
 from backend.api.deps import ADMIN, SessionDep, SettingsDep
 from backend.api.params import IdPath
 from backend.errors import responses
-from backend.schemas import TokenCreate, TokenPublic
+from backend.schemas.tokens import TokenCreate, TokenPublic
 from backend.services import tokens
 
 router = APIRouter(prefix="/tokens", tags=["tokens"])

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from backend.api.deps import READ, SessionDep, SettingsDep, TokenDep
 from backend.api.params import IdQuery, OptionalIdQuery
 from backend.errors import responses
-from backend.schemas import ViewerLink
+from backend.schemas.viewer import ViewerLink
 from backend.services import episodes, registry
 from backend.viewer import paths, tickets
 

@@ -1,0 +1,92 @@
+"""Model versions, their evaluations, the deployment gate and deployments."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import (
+    BaseModel,
+    Field,
+)
+
+from backend.schemas.common import Public, RowId
+
+
+class EvaluationPublic(Public):
+    id: int
+    model_id: int
+    n_episodes: int
+    seeds: list[Any]
+    success_rate: float
+    backward_steps_mean: float | None
+    backward_steps_std: float | None
+    episode_reward_mean: float
+    episode_reward_std: float
+    training_hours: float | None
+    torque_stop_rate: float | None = Field(None, description="share of deliveries ended by a torque stop")
+    created_at: dt.datetime
+
+
+class GateOverridePublic(BaseModel):
+    """A deployment that overrode the gate: who (the token's name and id) and why."""
+
+    deployment_id: int
+    by: str
+    token_id: int | None
+    reason: str
+    at: dt.datetime
+
+
+class GatePublic(BaseModel):
+    """The deployment gate's verdict on a model's latest evaluation (docs/api.md, "Deployment gate").
+
+    ``status``: ``pass``; ``fail`` (``reasons`` name each threshold missed, with the numbers);
+    ``not_evaluated``; ``overridden`` (it fails, and was deployed anyway: ``override`` says by whom, why)."""
+
+    status: Literal["pass", "fail", "not_evaluated", "overridden"]
+    reasons: list[str]
+    evaluation_id: int | None
+    n_episodes: int | None
+    success_rate: float | None
+    torque_stop_rate: float | None
+    min_success: float
+    max_torque_stop_rate: float
+    min_episodes: int
+    override: GateOverridePublic | None = None
+
+
+class ModelPublic(Public):
+    id: int
+    name: str
+    version: int
+    algorithm: str
+    job_id: int | None
+    dataset_id: int | None
+    checkpoint_blob: str
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    training_hours: float | None
+    created_at: dt.datetime
+    evaluations: list[EvaluationPublic]
+    deployed: bool = False
+    gate: GatePublic | None = None
+
+
+class DeploymentCreate(BaseModel):
+    model_id: RowId = Field(examples=[1])
+    override_reason: str | None = Field(
+        None, max_length=1000, pattern=r"^[^\x00]*$", examples=["bench test on the phantom, operator at the stop button"],
+        description="deploy a model that does not pass the deployment gate: why (required then; recorded with "
+                    "the token's name and shown on the models page)")
+
+
+class DeploymentPublic(BaseModel):
+    id: int
+    model_id: int
+    model_name: str
+    model_version: int
+    created_at: dt.datetime
+    gate: str = Field("passed", description="passed, overridden, or unchecked (deployed before the gate existed)")
+    override_by: str | None = None
+    override_reason: str | None = None

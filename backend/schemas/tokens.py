@@ -1,0 +1,36 @@
+"""API tokens and who a token is."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Literal
+
+from pydantic import (
+    BaseModel,
+    Field,
+)
+
+from backend.schemas.common import NO_CONTROL_CHARS
+
+Scope = Literal["read", "upload", "train", "deploy", "robot", "admin"]
+
+
+class TokenCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=100, pattern=NO_CONTROL_CHARS, examples=["bridge-lab-2"])
+    scopes: list[Scope] = Field(["read"], min_length=1, examples=[["robot"], ["read", "upload"]],
+                                description="read, upload, train, deploy, robot; admin = all and token management")
+
+
+class TokenPublic(BaseModel):
+    id: int
+    name: str
+    prefix: str
+    scopes: list[str]
+    created_at: dt.datetime
+    token: str | None = Field(None, description="the secret, shown only in the answer that creates it")
+
+
+class WhoAmI(BaseModel):
+    name: str
+    scopes: list[str]
+    auth_required: bool
