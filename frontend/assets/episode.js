@@ -341,6 +341,9 @@ function renderInfo() {
     el("dt", {}, "episode reward"), el("dd", {}, fmtNum(e.episode_reward, 2)),
     el("dt", {}, "backward steps"), el("dd", {}, fmtInt(e.backward_steps)),
     el("dt", {}, "rotations high / low"), el("dd", {}, `${e.high_speed_rotations} / ${e.low_speed_rotations}`),
+    ...(e.start_episode_id == null ? [] : [  // a demonstration begun with "Demonstrate here"
+      el("dt", {}, "started at"), el("dd", { id: "info-start" }, `step ${e.start_t} of `,
+        el("a", { href: `episode.html?id=${e.start_episode_id}` }, `episode #${e.start_episode_id}`))]),
   );
   range.max = String(e.length);
 }

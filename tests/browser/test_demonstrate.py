@@ -78,6 +78,12 @@ def test_demonstrate_here_starts_teleoperation_at_a_ranked_state(signed_in_page,
     assert (ep["start_episode_id"], ep["start_t"], ep["length"]) == (a, 5, 2)
     shot(page, "demonstrate-teleop")
 
+    # its episode page says where it started, with a link to that episode
+    page.goto(f"/ui/episode.html?id={demo}")
+    page.locator("html[data-ready=true]").wait_for(state="attached")
+    expect(page.locator("#info-start")).to_have_text(f"step 5 of episode #{a}")
+    expect(page.locator("#info-start a")).to_have_attribute("href", f"episode.html?id={a}")
+
     # back on the ranking, the state counts the demonstration now
     page.goto(f"/ui/demonstrate.html?model_id={model_id}")
     page.locator("html[data-ready=true]").wait_for(state="attached")
