@@ -177,6 +177,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
                    teleop, viewer, hotspots):
         api.include_router(module.router)
     api.include_router(models.deployments_router)
+    api.include_router(sessions.imports_router)
     app.include_router(api)
     app.include_router(health.router)
     app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)

@@ -276,6 +276,23 @@ def test_a_405_names_every_method_of_the_path(client) -> None:
     assert set(r.headers["allow"].split(", ")) == {"GET", "DELETE"}
 
 
+def test_every_405_names_exactly_the_methods_its_path_documents(client) -> None:
+    """On every documented path, a method it lacks is a 405 whose ``Allow`` is the path's documented
+    methods: a literal path beside a templated one (``/sessions/{session_id}``) must not borrow its GET."""
+    import re
+
+    spec = client.get("/openapi.json").json()
+    checked = 0
+    for path, ops in spec["paths"].items():
+        documented = {m.upper() for m in ops}
+        for method in sorted({"GET", "POST", "PUT", "PATCH", "DELETE"} - documented):
+            r = client.request(method, re.sub(r"\{[^}]+\}", "1", path))
+            if r.status_code == 405:
+                checked += 1
+                assert set(r.headers["allow"].split(", ")) == documented, (method, path, r.headers["allow"])
+    assert checked > 50  # most paths were probed
+
+
 def test_auth_codes_are_documented_where_they_are_answered(db_url: str, tmp_path: Path) -> None:
     from fastapi.testclient import TestClient
 

@@ -74,7 +74,7 @@ def _zip_folder(root: Path) -> bytes:
 
 
 def _post_import(client, archive: bytes, fmt: str, **meta):
-    return client.post("/api/v1/sessions/import", data={"format": fmt, "metadata": json.dumps(meta)},
+    return client.post("/api/v1/imports", data={"format": fmt, "metadata": json.dumps(meta)},
                        files={"archive": ("ds.zip", archive, "application/zip")})
 
 
@@ -132,7 +132,7 @@ def _zip(members: dict[str, bytes]) -> bytes:
 
 
 def _import(client, archive: bytes, fmt: str = "lerobot"):
-    return client.post("/api/v1/sessions/import", data={"format": fmt},
+    return client.post("/api/v1/imports", data={"format": fmt},
                        files={"archive": ("ds.zip", archive, "application/zip")})
 
 
@@ -146,7 +146,7 @@ def test_import_refuses_bad_archives_and_stores_nothing(client) -> None:
     assert r.status_code == 422 and r.json()["error"]["field"] == "archive"
     r = _import(client, _zip({"x.json": b"{}"}), fmt="rlds")
     assert r.status_code == 422 and r.json()["error"]["field"] == "format"
-    r = client.post("/api/v1/sessions/import", data={"format": "lerobot"})
+    r = client.post("/api/v1/imports", data={"format": "lerobot"})
     assert r.status_code == 422 and r.json()["error"]["field"] == "archive"
     assert client.get("/api/v1/sessions").json() == before
 

@@ -19,6 +19,8 @@ from backend.schemas.sessions import SessionCreate, SessionPublic
 from backend.services import interchange, uploads
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
+imports_router = APIRouter(prefix="/imports", tags=["sessions"])
+"""``POST /imports``: a session from another format (not under ``/sessions/``, where ``{session_id}`` is)."""
 
 UPLOAD_BODY = {
     "requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
@@ -97,7 +99,7 @@ IMPORT_BODY = {
         }}}}}}
 
 
-@router.post("/import", dependencies=[UPLOAD], response_model=SessionPublic, status_code=201,
+@imports_router.post("", dependencies=[UPLOAD], response_model=SessionPublic, status_code=201,
              openapi_extra=IMPORT_BODY,
              responses={200: {"model": SessionPublic, "description": "already stored (same content)"},
                         **responses(409, 413, 501)})
