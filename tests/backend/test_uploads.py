@@ -163,7 +163,7 @@ def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:
             os._exit(9)  # killed mid-upload: blob written and rows flushed, nothing committed
         uploads._insert_steps = die
         from tests.backend.test_uploads import two_episodes
-        from backend.schemas import SessionCreate
+        from backend.schemas.sessions import SessionCreate
         from tests.backend.test_uploads import META
         files = [uploads.UploadedFile(n, d) for n, d in two_episodes()]
         limits = uploads.Limits(10**7, 100, 10**8)
