@@ -70,18 +70,19 @@ def _plot_series(shown: list[Shown], key: str, t: int) -> tuple[dict, ...]:
 
 
 def step_table(shown: Iterable[Shown], t: int) -> str:
-    """The step table at step ``t`` (markdown), a row per shown episode (B holds its last step past its end)."""
+    """The step table at step ``t`` (markdown), a row per shown episode (B holds its last step past its end):
+    the actions first (recorded, the model's greedy), then the numbers, as two tables that fit the panel."""
     fmt = lambda v: "—" if np.isnan(v) else f"{v:.3g}"  # noqa: E731
-    rows = []
+    actions, numbers = [], []
     for s in shown:
         ts, ep = min(t, s.ep.length), s.ep
         a = ep.action[ts]
         act = "—" if np.isnan(a) else ACTION_NAMES[int(a)]
         g = np.nan if ep.greedy is None else ep.greedy[ts]
         model = "—" if np.isnan(g) else ACTION_NAMES[int(g)] + ("" if np.isnan(a) or int(g) == int(a) else " ≠")
-        rows.append(f"| {s.key.upper()} | {ts}/{ep.length} | {act} | {model} | {fmt(ep.reward[ts])} "
-                    f"| {fmt(ep.torque[ts])} | {fmt(ep.td_error[ts])} |")
-    if not rows:
+        actions.append(f"| {s.key.upper()} | {ts}/{ep.length} | {act} | {model} |")
+        numbers.append(f"| {s.key.upper()} | {fmt(ep.reward[ts])} | {fmt(ep.torque[ts])} | {fmt(ep.td_error[ts])} |")
+    if not actions:
         return "No episode chosen."
-    return ("| | step | action | model's greedy | reward | torque | TD |\n|---|---|---|---|---|---|---|\n"
-            + "\n".join(rows))
+    return ("| | step | action | model's greedy |\n|---|---|---|---|\n" + "\n".join(actions)
+            + "\n\n| | reward | torque | TD |\n|---|---|---|---|\n" + "\n".join(numbers))

@@ -88,10 +88,11 @@ def test_step_table_marks_where_the_models_greedy_action_differs() -> None:
     a = Shown(ep(1, [0, 5, np.nan], [0, 0, np.nan]), "a", (0.0, 0.0))  # T = 2: the model differs at t = 1
     b = Shown(ep(2, [1, np.nan], None), "b", (0.0, 0.0))  # T = 1, no greedy actions stored
     rows = step_table([a, b], 1).splitlines()
-    assert rows[0] == "| | step | action | model's greedy | reward | torque | TD |"
-    assert rows[2] == "| A | 1/2 | backward | forward ≠ | 1 | 0.25 | — |"
-    assert rows[3] == "| B | 1/1 | — | — | — | 0.25 | — |"
-    assert step_table([a], 0).splitlines()[2] == "| A | 0/2 | forward | forward | 1 | 0.25 | — |"
+    assert rows[0] == "| | step | action | model's greedy |"
+    assert rows[2] == "| A | 1/2 | backward | forward ≠ |"
+    assert rows[3] == "| B | 1/1 | — | — |"
+    assert rows[5:] == ["| | reward | torque | TD |", "|---|---|---|---|", "| A | 1 | 0.25 | — |", "| B | — | 0.25 | — |"]
+    assert step_table([a], 0).splitlines()[2] == "| A | 0/2 | forward | forward |"
     assert step_table([a, b], 2).splitlines()[3].startswith("| B | 1/1 |")  # B holds its last step
     assert step_table([], 0) == "No episode chosen."
 
