@@ -17,9 +17,48 @@ def _check_format(fmt: str) -> None:
         raise typer.BadParameter(f"must be one of {', '.join(FORMATS)}", param_hint="--format")
 
 
+def download_export(http, dataset_id: int, fmt: str, out: Path) -> Path:
+    """A platform dataset in ``fmt`` (``GET /api/v1/datasets/{id}/export.zip?format=``) unpacked into ``out``
+    (new or empty; for minari the datasets root, as a local export writes it). ``http``: an
+    ``httpx.Client`` on the service, with its token. The zip goes to a temporary file beside ``out``
+    first, so a broken download leaves nothing in ``out``; members that would leave it are refused."""
+    import shutil
+    import tempfile
+    import zipfile
+    from pathlib import PurePosixPath
+
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: not empty; export into a new folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=f".{out.name}.") as tmp:
+        archive = Path(tmp) / "export.zip"
+        with http.stream("GET", f"/api/v1/datasets/{dataset_id}/export.zip", params={"format": fmt}) as r:
+            if r.status_code != 200:
+                r.read()
+                try:
+                    message = r.json()["error"]["message"]
+                except (ValueError, KeyError, TypeError):
+                    message = r.text[:300]
+                raise ValueError(f"the service answered {r.status_code}: {message}")
+            with open(archive, "wb") as f:
+                for chunk in r.iter_bytes():
+                    f.write(chunk)
+        staged = Path(tmp) / "out"
+        with zipfile.ZipFile(archive) as zf:
+            for name in zf.namelist():
+                p = PurePosixPath(name)
+                if p.is_absolute() or ".." in p.parts:
+                    raise ValueError(f"the export holds {name!r}, a path outside its folder")
+            zf.extractall(staged)
+        if out.exists():
+            out.rmdir()
+        shutil.move(staged, out)
+    return out
+
+
 def export_command(
-    data: Path = typer.Argument(..., help="Dataset folder (phantoms/ and *.npz episodes), as "
-                                "`casog dataset generate` writes it."),
+    data: str = typer.Argument(..., help="Dataset folder (phantoms/ and *.npz episodes), as "
+                               "`casog dataset generate` writes it; with --url, a platform dataset's id."),
     out: Path = typer.Argument(..., help="lerobot: the dataset folder to write (new or empty). minari: the "
                                "datasets root (what MINARI_DATASETS_PATH points at); the dataset goes in "
                                "OUT/<dataset-id>/."),
@@ -27,14 +66,32 @@ def export_command(
     dataset_id: str = typer.Option("casog/guidewire/demos-v0", "--dataset-id",
                                    help="minari: the dataset id (namespace/env/name-vN)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="lerobot: replace an earlier LeRobot export in OUT."),
+    url: str | None = typer.Option(None, "--url", help="Export a dataset of the platform at this URL "
+                                   "(DATA is its id; the service writes the format, with annotations.json)."),
+    token: str | None = typer.Option(None, "--token", envvar="CASOG_TOKEN", help="API token (with --url)."),
 ) -> None:
-    """Write a dataset folder as a LeRobot or Minari dataset (masks lossless; rewards[t] is a_t's)."""
+    """Write a dataset folder — or, with --url, a platform dataset — as a LeRobot or Minari dataset (masks
+    lossless; rewards\\[t] is a_t's)."""
     from casog.data.interchange import export_dataset
 
     _check_format(fmt)
+    if url is not None:
+        import httpx
+
+        if not data.isdigit():
+            raise typer.BadParameter("with --url, DATA is the platform dataset's id (a number)", param_hint="DATA")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        try:
+            with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=600) as http:
+                path = download_export(http, int(data), fmt, out)
+        except (httpx.HTTPError, FileExistsError, ValueError) as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from e
+        typer.echo(f"wrote {fmt} dataset of platform dataset {data} to {path} (with annotations.json)")
+        return
     options = {"dataset_id": dataset_id} if fmt == "minari" else {"overwrite": overwrite}
     try:
-        path = export_dataset(data, out, fmt, **options)
+        path = export_dataset(Path(data), out, fmt, **options)
     except ImportError as e:
         raise typer.BadParameter(f"{e}; {EXTRA_HINT}", param_hint="--format") from e
     except (FileExistsError, FileNotFoundError, ValueError) as e:

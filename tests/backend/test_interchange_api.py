@@ -200,3 +200,20 @@ def test_a_jobs_tensorboard_files_download_as_a_zip(client, runtime, dataset) ->
     with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
         assert zf.namelist() == [f"job-{job_id}/events.out.tfevents.1.host"]
         assert zf.read(zf.namelist()[0]) == b"\x00event"
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_casog_export_of_a_platform_dataset_by_id(client, dataset, tmp_path, fmt) -> None:
+    """``casog export --url URL ID OUT``: the service's export unpacked into OUT, readable by the library."""
+    from casog.commands.interchange import download_export
+    from casog.data.interchange import read_dataset
+
+    out = download_export(client, dataset["id"], fmt, tmp_path / "out")  # TestClient is an httpx.Client
+    assert (out / "annotations.json").is_file()
+    back = read_dataset(out, fmt)
+    assert sorted(e.length for e in back.episodes) == [4, 5]
+    with pytest.raises(FileExistsError):
+        download_export(client, dataset["id"], fmt, out)  # never into a folder that holds something
+    with pytest.raises(ValueError, match="404"):
+        download_export(client, 999_999, fmt, tmp_path / "none")
+    assert not (tmp_path / "none").exists()  # a refused download leaves nothing
