@@ -149,7 +149,7 @@ def _check_phantom(db: Session, blobs: BlobStore, pid: str, ph) -> None:
 
 
 def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, fmt: str,
-                   archive: bytes, limits: uploads.Limits) -> tuple[models.DemoSession, bool]:
+                   archive: bytes, limits: uploads.Limits) -> uploads.Stored:
     """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing)."""
     if fmt not in IMPORT_FORMATS:
         raise InvalidInput(f"format must be one of {', '.join(IMPORT_FORMATS)}", field="format")

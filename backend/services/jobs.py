@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
@@ -118,14 +118,21 @@ def claim(db: Session, job_id: int, worker: str) -> bool:
     return n == 1
 
 
-def heartbeat(db: Session, job_id: int, worker: str, **values: Any) -> tuple[bool, bool]:
-    """Record liveness and progress; returns (still ours, cancel requested)."""
+class Beat(NamedTuple):
+    """A heartbeat's answer: the job is still this worker's, and whether a cancel was asked for."""
+
+    ours: bool
+    cancel: bool
+
+
+def heartbeat(db: Session, job_id: int, worker: str, **values: Any) -> Beat:
+    """Record liveness and progress."""
     J = models.TrainingJob
     n = db.execute(update(J).where(J.id == job_id, J.worker == worker, J.status == "running")
                    .values(heartbeat_at=models.utcnow(), **values)).rowcount
     db.commit()
     cancel = bool(db.scalar(select(J.cancel_requested).where(J.id == job_id)))
-    return n == 1, cancel
+    return Beat(n == 1, cancel)
 
 
 def finish(db: Session, job_id: int, worker: str, status: str, error: str | None = None, **values: Any) -> bool:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import binascii
 import struct
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -17,11 +18,16 @@ from backend.errors import InvalidInput, NotFound
 from casog.sim.phantom import Phantom, PhantomError
 
 
-def register(db: Session, blobs: BlobStore, phantom: Phantom) -> tuple[models.Phantom, bool]:
+class Registered(NamedTuple):
+    row: models.Phantom
+    created: bool  # False: one with this id was stored before (returned unchanged)
+
+
+def register(db: Session, blobs: BlobStore, phantom: Phantom) -> Registered:
     """Store ``phantom`` unless one with its id exists (then the stored one is returned, unchanged)."""
     row = db.get(models.Phantom, phantom.id)
     if row is not None:
-        return row, False
+        return Registered(row, False)
     key, _ = blobs.put(np.packbits(phantom.vessel_mask.reshape(-1).astype(bool)).tobytes())
     (ox, oy), (tx, ty) = phantom.outset, phantom.target
     row = models.Phantom(id=phantom.id, height=phantom.shape[0], width=phantom.shape[1],
@@ -29,7 +35,7 @@ def register(db: Session, blobs: BlobStore, phantom: Phantom) -> tuple[models.Ph
                          outset_x=ox, outset_y=oy, target_x=tx, target_y=ty)
     db.add(row)
     db.flush()
-    return row, True
+    return Registered(row, True)
 
 
 def from_definition(definition: dict, mask: np.ndarray | None = None) -> Phantom:

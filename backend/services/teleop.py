@@ -255,7 +255,7 @@ def _input_device(devices: list[str] | None) -> str:
 
 
 def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limits, body: TeleopSave,
-         operator: str) -> tuple[models.DemoSession, bool]:
+         operator: str) -> uploads.Stored:
     """Replay the delivery and store it as a demonstration session of ``operator`` (one episode, with
     the env's rewards, tip, torque and on-path flags); nothing is stored unless all of it is."""
     if body.devices is not None and len(body.devices) != len(body.actions):

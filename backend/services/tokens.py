@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from typing import NamedTuple
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -49,16 +50,23 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
+class Minted(NamedTuple):
+    """A new token: its row (the hash, never the secret) and the secret, shown once."""
+
+    row: models.ApiToken
+    secret: str
+
+
 def create(db: Session, name: str, scopes: list[str] | tuple[str, ...] = DEFAULT_SCOPES,
-           token: str | None = None) -> tuple[models.ApiToken, str]:
+           token: str | None = None) -> Minted:
     token = token or PREFIX + secrets.token_urlsafe(32)
     row = models.ApiToken(name=name, token_hash=hash_token(token), prefix=token[:12], scopes=check_scopes(scopes))
     db.add(row)
     db.commit()
-    return row, token
+    return Minted(row, token)
 
 
-def mint(db: Session, name: str, scopes: list[str] | tuple[str, ...], *, require_auth: bool) -> tuple[models.ApiToken, str]:
+def mint(db: Session, name: str, scopes: list[str] | tuple[str, ...], *, require_auth: bool) -> Minted:
     """A token asked for over HTTP (``POST /tokens``). Refused while authentication is off: the caller is
     then anyone who reaches the port, and the admin token they would mint would stay valid once
     authentication is turned on (docs/api.md, Security). ``casog serve`` prints a sign-in link instead."""
@@ -71,7 +79,7 @@ def mint(db: Session, name: str, scopes: list[str] | tuple[str, ...], *, require
 def ensure(db: Session, name: str, token: str, scopes: tuple[str, ...] = (ADMIN,)) -> models.ApiToken:
     """Register ``token`` (e.g. ``CASOG_ADMIN_TOKEN``, scope ``admin``) unless it is registered."""
     row = db.scalar(select(models.ApiToken).where(models.ApiToken.token_hash == hash_token(token)))
-    return row if row is not None else create(db, name, scopes, token)[0]
+    return row if row is not None else create(db, name, scopes, token).row
 
 
 def authenticate(db: Session, token: str) -> models.ApiToken:

@@ -21,6 +21,7 @@ import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import NamedTuple
 
 import numpy as np
 from sqlalchemy import insert, select
@@ -36,6 +37,14 @@ from backend.schemas.operators import OperatorCreate
 from backend.schemas.sessions import SessionCreate
 from casog.data.episode import Episode, EpisodeFormatError, check_episode, episode_bytes, episode_from_npz
 from casog.data.stats import episode_stats
+
+
+class Stored(NamedTuple):
+    """What storing a session gives: the session, and whether this call stored it (False: the same
+    content was stored before, and this is that session)."""
+
+    session: models.DemoSession
+    created: bool
 
 
 @dataclass
@@ -284,7 +293,7 @@ def check_episodes(episodes: Sequence[Episode], names: Sequence[str], limits: Li
 
 def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
                    files: list[UploadedFile], limits: Limits, kind: str = "demonstration",
-                   ) -> tuple[models.DemoSession, bool]:
+                   ) -> Stored:
     """An upload: :func:`parse_upload`, then :func:`ingest`."""
     return ingest(db, blobs, journal_dir, meta, parse_upload(files, limits), kind)
 
@@ -292,7 +301,7 @@ def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
 def ingest_episodes(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
                     episodes: Sequence[Episode], names: Sequence[str], limits: Limits,
                     kind: str = "demonstration", start: tuple[int, int] | None = None,
-                    ) -> tuple[models.DemoSession, bool]:
+                    ) -> Stored:
     """Episodes built in this process (teleoperation, a served delivery, the demo seed, an import), each
     with its file name: :func:`check_episodes`, then :func:`ingest` — no bytes parsed back. ``start``: see
     :func:`ingest`."""
@@ -300,7 +309,7 @@ def ingest_episodes(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sess
 
 
 def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, checked: list[CheckedEpisode],
-           kind: str = "demonstration", start: tuple[int, int] | None = None) -> tuple[models.DemoSession, bool]:
+           kind: str = "demonstration", start: tuple[int, int] | None = None) -> Stored:
     """Store a session of checked episodes; returns (session, created). Nothing is stored unless all of it is.
 
     The session's rules are checked here, for every door: one operator and one phantom (the metadata's,
@@ -327,7 +336,7 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
 
     existing = db.scalar(select(models.DemoSession).where(models.DemoSession.content_hash == content_hash))
     if existing is not None:
-        return existing, False
+        return Stored(existing, False)
     if (conflict := _clash(db, checked)) is not None:
         raise conflict
 
@@ -359,7 +368,7 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
         # with one of these episodes (the same 409 as if it had committed before we looked).
         existing = db.scalar(select(models.DemoSession).where(models.DemoSession.content_hash == content_hash))
         if existing is not None:
-            return existing, False
+            return Stored(existing, False)
         if (conflict := _clash(db, checked)) is not None:
             raise conflict from None
         raise
@@ -367,7 +376,7 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
         db.rollback()
         raise
     db.refresh(session)
-    return session, True
+    return Stored(session, True)
 
 
 def _episode_date(checked: list[CheckedEpisode]) -> dt.date | None:
