@@ -7,10 +7,12 @@ Each test also saves a screenshot of its page (``shot``); they are the README's 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import time
 import uuid
+import zipfile
 from collections.abc import Iterator
 
 import pytest
@@ -271,8 +273,6 @@ def test_export_a_dataset_as_lerobot_from_the_page(signed_in_page: Page, live_se
     assert download.suggested_filename == f"{name}-lerobot.zip"
     path = tmp_path / "ds.zip"
     download.save_as(path)
-    import zipfile
-
     with zipfile.ZipFile(path) as zf:
         names = set(zf.namelist())
         info_json = json.loads(zf.read("meta/info.json"))
@@ -328,6 +328,17 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     expect(page.locator("#poll-state")).to_have_text("")  # nothing live any more: polling stopped
     job = api_json(live_server, "GET", f"/jobs/{job['id']}")
     assert job["status"] == "succeeded" and job["model_id"] is not None, job
+    # the run spec the trainer ran, and its TensorBoard event files (the real trainer writes them)
+    spec = page.locator("#detail-spec")
+    expect(spec.locator("summary")).to_contain_text(f"({job['config']['pretrain_steps'] + job['config']['rl_steps']} steps)")
+    spec.locator("summary").click()
+    assert json.loads(spec.locator("pre").inner_text()) == job["config"]
+    if importlib.util.find_spec("tensorboard") is not None:
+        with page.expect_download() as info:
+            page.get_by_role("button", name=f"Download the TensorBoard event files of job {job['id']}").click()
+        assert info.value.suggested_filename == f"job-{job['id']}-tensorboard.zip"
+        with zipfile.ZipFile(info.value.path()) as zf:
+            assert any("tfevents" in n for n in zf.namelist()), zf.namelist()
     shot(page, "jobs")
 
     page.get_by_role("link", name=re.compile(f"model {job['model_id']} \\(deploy")).click()
