@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -127,8 +128,23 @@ def policy_models(db: Session, episode_id: int) -> list[tuple[models.Model, mode
                                           .where(PSUM.episode_id == episode_id).order_by(M.id))]
 
 
-def policy(db: Session, episode_id: int, model_id: int) -> tuple[models.Model, models.EpisodePolicySummary,
-                                                                  list[tuple[models.PolicyAction, int | None]]]:
+class StoredPolicy(NamedTuple):
+    """A model's stored π on an episode: the model, its agreement summary, and per step the stored row
+    with the recorded action (None at o_T)."""
+
+    model: models.Model
+    summary: models.EpisodePolicySummary
+    steps: list[tuple[models.PolicyAction, int | None]]
+
+
+class Served(NamedTuple):
+    """What the policy endpoint served in an autonomous delivery: its session id and steps, by t."""
+
+    session_id: str | None
+    steps: list[models.PolicyStep]
+
+
+def policy(db: Session, episode_id: int, model_id: int) -> StoredPolicy:
     """A model's stored π and greedy action at each step of the episode, with the recorded action."""
     get(db, episode_id)
     m = db.get(models.Model, model_id)
@@ -141,19 +157,19 @@ def policy(db: Session, episode_id: int, model_id: int) -> tuple[models.Model, m
     PA, S = models.PolicyAction, models.Step
     q = (select(PA, S.action).outerjoin(S, (S.episode_id == PA.episode_id) & (S.t == PA.t))
          .where(PA.episode_id == episode_id, PA.model_id == model_id).order_by(PA.t))
-    return m, summary, [(pa, a) for pa, a in db.execute(q)]
+    return StoredPolicy(m, summary, [(pa, a) for pa, a in db.execute(q)])
 
 
-def served(db: Session, episode_id: int) -> tuple[str | None, list[models.PolicyStep]]:
+def served(db: Session, episode_id: int) -> Served:
     """An autonomous delivery's served steps (``policy_steps``: action, probabilities, safety flag), by t;
     (None, []) for an episode no policy session made."""
     ep = get(db, episode_id)
     sid = (ep.meta or {}).get("policy_session")  # written when the delivery closed into this episode
     sess = db.get(models.PolicySession, sid) if isinstance(sid, str) else None
     if sess is None or sess.episode_id != episode_id:
-        return None, []
+        return Served(None, [])
     P = models.PolicyStep
-    return sess.id, list(db.scalars(select(P).where(P.session_id == sess.id, P.t <= ep.length).order_by(P.t)))
+    return Served(sess.id, list(db.scalars(select(P).where(P.session_id == sess.id, P.t <= ep.length).order_by(P.t))))
 
 
 def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str | None) -> models.Episode:
