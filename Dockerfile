@@ -7,7 +7,9 @@ FROM python:3.11-slim
 ARG TORCH_INDEX_URL=""
 ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 CASOG_DATA_DIR=/data
 
-RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
+# g++: torch.compile (the cpu preset's compiled update) and casog/kernels (A-LIX's fused CPU shift) build
+# C++ at run time.
+RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 g++ \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY constraints.txt ./

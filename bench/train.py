@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import re
 import subprocess
 import sys
@@ -37,10 +38,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from casog.kernels import ENV as ALIX_ENV  # noqa: E402
+from casog.kernels import alix_shift_kernel  # noqa: E402
 from casog.train import make_config  # noqa: E402
 from casog.train.data import DeviceData  # noqa: E402
 from casog.train.per import TransitionSampler  # noqa: E402
-from casog.train.runtime import keep_freed_memory, resolve_device, resolve_precision  # noqa: E402
+from casog.train.runtime import fast_bf16, keep_freed_memory, resolve_device, resolve_precision  # noqa: E402
 from casog.train.toy import toy_transitions  # noqa: E402
 from casog.train.trainer import build_algorithm, load_transitions, mean_abs_td  # noqa: E402
 
@@ -132,20 +135,42 @@ def paper_shape(t, device, steps: int) -> None:
     r_rl = rate(run, n_steps, warmup=2)
     r_pre = rate(stepper(cfg, t, device, "pretrain")[2], n_steps, warmup=2)
     sizes = (2048, 4096) if device.type == "cpu" else (8192,)
-    mm16 = max(matmul_flops(device, torch.bfloat16, s) for s in sizes)
+    # Without a bf16 matrix unit (no AMX) a bf16 matmul is emulated, tens of times slower: one small size.
+    mm16 = max(matmul_flops(device, torch.bfloat16, s) for s in (sizes if fast_bf16(device) else (1024,)))
     mm32 = max(matmul_flops(device, torch.float32, s) for s in sizes)
     ours = per_step * r_rl
     print(f"paper preset (140×140, batch {cfg.batch_size}, bf16 {cfg.net.bf16}): pretrain {r_pre:.2f}/s, rl {r_rl:.2f}/s; "
           f"40k + 50k steps ≈ {(cfg.pretrain_steps / r_pre + cfg.rl_steps / r_rl) / 3600:.1f} h")
     print(f"CASOG rl update: {per_step / 1e9:.1f} GFLOP × {r_rl:.2f} steps/s = {ours / 1e9:.0f} GFLOP/s")
     print(f"matmul: bf16 {mm16 / 1e9:.0f} GFLOP/s, float32 {mm32 / 1e9:.0f} GFLOP/s")
-    print(f"ratio: the update reaches {100 * ours / mm16:.1f} % of the bf16 matmul's FLOP/s")
+    if cfg.net.bf16:
+        print(f"ratio: the update reaches {100 * ours / mm16:.1f} % of the bf16 matmul's FLOP/s")
+    else:  # no bf16 matrix unit: bf16 is emulated, the update trains in float32; compare like with like
+        print(f"ratio: the update (float32: no bf16 matrix unit here) reaches {100 * ours / mm32:.1f} % of the "
+              "float32 matmul's FLOP/s")
+    print(f"A-LIX shift: {'fused CPU kernel (casog/kernels)' if alix_fused(device) else 'reference (shift_separable)'}")
+    if alix_fused(device):
+        # The same update with the reference shift (CASOG_ALIX_KERNEL=torch): what the kernel gains.
+        os.environ[ALIX_ENV] = "torch"
+        alix_shift_kernel.cache_clear()
+        try:
+            r_ref = rate(stepper(cfg, t, device, "rl")[2], n_steps, warmup=2)
+        finally:
+            del os.environ[ALIX_ENV]
+            alix_shift_kernel.cache_clear()
+        print(f"with the reference shift instead: rl {r_ref:.2f}/s = {per_step * r_ref / 1e9:.0f} GFLOP/s "
+              f"(the fused kernel: {r_rl / r_ref:.2f}×)")
     # The same update without the A-LIX layers (casog-no-alix): how much of the gap is A-LIX's
     # memory-bound shifting, which adds no FLOPs.
     cfg = config("casog-no-alix", "paper", device)
     r_plain = rate(stepper(cfg, t, device, "rl")[2], n_steps, warmup=2)
     print(f"without A-LIX (casog-no-alix): rl {r_plain:.2f}/s = {per_step * r_plain / 1e9:.0f} GFLOP/s, "
-          f"{100 * per_step * r_plain / mm16:.1f} % of the bf16 matmul")
+          f"{100 * per_step * r_plain / (mm16 if cfg.net.bf16 else mm32):.1f} % of the "
+          f"{'bf16' if cfg.net.bf16 else 'float32'} matmul")
+
+
+def alix_fused(device) -> bool:
+    return device.type == "cpu" and alix_shift_kernel() is not None
 
 
 def cql_vs_d3rlpy(t, device, steps: int) -> None:
@@ -272,6 +297,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-d3rlpy", action="store_true")
     ap.add_argument("--skip-paper", action="store_true", help="skip the paper-shape figures (section 2)")
+    ap.add_argument("--only-paper", action="store_true", help="section 2 alone")
     ap.add_argument("--baseline", metavar="REF", help="also time the cpu preset of this commit (section 4)")
     args = ap.parse_args()
     device = resolve_device(args.device)
@@ -287,6 +313,9 @@ def main() -> None:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(f"# bench/train.py — {len(t)} transitions from {src}; device {device} ({name}), "
           f"{torch.get_num_threads()} threads, torch {torch.__version__}")
+    if args.only_paper:
+        paper_shape(t, device, args.steps)
+        return
     now = preset_rates(t, device, args.steps)
     if not args.skip_paper:
         paper_shape(t, device, args.steps)

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from casog.kernels import fused_shift, fused_shift_applies
 from casog.netconfig import NetConfig
 from casog.sim.actions import N_ACTION_TOKENS, N_ACTIONS
 
@@ -118,7 +119,17 @@ class ALIX(nn.Module):
 
 def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5) -> torch.Tensor:
     """ẑ(c, h, w) = bilinear z(c, h + δ_h, w + δ_w), replicate border; (B, C, H, W) → same dtype and
-    memory format. ``shift`` = (δ_h, δ_w), one offset for the whole batch, |δ| ≤ ``max_shift``.
+    memory format. CPU maps (outside ``torch.compile``) go to the fused kernel of ``casog/kernels``
+    (one pass each way, f kept in float32), everything else to :func:`shift_separable`, the reference
+    it is tested against (CUDA, whose gathers are fast; ``CASOG_ALIX_KERNEL=torch``)."""
+    if fused_shift_applies(z):
+        return fused_shift(z, shift)
+    return shift_separable(z, shift, max_shift)
+
+
+def shift_separable(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5) -> torch.Tensor:
+    """The reference of :func:`shift_bilinear` (and its CUDA path). ``shift`` = (δ_h, δ_w), one offset
+    for the whole batch, |δ| ≤ ``max_shift``.
 
     Bilinear weights are separable, so the four-term formula is two one-axis lerps: along H,
     ẑ[h] = (1 − f)·z[clamp(h + k)] + f·z[clamp(h + k + 1)] with k = ⌊δ_h⌋, f = δ_h − k, then the same

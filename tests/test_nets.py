@@ -1,5 +1,5 @@
-"""Networks: A-LIX against the paper's four-term formula, ND against a hand computation, S's
-direction of learning, the ensemble head and its l2 projection, the on-device bit unpacking."""
+"""Networks: A-LIX against the paper's four-term formula (the fused CPU kernel and the reference
+shift both), the kernel against the reference, ND against a hand computation, S's direction of learning, the ensemble head and its l2 projection, the on-device bit unpacking."""
 
 import math
 
@@ -9,10 +9,32 @@ import torch
 import torch.nn.functional as F
 
 from casog.algos.losses import shift_loss
-from casog.nets import ALIX, CasogNet, EnsembleMLP, NetConfig, normalized_discontinuity, shift_bilinear
+from casog.kernels import ENV, alix_shift_kernel, fused_shift_applies
+from casog.nets import (
+    ALIX,
+    CasogNet,
+    EnsembleMLP,
+    NetConfig,
+    normalized_discontinuity,
+    shift_bilinear,
+    shift_separable,
+)
 from casog.train.data import unpack_bits
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(params=["kernel", "reference"])
+def shift_impl(request, monkeypatch):
+    """Runs a test once with the fused CPU kernel and once with the reference shift."""
+    if request.param == "reference":
+        monkeypatch.setenv(ENV, "torch")
+    else:
+        monkeypatch.delenv(ENV, raising=False)
+    alix_shift_kernel.cache_clear()
+    assert fused_shift_applies(torch.zeros(1, 1, 2, 2)) == (request.param == "kernel")
+    yield request.param
+    alix_shift_kernel.cache_clear()
 
 
 def four_term(z: np.ndarray, dh: float, dw: float) -> np.ndarray:
@@ -31,14 +53,14 @@ def four_term(z: np.ndarray, dh: float, dw: float) -> np.ndarray:
 
 
 @pytest.mark.parametrize("dh,dw", [(0.3, -0.6), (-1.7, 2.2), (0.0, 0.5)])
-def test_alix_equals_paper_four_term_formula(dh, dw):
+def test_alix_equals_paper_four_term_formula(dh, dw, shift_impl):
     z = torch.arange(2 * 5 * 6, dtype=torch.float64).reshape(1, 2, 5, 6) ** 1.5  # non-linear, so a
     alix = ALIX(shift_init=1.0, shift_max=2.5).train()  # wrong weight would show
     out = alix(z, shift=torch.tensor([dh, dw]))
     np.testing.assert_allclose(out[0].numpy(), four_term(z[0].numpy(), dh, dw), rtol=1e-6, atol=1e-6)
 
 
-def test_alix_integer_shift_is_a_translation_and_eval_is_identity():
+def test_alix_integer_shift_is_a_translation_and_eval_is_identity(shift_impl):
     z = torch.randn(3, 4, 8, 8)
     out = shift_bilinear(z, torch.tensor([1.0, -2.0]))
     torch.testing.assert_close(out[..., :-1, 2:], z[..., 1:, :-2], atol=1e-5, rtol=1e-5)
@@ -48,7 +70,7 @@ def test_alix_integer_shift_is_a_translation_and_eval_is_identity():
 
 @pytest.mark.parametrize("shape", [(2, 3, 7, 6), (1, 2, 2, 5), (1, 1, 1, 4)])
 @pytest.mark.parametrize("dh,dw", [(0.3, -0.6), (-2.5, 2.2), (1.0, -2.0), (2.4999, 0.0)])
-def test_alix_shift_backward_is_the_adjoint(shape, dh, dw):
+def test_alix_shift_backward_is_the_adjoint(shape, dh, dw, shift_impl):
     """The hand-written backward (gathers, border sums) against autograd's numerical Jacobian, in
     both memory formats, including maps smaller than the shift (every row clamped)."""
     z = torch.randn(*shape, dtype=torch.float64)
@@ -58,7 +80,7 @@ def test_alix_shift_backward_is_the_adjoint(shape, dh, dw):
         assert torch.autograd.gradcheck(lambda t: shift_bilinear(t, s), (zz,))
 
 
-def test_alix_keeps_channels_last_and_bf16():
+def test_alix_keeps_channels_last_and_bf16(shift_impl):
     torch.manual_seed(0)
     z = torch.randn(2, 3, 9, 9)
     zc = z.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
@@ -66,6 +88,50 @@ def test_alix_keeps_channels_last_and_bf16():
     assert out.dtype == torch.bfloat16 and out.is_contiguous(memory_format=torch.channels_last)
     ref = torch.from_numpy(np.stack([four_term(z[i].double().numpy(), 0.4, -1.3) for i in range(2)]))
     torch.testing.assert_close(out.double(), ref, atol=0.05, rtol=0.02)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("delta", [(0.37, -1.81), (-2.5, 2.5), (2.0, -0.0), (-0.001, 0.999)])
+def test_fused_kernel_matches_the_reference(channels_last, dtype, delta):
+    """The fused CPU kernel (one pass each way) computes the reference's values and gradients, at the
+    shapes A-LIX sees (odd sizes, maps smaller than the shift), keeping dtype and memory format."""
+    alix_shift_kernel.cache_clear()
+    assert alix_shift_kernel() is not None, "the fused A-LIX kernel did not build (C++ compiler, ninja)"
+    torch.manual_seed(0)
+    s = torch.tensor(delta)
+    for shape in [(3, 5, 9, 7), (2, 16, 13, 13), (2, 3, 2, 1)]:
+        z = torch.randn(shape).to(dtype)
+        if channels_last:
+            z = z.contiguous(memory_format=torch.channels_last)
+        g = torch.randn(shape).to(dtype)
+        za, zb = z.clone().requires_grad_(), z.clone().requires_grad_()
+        out, ref = shift_bilinear(za, s), shift_separable(zb, s)
+        assert out.dtype == dtype and out.is_contiguous(memory_format=z_format(z)), shape
+        (ga,), (gb,) = torch.autograd.grad(out, za, g), torch.autograd.grad(ref, zb, g)
+        tol = dict(atol=2e-6, rtol=1e-5) if dtype == torch.float32 else dict(atol=0.06, rtol=0.02)
+        torch.testing.assert_close(out.float(), ref.float(), **tol)
+        torch.testing.assert_close(ga.float(), gb.float(), **tol)
+
+
+def z_format(z: torch.Tensor) -> torch.memory_format:
+    return torch.contiguous_format if z.is_contiguous() else torch.channels_last
+
+
+def test_fused_kernel_is_off_on_request_and_never_under_compile(monkeypatch):
+    monkeypatch.setenv(ENV, "torch")
+    alix_shift_kernel.cache_clear()
+    assert alix_shift_kernel() is None and not fused_shift_applies(torch.zeros(1, 1, 2, 2))
+    monkeypatch.setenv(ENV, "fast")
+    alix_shift_kernel.cache_clear()
+    with pytest.raises(ValueError, match="auto' or 'torch"):
+        alix_shift_kernel()
+    monkeypatch.delenv(ENV)
+    alix_shift_kernel.cache_clear()
+    assert fused_shift_applies(torch.zeros(1, 1, 2, 2))
+    assert not fused_shift_applies(torch.zeros(1, 1, 2, 2, dtype=torch.float16))
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    assert not fused_shift_applies(torch.zeros(1, 1, 2, 2))
 
 
 def test_alix_shift_is_shared_across_batch_and_within_range():
