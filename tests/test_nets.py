@@ -134,6 +134,24 @@ def test_fused_kernel_is_off_on_request_and_never_under_compile(monkeypatch):
     assert not fused_shift_applies(torch.zeros(1, 1, 2, 2))
 
 
+def test_a_failed_kernel_build_falls_back_to_the_reference_with_a_warning(monkeypatch, caplog):
+    import torch.utils.cpp_extension as ext
+
+    def no_compiler(*a, **k):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.delenv(ENV, raising=False)
+    monkeypatch.setattr(ext, "load", no_compiler)
+    alix_shift_kernel.cache_clear()
+    try:
+        z = torch.randn(2, 3, 6, 5, requires_grad=True)
+        out = shift_bilinear(z, torch.tensor([0.4, -1.2]))
+        assert alix_shift_kernel() is None and "no C++ compiler" in caplog.text
+        torch.testing.assert_close(out, shift_separable(z, torch.tensor([0.4, -1.2])))
+    finally:
+        alix_shift_kernel.cache_clear()
+
+
 def test_alix_shift_is_shared_across_batch_and_within_range():
     torch.manual_seed(0)
     alix = ALIX(shift_init=2.0, shift_max=2.5).train()
