@@ -7,7 +7,8 @@ on a shared machine):
 
 1. update steps/s (sampling + unpacking + one full update, best of 3) of every method at the ``cpu``
    preset, both loops, with the minutes one run of the preset takes at those rates; CASOG at the
-   ``paper`` preset;
+   ``paper`` preset; (1b) CASOG with A-LIX on at the ``cpu`` preset, eager and compiled, with the
+   fused kernel and with the reference shift;
 2. FLOP/s of one CASOG offline-RL update at the paper's shape (140×140, batch 128), counted by
    ``torch.utils.flop_counter`` (convolutions and matmuls: the model's FLOPs; A-LIX's gathers count
    none), as a fraction of a bf16 matmul's FLOP/s timed in the same process;
@@ -23,6 +24,7 @@ Without a dataset folder a synthetic one (``casog.train.toy``) of the paper's si
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import re
@@ -151,13 +153,8 @@ def paper_shape(t, device, steps: int) -> None:
     print(f"A-LIX shift: {'fused CPU kernel (casog/kernels)' if alix_fused(device) else 'reference (shift_separable)'}")
     if alix_fused(device):
         # The same update with the reference shift (CASOG_ALIX_KERNEL=torch): what the kernel gains.
-        os.environ[ALIX_ENV] = "torch"
-        alix_shift_kernel.cache_clear()
-        try:
+        with reference_shift():
             r_ref = rate(stepper(cfg, t, device, "rl")[2], n_steps, warmup=2)
-        finally:
-            del os.environ[ALIX_ENV]
-            alix_shift_kernel.cache_clear()
         print(f"with the reference shift instead: rl {r_ref:.2f}/s = {per_step * r_ref / 1e9:.0f} GFLOP/s "
               f"(the fused kernel: {r_rl / r_ref:.2f}×)")
     # The same update without the A-LIX layers (casog-no-alix): how much of the gap is A-LIX's
@@ -171,6 +168,37 @@ def paper_shape(t, device, steps: int) -> None:
 
 def alix_fused(device) -> bool:
     return device.type == "cpu" and alix_shift_kernel() is not None
+
+
+@contextlib.contextmanager
+def reference_shift():
+    """A-LIX with the reference shift (``CASOG_ALIX_KERNEL=torch``) inside the block."""
+    os.environ[ALIX_ENV] = "torch"
+    alix_shift_kernel.cache_clear()
+    torch._dynamo.reset()  # a compiled graph holds the kernel's availability as a constant
+    try:
+        yield
+    finally:
+        del os.environ[ALIX_ENV]
+        alix_shift_kernel.cache_clear()
+        torch._dynamo.reset()
+
+
+def alix_at_cpu_preset(t, device, steps: int) -> None:
+    """CASOG with A-LIX on at the cpu preset (S scaled to the 70×70 input, as the results' A-LIX row),
+    pretraining and offline RL, eager and compiled; on CPU also with the reference shift."""
+    print("\n## 1b. CASOG with A-LIX at the cpu preset (S0 = 0.625 px): eager vs torch.compile")
+    alix = {"net.alix": True, "net.shift_init": 0.625, "net.shift_max": 1.25}
+    shifts = [("reference shift", contextlib.nullcontext)]
+    if alix_fused(device):
+        shifts = [("fused kernel", contextlib.nullcontext), ("reference shift", reference_shift)]
+    for label, ctx in shifts:
+        for compiled in (False, True):
+            with ctx():
+                torch._dynamo.reset()
+                cfg = config("casog", "cpu", device, compile=compiled, **alix)
+                r = {ph: rate(stepper(cfg, t, device, ph)[2], steps) for ph in ("pretrain", "rl")}
+            print(f"{label:15s} compile={compiled!s:5s}: pretrain {r['pretrain']:6.2f}/s, rl {r['rl']:6.2f}/s")
 
 
 def cql_vs_d3rlpy(t, device, steps: int) -> None:
@@ -298,6 +326,7 @@ def main() -> None:
     ap.add_argument("--skip-d3rlpy", action="store_true")
     ap.add_argument("--skip-paper", action="store_true", help="skip the paper-shape figures (section 2)")
     ap.add_argument("--only-paper", action="store_true", help="section 2 alone")
+    ap.add_argument("--only-alix", action="store_true", help="section 1b alone")
     ap.add_argument("--baseline", metavar="REF", help="also time the cpu preset of this commit (section 4)")
     args = ap.parse_args()
     device = resolve_device(args.device)
@@ -316,7 +345,11 @@ def main() -> None:
     if args.only_paper:
         paper_shape(t, device, args.steps)
         return
+    if args.only_alix:
+        alix_at_cpu_preset(t, device, args.steps)
+        return
     now = preset_rates(t, device, args.steps)
+    alix_at_cpu_preset(t, device, args.steps)
     if not args.skip_paper:
         paper_shape(t, device, args.steps)
     if not args.skip_d3rlpy:

@@ -119,7 +119,8 @@ class ALIX(nn.Module):
 
 def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5) -> torch.Tensor:
     """ẑ(c, h, w) = bilinear z(c, h + δ_h, w + δ_w), replicate border; (B, C, H, W) → same dtype and
-    memory format. CPU maps (outside ``torch.compile``) go to the fused kernel of ``casog/kernels``
+    memory format. CPU maps go to the fused kernel of ``casog/kernels`` (a custom operator, so
+    ``torch.compile`` calls it too)
     (one pass each way, f kept in float32), everything else to :func:`shift_separable`, the reference
     it is tested against (CUDA, whose gathers are fast; ``CASOG_ALIX_KERNEL=torch``)."""
     if fused_shift_applies(z):

@@ -118,7 +118,7 @@ def z_format(z: torch.Tensor) -> torch.memory_format:
     return torch.contiguous_format if z.is_contiguous() else torch.channels_last
 
 
-def test_fused_kernel_is_off_on_request_and_never_under_compile(monkeypatch):
+def test_fused_kernel_is_off_on_request(monkeypatch):
     monkeypatch.setenv(ENV, "torch")
     alix_shift_kernel.cache_clear()
     assert alix_shift_kernel() is None and not fused_shift_applies(torch.zeros(1, 1, 2, 2))
@@ -130,8 +130,54 @@ def test_fused_kernel_is_off_on_request_and_never_under_compile(monkeypatch):
     alix_shift_kernel.cache_clear()
     assert fused_shift_applies(torch.zeros(1, 1, 2, 2))
     assert not fused_shift_applies(torch.zeros(1, 1, 2, 2, dtype=torch.float16))
-    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
-    assert not fused_shift_applies(torch.zeros(1, 1, 2, 2))
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_compiled_alix_calls_the_kernel_in_one_graph(channels_last):
+    """Under torch.compile the kernel is the custom operator ``casog::alix_shift`` inside the graph
+    (no graph break, no traced reference), and its values and gradients are the eager ones."""
+    torch._dynamo.reset()
+    graphs = []
+
+    def backend(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    def f(z, s):
+        return (shift_bilinear(torch.relu(z), s) * 2).sum(dim=1)
+
+    z = torch.randn(2, 3, 7, 6)
+    if channels_last:
+        z = z.contiguous(memory_format=torch.channels_last)
+    s = torch.tensor([0.4, -1.3])
+    z1, z2 = z.clone().requires_grad_(), z.clone().requires_grad_()
+    out = torch.compile(f, backend=backend, fullgraph=True)(z1, s)
+    ref = f(z2, s)
+    assert len(graphs) == 1
+    targets = {n.target for n in graphs[0].graph.nodes if n.op == "call_function"}
+    assert torch.ops.casog.alix_shift.default in targets
+    torch.testing.assert_close(out, ref)
+    out.square().sum().backward()
+    ref.square().sum().backward()
+    torch.testing.assert_close(z1.grad, z2.grad)
+    torch.testing.assert_close(out, (shift_separable(torch.relu(z), s) * 2).sum(dim=1))
+
+
+def test_alix_compiled_by_inductor_keeps_the_kernels_values_and_gradients():
+    """Inductor (what ``compile=True`` uses) around the custom operator: the strides it is told
+    (``register_fake``) are the ones the kernel returns, in both layouts, forward and backward."""
+    torch._dynamo.reset()
+    f = lambda z, s: torch.tanh(shift_bilinear(z * 1.5, s))  # noqa: E731
+    fc = torch.compile(f, fullgraph=True)
+    s = torch.tensor([-0.7, 1.2])
+    for z in (torch.randn(2, 3, 6, 5), torch.randn(2, 3, 6, 5).contiguous(memory_format=torch.channels_last)):
+        z1, z2 = z.clone().requires_grad_(), z.clone().requires_grad_()
+        out, ref = fc(z1, s), torch.tanh(shift_separable(z2 * 1.5, s))
+        torch.testing.assert_close(out, ref)
+        g = torch.randn_like(ref)
+        (out * g).sum().backward()
+        (ref * g).sum().backward()
+        torch.testing.assert_close(z1.grad, z2.grad)
 
 
 def test_a_failed_kernel_build_falls_back_to_the_reference_with_a_warning(monkeypatch, caplog):

@@ -292,21 +292,27 @@ def test_cli_train_resume_and_td(dataset_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_compiled_update_gives_the_same_losses(toy):
-    """torch.compile around the loss computation (opt-in) must not change the numbers (~40 s to compile)."""
+@pytest.mark.parametrize("alix", [False, True])
+def test_compiled_update_gives_the_same_losses(toy, alix):
+    """torch.compile around the loss computation (opt-in) must not change the numbers (~40 s to compile),
+    A-LIX's kernel included (its random shift drawn as eager draws it: inductor's ``fallback_random``)."""
+    from torch._inductor import config as inductor_config
+
     from casog.algos import loss_dict
 
+    torch._dynamo.reset()
     results = []
     for compiled in (False, True):
         torch.manual_seed(0)
-        cfg = make_config("casog", "smoke", compile=compiled, **{"net.alix": False})
+        cfg = make_config("casog", "smoke", compile=compiled, **{"net.alix": alix})
         algo = build_algorithm(cfg, CPU)
         data = DeviceData(toy, CPU, algo.net.cfg)
         out = []
-        for i, phase in enumerate(("pretrain", "rl", "rl")):
-            torch.manual_seed(i)
-            loss, _ = algo.update(data.batch(torch.randint(len(data), (16,))), phase)
-            out.append({k: v.item() for k, v in loss_dict(loss).items()})
+        with inductor_config.patch(fallback_random=True):
+            for i, phase in enumerate(("pretrain", "rl", "rl")):
+                torch.manual_seed(i)
+                loss, _ = algo.update(data.batch(torch.randint(len(data), (16,))), phase)
+                out.append({k: v.item() for k, v in loss_dict(loss).items()})
         results.append(out)
     for eager, comp in zip(*results, strict=True):
         assert eager.keys() == comp.keys()

@@ -6,8 +6,8 @@ and matmuls (``bench/train.py``, section 2): the reference in ``casog/nets.py`` 
 makes about ten passes over each map with gathers and lerps; this kernel makes one each way.
 
 The kernel computes the same function as the reference (``tests/test_nets.py`` checks values and
-gradients against it, in both memory formats, float32, bf16 and float64) and is used for CPU tensors
-outside ``torch.compile``; CUDA tensors, and every case the kernel does not take, use the reference.
+gradients against it, in both memory formats, float32, bf16 and float64) and is used for CPU tensors,
+under ``torch.compile`` as well (a custom operator the compiler calls as it is); CUDA tensors, and every case the kernel does not take, use the reference.
 ``CASOG_ALIX_KERNEL=torch`` turns the kernel off; a machine without a C++ compiler falls back to the
 reference with one warning. The first build takes about a minute and is cached by torch
 (``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``).
@@ -57,10 +57,18 @@ def alix_shift_kernel() -> ModuleType | None:
         return None
 
 
+@torch.compiler.assume_constant_result
+def kernel_available() -> bool:
+    """Whether the kernel is built (building it on the first call); under ``torch.compile`` the answer
+    is taken once, at tracing, as a constant of the graph."""
+    return alix_shift_kernel() is not None
+
+
 def fused_shift_applies(z: torch.Tensor) -> bool:
-    """Whether :func:`fused_shift` takes ``z``: a 4-d CPU floating map, outside ``torch.compile``."""
+    """Whether :func:`fused_shift` takes ``z``: a 4-d CPU floating map. Under ``torch.compile`` too: the
+    kernel is a custom operator (``torch.ops.casog.alix_shift``) that the compiler calls as it is."""
     return (z.device.type == "cpu" and z.dim() == 4 and z.dtype in (torch.float32, torch.bfloat16, torch.float64)
-            and not torch.compiler.is_compiling() and alix_shift_kernel() is not None)
+            and kernel_available())
 
 
 def _as_nhwc(t: torch.Tensor, channels_last: bool) -> torch.Tensor:
@@ -72,32 +80,55 @@ def _as_nhwc(t: torch.Tensor, channels_last: bool) -> torch.Tensor:
     return t.contiguous().view(b * c, h, w, 1)
 
 
-def _from_nhwc(t: torch.Tensor, shape: torch.Size, channels_last: bool) -> torch.Tensor:
-    b, c, h, w = shape
-    return t.permute(0, 3, 1, 2) if channels_last else t.view(b, c, h, w)
+def _is_channels_last(t: torch.Tensor) -> bool:
+    return not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last)
 
 
-class _FusedShift(torch.autograd.Function):
+def _run(fn: str, t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """The kernel's ``fn`` on ``t`` (B, C, H, W) by ``shift`` = (δ_h, δ_w), returned with the strides of
+    ``torch.empty_like(t)`` (what the compiler is told, :func:`_like`)."""
+    dh, dw = (float(v) for v in shift.detach().tolist())  # a CPU tensor: no device sync
+    kh, kw = math.floor(dh), math.floor(dw)
+    channels_last = _is_channels_last(t)
+    out = getattr(alix_shift_kernel(), fn)(_as_nhwc(t, channels_last), kh, dh - kh, kw, dw - kw)
+    b, c, h, w = t.shape
+    out = out.permute(0, 3, 1, 2) if channels_last else out.view(b, c, h, w)
+    if out.stride() != (like := torch.empty_like(t)).stride():  # a map in neither layout (rare)
+        out = like.copy_(out)
+    return out
+
+
+@torch.library.custom_op("casog::alix_shift", mutates_args=())
+def _shift_op(z: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     """z (B, C, H, W) shifted by (δ_h, δ_w) — the same function as ``casog.nets.shift_bilinear``."""
+    return _run("shift_forward", z, shift)
 
-    @staticmethod
-    def forward(ctx, z, shift):
-        kernel = alix_shift_kernel()
-        dh, dw = (float(v) for v in shift.detach().tolist())  # a CPU tensor: no device sync
-        kh, kw = math.floor(dh), math.floor(dw)
-        channels_last = not z.is_contiguous() and z.is_contiguous(memory_format=torch.channels_last)
-        ctx.args = (kh, dh - kh, kw, dw - kw)
-        ctx.layout = (z.shape, channels_last)
-        out = kernel.shift_forward(_as_nhwc(z, channels_last), *ctx.args)
-        return _from_nhwc(out, z.shape, channels_last)
 
-    @staticmethod
-    def backward(ctx, g):
-        shape, channels_last = ctx.layout
-        gz = alix_shift_kernel().shift_backward(_as_nhwc(g, channels_last), *ctx.args)
-        return _from_nhwc(gz, shape, channels_last), None
+@torch.library.custom_op("casog::alix_shift_backward", mutates_args=())
+def _shift_backward_op(g: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """The adjoint of ``casog::alix_shift``: ∂L/∂z from ∂L/∂ẑ = ``g``."""
+    return _run("shift_backward", g, shift)
+
+
+@_shift_op.register_fake
+@_shift_backward_op.register_fake
+def _like(t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    return torch.empty_like(t)
+
+
+def _setup_context(ctx, inputs, output) -> None:
+    ctx.save_for_backward(inputs[1])
+
+
+def _backward(ctx, g: torch.Tensor):
+    (shift,) = ctx.saved_tensors
+    return _shift_backward_op(g, shift), None
+
+
+_shift_op.register_autograd(_backward, setup_context=_setup_context)
 
 
 def fused_shift(z: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-    """A-LIX's shift of ``z`` by ``shift`` = (δ_h, δ_w) with the fused kernel (see :func:`fused_shift_applies`)."""
-    return _FusedShift.apply(z, shift)
+    """A-LIX's shift of ``z`` by ``shift`` = (δ_h, δ_w) with the fused kernel (see :func:`fused_shift_applies`);
+    ``shift`` is a CPU tensor and gets no gradient."""
+    return _shift_op(z, shift.detach())
