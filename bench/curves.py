@@ -1,0 +1,90 @@
+"""Training curves of several runs side by side, from their ``metrics.jsonl`` files: one PNG, one panel
+per metric, one line per run (runs sharing a label share a colour). Nothing is trained or evaluated.
+
+    python bench/curves.py --out docs/results/alix_row.png \
+        --run "CASOG=docs/results/metrics-7c53259/casog-s1.metrics.jsonl" \
+        --run "CASOG with A-LIX=runs/alix/runs/casog-s1/metrics.jsonl" [--key imitation --key entropy]
+
+A ``--run`` path is a ``metrics.jsonl`` file or a run folder holding one. Training-loop records
+(``"kind": "train"``) are plotted against the step; a vertical line marks the switch from imitation
+pretraining to offline RL where a run has one.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(add_completion=False)
+
+TITLES = {
+    "imitation": "imitation NLL of the data action (J_im)",
+    "entropy": "policy entropy H[π(o)] (nats)",
+    "q_data": "E[Q(o, a)] on the batch",
+    "alpha": "α",
+    "nd": "A-LIX's ND of the last layer's gradient",
+    "shift": "A-LIX's S (pixels)",
+    "critic": "critic loss J(Q)",
+}
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """The training records of a ``metrics.jsonl`` file (or of the one in a run folder)."""
+    if path.is_dir():
+        path = path / "metrics.jsonl"
+    if not path.is_file():
+        raise typer.BadParameter(f"{path}: no metrics.jsonl there")
+    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    return [r for r in rows if r.get("kind") == "train"]
+
+
+def _parse_run(spec: str) -> tuple[str, Path]:
+    label, sep, path = spec.partition("=")
+    if not (sep and label and path):
+        raise typer.BadParameter(f"{spec!r}: expected LABEL=PATH")
+    return label, Path(path)
+
+
+@app.command()
+def main(out: Path = typer.Option(..., help="the PNG to write"),
+         run: list[str] = typer.Option(..., "--run", help="LABEL=PATH (a metrics.jsonl or a run folder); repeatable"),
+         key: list[str] = typer.Option(["imitation", "entropy", "q_data", "nd"], "--key",
+                                       help="metrics to plot, one panel each; repeatable"),
+         title: str = typer.Option("", help="a title over the panels")) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [(label, read_metrics(path)) for label, path in map(_parse_run, run)]
+    colours = {label: f"C{i}" for i, label in enumerate(dict.fromkeys(label for label, _ in runs))}
+    fig, axes = plt.subplots(1, len(key), figsize=(4.3 * len(key), 3.6), squeeze=False)
+    for ax, k in zip(axes[0], key, strict=True):
+        seen = set()
+        for label, rows in runs:
+            pts = [(r["step"], r[k]) for r in rows if k in r and r[k] is not None]
+            if not pts:
+                continue
+            ax.plot(*zip(*pts, strict=True), lw=1, color=colours[label], alpha=0.8,
+                    label=None if label in seen else label)
+            seen.add(label)
+            switch = next((r["step"] for r in rows if r.get("phase") == "rl"), None)
+            if switch is not None and any(r.get("phase") == "pretrain" for r in rows):
+                ax.axvline(switch, color="grey", lw=0.6, ls=":")
+        ax.set_title(TITLES.get(k, k), fontsize=9)
+        ax.set_xlabel("training step")
+        if seen:
+            ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    typer.echo(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    app()
