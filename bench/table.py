@@ -21,15 +21,18 @@ app = typer.Typer(add_completion=False)
 
 
 def _row(label: str, out: Path, algo: str, seeds: list[int], sample: bool):
-    """The row of ``algo``'s results in ``out`` over the seeds it has, and the seeds; None if none."""
+    """The row of ``algo``'s results in ``out`` over the seeds it has, and "n (seeds: success rates)";
+    None if it has none."""
     from casog.evaluate import table_row
     from casog.reproduce import _load_result, _result_path
 
     found = [s for s in seeds if _result_path(out, algo, s, sample).exists()]
     if not found:
-        return None, found
+        return None, ""
     loaded = [_load_result(_result_path(out, algo, s, sample)) for s in found]
-    return table_row(label, [r for r, _ in loaded], [h for _, h in loaded]), found
+    rates = ", ".join(f"{100 * r.success_rate:.0f} %" for r, _ in loaded)
+    return table_row(label, [r for r, _ in loaded], [h for _, h in loaded]), \
+        f"{len(found)} ({', '.join(map(str, found))}: {rates})"
 
 
 def _parse_extra(spec: str) -> tuple[str, Path, str]:
@@ -58,7 +61,7 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
         row, found = _row(label, folder, algo, wanted, sample)
         if row is not None:
             rows.append(row)
-            counts.append(f"{label} {len(found)} ({','.join(map(str, found))})")
+            counts.append(f"{label} {found}")
     n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
     rows.insert(n_main, human_row(load_dataset(data).episodes))
     typer.echo("seeds per row: " + ", ".join(counts) + "\n")
