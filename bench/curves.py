@@ -5,9 +5,14 @@ per metric, one line per run (runs sharing a label share a colour). Nothing is t
         --run "CASOG=docs/results/metrics-7c53259/casog-s1.metrics.jsonl" \
         --run "CASOG with A-LIX=runs/alix/runs/casog-s1/metrics.jsonl" [--key imitation --key entropy]
 
-A ``--run`` path is a ``metrics.jsonl`` file or a run folder holding one. Training-loop records
-(``"kind": "train"``) are plotted against the step; a vertical line marks the switch from imitation
-pretraining to offline RL where a run has one.
+A ``--run`` path is a ``metrics.jsonl`` file or a run folder holding one. A key is plotted against the
+step from whichever records hold it: the training loop's (``"kind": "train"``, every ``log_every``
+steps) or the evaluations' (``"kind": "eval"``: ``td_train``, ``td_valid``, ``shift``, every
+``eval_every`` steps, drawn with markers). A vertical line marks the switch from imitation pretraining
+to offline RL where a run has one. The paper's figure of TD error on the training and the held-out set:
+
+    python bench/curves.py --out td_train_valid.png --key td_train --key td_valid --sharey \
+        --run "CASOG=runs/tdvalid/noalix" --run "CASOG with A-LIX=runs/tdvalid/alix"
 """
 
 from __future__ import annotations
@@ -27,17 +32,19 @@ TITLES = {
     "nd": "A-LIX's ND of the last layer's gradient",
     "shift": "A-LIX's S (pixels)",
     "critic": "critic loss J(Q)",
+    "td_train": "mean |TD error|, training episodes",
+    "td_valid": "mean |TD error|, held-out episodes",
 }
 
 
 def read_metrics(path: Path) -> list[dict]:
-    """The training records of a ``metrics.jsonl`` file (or of the one in a run folder)."""
+    """The training and evaluation records of a ``metrics.jsonl`` file (or of the one in a run folder)."""
     if path.is_dir():
         path = path / "metrics.jsonl"
     if not path.is_file():
         raise typer.BadParameter(f"{path}: no metrics.jsonl there")
     rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
-    return [r for r in rows if r.get("kind") == "train"]
+    return [r for r in rows if r.get("kind") in ("train", "eval")]
 
 
 def _parse_run(spec: str) -> tuple[str, Path]:
@@ -52,7 +59,8 @@ def main(out: Path = typer.Option(..., help="the PNG to write"),
          run: list[str] = typer.Option(..., "--run", help="LABEL=PATH (a metrics.jsonl or a run folder); repeatable"),
          key: list[str] = typer.Option(["imitation", "entropy", "q_data", "nd"], "--key",
                                        help="metrics to plot, one panel each; repeatable"),
-         title: str = typer.Option("", help="a title over the panels")) -> None:
+         title: str = typer.Option("", help="a title over the panels"),
+         sharey: bool = typer.Option(False, help="one y scale for every panel")) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -60,15 +68,17 @@ def main(out: Path = typer.Option(..., help="the PNG to write"),
 
     runs = [(label, read_metrics(path)) for label, path in map(_parse_run, run)]
     colours = {label: f"C{i}" for i, label in enumerate(dict.fromkeys(label for label, _ in runs))}
-    fig, axes = plt.subplots(1, len(key), figsize=(4.3 * len(key), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(key), figsize=(4.3 * len(key), 3.6), squeeze=False,
+                             sharey=sharey)
     for ax, k in zip(axes[0], key, strict=True):
         seen = set()
         for label, rows in runs:
-            pts = [(r["step"], r[k]) for r in rows if k in r and r[k] is not None]
-            if not pts:
+            held = [r for r in rows if r.get(k) is not None]
+            if not held:
                 continue
-            ax.plot(*zip(*pts, strict=True), lw=1, color=colours[label], alpha=0.8,
-                    label=None if label in seen else label)
+            sparse = all(r["kind"] == "eval" for r in held)
+            ax.plot([r["step"] for r in held], [r[k] for r in held], lw=1, color=colours[label], alpha=0.8,
+                    marker="." if sparse else None, label=None if label in seen else label)
             seen.add(label)
             switch = next((r["step"] for r in rows if r.get("phase") == "rl"), None)
             if switch is not None and any(r.get("phase") == "pretrain" for r in rows):
