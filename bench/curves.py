@@ -48,7 +48,7 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def _parse_run(spec: str) -> tuple[str, Path]:
-    label, sep, path = spec.partition("=")
+    label, sep, path = spec.rpartition("=")  # a label may hold "=" ("S₀ = 0.625 px"), a path seldom
     if not (sep and label and path):
         raise typer.BadParameter(f"{spec!r}: expected LABEL=PATH")
     return label, Path(path)
