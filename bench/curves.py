@@ -76,7 +76,9 @@ def main(out: Path = typer.Option(..., help="the PNG to write"),
             held = [r for r in rows if r.get(k) is not None]
             if not held:
                 continue
+            # a key logged by both (A-LIX's shift) is drawn from the denser training records alone
             sparse = all(r["kind"] == "eval" for r in held)
+            held = held if sparse else [r for r in held if r["kind"] == "train"]
             ax.plot([r["step"] for r in held], [r[k] for r in held], lw=1, color=colours[label], alpha=0.8,
                     marker="." if sparse else None, label=None if label in seen else label)
             seen.add(label)
