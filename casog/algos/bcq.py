@@ -10,6 +10,10 @@ through actions G finds plausible:
 
 On our twin-Q head, Q = min_i Q_i (the deviation from the single-Q original is the ensemble).
 The deployed policy is argmax over A'(o) of Q(o, ·).
+
+``bcq_encoder``: "summed" (Fujimoto et al.'s shared network: the encoder learns from both losses) or
+"imitation" (the encoder learns from G's loss alone, the Q head on detached features: the rule of
+CASOG's ``pretrain_encoder="imitation"``, a departure, docs/algorithms.md).
 """
 
 from __future__ import annotations
@@ -51,7 +55,8 @@ class BCQ(Algorithm):
 
     def compute(self, b: Batch, phase: str):
         feat = self.net.features(b.x, b.prev_action)
-        q_data = L.gather_actions(self.net.q_values(feat), b.action)  # (E, B)
+        q_in = feat.detach() if self.cfg.bcq_encoder == "imitation" else feat
+        q_data = L.gather_actions(self.net.q_values(q_in), b.action)  # (E, B)
         v_next, allowed = self.next_value(b)
         y = L.td_target(b.reward, b.done, self.cfg.gamma, v_next)
         critic = L.huber(y - q_data).sum(0).mean()

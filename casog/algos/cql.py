@@ -8,6 +8,12 @@ pretraining the policy head and encoder also minimise J_im(π) (with their own A
 encoder starts from the same kind of imitation features as CASOG; the Q head is trained by the CQL
 loss in both phases. The
 deployed policy is greedy in Q = min_i Q_i; the policy head is not used after pretraining.
+
+CQL reads CASOG's two encoder switches, so that "the same imitation pretraining" can mean the same
+encoder rule too: ``pretrain_encoder="imitation"`` keeps the CQL loss out of the encoder in pretraining
+(the Q head learns on detached features, the encoder from J_im alone), ``rl_encoder="frozen"`` keeps
+every loss out of it in offline RL. ``for_algo`` sets the paper's form ("summed", "critic"); the
+``cpu`` preset's choice is in docs/algorithms.md.
 """
 
 from __future__ import annotations
@@ -45,16 +51,19 @@ class CQL(Algorithm):
 
     def compute(self, b: Batch, phase: str):
         n = len(b)
+        pretrain = phase == "pretrain"
         # One online forward over [o_t; o_{t+1}]: rows [B:] only choose the target's action.
-        feat = self.net.features(b.obs, torch.cat([b.prev_action, b.action]))
-        q_all = self.net.q_values(feat)  # (E, 2B, A)
+        with torch.set_grad_enabled(pretrain or self.cfg.rl_encoder == "critic"):
+            feat = self.net.features(b.obs, torch.cat([b.prev_action, b.action]))
+        q_in = feat.detach() if pretrain and self.cfg.pretrain_encoder == "imitation" else feat
+        q_all = self.net.q_values(q_in)  # (E, 2B, A)
         q = q_all[:, :n]
         q_data = L.gather_actions(q, b.action)  # (E, B)
         y = self.target_value(b, q_all[:, n:])
         td_loss = L.huber(y - q_data).sum(0).mean()
         cons = L.cql_conservative_term(q, b.action)
         critic = td_loss + self.cfg.cql_alpha * cons
-        j_im = L.imitation_loss(self.net.policy_logits(feat[:n]), b.action) if phase == "pretrain" else None
+        j_im = L.imitation_loss(self.net.policy_logits(feat[:n]), b.action) if pretrain else None
         total = critic  # J_im, in pretraining, goes through the imitation optimiser (update)
         td_rows = (y - q_data.min(0).values).detach().abs()
         return CQLLoss(critic, td_loss, cons, j_im, q_data.min(0).values.mean(), td_rows.mean()), total, td_rows

@@ -113,6 +113,10 @@ class TrainConfig:
     bcq_threshold: float = 0.3
     """Discrete BCQ's τ: actions with G(a|o)/max G < τ are never bootstrapped through."""
     bcq_logit_reg: float = 1e-2
+    bcq_encoder: str = "summed"
+    """Who trains BCQ's encoder. "summed": the Huber TD and G's loss together (Fujimoto et al.'s shared
+    network); "imitation": G's loss alone, the Q head on detached features (a departure,
+    docs/algorithms.md)."""
     cql_alpha: float = 1.0
     """Weight of CQL's logsumexp term (d3rlpy's default)."""
 
@@ -190,7 +194,7 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {ALGOS}, not {self.algo!r}")
         choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed"),
                    "pretrain_encoder": ("summed", "separate", "imitation"),
-                   "rl_encoder": ("critic", "frozen"), "precision": ("auto", "bf16", "fp32")}
+                   "rl_encoder": ("critic", "frozen"), "bcq_encoder": ("summed", "imitation"), "precision": ("auto", "bf16", "fp32")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
@@ -216,7 +220,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
     # RL, A-LIX is off (at 70×70 its 1.25-px shift kept the imitation from reading the tip), and J(π)
     # carries TD3+BC's behaviour term (λ = 8 ≈ E|Q|/2.5) with H̄ = 0.5 (the pretrained entropy, ~0.6).
-    # The baselines read none of these keys.
+    # The baselines read none of these keys (CQL's own encoder switches are set in for_algo).
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_alpha": 3e-3,
@@ -249,7 +253,8 @@ def for_algo(algo: str) -> dict[str, Any]:
         "bc": {"_pretrain_all": True, "per": False, "net.alix": False, "successful_only": True,
                "valid_fraction": 0.2},
         "bcq": {"_rl_all": True, "per": False, "net.alix": False},
-        "cql": {"per": False, "net.alix": False},
+        # CQL reads CASOG's encoder switches; the paper's form unless a preset's choice says otherwise.
+        "cql": {"per": False, "net.alix": False, "pretrain_encoder": "summed", "rl_encoder": "critic"},
     }[algo]
 
 
