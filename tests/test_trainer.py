@@ -441,3 +441,58 @@ def test_cli_trains_from_a_run_spec_and_evaluates_to_the_report_schema(dataset_d
     assert res.exit_code == 0, res.output
     report = EvalReport.from_dict(json.loads((tmp_path / "eval.json").read_text()))
     assert report.n_episodes == 4 and report.seeds == [0, 1] and len(report.per_seed[1].deliveries) == 2
+
+
+def _moved_by_one_update(cfg, toy, phase):
+    algo, b = _batch(cfg, toy)
+    algo.train_mode()
+    before = {k: p.detach().clone() for k, p in algo.net.named_parameters()}
+    algo.update(b, phase)
+    moved = {k: not torch.equal(p.detach(), before[k]) for k, p in algo.net.named_parameters()}
+    return (any(v for k, v in moved.items() if k.startswith("encoder.convs")),
+            any(v for k, v in moved.items() if k.startswith("q.")))
+
+
+def test_cql_reads_the_encoder_switches(toy):
+    """CQL's pretraining with pretrain_encoder="imitation": the CQL loss has no gradient in the
+    encoder, the Q head has one, and J_im still trains the encoder; rl_encoder="frozen": an offline-RL
+    step leaves the encoder as it was and moves the Q head. The paper's forms move it."""
+    cfg = make_config("cql", "smoke", pretrain_encoder="imitation", precision="fp32")
+    algo, b = _batch(cfg, toy)
+    enc = list(algo.net.encoder.convs.parameters())
+    loss, total, _ = algo.compute(b, "pretrain")
+    g = torch.autograd.grad(total, enc + list(algo.net.q.parameters()), allow_unused=True, retain_graph=True)
+    assert all(x is None or not x.any() for x in g[:len(enc)])
+    assert any(x is not None and x.any() for x in g[len(enc):])
+    assert all(x is not None and x.any() for x in torch.autograd.grad(loss.imitation, enc))
+    for mode, encoder_moves in (("frozen", False), ("critic", True)):
+        enc_moved, q_moved = _moved_by_one_update(make_config("cql", "smoke", rl_encoder=mode, precision="fp32"),
+                                                  toy, "rl")
+        assert enc_moved is encoder_moves and q_moved
+
+
+def test_bcq_encoder_imitation_keeps_the_td_loss_out_of_the_encoder(toy):
+    """bcq_encoder="imitation": the Huber TD loss reaches the Q head but not the encoder, G's loss
+    reaches the encoder; "summed" (Fujimoto et al.'s shared network) lets both reach it."""
+    for mode in ("imitation", "summed"):
+        cfg = make_config("bcq", "smoke", bcq_encoder=mode, precision="fp32")
+        algo, b = _batch(cfg, toy)
+        enc = list(algo.net.encoder.convs.parameters())
+        loss, _, _ = algo.compute(b, "rl")
+        g_td = torch.autograd.grad(loss.critic, enc + list(algo.net.q.parameters()), allow_unused=True,
+                                   retain_graph=True)
+        assert any(x is not None and x.any() for x in g_td[:len(enc)]) is (mode == "summed")
+        assert any(x is not None and x.any() for x in g_td[len(enc):])
+        assert all(x is not None and x.any() for x in torch.autograd.grad(loss.imitation, enc))
+    with pytest.raises(ValueError, match="bcq_encoder"):
+        make_config("bcq", "smoke", bcq_encoder="frozen")
+
+
+def test_cql_keeps_the_papers_encoder_rule_unless_asked():
+    """The cpu preset's CASOG departures (pretrain_encoder, rl_encoder) do not leak into CQL: for_algo
+    sets the paper's form, and an override still wins."""
+    for preset in ("paper", "cpu"):
+        cfg = make_config("cql", preset)
+        assert (cfg.pretrain_encoder, cfg.rl_encoder) == ("summed", "critic")
+    assert make_config("cql", "cpu", rl_encoder="frozen").rl_encoder == "frozen"
+    assert make_config("bcq", "cpu").bcq_encoder == "summed"
