@@ -220,7 +220,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
     # RL, A-LIX is off (at 70×70 its 1.25-px shift kept the imitation from reading the tip), and J(π)
     # carries TD3+BC's behaviour term (λ = 8 ≈ E|Q|/2.5) with H̄ = 0.5 (the pretrained entropy, ~0.6).
-    # The baselines read none of these keys (CQL's own encoder switches are set in for_algo).
+    # BC and BCQ read none of these keys; CQL reads pretrain_encoder and rl_encoder (its pretraining
+    # is CASOG's; on seed 100 CQL delivered 80 % greedy with them against 14 % at the end of the
+    # paper's pretraining, docs/results/README.md, "Pilot on seed 100 (3)").
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_alpha": 3e-3,
@@ -253,8 +255,9 @@ def for_algo(algo: str) -> dict[str, Any]:
         "bc": {"_pretrain_all": True, "per": False, "net.alix": False, "successful_only": True,
                "valid_fraction": 0.2},
         "bcq": {"_rl_all": True, "per": False, "net.alix": False},
-        # CQL reads CASOG's encoder switches; the paper's form unless a preset's choice says otherwise.
-        "cql": {"per": False, "net.alix": False, "pretrain_encoder": "summed", "rl_encoder": "critic"},
+        # CQL reads CASOG's encoder switches (pretrain_encoder, rl_encoder) from the preset: "the same
+        # imitation pretraining as CASOG" (paper), the same encoder rule (cpu: chosen on seed 100).
+        "cql": {"per": False, "net.alix": False},
     }[algo]
 
 
