@@ -491,9 +491,9 @@ def test_bcq_encoder_imitation_keeps_the_td_loss_out_of_the_encoder(toy):
 def test_cql_takes_casogs_encoder_rule_from_the_preset():
     """CQL's pretraining is CASOG's, encoder rule included: the paper's form at the paper preset, the
     cpu preset's departures there (chosen on seed 100); an override still wins. BCQ keeps Fujimoto
-    et al.'s shared network at both."""
+    et al.'s shared network at the paper preset and learns its encoder from G alone at cpu."""
     assert (make_config("cql", "paper").pretrain_encoder, make_config("cql", "paper").rl_encoder) == ("summed", "critic")
     cfg, casog = make_config("cql", "cpu"), make_config("casog", "cpu")
     assert (cfg.pretrain_encoder, cfg.rl_encoder) == (casog.pretrain_encoder, casog.rl_encoder) == ("imitation", "frozen")
     assert make_config("cql", "cpu", rl_encoder="critic").rl_encoder == "critic"
-    assert make_config("bcq", "cpu").bcq_encoder == make_config("bcq", "paper").bcq_encoder == "summed"
+    assert (make_config("bcq", "paper").bcq_encoder, make_config("bcq", "cpu").bcq_encoder) == ("summed", "imitation")

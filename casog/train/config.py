@@ -220,14 +220,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
     # RL, A-LIX is off (at 70×70 its 1.25-px shift kept the imitation from reading the tip), and J(π)
     # carries TD3+BC's behaviour term (λ = 8 ≈ E|Q|/2.5) with H̄ = 0.5 (the pretrained entropy, ~0.6).
-    # BC and BCQ read none of these keys; CQL reads pretrain_encoder and rl_encoder (its pretraining
-    # is CASOG's; on seed 100 CQL delivered 80 % greedy with them against 14 % at the end of the
-    # paper's pretraining, docs/results/README.md, "Pilot on seed 100 (3)").
+    # BC reads none of these keys; CQL reads pretrain_encoder and rl_encoder (its pretraining is
+    # CASOG's; on seed 100 CQL delivered 80 % greedy with them against 14 % at the end of the paper's
+    # pretraining, docs/results/README.md, "Pilot on seed 100 (3)"). BCQ's encoder learns from G's
+    # loss alone, the same rule (bcq_encoder; chosen on seed 100, "Pilot on seed 100 (4)").
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_alpha": 3e-3,
         "pretrain_encoder": "imitation", "rl_encoder": "frozen", "actor_imitation": 8.0,
         "target_entropy": 0.5, "net.alix": False,
+        "bcq_encoder": "imitation",
         "log_every": 100, "eval_every": 1000, "checkpoint_every": 1000,
         "net.downsample": 2,
     },
