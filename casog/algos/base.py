@@ -132,6 +132,15 @@ class Algorithm:
         return F.softmax(net.policy_logits(feat), -1)
 
     # -- shared --------------------------------------------------------------------------------
+    def encode(self, x: torch.Tensor, prev_action: torch.Tensor, pretrain: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """(features, the Q head's input) under the encoder switches of CASOG and CQL:
+        ``rl_encoder="frozen"`` runs the offline-RL forward without autograd (no loss trains the
+        encoder); ``pretrain_encoder="imitation"`` hands the Q head detached features in pretraining
+        (the encoder learns from J_im alone). docs/algorithms.md."""
+        with torch.set_grad_enabled(pretrain or self.cfg.rl_encoder == "critic"):
+            feat = self.net.features(x, prev_action)
+        return feat, (feat.detach() if pretrain and self.cfg.pretrain_encoder == "imitation" else feat)
+
     def step(self, total: torch.Tensor) -> None:
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()

@@ -79,12 +79,9 @@ class Casog(Algorithm):
         pretrain = phase == "pretrain"
         x = b.obs  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
         pa = torch.cat([b.prev_action, b.action])
-        # rl_encoder="frozen": in offline RL nobody trains the encoder (a departure, docs/algorithms.md).
-        with torch.set_grad_enabled(pretrain or cfg.rl_encoder == "critic"):
-            feat = net.features(x, pa)  # (2B, F)
-        # pretrain_encoder="imitation": in pretraining the encoder learns from J_im alone (a departure
-        # from the paper's "together", docs/algorithms.md); the Q head still learns J(Q) on its features.
-        q_in = feat.detach() if pretrain and cfg.pretrain_encoder == "imitation" else feat
+        # The encoder switches (rl_encoder="frozen", pretrain_encoder="imitation": departures,
+        # docs/algorithms.md); with "imitation" the Q head still learns J(Q) on the features.
+        feat, q_in = self.encode(x, pa, pretrain)  # (2B, F) each
         q = net.q_values(q_in)  # (E, 2B, A)
         # Q̄ at o_{t+1} is always needed (the TD target); at o_t only by J(π) and the "mixed" pessimism.
         start = n if pretrain and cfg.pessimism_value == "online" else 0

@@ -12,8 +12,8 @@ deployed policy is greedy in Q = min_i Q_i; the policy head is not used after pr
 CQL reads CASOG's two encoder switches, so that "the same imitation pretraining" can mean the same
 encoder rule too: ``pretrain_encoder="imitation"`` keeps the CQL loss out of the encoder in pretraining
 (the Q head learns on detached features, the encoder from J_im alone), ``rl_encoder="frozen"`` keeps
-every loss out of it in offline RL. ``for_algo`` sets the paper's form ("summed", "critic"); the
-``cpu`` preset's choice is in docs/algorithms.md.
+every loss out of it in offline RL (``Algorithm.encode``, CASOG's rule). They come from the preset:
+the paper's form ("summed", "critic") at ``paper``, CASOG's departures at ``cpu`` (docs/algorithms.md).
 """
 
 from __future__ import annotations
@@ -53,9 +53,7 @@ class CQL(Algorithm):
         n = len(b)
         pretrain = phase == "pretrain"
         # One online forward over [o_t; o_{t+1}]: rows [B:] only choose the target's action.
-        with torch.set_grad_enabled(pretrain or self.cfg.rl_encoder == "critic"):
-            feat = self.net.features(b.obs, torch.cat([b.prev_action, b.action]))
-        q_in = feat.detach() if pretrain and self.cfg.pretrain_encoder == "imitation" else feat
+        feat, q_in = self.encode(b.obs, torch.cat([b.prev_action, b.action]), pretrain)
         q_all = self.net.q_values(q_in)  # (E, 2B, A)
         q = q_all[:, :n]
         q_data = L.gather_actions(q, b.action)  # (E, B)
