@@ -47,7 +47,7 @@ from casog.train.data import DeviceData  # noqa: E402
 from casog.train.per import TransitionSampler  # noqa: E402
 from casog.train.runtime import fast_bf16, keep_freed_memory, resolve_device, resolve_precision  # noqa: E402
 from casog.train.toy import toy_transitions  # noqa: E402
-from casog.train.trainer import build_algorithm, load_transitions, mean_abs_td  # noqa: E402
+from casog.train.trainer import build_algorithm, load_transitions, mean_abs_td, rl_data  # noqa: E402
 
 REPEATS = 3  # best of: this machine is shared
 
@@ -62,6 +62,8 @@ def stepper(cfg, t, device, phase: str):
     algo = build_algorithm(cfg, device)
     algo.train_mode()
     data = DeviceData(t, device, algo.net.cfg)
+    if phase == "rl":  # as the trainer: a frozen encoder's cached features where the config has them
+        data = rl_data(algo, data, cfg.eval_batch)
     sampler = TransitionSampler(len(data), device, prioritised=cfg.per and algo.uses_transition_weights)
 
     def run(n: int) -> None:
@@ -95,8 +97,13 @@ def preset_rates(t, device, steps: int) -> dict[str, float]:
         r = {ph: rate(stepper(cfg, t, device, ph)[2], steps) for ph in phases}
         minutes = (cfg.pretrain_steps / r.get("pretrain", 1) + cfg.rl_steps / r.get("rl", 1)) / 60
         out.update({f"{algo_name}/{ph}": v for ph, v in r.items()})
+        cached = ""
+        if "rl" in r and build_algorithm(cfg, device).caches_rl_features:
+            per_step = rate(stepper(dataclasses.replace(cfg, rl_feature_cache=False), t, device, "rl")[2], steps)
+            out[f"{algo_name}/rl-per-step-encoder"] = per_step
+            cached = f" (cached features; {per_step:.2f}/s with the encoder per step: {r['rl'] / per_step:.1f}×)"
         print(f"{algo_name:14s} " + ", ".join(f"{ph} {v:6.2f}/s" for ph, v in r.items())
-              + f"   {cfg.pretrain_steps} + {cfg.rl_steps} steps ≈ {minutes:5.1f} min + evaluations")
+              + f"   {cfg.pretrain_steps} + {cfg.rl_steps} steps ≈ {minutes:5.1f} min + evaluations" + cached)
     cfg = config("casog", "cpu", device)
     algo, data, _ = stepper(cfg, t, device, "rl")
     t0 = time.perf_counter()
@@ -214,7 +221,8 @@ def cql_vs_d3rlpy(t, device, steps: int) -> None:
 
     from casog.nets import Encoder, EnsembleMLP
 
-    cfg = config("cql", "cpu", device, pretrain_steps=0, rl_steps=10)
+    # rl_encoder="critic": d3rlpy trains its encoder, so ours does too (the cpu preset freezes it)
+    cfg = config("cql", "cpu", device, pretrain_steps=0, rl_steps=10, rl_encoder="critic")
     _, _, ours_run = stepper(cfg, t, device, "rl")
     # The network input d3rlpy sees: our 4 channels, already max-pooled to the cpu preset's size.
     net_cfg = dataclasses.replace(cfg.net, image_shape=cfg.net.input_shape, downsample=1)

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from casog.algos import loss_dict
 from casog.train import ALGOS, load_policy, make_config, td_errors, train
-from casog.train.data import DeviceData
+from casog.train.data import DeviceData, FeatureTable
 from casog.train.runtime import resolve_precision
 from casog.train.toy import right_actions, toy_transitions
 from casog.train.trainer import build_algorithm
@@ -497,3 +497,74 @@ def test_cql_takes_casogs_encoder_rule_from_the_preset():
     assert (cfg.pretrain_encoder, cfg.rl_encoder) == (casog.pretrain_encoder, casog.rl_encoder) == ("imitation", "frozen")
     assert make_config("cql", "cpu", rl_encoder="critic").rl_encoder == "critic"
     assert (make_config("bcq", "paper").bcq_encoder, make_config("bcq", "cpu").bcq_encoder) == ("summed", "imitation")
+
+
+def _twin_algos(cfg):
+    torch.manual_seed(0)
+    a = build_algorithm(cfg, CPU)
+    torch.manual_seed(0)
+    return a, build_algorithm(cfg, CPU)
+
+
+@pytest.mark.parametrize("algo_name", ["casog", "cql"])
+def test_a_feature_table_batch_gives_the_update_of_the_images(algo_name, toy):
+    """With the encoder frozen and no A-LIX, one offline-RL update on cached features (FeatureTable)
+    gives the losses and parameters of the same update on the images, once Q̄'s encoder is the
+    encoder: the table holds o_t with a_{t−1} and o_{t+1} with a_t, row for row."""
+    cfg = make_config(algo_name, "smoke", rl_encoder="frozen", precision="fp32", **{"net.alix": False})
+    images, cached = _twin_algos(cfg)
+    assert cached.caches_rl_features
+    data = DeviceData(toy, CPU, images.net.cfg)
+    for a in (images, cached):
+        a.train_mode()
+        a.freeze_target_encoder()
+    table = FeatureTable(data, cached.net, batch_size=64)
+    torch.manual_seed(1)
+    idx = torch.randint(len(data), (16,))
+    la, _ = images.update(data.batch(idx), "rl")
+    lb, _ = cached.update(table.batch(idx), "rl")
+    for k, v in loss_dict(la).items():
+        torch.testing.assert_close(loss_dict(lb)[k], v, rtol=1e-5, atol=1e-6, msg=k)
+    for (k, p), q in zip(images.state_tensors().items(), cached.state_tensors().values(), strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6, msg=k)
+    torch.testing.assert_close(cached.td_error(table.batch(idx)), images.td_error(data.batch(idx)),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_only_a_frozen_encoder_without_alix_caches_its_features():
+    frozen = {"rl_encoder": "frozen", "net.alix": False}
+    assert build_algorithm(make_config("casog", "smoke", frozen), CPU).caches_rl_features
+    assert not build_algorithm(make_config("casog", "smoke", {**frozen, "rl_feature_cache": False}), CPU).caches_rl_features
+    assert not build_algorithm(make_config("casog", "smoke", {**frozen, "net.alix": True}), CPU).caches_rl_features
+    assert not build_algorithm(make_config("casog", "smoke", {**frozen, "rl_encoder": "critic"}), CPU).caches_rl_features
+    assert not build_algorithm(make_config("bcq", "smoke", frozen), CPU).caches_rl_features  # BCQ trains its encoder
+
+
+def test_the_cached_offline_rl_loop_trains_like_the_per_step_one(toy, tmp_path):
+    """The trainer's FeatureTable path against the encoder run at every step. With target_ema = 1 Q̄'s
+    encoder already is the encoder at the phase change, so the two runs compute the same thing."""
+    base = {"rl_encoder": "frozen", "net.alix": False, "precision": "fp32", "target_ema": 1.0,
+            "pretrain_steps": 4, "rl_steps": 8, "eval_every": 4, "valid_fraction": 0.25}
+    for cache in (True, False):
+        train(make_config("casog", "smoke", {**base, "rl_feature_cache": cache}), toy, tmp_path / str(cache), progress=False)
+    a = load_file(str(tmp_path / "True" / "checkpoint" / "state.safetensors"))
+    b = load_file(str(tmp_path / "False" / "checkpoint" / "state.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+    lines = [[json.loads(x) for x in (tmp_path / str(c) / "metrics.jsonl").read_text().splitlines()] for c in (True, False)]
+    assert [x["step"] for x in lines[0]] == [x["step"] for x in lines[1]]
+    evals = [x for x in lines[0] if x["kind"] == "eval" and x["phase"] == "rl"]
+    assert evals and all("td_valid" in x for x in evals)
+    for x, y in zip(*lines, strict=True):
+        for k, v in x.items():
+            if isinstance(v, float):
+                assert v == pytest.approx(y[k], rel=1e-4, abs=1e-5), (x["step"], k)
+
+
+def test_the_cached_loop_sets_target_encoder_to_the_frozen_encoder(toy, tmp_path):
+    cfg = make_config("casog", "smoke", {"rl_encoder": "frozen", "net.alix": False, "pretrain_steps": 4, "rl_steps": 2})
+    train(cfg, toy, tmp_path, progress=False)
+    s = load_file(str(tmp_path / "checkpoint" / "state.safetensors"))
+    enc = [k[4:] for k in s if k.startswith("net.encoder.")]
+    assert enc and all(torch.equal(s[f"target.{k}"], s[f"net.{k}"]) for k in enc)
+    assert not all(torch.equal(s[f"target.{k}"], s[f"net.{k}"]) for k in (k[4:] for k in s if k.startswith("net.q.")))

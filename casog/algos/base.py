@@ -26,15 +26,23 @@ PHASES = ("pretrain", "rl")
 class Batch:
     """One sampled batch, already on the device and unpacked (see casog/train/data.py)."""
 
-    obs: torch.Tensor  # (2B, 4, H, W) network input: rows [:B] o_t = [o_t, o_{t−1}], rows [B:] o_{t+1} = [o_{t+1}, o_t]
+    obs: torch.Tensor | None  # (2B, 4, H, W) network input: rows [:B] o_t = [o_t, o_{t−1}], rows [B:] o_{t+1} = [o_{t+1}, o_t]
     prev_action: torch.Tensor  # (B,) int64 a_{t−1}, 10 = start
     action: torch.Tensor  # (B,) int64 a_t
     reward: torch.Tensor  # (B,) float32 r_t
     done: torch.Tensor  # (B,) bool: o_{t+1} terminal
     idx: torch.Tensor  # (B,) int64 transition indices (for the transition weights)
+    # (2B, F) the frozen encoder's features of the same rows, from a FeatureTable (casog/train/data.py);
+    # such a batch carries no images (obs is None).
+    feat: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
+
+    @property
+    def input_actions(self) -> torch.Tensor:
+        """(2B,) the action each row of ``obs`` is encoded with: a_{t−1} for o_t, a_t for o_{t+1}."""
+        return torch.cat([self.prev_action, self.action])
 
     @property
     def x(self) -> torch.Tensor:
@@ -74,6 +82,7 @@ class Algorithm:
     has_q = True
     uses_transition_weights = False
     uses_pretraining = False  # has an imitation pretraining loop besides its main loss
+    reads_rl_encoder = False  # trains its offline-RL loop through ``encode`` (reads rl_encoder)
     actor_lr = "lr_actor"  # the config field that sets the policy head's rate in the main Adam
 
     def __init__(self, cfg: Any, net_cfg: NetConfig, device: torch.device):
@@ -132,14 +141,39 @@ class Algorithm:
         return F.softmax(net.policy_logits(feat), -1)
 
     # -- shared --------------------------------------------------------------------------------
-    def encode(self, x: torch.Tensor, prev_action: torch.Tensor, pretrain: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """(features, the Q head's input) under the encoder switches of CASOG and CQL:
+    @property
+    def caches_rl_features(self) -> bool:
+        """Whether the offline-RL loop may train on a FeatureTable: the encoder is frozen there
+        (``rl_encoder="frozen"``, read by this algorithm) and nothing random runs in it (no A-LIX), so
+        every transition's features are fixed for the whole phase (``rl_feature_cache``)."""
+        c = self.cfg
+        return self.reads_rl_encoder and c.rl_encoder == "frozen" and c.rl_feature_cache and self.net.alix is None
+
+    def freeze_target_encoder(self) -> None:
+        """Q̄'s encoder ← the frozen encoder, so that Q̄ reads the same cached features (with the online
+        encoder fixed, its EMA would approach it anyway, by 0.95 per step at τ = 0.05)."""
+        self.target.encoder.load_state_dict(self.net.encoder.state_dict())
+
+    def encode(self, b: Batch, pretrain: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """(features, the Q head's input) of ``b``'s rows under the encoder switches of CASOG and CQL:
         ``rl_encoder="frozen"`` runs the offline-RL forward without autograd (no loss trains the
-        encoder); ``pretrain_encoder="imitation"`` hands the Q head detached features in pretraining
-        (the encoder learns from J_im alone). docs/algorithms.md."""
+        encoder), or takes the batch's cached features; ``pretrain_encoder="imitation"`` hands the Q
+        head detached features in pretraining (the encoder learns from J_im alone). docs/algorithms.md."""
+        if b.feat is not None:
+            return b.feat, b.feat
         with torch.set_grad_enabled(pretrain or self.cfg.rl_encoder == "critic"):
-            feat = self.net.features(x, prev_action)
+            feat = self.net.features(b.obs, b.input_actions)
         return feat, (feat.detach() if pretrain and self.cfg.pretrain_encoder == "imitation" else feat)
+
+    def target_features(self, b: Batch, start: int = 0) -> torch.Tensor:
+        """Q̄'s features of ``b``'s rows from ``start`` on (no autograd: call under no_grad)."""
+        if b.feat is not None:
+            return b.feat[start:]
+        return self.target.features(b.obs[start:], b.input_actions[start:])
+
+    def online_features(self, b: Batch) -> torch.Tensor:
+        """The online encoder's features of every row of ``b`` (cached ones where the batch has them)."""
+        return b.feat if b.feat is not None else self.net.features(b.obs, b.input_actions)
 
     def step(self, total: torch.Tensor) -> None:
         self.optimizer.zero_grad(set_to_none=True)

@@ -55,6 +55,7 @@ class Casog(Algorithm):
     name = "casog"
     uses_transition_weights = True
     uses_pretraining = True
+    reads_rl_encoder = True
 
     def __init__(self, cfg, net_cfg, device):
         super().__init__(cfg, net_cfg, device)
@@ -77,16 +78,15 @@ class Casog(Algorithm):
         cfg, net = self.cfg, self.net
         n = len(b)
         pretrain = phase == "pretrain"
-        x = b.obs  # (2B, 4, H, W): rows [:B] are o_t, [B:] o_{t+1}
-        pa = torch.cat([b.prev_action, b.action])
-        # The encoder switches (rl_encoder="frozen", pretrain_encoder="imitation": departures,
-        # docs/algorithms.md); with "imitation" the Q head still learns J(Q) on the features.
-        feat, q_in = self.encode(x, pa, pretrain)  # (2B, F) each
+        # Rows [:B] are o_t, [B:] o_{t+1}. The encoder switches (rl_encoder="frozen",
+        # pretrain_encoder="imitation": departures, docs/algorithms.md); with "imitation" the Q head
+        # still learns J(Q) on the features.
+        feat, q_in = self.encode(b, pretrain)  # (2B, F) each
         q = net.q_values(q_in)  # (E, 2B, A)
         # Q̄ at o_{t+1} is always needed (the TD target); at o_t only by J(π) and the "mixed" pessimism.
         start = n if pretrain and cfg.pessimism_value == "online" else 0
         with torch.no_grad():
-            q_bar = self.target.q_values(self.target.features(x[start:], pa[start:])).min(0).values
+            q_bar = self.target.q_values(self.target_features(b, start)).min(0).values
         q_bar_next, q_bar_o = q_bar[-n:], (q_bar[:n] if start == 0 else None)  # (B, A) each
         # Pretraining trains the encoder with the imitation gradient too; in offline RL the policy
         # gradient is kept out of the encoder (SAC-AE) by detaching its input.
@@ -158,11 +158,9 @@ class Casog(Algorithm):
         was_training = net.training
         net.eval()
         n = len(b)
-        x = b.obs
-        pa = torch.cat([b.prev_action, b.action])
-        feat = net.features(x, pa)
+        feat = self.online_features(b)
         q_min = net.q_values(feat).min(0).values
-        q_bar = self.target.q_values(self.target.features(x, pa)).min(0).values
+        q_bar = self.target.q_values(self.target_features(b)).min(0).values
         pi = F.softmax(net.policy_logits(feat[n:]), -1)
         y = L.td_target(b.reward, b.done, cfg.gamma, L.v_pi(pi, q_bar[n:], q_min[n:], cfg.w))
         net.train(was_training)

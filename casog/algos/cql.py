@@ -42,18 +42,19 @@ class CQLLoss:
 class CQL(Algorithm):
     name = "cql"
     uses_pretraining = True
+    reads_rl_encoder = True
 
     def target_value(self, b: Batch, q_next_online: torch.Tensor) -> torch.Tensor:
         """Double DQN's target (as d3rlpy): the online Q at o' chooses a*, Q̄ values it."""
         with torch.no_grad():
-            q_next_target = self.target.q_values(self.target.features(b.next_x, b.action))
+            q_next_target = self.target.q_values(self.target_features(b, len(b)))
             return L.double_q_target(b.reward, b.done, self.cfg.gamma, q_next_online.detach(), q_next_target)
 
     def compute(self, b: Batch, phase: str):
         n = len(b)
         pretrain = phase == "pretrain"
         # One online forward over [o_t; o_{t+1}]: rows [B:] only choose the target's action.
-        feat, q_in = self.encode(b.obs, torch.cat([b.prev_action, b.action]), pretrain)
+        feat, q_in = self.encode(b, pretrain)
         q_all = self.net.q_values(q_in)  # (E, 2B, A)
         q = q_all[:, :n]
         q_data = L.gather_actions(q, b.action)  # (E, B)
@@ -80,7 +81,7 @@ class CQL(Algorithm):
         was = self.net.training
         self.net.eval()
         n = len(b)
-        q_all = self.net.q_values(self.net.features(b.obs, torch.cat([b.prev_action, b.action])))
+        q_all = self.net.q_values(self.online_features(b))
         self.net.train(was)
         return self.target_value(b, q_all[:, n:]) - L.gather_actions(q_all[:, :n].min(0).values, b.action)
 

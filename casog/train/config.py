@@ -95,6 +95,12 @@ class TrainConfig:
     SAC-AE's rule); "frozen": nobody — the encoder keeps its pretrained weights and both heads learn on
     its features (a departure, docs/algorithms.md: J(Q) otherwise rewrites the features under a
     policy head that moves at 1e-5)."""
+    rl_feature_cache: bool = True
+    """With ``rl_encoder="frozen"`` and no A-LIX, compute the frozen encoder's features of every
+    transition once at the phase change and train the heads on them (Q̄'s encoder is set to the frozen
+    encoder then: its EMA would approach it anyway). False: the encoder runs at every step and Q̄'s
+    encoder keeps its EMA lag. The two give the same losses up to float rounding once Q̄'s encoder has
+    caught up (docs/algorithms.md)."""
     actor_imitation: float = 0.0
     """λ of J(π) + λ·J_im in offline RL (TD3+BC's behaviour term; 0: the paper's J(π) alone)."""
     residual_gradient: bool = True

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from casog.algos.base import Batch
 from casog.data.transitions import Transitions
-from casog.nets import NetConfig
+from casog.nets import CasogNet, NetConfig
 
 
 def unpack_bits(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
@@ -87,5 +87,46 @@ class DeviceData:
 
     def batches(self, batch_size: int):
         """All transitions in order, in batches (for the TD error over the dataset)."""
+        for start in range(0, self.n, batch_size):
+            yield self.batch(torch.arange(start, min(start + batch_size, self.n), device=self.device))
+
+
+class FeatureTable:
+    """The features of every transition of a ``DeviceData`` under a frozen encoder, computed once:
+    o_t with a_{t−1} and o_{t+1} with a_t. ``batch(idx)`` gathers rows of it into a ``Batch`` that
+    carries ``feat`` and no images; ``batches`` as ``DeviceData``'s. Valid only while the encoder's
+    weights stay as they were and nothing random runs in it (``Algorithm.caches_rl_features``)."""
+
+    MAX_BYTES = 4 << 30  # refuse (the caller runs the encoder per step instead) above this
+
+    def __init__(self, data: DeviceData, net: CasogNet, batch_size: int = 256):
+        if not self.fits(len(data), net.cfg):
+            raise ValueError(f"a feature table of {len(data)} transitions would exceed {self.MAX_BYTES} bytes")
+        self.data, self.device, self.n = data, data.device, len(data)
+        now, nxt = [], []
+        was = net.training
+        net.eval()  # the same forward as in training: without A-LIX the encoder has no train mode
+        with torch.no_grad():
+            for b in data.batches(batch_size):
+                f = net.features(b.obs, b.input_actions)
+                now.append(f[: len(b)])
+                nxt.append(f[len(b):])
+        net.train(was)
+        self.now, self.next = torch.cat(now), torch.cat(nxt)  # (N, F) each
+
+    @staticmethod
+    def fits(n: int, cfg: NetConfig) -> bool:
+        return 2 * n * cfg.feature_dim * (2 if cfg.bf16 else 4) <= FeatureTable.MAX_BYTES
+
+    def __len__(self) -> int:
+        return self.n
+
+    def batch(self, idx: torch.Tensor) -> Batch:
+        d = self.data
+        return Batch(obs=None, feat=torch.cat([self.now[idx], self.next[idx]]),
+                     prev_action=d.prev_action[idx], action=d.action[idx],
+                     reward=d.reward[idx], done=d.done[idx], idx=idx)
+
+    def batches(self, batch_size: int):
         for start in range(0, self.n, batch_size):
             yield self.batch(torch.arange(start, min(start + batch_size, self.n), device=self.device))

@@ -6,6 +6,8 @@
 * every ``eval_every`` steps: mean |δ_TD| over *all* training transitions (unweighted, in eval mode —
   the paper's "TD error during training") and over the held-out episodes if any; BC: validation NLL,
   keeping the best model;
+* offline RL with a frozen encoder (and no A-LIX) trains both heads on the encoder's features of every
+  transition, computed once at the phase change (``FeatureTable``): no convolution per step;
 * every ``checkpoint_every`` steps: a resumable checkpoint, and the RNG is re-seeded from
   (seed, step) so that a resumed run draws the same batches and shifts as an uninterrupted one.
 """
@@ -30,7 +32,7 @@ from casog.algos import ALGORITHMS, Algorithm, loss_dict
 from casog.data.transitions import Transitions
 from casog.train import checkpoint as ck
 from casog.train.config import TrainConfig
-from casog.train.data import DeviceData
+from casog.train.data import DeviceData, FeatureTable
 from casog.train.per import TransitionSampler
 from casog.train.runtime import keep_freed_memory, resolve_device, resolve_precision
 
@@ -110,12 +112,22 @@ class _Running:
 
 
 @torch.no_grad()
-def mean_abs_td(algo: Algorithm, data: DeviceData, batch_size: int) -> float:
+def mean_abs_td(algo: Algorithm, data: DeviceData | FeatureTable, batch_size: int) -> float:
     """Unweighted mean |δ_TD| over every transition of ``data`` (eval mode: no A-LIX shift)."""
     total = torch.zeros((), device=data.device)
     for b in data.batches(batch_size):
         total += algo.td_error(b).abs().sum()
     return float(total) / max(len(data), 1)
+
+
+def rl_data(algo: Algorithm, data: DeviceData | None, batch_size: int) -> DeviceData | FeatureTable | None:
+    """What the offline-RL loop trains on: the frozen encoder's features of ``data`` (FeatureTable),
+    with Q̄'s encoder set to the encoder, where the algorithm allows it and the table fits; else
+    ``data`` itself (the encoder runs at every step)."""
+    if data is None or not algo.caches_rl_features or not FeatureTable.fits(len(data), algo.net.cfg):
+        return data
+    algo.freeze_target_encoder()
+    return FeatureTable(data, algo.net, batch_size)
 
 
 def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = False, progress: bool = True,
@@ -186,12 +198,17 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
     end = min(total, stop_at) if stop_at is not None else total
     running = _Running()
     bar = tqdm(total=total, initial=start, disable=not progress, desc=cfg.algo, unit="step")
+    # The offline-RL loop of a frozen encoder trains on its features, computed once (FeatureTable).
+    train_src, valid_src, in_rl = train_data, valid_data, False
     for step in range(start, end):
         if step % cfg.checkpoint_every == 0:
             torch.manual_seed(step_seed(cfg.seed, step))
         phase = cfg.phase(step)
+        if phase == "rl" and not in_rl:
+            in_rl = True
+            train_src, valid_src = (rl_data(algo, d, cfg.eval_batch) for d in (train_data, valid_data))
         idx = sampler.sample(cfg.batch_size)
-        loss, td_rows = algo.update(train_data.batch(idx), phase)
+        loss, td_rows = algo.update(train_src.batch(idx), phase)
         if td_rows is not None:
             sampler.update(idx, td_rows)
         running.add(loss_dict(loss))
@@ -204,11 +221,11 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
         if s % cfg.eval_every == 0 or s == total:
             line = {"step": s, "phase": phase, "kind": "eval"}
             if algo.has_q:
-                line["td_train"] = mean_abs_td(algo, train_data, cfg.eval_batch)
+                line["td_train"] = mean_abs_td(algo, train_src, cfg.eval_batch)
                 # the largest ‖W‖_F of the Q head: whether ATAC's l2 bound (q_l2_bound) ever binds
                 line["q_weight_norm"] = max(float(w.detach().flatten(1).norm(dim=1).max()) for w in algo.net.q.weights)
-                if valid_data is not None:
-                    line["td_valid"] = mean_abs_td(algo, valid_data, cfg.eval_batch)
+                if valid_src is not None:
+                    line["td_valid"] = mean_abs_td(algo, valid_src, cfg.eval_batch)
             if cfg.family == "bc" and valid_data is not None:
                 nll = sum(float(algo.validation_nll(b)) for b in valid_data.batches(cfg.eval_batch))
                 line["valid_nll"] = nll / len(valid_data)
