@@ -25,8 +25,8 @@ app = typer.Typer(add_completion=False)
 
 # Config keys that change nothing before the first offline-RL step (so a branch may differ in them).
 RL_ONLY = {"rl_encoder", "actor_imitation", "lr_actor", "lr_alpha", "lr_shift", "alpha_init",
-           "target_entropy", "nd_target", "tensorboard", "log_every", "eval_every",
-           "threads"}  # threads: how many cores, not what is computed
+           "target_entropy", "nd_target", "tensorboard", "log_every", "eval_every", "rl_steps",
+           "rl_feature_cache", "threads"}  # threads: how many cores, not what is computed
 
 
 def _evaluate(model_dir: Path, seed: int, n: int, label: str) -> None:
