@@ -568,3 +568,30 @@ def test_the_cached_loop_sets_target_encoder_to_the_frozen_encoder(toy, tmp_path
     enc = [k[4:] for k in s if k.startswith("net.encoder.")]
     assert enc and all(torch.equal(s[f"target.{k}"], s[f"net.{k}"]) for k in enc)
     assert not all(torch.equal(s[f"target.{k}"], s[f"net.{k}"]) for k in (k[4:] for k in s if k.startswith("net.q.")))
+
+
+@pytest.mark.parametrize("algo_name", ["casog", "cql"])
+def test_imitation_pretraining_without_a_shift_skips_the_next_rows_backward_and_changes_nothing(algo_name, toy):
+    """pretrain_encoder="imitation" without a shifting A-LIX encodes o_t with autograd and o_{t+1}
+    without (Algorithm.encode); with a shifting A-LIX both share one forward. With S = 0 the shift is
+    the identity, so the two paths must give the same losses and the same update."""
+    kw = {"net.alix": True, "net.shift_init": 0.0, "pretrain_encoder": "imitation", "precision": "fp32"}
+    one = make_config(algo_name, "smoke", {**kw, "alix_pretrain": True})
+    split = make_config(algo_name, "smoke", {**kw, "alix_pretrain": False})
+    if algo_name == "cql":  # the baselines have no A-LIX of their own: switch its layers by hand
+        one, split = (dataclasses.replace(c, net=dataclasses.replace(c.net, alix=True)) for c in (one, split))
+    a, b = _twin_algos(one)[0], _twin_algos(split)[0]
+    data = DeviceData(toy, CPU, a.net.cfg)
+    batch = data.batch(torch.arange(16))
+    for algo, shifting in ((a, True), (b, False)):
+        algo.train_mode()
+        algo.net.alix.train(shifting)
+    with torch.no_grad():
+        fa, fb = a.encode(batch, True), b.encode(batch, True)
+    torch.testing.assert_close(fa[0], fb[0])
+    la, _ = a.update(batch, "pretrain")
+    lb, _ = b.update(batch, "pretrain")
+    for k, v in loss_dict(lb).items():
+        torch.testing.assert_close(v, loss_dict(la)[k], rtol=1e-5, atol=1e-6, msg=k)
+    for (k, p), q in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6, msg=k)

@@ -161,9 +161,22 @@ class Algorithm:
         head detached features in pretraining (the encoder learns from J_im alone). docs/algorithms.md."""
         if b.feat is not None:
             return b.feat, b.feat
+        if pretrain and self.cfg.pretrain_encoder == "imitation":
+            alix = self.net.alix
+            if alix is None or not alix.training:
+                # Only J_im(π(o_t)) reaches the encoder: the o_{t+1} rows need no backward (half the
+                # encoder's backward would be zeros). With a shifting A-LIX both halves share one
+                # forward, so that they share its random shift.
+                n = len(b)
+                feat_t = self.net.features(b.obs[:n], b.prev_action)
+                with torch.no_grad():
+                    feat_next = self.net.features(b.obs[n:], b.action)
+                return torch.cat([feat_t, feat_next]), torch.cat([feat_t.detach(), feat_next])
+            feat = self.net.features(b.obs, b.input_actions)
+            return feat, feat.detach()
         with torch.set_grad_enabled(pretrain or self.cfg.rl_encoder == "critic"):
             feat = self.net.features(b.obs, b.input_actions)
-        return feat, (feat.detach() if pretrain and self.cfg.pretrain_encoder == "imitation" else feat)
+        return feat, feat
 
     def target_features(self, b: Batch, start: int = 0) -> torch.Tensor:
         """Q̄'s features of ``b``'s rows from ``start`` on (no autograd: call under no_grad)."""
