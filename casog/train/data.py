@@ -127,6 +127,4 @@ class FeatureTable:
                      prev_action=d.prev_action[idx], action=d.action[idx],
                      reward=d.reward[idx], done=d.done[idx], idx=idx)
 
-    def batches(self, batch_size: int):
-        for start in range(0, self.n, batch_size):
-            yield self.batch(torch.arange(start, min(start + batch_size, self.n), device=self.device))
+    batches = DeviceData.batches  # all transitions in order, in batches, as DeviceData's
