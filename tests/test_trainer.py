@@ -595,3 +595,56 @@ def test_imitation_pretraining_without_a_shift_skips_the_next_rows_backward_and_
         torch.testing.assert_close(v, loss_dict(la)[k], rtol=1e-5, atol=1e-6, msg=k)
     for (k, p), q in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
         torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_pretrain_critic_after_orders_the_phases_and_keeps_the_imitation_budget():
+    cfg = make_config("casog", "cpu", {"pretrain_critic": "after"})
+    p, r = cfg.pretrain_steps, cfg.rl_steps
+    assert (cfg.critic_steps, cfg.total_steps) == (p, 2 * p + r)
+    assert [cfg.phase(s) for s in (0, p - 1, p, 2 * p - 1, 2 * p, 2 * p + r - 1)] == \
+        ["pretrain", "pretrain", "critic", "critic", "rl", "rl"]
+    assert make_config("casog", "cpu").critic_steps == 0
+    # the baselines' budgets are the preset's imitation + offline-RL steps, not the critic's extra ones
+    for algo in ("bc", "bcq", "casog-no-pretrain"):
+        c = make_config(algo, "cpu", {"pretrain_critic": "after"})
+        assert (c.critic_steps, c.total_steps) == (0, p + r), algo
+    with pytest.raises(ValueError, match="pretrain_encoder"):
+        make_config("casog", "paper", {"pretrain_critic": "after"})
+
+
+@pytest.mark.parametrize("algo_name", ["casog", "cql"])
+def test_pretrain_critic_after_reaches_the_same_encoder_and_policy_and_trains_the_critic_on_them(algo_name, toy, tmp_path):
+    """With pretrain_encoder="imitation", J(Q) reaches neither the encoder nor π, so running the
+    critic's pretraining steps after imitation must leave the imitation track as it was: the same
+    encoder and π at the end of pretraining. The critic steps then move the Q head alone, with the
+    transition weights still frozen."""
+    base = {"rl_encoder": "frozen", "pretrain_encoder": "imitation", "net.alix": False, "precision": "fp32",
+            "pretrain_steps": 6, "rl_steps": 2, "log_every": 2, "eval_every": 6, "checkpoint_every": 6}
+    states = {}
+    for mode in ("joint", "after"):
+        cfg = make_config(algo_name, "smoke", {**base, "pretrain_critic": mode})
+        train(cfg, toy, tmp_path / mode, progress=False, stop_at=6)
+        states[mode, 6] = load_file(str(tmp_path / mode / "checkpoint" / "state.safetensors"))
+    train(make_config(algo_name, "smoke", {**base, "pretrain_critic": "after"}), toy, tmp_path / "after",
+          progress=False, resume=True, stop_at=12)
+    states["after", 12] = load_file(str(tmp_path / "after" / "checkpoint" / "state.safetensors"))
+    joint, imitated, critic = states["joint", 6], states["after", 6], states["after", 12]
+    kept = [k for k in joint if k.startswith(("net.encoder.", "net.policy."))]
+    q = [k for k in joint if k.startswith("net.q.")]
+    assert kept and q
+    for k in kept:
+        torch.testing.assert_close(imitated[k], joint[k], rtol=1e-5, atol=1e-6, msg=k)
+        assert torch.equal(critic[k], imitated[k]), k  # the critic steps leave encoder and π alone
+    assert not any(torch.equal(joint[k], imitated[k]) for k in q)  # joint trained Q, "after" did not yet
+    torch.manual_seed(0)  # the smoke config's seed: the network as the trainer initialised it
+    init = build_algorithm(make_config(algo_name, "smoke", {**base, "pretrain_critic": "after"}), CPU).net.state_dict()
+    assert all(torch.equal(imitated[k], init[k[4:]]) for k in q)  # imitation alone left Q untouched
+    assert not all(torch.equal(critic[k], imitated[k]) for k in q)  # ... and now has
+    assert torch.equal(critic["sampler.weights"], imitated["sampler.weights"])
+    enc = [k[4:] for k in critic if k.startswith("net.encoder.")]
+    assert all(torch.equal(critic[f"target.{k}"], critic[f"net.{k}"]) for k in enc)  # Q̄ reads the same features
+    lines = [json.loads(x) for x in (tmp_path / "after" / "metrics.jsonl").read_text().splitlines()]
+    phases = [x["phase"] for x in lines if x["kind"] == "train"]
+    assert phases == ["pretrain"] * 3 + ["critic"] * 3
+    assert "imitation" in lines[0] and "critic" not in lines[0]
+    assert "critic" in [x for x in lines if x["phase"] == "critic"][0]

@@ -17,9 +17,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from casog.algos import losses as L
 from casog.nets import CasogNet, NetConfig, param_groups
 
-PHASES = ("pretrain", "rl")
+PHASES = ("pretrain", "critic", "rl")  # "critic": pretraining's J(Q) steps after imitation (pretrain_critic)
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,14 @@ class Batch:
     def next_x(self) -> torch.Tensor:
         """(B, 4, H, W) the input at o_{t+1} (a view)."""
         return self.obs[len(self):]
+
+
+@dataclass(frozen=True)
+class ImitationLoss:
+    """A pretraining step of J_im alone (``pretrain_critic="after"``: the critic's steps come later)."""
+
+    imitation: torch.Tensor  # J_im
+    entropy: torch.Tensor  # E[H[π(o)]]
 
 
 def loss_dict(loss: Any) -> dict[str, torch.Tensor]:
@@ -178,6 +187,13 @@ class Algorithm:
             feat = self.net.features(b.obs, b.input_actions)
         return feat, feat
 
+    def imitation_only(self, b: Batch) -> tuple[ImitationLoss, None, None]:
+        """``compute`` of a pretraining step with ``pretrain_critic="after"``: J_im(π(o_t)) alone, on the
+        o_t rows (the encoder and π see exactly the gradient of the joint step, whose J(Q) reaches
+        neither of them with ``pretrain_encoder="imitation"``). → (loss, no critic loss, no |δ|)."""
+        logits = self.net.policy_logits(self.net.features(b.x, b.prev_action))
+        return ImitationLoss(L.imitation_loss(logits, b.action), L.entropy(logits).mean()), None, None
+
     def target_features(self, b: Batch, start: int = 0) -> torch.Tensor:
         """Q̄'s features of ``b``'s rows from ``start`` on (no autograd: call under no_grad)."""
         if b.feat is not None:
@@ -193,11 +209,13 @@ class Algorithm:
         total.backward()
         self.optimizer.step()
 
-    def step_pretrain(self, j_im: torch.Tensor, rest: torch.Tensor) -> None:
+    def step_pretrain(self, j_im: torch.Tensor, rest: torch.Tensor | None) -> None:
         """Pretraining step: J_im → policy head (imitation Adam) and encoder; ``rest`` (J(Q)...) →
         its parameters with the main Adam; both gradients taken at the same parameters. The encoder
         gets the summed gradient in one main-Adam step ("summed"), or J_im's in the imitation Adam
         and J(Q)'s in the main one ("separate")."""
+        if rest is None:  # J_im alone (pretrain_critic="after"): nothing else to step
+            rest = j_im.new_zeros(())
         if self._separate:
             grads = torch.autograd.grad(j_im, self._imitation_params, retain_graph=True, allow_unused=True)
             self.step(rest)

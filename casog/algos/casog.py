@@ -78,13 +78,16 @@ class Casog(Algorithm):
         cfg, net = self.cfg, self.net
         n = len(b)
         pretrain = phase == "pretrain"
+        if pretrain and cfg.pretrain_critic == "after":
+            return self.imitation_only(b)
+        critic_only = phase == "critic"  # pretraining's J(Q) after imitation: π, α, S, weights frozen
         # Rows [:B] are o_t, [B:] o_{t+1}. The encoder switches (rl_encoder="frozen",
         # pretrain_encoder="imitation": departures, docs/algorithms.md); with "imitation" the Q head
         # still learns J(Q) on the features.
         feat, q_in = self.encode(b, pretrain)  # (2B, F) each
         q = net.q_values(q_in)  # (E, 2B, A)
         # Q̄ at o_{t+1} is always needed (the TD target); at o_t only by J(π) and the "mixed" pessimism.
-        start = n if pretrain and cfg.pessimism_value == "online" else 0
+        start = n if (pretrain or critic_only) and cfg.pessimism_value == "online" else 0
         with torch.no_grad():
             q_bar = self.target.q_values(self.target_features(b, start)).min(0).values
         q_bar_next, q_bar_o = q_bar[-n:], (q_bar[:n] if start == 0 else None)  # (B, A) each
@@ -108,8 +111,8 @@ class Casog(Algorithm):
 
         h = L.entropy(logits[:n])  # (B,)
         alpha = self.alpha
-        if pretrain:
-            j_im = L.imitation_loss(logits[:n], b.action)
+        if pretrain or critic_only:
+            j_im = L.imitation_loss(logits[:n], b.action) if pretrain else None
             j_pi = j_alpha = None
             total = j_q  # J_im goes through the imitation optimiser (update)
         else:
@@ -138,6 +141,9 @@ class Casog(Algorithm):
             self.step_pretrain(loss.imitation, total)
         else:
             self.step(total)
+        if total is None:  # J_im alone (pretrain_critic="after"): the critic has not moved
+            self.update_target()
+            return loss, None
         self.net.q.project_l2_(self.cfg.q_l2_bound)  # ATAC: after every critic step
         if alix is not None and alix.nd is not None:
             j_s = None

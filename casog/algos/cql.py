@@ -53,6 +53,9 @@ class CQL(Algorithm):
     def compute(self, b: Batch, phase: str):
         n = len(b)
         pretrain = phase == "pretrain"
+        if pretrain and self.cfg.pretrain_critic == "after":
+            return self.imitation_only(b)
+        # ("critic", pretrain_critic="after": the CQL loss alone on the frozen encoder's features.)
         # One online forward over [o_t; o_{t+1}]: rows [B:] only choose the target's action.
         feat, q_in = self.encode(b, pretrain)
         q_all = self.net.q_values(q_in)  # (E, 2B, A)
@@ -69,7 +72,7 @@ class CQL(Algorithm):
 
     def update(self, b: Batch, phase: str):
         loss, total, _ = self.compute_fn(b, phase)
-        if loss.imitation is not None:
+        if phase == "pretrain":
             self.step_pretrain(loss.imitation, total)
         else:
             self.step(total)

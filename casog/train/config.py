@@ -86,6 +86,14 @@ class TrainConfig:
     "separate": a step of each loss, with one Adam state per loss; "imitation": the encoder learns from
     ∇J_im alone and the Q head trains on detached features (a departure from the paper,
     docs/algorithms.md). The offline-RL loop is the same for all three."""
+    pretrain_critic: str = "joint"
+    """When pretraining's J(Q) steps run. "joint": at every imitation step (Algorithm 1). "after": with
+    ``pretrain_encoder="imitation"`` and ``rl_encoder="frozen"`` no J(Q) gradient reaches the encoder
+    or π in pretraining, so the imitation track does not depend on the critic; the ``pretrain_steps``
+    imitation steps then run alone (J_im, as fast as BC), and the same number of J(Q) steps follow on
+    the final encoder's features (cached where ``rl_feature_cache`` allows) with the final π, before
+    offline RL. The encoder and π at the end of pretraining are the same; only the critic's steps
+    are reordered (docs/algorithms.md). The phases are "pretrain", "critic", "rl"."""
     alix_pretrain: bool = True
     """A-LIX's random shift in imitation pretraining too (the paper: A-LIX throughout). False: the A-LIX
     layers are identities in pretraining and shift only in offline RL (a departure, docs/algorithms.md:
@@ -156,11 +164,20 @@ class TrainConfig:
         return self.algo.split("-")[0]
 
     @property
+    def critic_steps(self) -> int:
+        """Pretraining's J(Q) steps that run after imitation (``pretrain_critic="after"``), else 0 (and 0
+        for BC, which has no critic, and for runs without pretraining)."""
+        return self.pretrain_steps if self.pretrain_critic == "after" and self.family != "bc" else 0
+
+    @property
     def total_steps(self) -> int:
-        return self.pretrain_steps + self.rl_steps
+        return self.pretrain_steps + self.critic_steps + self.rl_steps
 
     def phase(self, step: int) -> str:
-        return "pretrain" if step < self.pretrain_steps else "rl"
+        """"pretrain" (imitation, with J(Q) unless "after"), "critic" (J(Q) alone, "after"), "rl"."""
+        if step < self.pretrain_steps:
+            return "pretrain"
+        return "critic" if step < self.pretrain_steps + self.critic_steps else "rl"
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -200,12 +217,16 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {ALGOS}, not {self.algo!r}")
         choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed"),
                    "pretrain_encoder": ("summed", "separate", "imitation"),
-                   "rl_encoder": ("critic", "frozen"), "bcq_encoder": ("summed", "imitation"), "precision": ("auto", "bf16", "fp32")}
+                   "rl_encoder": ("critic", "frozen"), "pretrain_critic": ("joint", "after"),
+                   "bcq_encoder": ("summed", "imitation"), "precision": ("auto", "bf16", "fp32")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
         if self.checkpoint_every % self.log_every:
             raise ValueError("checkpoint_every must be a multiple of log_every (exact resume)")
+        if self.critic_steps and (self.pretrain_encoder, self.rl_encoder) != ("imitation", "frozen"):
+            raise ValueError('pretrain_critic="after" needs pretrain_encoder="imitation" and rl_encoder="frozen" '
+                             "(J(Q) must reach neither the encoder nor π before offline RL)")
         if self.actor_imitation < 0:
             raise ValueError("actor_imitation must be >= 0")
         if self.total_steps <= 0 or self.batch_size <= 0:
@@ -282,10 +303,11 @@ def make_config(algo: str = "casog", preset: str = "paper", overrides: dict[str,
     cfg = apply_overrides(cfg, PRESETS[preset])
     switches = dict(for_algo(algo))
     rl_all, pre_all = switches.pop("_rl_all", False), switches.pop("_pretrain_all", False)
+    budget = cfg.pretrain_steps + cfg.rl_steps  # the critic's reordered steps are not imitation or RL steps
     if rl_all:
-        switches.update(pretrain_steps=0, rl_steps=cfg.total_steps)
+        switches.update(pretrain_steps=0, rl_steps=budget)
     if pre_all:
-        switches.update(pretrain_steps=cfg.total_steps, rl_steps=0)
+        switches.update(pretrain_steps=budget, rl_steps=0)
     cfg = apply_overrides(cfg, switches)
     cfg = apply_overrides(cfg, {**(overrides or {}), **kw})
     cfg.validate()

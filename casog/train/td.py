@@ -43,7 +43,8 @@ class TDPolicy:
     greedy: np.ndarray  # (N,) int64 argmax_a π(a|o_t)
 
 
-def _load(model_dir: Path, dev: torch.device) -> Algorithm:
+def load_algorithm(model_dir: Path, dev: torch.device) -> Algorithm:
+    """A saved model folder as its Algorithm: the online net, Q̄ where saved, networks in eval mode."""
     tensors, d = load_model_tensors(model_dir, dev)
     algo = build_algorithm(TrainConfig.from_dict(d), dev)
     algo.net.load_state_dict(tensors)
@@ -64,7 +65,7 @@ def td_and_policy(model_dir: str | os.PathLike, transitions: Transitions | str |
     greedy action for every transition, from one load of the model and one pass over the data."""
     model_dir = Path(model_dir)
     dev = resolve_device(device)
-    algo = _load(model_dir, dev)
+    algo = load_algorithm(model_dir, dev)
     cfg = algo.cfg
     if need_td and not algo.has_q:
         raise ValueError(f"{cfg.algo} has no Q-function, so no TD error")

@@ -7,7 +7,8 @@
   the paper's "TD error during training") and over the held-out episodes if any; BC: validation NLL,
   keeping the best model;
 * offline RL with a frozen encoder (and no A-LIX) trains both heads on the encoder's features of every
-  transition, computed once at the phase change (``FeatureTable``): no convolution per step;
+  transition, computed once at the phase change (``FeatureTable``): no convolution per step; so do
+  pretraining's J(Q) steps when they follow imitation (``pretrain_critic="after"``);
 * every ``checkpoint_every`` steps: a resumable checkpoint, and the RNG is re-seeded from
   (seed, step) so that a resumed run draws the same batches and shifts as an uninterrupted one.
 """
@@ -204,7 +205,7 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
         if step % cfg.checkpoint_every == 0:
             torch.manual_seed(step_seed(cfg.seed, step))
         phase = cfg.phase(step)
-        if phase == "rl" and not in_rl:
+        if phase != "pretrain" and not in_rl:  # "critic" (pretrain_critic="after") or "rl"
             in_rl = True
             train_src, valid_src = (rl_data(algo, d, cfg.eval_batch) for d in (train_data, valid_data))
         idx = sampler.sample(cfg.batch_size)
