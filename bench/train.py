@@ -6,7 +6,8 @@ Everything issue #9's part B asks for, in one run and one process (so the ratios
 on a shared machine):
 
 1. update steps/s (sampling + unpacking + one full update, best of 3) of every method at the ``cpu``
-   preset, both loops, with the minutes one run of the preset takes at those rates; CASOG at the
+   preset, both loops, with the minutes one run of the preset takes at those rates (CASOG and CQL also
+   with ``pretrain_critic="after"``: imitation, critic and offline-RL steps); CASOG at the
    ``paper`` preset; (1b) CASOG with A-LIX on at the ``cpu`` preset, eager and compiled, with the
    fused kernel and with the reference shift;
 2. FLOP/s of one CASOG offline-RL update at the paper's shape (140×140, batch 128), counted by
@@ -62,7 +63,7 @@ def stepper(cfg, t, device, phase: str):
     algo = build_algorithm(cfg, device)
     algo.train_mode()
     data = DeviceData(t, device, algo.net.cfg)
-    if phase == "rl":  # as the trainer: a frozen encoder's cached features where the config has them
+    if phase != "pretrain":  # as the trainer: a frozen encoder's cached features where the config has them
         data = rl_data(algo, data, cfg.eval_batch)
     sampler = TransitionSampler(len(data), device, prioritised=cfg.per and algo.uses_transition_weights)
 
@@ -91,19 +92,29 @@ def rate(run, steps: int, warmup: int = 3) -> float:
 def preset_rates(t, device, steps: int) -> dict[str, float]:
     print("\n## 1. Update steps/s at the cpu preset (best of 3), and one run's training time")
     out = {}
-    for algo_name in ("casog", "casog-no-alix", "bc", "bcq", "cql"):
-        cfg = config(algo_name, "cpu", device)
-        phases = [ph for ph, n in (("pretrain", cfg.pretrain_steps), ("rl", cfg.rl_steps)) if n]
+    after = {"pretrain_critic": "after"}  # pretraining's J(Q) steps after imitation, on cached features
+    for algo_name, kw in (("casog", {}), ("casog", after), ("casog-no-alix", {}), ("bc", {}), ("bcq", {}),
+                          ("cql", {}), ("cql", after)):
+        cfg = config(algo_name, "cpu", device, **kw)
+        phases = [ph for ph, n in (("pretrain", cfg.pretrain_steps), ("critic", cfg.critic_steps),
+                                   ("rl", cfg.rl_steps)) if n]
         r = {ph: rate(stepper(cfg, t, device, ph)[2], steps) for ph in phases}
-        minutes = (cfg.pretrain_steps / r.get("pretrain", 1) + cfg.rl_steps / r.get("rl", 1)) / 60
-        out.update({f"{algo_name}/{ph}": v for ph, v in r.items()})
+        minutes = (cfg.pretrain_steps / r.get("pretrain", 1) + cfg.critic_steps / r.get("critic", 1)
+                   + cfg.rl_steps / r.get("rl", 1)) / 60
+        name = algo_name + (" (after)" if kw else "")
+        out.update({f"{name}/{ph}": v for ph, v in r.items()})
+        steps_text = f"{cfg.pretrain_steps} + {cfg.critic_steps} + {cfg.rl_steps}" if kw else \
+            f"{cfg.pretrain_steps} + {cfg.rl_steps}"
+        out[f"{name}/minutes"] = minutes
         cached = ""
-        if "rl" in r and build_algorithm(cfg, device).caches_rl_features:
+        if kw:
+            cached = f" (pretrain_critic=after: the run {out[f'{algo_name}/minutes'] / minutes:.2f}× faster)"
+        if "rl" in r and not kw and build_algorithm(cfg, device).caches_rl_features:
             per_step = rate(stepper(dataclasses.replace(cfg, rl_feature_cache=False), t, device, "rl")[2], steps)
             out[f"{algo_name}/rl-per-step-encoder"] = per_step
             cached = f" (cached features; {per_step:.2f}/s with the encoder per step: {r['rl'] / per_step:.1f}×)"
-        print(f"{algo_name:14s} " + ", ".join(f"{ph} {v:6.2f}/s" for ph, v in r.items())
-              + f"   {cfg.pretrain_steps} + {cfg.rl_steps} steps ≈ {minutes:5.1f} min + evaluations" + cached)
+        print(f"{name:14s} " + ", ".join(f"{ph} {v:6.2f}/s" for ph, v in r.items())
+              + f"   {steps_text} steps ≈ {minutes:5.1f} min + evaluations" + cached)
     cfg = config("casog", "cpu", device)
     algo, data, _ = stepper(cfg, t, device, "rl")
     t0 = time.perf_counter()

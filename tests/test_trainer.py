@@ -603,13 +603,16 @@ def test_pretrain_critic_after_orders_the_phases_and_keeps_the_imitation_budget(
     assert (cfg.critic_steps, cfg.total_steps) == (p, 2 * p + r)
     assert [cfg.phase(s) for s in (0, p - 1, p, 2 * p - 1, 2 * p, 2 * p + r - 1)] == \
         ["pretrain", "pretrain", "critic", "critic", "rl", "rl"]
-    assert make_config("casog", "cpu").critic_steps == 0
+    assert make_config("casog", "cpu", {"pretrain_critic": "joint"}).critic_steps == 0
     # the baselines' budgets are the preset's imitation + offline-RL steps, not the critic's extra ones
     for algo in ("bc", "bcq", "casog-no-pretrain"):
         c = make_config(algo, "cpu", {"pretrain_critic": "after"})
         assert (c.critic_steps, c.total_steps) == (0, p + r), algo
-    with pytest.raises(ValueError, match="pretrain_encoder"):
-        make_config("casog", "paper", {"pretrain_critic": "after"})
+    # where J(Q) trains the encoder the critic can only learn jointly: "after" is not read
+    for kw in ({}, {"pretrain_encoder": "imitation"}, {"rl_encoder": "frozen"}):
+        c = make_config("casog", "paper", {"pretrain_critic": "after", **kw})
+        assert (c.critic_steps, c.phase(c.pretrain_steps)) == (0, "rl"), kw
+    assert make_config("cql", "cpu").critic_steps == p  # CQL's pretraining is CASOG's
 
 
 @pytest.mark.parametrize("algo_name", ["casog", "cql"])

@@ -87,9 +87,10 @@ class TrainConfig:
     ∇J_im alone and the Q head trains on detached features (a departure from the paper,
     docs/algorithms.md). The offline-RL loop is the same for all three."""
     pretrain_critic: str = "joint"
-    """When pretraining's J(Q) steps run. "joint": at every imitation step (Algorithm 1). "after": with
-    ``pretrain_encoder="imitation"`` and ``rl_encoder="frozen"`` no J(Q) gradient reaches the encoder
-    or π in pretraining, so the imitation track does not depend on the critic; the ``pretrain_steps``
+    """When pretraining's J(Q) steps run. "joint": at every imitation step (Algorithm 1). "after" (read
+    only with ``pretrain_encoder="imitation"`` and ``rl_encoder="frozen"``, else it is "joint"): then no
+    J(Q) gradient reaches the encoder or π in pretraining, so the imitation track does not depend on
+    the critic; the ``pretrain_steps``
     imitation steps then run alone (J_im, as fast as BC), and the same number of J(Q) steps follow on
     the final encoder's features (cached where ``rl_feature_cache`` allows) with the final π, before
     offline RL. The encoder and π at the end of pretraining are the same; only the critic's steps
@@ -165,9 +166,11 @@ class TrainConfig:
 
     @property
     def critic_steps(self) -> int:
-        """Pretraining's J(Q) steps that run after imitation (``pretrain_critic="after"``), else 0 (and 0
-        for BC, which has no critic, and for runs without pretraining)."""
-        return self.pretrain_steps if self.pretrain_critic == "after" and self.family != "bc" else 0
+        """Pretraining's J(Q) steps that run after imitation (``pretrain_critic="after"``), else 0. Also 0
+        for BC (no critic), and where J(Q) trains the encoder (any other ``pretrain_encoder`` or
+        ``rl_encoder`` than "imitation" and "frozen"): there the critic can only learn jointly."""
+        after = self.pretrain_critic == "after" and (self.pretrain_encoder, self.rl_encoder) == ("imitation", "frozen")
+        return self.pretrain_steps if after and self.family != "bc" else 0
 
     @property
     def total_steps(self) -> int:
@@ -224,9 +227,6 @@ class TrainConfig:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
         if self.checkpoint_every % self.log_every:
             raise ValueError("checkpoint_every must be a multiple of log_every (exact resume)")
-        if self.critic_steps and (self.pretrain_encoder, self.rl_encoder) != ("imitation", "frozen"):
-            raise ValueError('pretrain_critic="after" needs pretrain_encoder="imitation" and rl_encoder="frozen" '
-                             "(J(Q) must reach neither the encoder nor π before offline RL)")
         if self.actor_imitation < 0:
             raise ValueError("actor_imitation must be >= 0")
         if self.total_steps <= 0 or self.batch_size <= 0:
@@ -250,11 +250,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # BC reads none of these keys; CQL reads pretrain_encoder and rl_encoder (its pretraining is
     # CASOG's; on seed 100 CQL delivered 80 % greedy with them against 14 % at the end of the paper's
     # pretraining, docs/results/README.md, "Pilot on seed 100 (3)"). BCQ's encoder learns from G's
-    # loss alone, the same rule (bcq_encoder; chosen on seed 100, "Pilot on seed 100 (4)").
+    # loss alone, the same rule (bcq_encoder; chosen on seed 100, "Pilot on seed 100 (4)"). With that
+    # encoder rule pretraining's J(Q) steps run after imitation, on cached features (pretrain_critic:
+    # the same encoder and π, the run ~1.5× faster; "Pilot on seed 100 (6)").
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_alpha": 3e-3,
-        "pretrain_encoder": "imitation", "rl_encoder": "frozen", "actor_imitation": 8.0,
+        "pretrain_encoder": "imitation", "rl_encoder": "frozen", "pretrain_critic": "after", "actor_imitation": 8.0,
         "target_entropy": 0.5, "net.alix": False,
         "bcq_encoder": "imitation",
         "log_every": 100, "eval_every": 1000, "checkpoint_every": 1000,
