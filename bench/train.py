@@ -1,13 +1,14 @@
 """Training throughput: prints figures, asserts nothing.
 
-    .venv/bin/python bench/train.py [--data data/demos] [--steps 30] [--device auto] [--baseline REF]
+    .venv/bin/python bench/train.py [--data data/demos] [--steps 30] [--device auto] [--baseline REF] [--only-preset]
 
 Everything issue #9's part B asks for, in one run and one process (so the ratios compare like with like
 on a shared machine):
 
 1. update steps/s (sampling + unpacking + one full update, best of 3) of every method at the ``cpu``
-   preset, both loops, with the minutes one run of the preset takes at those rates (CASOG and CQL also
-   with ``pretrain_critic="after"``: imitation, critic and offline-RL steps); CASOG at the
+   preset, every phase (imitation, the critic's pretraining steps after it, offline RL), with the
+   minutes one run of the preset takes at those rates (CASOG and CQL also with the previous preset's
+   ``pretrain_critic="joint"``: J(Q) at every imitation step); CASOG at the
    ``paper`` preset; (1b) CASOG with A-LIX on at the ``cpu`` preset, eager and compiled, with the
    fused kernel and with the reference shift;
 2. FLOP/s of one CASOG offline-RL update at the paper's shape (140×140, batch 128), counted by
@@ -92,23 +93,26 @@ def rate(run, steps: int, warmup: int = 3) -> float:
 def preset_rates(t, device, steps: int) -> dict[str, float]:
     print("\n## 1. Update steps/s at the cpu preset (best of 3), and one run's training time")
     out = {}
-    after = {"pretrain_critic": "after"}  # pretraining's J(Q) steps after imitation, on cached features
-    for algo_name, kw in (("casog", {}), ("casog", after), ("casog-no-alix", {}), ("bc", {}), ("bcq", {}),
-                          ("cql", {}), ("cql", after)):
+    # The preset runs pretraining's J(Q) steps after imitation (pretrain_critic="after"); "joint" is the
+    # previous preset (Algorithm 1's order), timed beside it.
+    joint = {"pretrain_critic": "joint"}
+    for algo_name, kw in (("casog", {}), ("casog", joint), ("casog-no-alix", {}), ("bc", {}), ("bcq", {}),
+                          ("cql", {}), ("cql", joint)):
         cfg = config(algo_name, "cpu", device, **kw)
         phases = [ph for ph, n in (("pretrain", cfg.pretrain_steps), ("critic", cfg.critic_steps),
                                    ("rl", cfg.rl_steps)) if n]
         r = {ph: rate(stepper(cfg, t, device, ph)[2], steps) for ph in phases}
         minutes = (cfg.pretrain_steps / r.get("pretrain", 1) + cfg.critic_steps / r.get("critic", 1)
                    + cfg.rl_steps / r.get("rl", 1)) / 60
-        name = algo_name + (" (after)" if kw else "")
+        name = algo_name + (" (joint)" if kw else "")
         out.update({f"{name}/{ph}": v for ph, v in r.items()})
-        steps_text = f"{cfg.pretrain_steps} + {cfg.critic_steps} + {cfg.rl_steps}" if kw else \
-            f"{cfg.pretrain_steps} + {cfg.rl_steps}"
         out[f"{name}/minutes"] = minutes
+        steps_text = " + ".join(str(n) for n in (cfg.pretrain_steps, cfg.critic_steps, cfg.rl_steps) if n) \
+            if cfg.critic_steps else f"{cfg.pretrain_steps} + {cfg.rl_steps}"
         cached = ""
         if kw:
-            cached = f" (pretrain_critic=after: the run {out[f'{algo_name}/minutes'] / minutes:.2f}× faster)"
+            cached = (f" (pretrain_critic=joint, the previous preset: the preset's run, critic after "
+                      f"imitation, is {minutes / out[f'{algo_name}/minutes']:.2f}× faster)")
         if "rl" in r and not kw and build_algorithm(cfg, device).caches_rl_features:
             per_step = rate(stepper(dataclasses.replace(cfg, rl_feature_cache=False), t, device, "rl")[2], steps)
             out[f"{algo_name}/rl-per-step-encoder"] = per_step
@@ -297,10 +301,14 @@ def baseline(ref: str, data: str, steps: int, now: dict[str, float]) -> None:
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], check=False,
                            capture_output=True)
-    rates = dict(re.findall(r"(pretrain|rl) ([\d.]+)", out))
-    for ph in ("pretrain", "rl"):
-        old = float(rates[ph])
-        print(f"casog {ph}: {ref} {old:.2f}/s → now {now[f'casog/{ph}']:.2f}/s: {now[f'casog/{ph}'] / old:.2f}×")
+    rates = {k: float(v) for k, v in re.findall(r"(pretrain|rl) ([\d.]+)", out)}
+    # A pretraining step of REF is one imitation and one J(Q) update: the preset now does the same work
+    # as an imitation step plus a critic step on cached features ("after"), or as one joint step.
+    after = 1 / (1 / now["casog/pretrain"] + 1 / now["casog/critic"])
+    for label, new in (("pretrain (imitation + critic step, as the preset now)", after),
+                       ("pretrain (joint step)", now["casog (joint)/pretrain"]), ("rl", now["casog/rl"])):
+        old = rates["rl" if label == "rl" else "pretrain"]
+        print(f"casog {label}: {ref} {old:.2f}/s → now {new:.2f}/s: {new / old:.2f}×")
 
 
 # Runs in the baseline worktree: the old code's cpu-preset CASOG step rates, timed as above (its own
@@ -346,6 +354,7 @@ def main() -> None:
     ap.add_argument("--skip-paper", action="store_true", help="skip the paper-shape figures (section 2)")
     ap.add_argument("--only-paper", action="store_true", help="section 2 alone")
     ap.add_argument("--only-alix", action="store_true", help="section 1b alone")
+    ap.add_argument("--only-preset", action="store_true", help="section 1 alone")
     ap.add_argument("--baseline", metavar="REF", help="also time the cpu preset of this commit (section 4)")
     args = ap.parse_args()
     device = resolve_device(args.device)
@@ -368,6 +377,8 @@ def main() -> None:
         alix_at_cpu_preset(t, device, args.steps)
         return
     now = preset_rates(t, device, args.steps)
+    if args.only_preset:
+        return
     alix_at_cpu_preset(t, device, args.steps)
     if not args.skip_paper:
         paper_shape(t, device, args.steps)

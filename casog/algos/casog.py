@@ -6,7 +6,9 @@ Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target n
 
 * pretraining:  J_im(π) → encoder, policy (imitation Adam);  J(Q) → encoder, Q (main Adam);
   α, S and the transition weights frozen. Both gradients are taken at the same parameters.
-  (``pretrain_encoder="imitation"``: J(Q) → Q only, on detached features.)
+  (``pretrain_encoder="imitation"``: J(Q) → Q only, on detached features; with ``pretrain_critic=
+  "after"`` too, J_im runs alone for the pretraining steps, then phase "critic" runs as many J(Q)
+  steps on the final encoder's features, π frozen.)
 * offline RL:   J(π) on detached features → policy only;  J(Q) → encoder, Q;  J(α) → α;
   then J(S) → S from the ND the critic's backward left at the last A-LIX layer.
   (``rl_encoder="frozen"``: no loss reaches the encoder; ``actor_imitation`` = λ adds λ·J_im to J(π);
