@@ -616,6 +616,18 @@ def test_pretrain_critic_after_orders_the_phases_and_keeps_the_imitation_budget(
 
 
 @pytest.mark.parametrize("algo_name", ["casog", "cql"])
+def test_pretrain_critic_after_is_not_read_where_the_critic_trains_the_encoder(algo_name, toy):
+    """With J(Q) in the encoder (pretrain_encoder="summed") "after" cannot reorder anything: the
+    pretraining step stays the joint one and still trains the Q head."""
+    cfg = make_config(algo_name, "smoke", {"pretrain_critic": "after", "net.alix": False})
+    algo, batch = _batch(cfg, toy)
+    before = [p.detach().clone() for p in algo.net.q.parameters()]
+    loss, _ = algo.update(batch, "pretrain")
+    assert "critic" in loss_dict(loss)
+    assert not all(torch.equal(a, b) for a, b in zip(before, algo.net.q.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("algo_name", ["casog", "cql"])
 def test_pretrain_critic_after_reaches_the_same_encoder_and_policy_and_trains_the_critic_on_them(algo_name, toy, tmp_path):
     """With pretrain_encoder="imitation", J(Q) reaches neither the encoder nor π, so running the
     critic's pretraining steps after imitation must leave the imitation track as it was: the same

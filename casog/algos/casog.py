@@ -80,7 +80,7 @@ class Casog(Algorithm):
         cfg, net = self.cfg, self.net
         n = len(b)
         pretrain = phase == "pretrain"
-        if pretrain and cfg.pretrain_critic == "after":
+        if pretrain and cfg.critic_steps:  # pretrain_critic="after": J(Q) comes later
             return self.imitation_only(b)
         critic_only = phase == "critic"  # pretraining's J(Q) after imitation: π, α, S, weights frozen
         # Rows [:B] are o_t, [B:] o_{t+1}. The encoder switches (rl_encoder="frozen",

@@ -53,7 +53,7 @@ class CQL(Algorithm):
     def compute(self, b: Batch, phase: str):
         n = len(b)
         pretrain = phase == "pretrain"
-        if pretrain and self.cfg.pretrain_critic == "after":
+        if pretrain and self.cfg.critic_steps:  # pretrain_critic="after": J(Q) comes later
             return self.imitation_only(b)
         # ("critic", pretrain_critic="after": the CQL loss alone on the frozen encoder's features.)
         # One online forward over [o_t; o_{t+1}]: rows [B:] only choose the target's action.

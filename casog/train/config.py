@@ -252,7 +252,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # pretraining, docs/results/README.md, "Pilot on seed 100 (3)"). BCQ's encoder learns from G's
     # loss alone, the same rule (bcq_encoder; chosen on seed 100, "Pilot on seed 100 (4)"). With that
     # encoder rule pretraining's J(Q) steps run after imitation, on cached features (pretrain_critic:
-    # the same encoder and π, the run ~1.5× faster; "Pilot on seed 100 (6)").
+    # the same encoder and π, a better critic; "Pilot on seed 100 (6)").
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_alpha": 3e-3,
