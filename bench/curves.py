@@ -2,7 +2,7 @@
 per metric, one line per run (runs sharing a label share a colour). Nothing is trained or evaluated.
 
     python bench/curves.py --out docs/results/alix_row.png \
-        --run "CASOG=docs/results/metrics-7c53259/casog-s1.metrics.jsonl" \
+        --run "CASOG=docs/results/critic-joint-7c53259/metrics/casog-s1.metrics.jsonl" \
         --run "CASOG with A-LIX=runs/alix/runs/casog-s1/metrics.jsonl" [--key imitation --key entropy]
 
 A ``--run`` path is a ``metrics.jsonl`` file or a run folder holding one. A key is plotted against the
