@@ -57,8 +57,7 @@ def main(before: Path = typer.Argument(..., help="model folder at the end of pre
     ds = load_dataset(data)
     t = load_transitions(ds)
     phantom = next(iter(ds.phantoms.values()))
-    nodes = phantom.nodes[phantom.bifurcations_on_path()]
-    near = np.linalg.norm(t.tip[:, None, :] - nodes[None], axis=-1).min(1) <= radius
+    near = phantom.near_bifurcation(t.tip, radius)
     dev = torch.device("cpu")
     views = {"before": _view(before, t, dev), "after": _view(after, t, dev)}
     a = t.action.astype(np.int64)

@@ -344,8 +344,7 @@ def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path
     labels = dict((a, label) for label, a in METHODS)
     t = Transitions.from_episodes(dataset.episodes, dataset.phantoms)
     phantom = _phantom(dataset)
-    nodes = phantom.nodes[phantom.bifurcations_on_path()]  # (K, 2) x, y
-    near = np.flatnonzero(np.linalg.norm(t.tip[:, None, :] - nodes[None], axis=-1).min(1) <= radius)
+    near = np.flatnonzero(phantom.near_bifurcation(t.tip, radius))
     h, w = t.image_shape
     unpack = lambda rows: np.unpackbits(rows, axis=1)[:, : h * w].reshape(-1, h, w)  # noqa: E731
     vessel = unpack(t.vessels[t.phantom[near]])

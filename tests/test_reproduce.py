@@ -18,7 +18,7 @@ def test_reproduce_smoke_end_to_end_and_resumable(tmp_path):
     assert [r.method for r in rows] == [m for m, _ in METHODS[:4]] + ["Human"] + [m for m, _ in METHODS[4:]]
     human = rows[4]
     assert human.success[0] == pytest.approx(1.0) and human.reward_mean[0] > 100
-    for name in ("table.md", "table.csv", "td_curves.png", "td_train_valid.png", "td_by_tip.png"):
+    for name in ("table.md", "table.csv", "td_curves.png", "td_train_valid.png", "td_by_tip.png", "diagnosis.png"):
         assert (out / name).stat().st_size > 0
     results = sorted((out / "results").glob("*.json"))
     assert len(results) == len(METHODS)

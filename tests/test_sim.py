@@ -287,6 +287,15 @@ def test_default_phantom_layout(phantom):
     assert widths.min() >= 3 and widths.max() <= 5
 
 
+def test_near_bifurcation_is_within_radius_of_a_path_bifurcation(phantom):
+    b = phantom.nodes[phantom.bifurcations_on_path()[0]]
+    points = np.array([b, b + (3.0, 3.9), b + (3.0, 4.1), phantom.nodes[phantom.outset_node]])
+    # distances 0, 4.92, 5.08, and the outset (far from every bifurcation)
+    assert phantom.near_bifurcation(points, 5.0).tolist() == [True, True, False, False]
+    assert phantom.near_bifurcation(points, 0.5).tolist() == [True, False, False, False]
+    assert phantom.near_bifurcation(np.zeros((0, 2)), 6.0).shape == (0,)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_generated_phantoms_run(seed):
     ph = Phantom.generate(seed)

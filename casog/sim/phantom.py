@@ -278,6 +278,15 @@ class Phantom:
         t = self.tree
         return [int(n) for n in t.correct_path if len(t.children[n]) >= 2]
 
+    def near_bifurcation(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """(N,) bool: which of the (N, 2) x, y points lie within ``radius`` px of a bifurcation on the
+        correct path (the states where a volunteer chooses a branch)."""
+        nodes = self.nodes[self.bifurcations_on_path()]  # (K, 2) x, y
+        points = np.asarray(points, dtype=np.float32).reshape(-1, 2)
+        if len(nodes) == 0:
+            return np.zeros(len(points), dtype=bool)
+        return np.linalg.norm(points[:, None, :] - nodes[None], axis=-1).min(1) <= radius
+
 
 def _fresh(nodes: list, radius: list, q: tuple[float, float], r: float) -> int:
     nodes.append((float(q[0]), float(q[1])))
