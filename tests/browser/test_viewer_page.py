@@ -17,6 +17,7 @@ from urllib.parse import urlsplit
 import pytest
 from PIL import Image, ImageStat
 from playwright.sync_api import Page, expect
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 from sqlalchemy import func, select
 
 from backend import models
@@ -46,7 +47,12 @@ def episode_to_open(live_server) -> tuple[int, int | None]:
 
 
 def canvas_png(tab: Page) -> bytes:
-    return tab.locator("canvas").first.screenshot()
+    """The scene's canvas as PNG; b"" where it did not hold still for a screenshot within 5 s (viser
+    redraws it, and a busy machine draws slowly), so that ``wait_for`` polls again until its deadline."""
+    try:
+        return tab.locator("canvas").first.screenshot(timeout=5_000)
+    except PlaywrightTimeoutError:
+        return b""
 
 
 def is_blank(png: bytes) -> bool:
@@ -135,8 +141,8 @@ def test_open_the_real_replay_viewer_from_the_episode_page(signed_in_page: Page,
     box.press("Enter")
     expect(slider).to_have_attribute("aria-valuenow", str(to))
     expect(step).to_have_text(f"{to}/{length}")
-    wait_for(tab, lambda: canvas_png(tab) != at_start, "the scene to change with the step")  # wire and tip moved
-    wait_for(tab, lambda: canvas_png(tab) == canvas_png(tab), "the scene to settle")
+    wait_for(tab, lambda: (png := canvas_png(tab)) and png != at_start, "the scene to change with the step")  # wire, tip
+    wait_for(tab, lambda: (png := canvas_png(tab)) and png == canvas_png(tab), "the scene to settle")
 
     notice = tab.locator(".mantine-Notification-root").filter(has_text="Software WebGL rendering detected")
     if notice.count():  # viser's warning about software WebGL: true here, and not what the picture is about
