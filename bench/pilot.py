@@ -5,9 +5,11 @@ at the end of imitation pretraining and at the end of training, greedy and sampl
 Prints one JSON line per evaluation; the run folder keeps metrics.jsonl. Resumable (re-run the same
 command). Use it to choose hyperparameters, never on the reported seeds.
 
-``--from RUN`` branches a variant of the offline-RL loop off another pilot's pretraining (its
-``after-pretraining/checkpoint``) instead of pretraining again; only options that act after
-pretraining may differ from that run's config (``RL_ONLY``).
+``--from RUN`` branches a variant of the offline-RL loop off another pilot's pretraining instead of
+pretraining again; only options that act after pretraining may differ from that run's config
+(``RL_ONLY``). Where pretraining's J(Q) steps follow imitation (``pretrain_critic="after"``) the run
+also keeps ``before-rl/`` (the checkpoint at the first offline-RL step), and a branch that differs
+only in what the offline-RL loop reads (``RL_LOOP_ONLY``) starts there: no critic steps again.
 
     python bench/pilot.py --algo casog --preset cpu --seed 100 --set pretrain_encoder=imitation \\
         --data data/demos --out runs/pilot/imitation
@@ -27,6 +29,8 @@ app = typer.Typer(add_completion=False)
 RL_ONLY = {"rl_encoder", "actor_imitation", "lr_actor", "lr_alpha", "lr_shift", "alpha_init",
            "target_entropy", "nd_target", "tensorboard", "log_every", "eval_every", "rl_steps",
            "rl_feature_cache", "threads"}  # threads: how many cores, not what is computed
+# ... and of those, the keys that the "critic" phase (pretrain_critic="after") does not read either.
+RL_LOOP_ONLY = RL_ONLY - {"rl_encoder", "rl_feature_cache"}
 
 
 def _evaluate(model_dir: Path, seed: int, n: int, label: str) -> None:
@@ -59,30 +63,40 @@ def main(data: Path = typer.Option(..., help="dataset folder"),
             overrides[k] = v
     cfg = make_config(algo, preset, {"seed": seed, **overrides})
     resume = (out / "checkpoint").exists()
-    pre = out / "after-pretraining"
+    pre, before_rl = out / "after-pretraining", out / "before-rl"
     if from_ is not None and not pre.exists():
-        _branch(from_ / "after-pretraining", pre, out, cfg)
+        _branch(from_, out, cfg)
         resume = True
     if cfg.pretrain_steps and cfg.family != "bc" and not pre.exists():
         train(cfg, data, out, resume=resume, stop_at=cfg.pretrain_steps)
-        tmp = out / "after-pretraining.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        for f in ("config.json", "model.safetensors"):
-            shutil.copy2(out / f, tmp / f)
-        shutil.copytree(out / "checkpoint", tmp / "checkpoint")  # for --from branches
-        tmp.replace(pre)
+        _snapshot(out, pre)
         resume = True
-    if pre.exists():
+    if pre.exists() and from_ is None:  # a branch's pretraining is its --from run's: evaluated there
         _evaluate(pre, seed, n, f"step {cfg.pretrain_steps} (end of pretraining)")
+    if cfg.critic_steps and not before_rl.exists():
+        train(cfg, data, out, resume=resume, stop_at=cfg.pretrain_steps + cfg.critic_steps)
+        _snapshot(out, before_rl)
     train(cfg, data, out, resume=resume)
     _evaluate(out, seed, n, f"step {cfg.total_steps} (end)")
 
 
-def _branch(src: Path, pre: Path, out: Path, cfg) -> None:
-    """Start ``out`` from ``src`` (another pilot's after-pretraining folder) with ``cfg``'s RL options."""
+def _snapshot(out: Path, dest: Path) -> None:
+    """Copy the run's config, model and checkpoint to ``dest``, whole or not at all."""
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    for f in ("config.json", "model.safetensors"):
+        shutil.copy2(out / f, tmp / f)
+    shutil.copytree(out / "checkpoint", tmp / "checkpoint")  # for --from branches
+    tmp.replace(dest)
+
+
+def _branch(run: Path, out: Path, cfg) -> None:
+    """Start ``out`` from pilot ``run``'s pretraining with ``cfg``'s offline-RL options: at its
+    ``before-rl`` checkpoint where the differences allow, else at its ``after-pretraining`` one."""
     from casog.train.trainer import load_saved_config
 
+    src, pre = run / "after-pretraining", out / "after-pretraining"
     if not (src / "checkpoint").exists():
         raise typer.BadParameter(f"{src}/checkpoint missing: pretrain that pilot first", param_hint="--from")
     saved = json.loads((src / "config.json").read_text())
@@ -103,9 +117,15 @@ def _branch(src: Path, pre: Path, out: Path, cfg) -> None:
         ours["net"]["alix"] = False
     if differ:
         raise typer.BadParameter(f"differs from {src} before offline RL: {sorted(differ)}", param_hint="--from")
+    start = run / "before-rl"
+    if not ((start / "checkpoint").exists() and cfg.critic_steps
+            and {k for k in ours if ours[k] != theirs.get(k)} <= RL_LOOP_ONLY):
+        start = src
     out.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src, out / "after-pretraining.tmp", dirs_exist_ok=True)
-    shutil.copytree(src / "checkpoint", out / "checkpoint", dirs_exist_ok=True)
+    shutil.copytree(start / "checkpoint", out / "checkpoint", dirs_exist_ok=True)
+    if start != src:
+        shutil.copytree(start, out / "before-rl", dirs_exist_ok=True)
     if drop_alix:
         from safetensors.torch import load_file, save_file
 

@@ -613,6 +613,13 @@ def test_pretrain_critic_after_orders_the_phases_and_keeps_the_imitation_budget(
         c = make_config("casog", "paper", {"pretrain_critic": "after", **kw})
         assert (c.critic_steps, c.phase(c.pretrain_steps)) == (0, "rl"), kw
     assert make_config("cql", "cpu").critic_steps == p  # CQL's pretraining is CASOG's
+    # pretrain_critic_steps sets the critic's count (14k imitation, 6k J(Q), 2k RL: 22k steps)
+    c = make_config("casog", "cpu", {"pretrain_steps": 14_000, "pretrain_critic_steps": 6_000})
+    assert (c.critic_steps, c.total_steps) == (6_000, 22_000)
+    assert [c.phase(s) for s in (13_999, 14_000, 19_999, 20_000)] == ["pretrain", "critic", "critic", "rl"]
+    assert make_config("bc", "cpu", {"pretrain_critic_steps": 6_000}).total_steps == p + r
+    with pytest.raises(ValueError, match="pretrain_critic_steps"):
+        make_config("casog", "cpu", {"pretrain_critic_steps": -1})
 
 
 @pytest.mark.parametrize("algo_name", ["casog", "cql"])

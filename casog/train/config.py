@@ -95,6 +95,10 @@ class TrainConfig:
     the final encoder's features (cached where ``rl_feature_cache`` allows) with the final π, before
     offline RL. The encoder and π at the end of pretraining are the same; only the critic's steps
     are reordered (docs/algorithms.md). The phases are "pretrain", "critic", "rl"."""
+    pretrain_critic_steps: int = 0
+    """How many J(Q) steps follow imitation where ``pretrain_critic="after"`` is read; 0: as many as
+    ``pretrain_steps`` (the paper's count: one J(Q) step per pretraining step). Fewer leave more of a
+    fixed budget to imitation (a departure, docs/algorithms.md)."""
     alix_pretrain: bool = True
     """A-LIX's random shift in imitation pretraining too (the paper: A-LIX throughout). False: the A-LIX
     layers are identities in pretraining and shift only in offline RL (a departure, docs/algorithms.md:
@@ -170,7 +174,9 @@ class TrainConfig:
         for BC (no critic), and where J(Q) trains the encoder (any other ``pretrain_encoder`` or
         ``rl_encoder`` than "imitation" and "frozen"): there the critic can only learn jointly."""
         after = self.pretrain_critic == "after" and (self.pretrain_encoder, self.rl_encoder) == ("imitation", "frozen")
-        return self.pretrain_steps if after and self.family != "bc" else 0
+        if not after or self.family == "bc":
+            return 0
+        return self.pretrain_critic_steps or self.pretrain_steps
 
     @property
     def total_steps(self) -> int:
@@ -227,6 +233,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
         if self.checkpoint_every % self.log_every:
             raise ValueError("checkpoint_every must be a multiple of log_every (exact resume)")
+        if self.pretrain_critic_steps < 0:
+            raise ValueError("pretrain_critic_steps must be >= 0")
         if self.actor_imitation < 0:
             raise ValueError("actor_imitation must be >= 0")
         if self.total_steps <= 0 or self.batch_size <= 0:
