@@ -2,8 +2,8 @@
 
 Trains one (method, preset, overrides) run at ``--seed`` and evaluates it with the paper's protocol
 at the end of imitation pretraining and at the end of training, greedy and sampled, on that same seed.
-Prints one JSON line per evaluation; the run folder keeps metrics.jsonl. Resumable (re-run the same
-command). Use it to choose hyperparameters, never on the reported seeds.
+Prints one JSON line per evaluation and appends it to the run folder's evaluations.jsonl (beside
+metrics.jsonl). Resumable (re-run the same command). Use it to choose hyperparameters, never on the reported seeds.
 
 ``--from RUN`` branches a variant of the offline-RL loop off another pilot's pretraining instead of
 pretraining again; only options that act after pretraining may differ from that run's config
@@ -33,13 +33,17 @@ RL_ONLY = {"rl_encoder", "actor_imitation", "lr_actor", "lr_alpha", "lr_shift", 
 RL_LOOP_ONLY = RL_ONLY - {"rl_encoder", "rl_feature_cache"}
 
 
-def _evaluate(model_dir: Path, seed: int, n: int, label: str) -> None:
+def _evaluate(model_dir: Path, seed: int, n: int, label: str, log: Path) -> None:
+    """Evaluate greedy and sampled; print each result as a JSON line and append it to ``log``."""
     from casog.evaluate import evaluate_model
 
     for sample in (False, True):
         (r,) = evaluate_model(str(model_dir), n=n, seeds=(seed,), sample=sample)
-        print(json.dumps({"at": label, "sample": sample, "success": r.success_rate,
-                          "reward_mean": round(r.reward_mean, 2)}), flush=True)
+        line = json.dumps({"at": label, "sample": sample, "n": n, "success": r.success_rate,
+                           "reward_mean": round(r.reward_mean, 2)})
+        print(line, flush=True)
+        with log.open("a") as f:
+            f.write(line + "\n")
 
 
 @app.command()
@@ -72,12 +76,12 @@ def main(data: Path = typer.Option(..., help="dataset folder"),
         _snapshot(out, pre)
         resume = True
     if pre.exists() and from_ is None:  # a branch's pretraining is its --from run's: evaluated there
-        _evaluate(pre, seed, n, f"step {cfg.pretrain_steps} (end of pretraining)")
+        _evaluate(pre, seed, n, f"step {cfg.pretrain_steps} (end of pretraining)", out / "evaluations.jsonl")
     if cfg.critic_steps and not before_rl.exists():
         train(cfg, data, out, resume=resume, stop_at=cfg.pretrain_steps + cfg.critic_steps)
         _snapshot(out, before_rl)
     train(cfg, data, out, resume=resume)
-    _evaluate(out, seed, n, f"step {cfg.total_steps} (end)")
+    _evaluate(out, seed, n, f"step {cfg.total_steps} (end)", out / "evaluations.jsonl")
 
 
 def _snapshot(out: Path, dest: Path) -> None:
