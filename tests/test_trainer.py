@@ -4,6 +4,7 @@ save/load round trip with the same actions, exact resume, and learning a toy tas
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from typer.testing import CliRunner
 
 from casog.algos import loss_dict
 from casog.train import ALGOS, load_policy, make_config, td_errors, train
+from casog.train import checkpoint as ck
 from casog.train.data import DeviceData, FeatureTable
 from casog.train.runtime import resolve_precision
 from casog.train.toy import right_actions, toy_transitions
@@ -175,6 +177,31 @@ def test_resume_continues_to_the_same_result(toy, tmp_path):
         for k in x:
             if isinstance(x[k], float):
                 assert x[k] == pytest.approx(y[k], rel=1e-4, abs=1e-6), k
+
+
+def test_resume_keeps_the_moments_and_takes_the_configs_learning_rates(toy, tmp_path):
+    # A branch off a checkpoint (bench/pilot.py --from) may change lr_actor: the resumed run must train
+    # at the new rate with the saved Adam moments (Optimizer.load_state_dict alone restores the old rate).
+    cfg = make_config("casog", "smoke", pretrain_steps=6, rl_steps=4, checkpoint_every=2)
+    train(cfg, toy, tmp_path / "a", progress=False, stop_at=8)
+    meta, _, optim = ck.load_checkpoint(tmp_path / "a", CPU)
+    algo = build_algorithm(dataclasses.replace(cfg, lr_actor=2.5e-4, lr_critic=1e-3), CPU)
+    ck.load_optimizer("main", algo.optimizer, optim, meta["optimizers"]["main"])
+    lrs = {g["name"]: g["lr"] for g in algo.optimizer.param_groups}
+    assert (lrs["actor"], lrs["critic"], lrs["encoder"]) == (2.5e-4, 1e-3, cfg.lr_encoder)
+    moments = {int(k.split("/")[1]): v for k, v in optim.items() if k.startswith("main/") and k.endswith("/exp_avg")}
+    assert moments
+    state = algo.optimizer.state_dict()["state"]
+    for pid, v in moments.items():
+        torch.testing.assert_close(state[pid]["exp_avg"], v)
+    # End to end, as a branch does it: the copy's saved config (which a resume runs) gets another rate.
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    saved = json.loads((tmp_path / "b" / "config.json").read_text())
+    (tmp_path / "b" / "config.json").write_text(json.dumps({**saved, "lr_actor": 1e-2}))
+    for r in ("a", "b"):
+        train(cfg, toy, tmp_path / r, resume=True, progress=False)
+    a, b = (load_file(str(tmp_path / r / "model.safetensors")) for r in ("a", "b"))
+    assert any(not torch.equal(a[k], b[k]) for k in a)
 
 
 def _accuracy(model_dir, t):

@@ -62,13 +62,23 @@ def optimizer_tensors(name: str, opt: torch.optim.Optimizer) -> tuple[dict[str, 
 
 
 def load_optimizer(name: str, opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    """Restore ``opt``'s state (Adam's moments, its step counts). The hyperparameters of its groups (lr,
+    betas, ...) stay those ``opt`` was built with, i.e. the config's: a run resumed with a changed
+    ``lr_actor`` (``bench/pilot.py --from``) trains at the new rate. (``Optimizer.load_state_dict``
+    alone would put the saved rates back.)"""
     state: dict[int, dict[str, torch.Tensor]] = {}
     prefix = f"{name}/"
     for key, v in tensors.items():
         if key.startswith(prefix):
             _, pid, k = key.split("/", 2)
             state.setdefault(int(pid), {})[k] = v
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    saved = meta["param_groups"]
+    if len(saved) != len(opt.param_groups):
+        raise ValueError(f"optimizer {name!r}: checkpoint has {len(saved)} parameter groups, not {len(opt.param_groups)}")
+    current = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
+    opt.load_state_dict({"state": state, "param_groups": saved})
+    for g, hyper in zip(opt.param_groups, current, strict=True):
+        g.update(hyper)
 
 
 def save_checkpoint(out: Path, step: int, state: dict[str, torch.Tensor],
