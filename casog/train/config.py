@@ -248,9 +248,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # About 15 minutes for one CASOG run on this 2-core CPU (docs/algorithms.md has the measurements):
     # 70×70 input (max-pooled once, on the device), batch 64, precision auto (bf16 + channels_last on
     # AMX), the update compiled (1.2× here, ~40 s of compiling per loop). 10k imitation steps: the
-    # smallest budget at which BC read the tip; what is left of the 15 minutes goes to offline RL. The
-    # RL actor keeps the paper's rate (1e-5, two timescales with the critic's 2e-4); only imitation
-    # is faster (2e-4), and α's rate is raised so that α can reach its range within the budget.
+    # smallest budget at which BC read the tip; what is left of the 15 minutes goes to offline RL.
+    # Imitation is faster (2e-4), and α's rate is raised so that α can reach its range within the budget.
     # CASOG's own departures at this budget, chosen on seed 100 (docs/results/README.md, "Pilot on
     # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
     # RL, A-LIX is off (at 70×70 its 1.25-px shift kept the imitation from reading the tip), and J(π)
@@ -260,10 +259,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # pretraining, docs/results/README.md, "Pilot on seed 100 (3)"). BCQ's encoder learns from G's
     # loss alone, the same rule (bcq_encoder; chosen on seed 100, "Pilot on seed 100 (4)"). With that
     # encoder rule pretraining's J(Q) steps run after imitation, on cached features (pretrain_critic:
-    # the same encoder and π, a better critic; "Pilot on seed 100 (6)").
+    # the same encoder and π, a better critic; "Pilot on seed 100 (6)"). The RL actor's rate is
+    # 2.5e-4, the paper's bound on its total movement (lr × steps = 1e-5 × 50k) at 2k steps: a departure
+    # from the paper's two timescales, chosen on seeds 101–103 ("Pilot on seeds 101–103 (10)": 81.2 %
+    # greedy against 58.0 % at 1e-5, paired on the same pretraining; most of it is more imitation, λ = 8).
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
-        "lr_imitation": 2e-4, "lr_alpha": 3e-3,
+        "lr_imitation": 2e-4, "lr_actor": 2.5e-4, "lr_alpha": 3e-3,
         "pretrain_encoder": "imitation", "rl_encoder": "frozen", "pretrain_critic": "after", "actor_imitation": 8.0,
         "target_entropy": 0.5, "net.alix": False,
         "bcq_encoder": "imitation",
