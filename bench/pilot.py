@@ -116,14 +116,14 @@ def _branch(run: Path, out: Path, cfg) -> None:
     drop_alix = not ours["net"]["alix"] and theirs["net"]["alix"] and not theirs["alix_pretrain"]
     if drop_alix:
         ours["net"]["alix"], ours["alix_pretrain"] = True, False
-    differ = {k for k in ours if ours[k] != theirs.get(k)} - RL_ONLY
+    changed = {k for k in ours if ours[k] != theirs.get(k)}
+    differ = changed - RL_ONLY
     if drop_alix:
         ours["net"]["alix"] = False
     if differ:
         raise typer.BadParameter(f"differs from {src} before offline RL: {sorted(differ)}", param_hint="--from")
     start = run / "before-rl"
-    if not ((start / "checkpoint").exists() and cfg.critic_steps
-            and {k for k in ours if ours[k] != theirs.get(k)} <= RL_LOOP_ONLY):
+    if not ((start / "checkpoint").exists() and cfg.critic_steps and not drop_alix and changed <= RL_LOOP_ONLY):
         start = src
     out.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src, out / "after-pretraining.tmp", dirs_exist_ok=True)
