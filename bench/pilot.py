@@ -9,7 +9,8 @@ metrics.jsonl). Resumable (re-run the same command). Use it to choose hyperparam
 pretraining again; only options that act after pretraining may differ from that run's config
 (``RL_ONLY``). Where pretraining's J(Q) steps follow imitation (``pretrain_critic="after"``) the run
 also keeps ``before-rl/`` (the checkpoint at the first offline-RL step), and a branch that differs
-only in what the offline-RL loop reads (``RL_LOOP_ONLY``) starts there: no critic steps again.
+only in what the offline-RL loop reads (``RL_LOOP_ONLY``) starts there: no critic steps again; one
+that differs in J(Q) (``CRITIC_ONLY``) reruns the critic phase from the end of imitation.
 
     python bench/pilot.py --algo casog --preset cpu --seed 100 --set pretrain_encoder=imitation \\
         --data data/demos --out runs/pilot/imitation
@@ -31,6 +32,9 @@ RL_ONLY = {"rl_encoder", "actor_imitation", "lr_actor", "lr_alpha", "lr_shift", 
            "rl_feature_cache", "threads"}  # threads: how many cores, not what is computed
 # ... and of those, the keys that the "critic" phase (pretrain_critic="after") does not read either.
 RL_LOOP_ONLY = RL_ONLY - {"rl_encoder", "rl_feature_cache"}
+# Keys of J(Q) alone: with pretrain_critic="after" imitation does not read them, so a branch may differ
+# in them and reruns the critic phase from the end of imitation.
+CRITIC_ONLY = {"pessimism_value", "pessimism_sign", "beta"}
 
 
 def _evaluate(model_dir: Path, seed: int, n: int, label: str, log: Path) -> None:
@@ -117,7 +121,7 @@ def _branch(run: Path, out: Path, cfg) -> None:
     if drop_alix:
         ours["net"]["alix"], ours["alix_pretrain"] = True, False
     changed = {k for k in ours if ours[k] != theirs.get(k)}
-    differ = changed - RL_ONLY
+    differ = changed - RL_ONLY - (CRITIC_ONLY if cfg.critic_steps else set())
     if drop_alix:
         ours["net"]["alix"] = False
     if differ:

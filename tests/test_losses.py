@@ -72,6 +72,21 @@ def test_mixed_pessimism_is_half_relative():
     assert q.grad.tolist() == [[-0.5, 0.0]]
 
 
+def test_logsumexp_pessimism_pushes_down_actions_the_policy_never_takes():
+    # π = the data action (0): ATAC's relative term leaves the unseen actions alone (π weight 0);
+    # CQL(H)'s soft maximum pushes each down by its softmax weight in Q, here 1/3 at equal values.
+    q = torch.zeros(1, 1, 3, requires_grad=True)  # (E=1, B=1, A=3)
+    q_data = L.gather_actions(q, torch.tensor([0]))
+    pi = torch.tensor([[1.0, 0.0, 0.0]])
+    L.pessimism(q_data, L.expected_q(pi, q)).backward()
+    assert q.grad[0, 0].tolist() == [0.0, 0.0, 0.0]
+    q.grad = None
+    lse = torch.logsumexp(q, -1)
+    assert lse.item() == pytest.approx(math.log(3))
+    L.pessimism(L.gather_actions(q, torch.tensor([0])), lse).backward()
+    assert q.grad[0, 0].tolist() == pytest.approx([1 / 3 - 1, 1 / 3, 1 / 3])
+
+
 def test_double_q_target_online_chooses_target_values():
     online = torch.tensor([[[0.0, 5.0, 1.0]], [[0.0, 1.0, 3.0]]])  # mean (0, 3, 2): a* = 1
     target = torch.tensor([[[9.0, 4.0, 9.0]], [[9.0, 2.0, 9.0]]])  # min at a* = 2 (max would be 9)

@@ -13,6 +13,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from casog.algos import loss_dict
+from casog.algos import losses as L
 from casog.train import ALGOS, load_policy, make_config, td_errors, train
 from casog.train import checkpoint as ck
 from casog.train.data import DeviceData, FeatureTable
@@ -58,6 +59,20 @@ def test_policy_gradient_reaches_encoder_only_in_pretraining(toy):
     loss, _, _ = algo.compute(b, "pretrain")
     loss.imitation.backward()
     assert all(g is not None and g.abs().max() > 0 for g in _grads(enc))  # J_im trains the encoder
+
+
+@pytest.mark.parametrize("phase", ["critic", "rl"])
+def test_logsumexp_pessimism_is_cqls_term_on_each_critic(toy, phase):
+    cfg = make_config("casog", "smoke", pessimism_value="logsumexp")
+    algo, b = _batch(cfg, toy)
+    loss, _, _ = algo.compute(b, phase)
+    with torch.no_grad():
+        q = algo.net.q_values(algo.encode(b, False)[1])[:, : len(b)]  # (E, B, A) at o_t
+    assert loss.pessimism.item() == pytest.approx(L.cql_conservative_term(q, b.action).item(), rel=1e-4)
+    ours = make_config("casog", "smoke")  # the default compares with π(o)ᵀQ_i(o): another value
+    assert build_algorithm(ours, CPU).compute(b, phase)[0].pessimism.item() != pytest.approx(loss.pessimism.item())
+    with pytest.raises(ValueError, match="conservative"):
+        make_config("casog", "smoke", pessimism_value="logsumexp", pessimism_sign="printed")
 
 
 def test_l2_bound_holds_after_every_critic_step(toy):

@@ -15,7 +15,8 @@ Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target n
   ``alix_pretrain=False``: the A-LIX layers shift in offline RL only.)
 
 J(Q)'s pessimism is ATAC's relative term on each online critic, Σ_i E[π(o)ᵀQ_i(o) − Q_i(o, a)]
-(``pessimism_value="online"``); ``"mixed"`` keeps the paper's V^π(o) of Eq. V (docs/algorithms.md).
+(``pessimism_value="online"``); ``"mixed"`` keeps the paper's V^π(o) of Eq. V, and ``"logsumexp"``
+puts CQL(H)'s soft maximum log Σ_a exp Q_i(o, a) in place of π(o)ᵀQ_i(o) (docs/algorithms.md).
 
 In offline RL the three losses share one backward: their parameter sets are disjoint (π sees
 detached features and detached Q values, J(Q) sees a detached π), so this equals the sequential
@@ -89,7 +90,7 @@ class Casog(Algorithm):
         feat, q_in = self.encode(b, pretrain)  # (2B, F) each
         q = net.q_values(q_in)  # (E, 2B, A)
         # Q̄ at o_{t+1} is always needed (the TD target); at o_t only by J(π) and the "mixed" pessimism.
-        start = n if (pretrain or critic_only) and cfg.pessimism_value == "online" else 0
+        start = n if (pretrain or critic_only) and cfg.pessimism_value != "mixed" else 0
         with torch.no_grad():
             q_bar = self.target.q_values(self.target_features(b, start)).min(0).values
         q_bar_next, q_bar_o = q_bar[-n:], (q_bar[:n] if start == 0 else None)  # (B, A) each
@@ -106,6 +107,8 @@ class Casog(Algorithm):
         q_data = L.gather_actions(q[:, :n], b.action)  # (E, B)
         if cfg.pessimism_value == "online":  # ATAC: each critic's π(o)ᵀQ_i(o) against its Q_i(o, a)
             v_o = L.expected_q(pi[:n], q[:, :n])  # (E, B)
+        elif cfg.pessimism_value == "logsumexp":  # CQL(H): each critic's soft maximum over all actions
+            v_o = torch.logsumexp(q[:, :n], -1)  # (E, B)
         else:  # "mixed": the paper's V^π(o) of Eq. V, whose Q̄ half carries no gradient
             v_o = L.v_pi(pi[:n], q_bar_o, q_min[:n], cfg.w)  # (B,)
         j_q, bell, pess = L.critic_loss(q_data, y, v_o, cfg.beta, cfg.pessimism_sign)

@@ -47,7 +47,7 @@ def gather_actions(q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------------
 
 PESSIMISM_SIGNS = ("conservative", "printed")
-PESSIMISM_VALUES = ("online", "mixed")
+PESSIMISM_VALUES = ("online", "mixed", "logsumexp")
 
 
 def pessimism(q_data: torch.Tensor, v_o: torch.Tensor, sign: str = "conservative") -> torch.Tensor:
@@ -168,8 +168,9 @@ def huber(x: torch.Tensor) -> torch.Tensor:
 
 
 def cql_conservative_term(q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """CQL(H): E[log Σ_a exp Q(o, a) − Q(o, a_data)], q (E, B, A) → scalar summed over critics."""
-    return (torch.logsumexp(q, -1) - gather_actions(q, action)).mean(-1).sum()
+    """CQL(H): E[log Σ_a exp Q(o, a) − Q(o, a_data)], q (E, B, A) → scalar summed over critics:
+    the conservative pessimism with the soft maximum log Σ_a exp Q(o, a) as V(o)."""
+    return pessimism(gather_actions(q, action), torch.logsumexp(q, -1))
 
 
 def bcq_action_mask(logits: torch.Tensor, threshold: float) -> torch.Tensor:

@@ -79,7 +79,9 @@ class TrainConfig:
     pessimism_value: str = "online"
     """V(o) of the pessimism term. "online": ATAC's relative term on each online critic,
     Σ_i E[π(o)ᵀQ_i(o) − Q_i(o,a)]; "mixed": the paper's V^π(o) of Eq. V (w·πᵀQ̄ + (1 − w)·πᵀQ, its Q̄
-    half without gradient) against min_i Q_i(o,a)."""
+    half without gradient) against min_i Q_i(o,a); "logsumexp": CQL(H)'s soft maximum on each online
+    critic, Σ_i E[log Σ_a exp Q_i(o,a) − Q_i(o,a)], which pushes down every action by its softmax
+    weight in Q, not only those π takes (a departure, docs/algorithms.md)."""
     pretrain_encoder: str = "summed"
     """How pretraining steps the encoder. "summed": one Adam step on ∇J_im + ∇J(Q) (the paper: "the
     gradient from policy is used to update the encoder together with the gradient from Q-function");
@@ -224,7 +226,7 @@ class TrainConfig:
     def validate(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, not {self.algo!r}")
-        choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed"),
+        choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed", "logsumexp"),
                    "pretrain_encoder": ("summed", "separate", "imitation"),
                    "rl_encoder": ("critic", "frozen"), "pretrain_critic": ("joint", "after"),
                    "bcq_encoder": ("summed", "imitation"), "precision": ("auto", "bf16", "fp32")}
@@ -233,6 +235,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be one of {allowed}, not {getattr(self, name)!r}")
         if self.checkpoint_every % self.log_every:
             raise ValueError("checkpoint_every must be a multiple of log_every (exact resume)")
+        if self.pessimism_value == "logsumexp" and self.pessimism_sign != "conservative":
+            raise ValueError('pessimism_value="logsumexp" is CQL(H)\'s term: it needs pessimism_sign="conservative"')
         if self.pretrain_critic_steps < 0:
             raise ValueError("pretrain_critic_steps must be >= 0")
         if self.actor_imitation < 0:
