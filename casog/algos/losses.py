@@ -47,7 +47,6 @@ def gather_actions(q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------------------------
 
 PESSIMISM_SIGNS = ("conservative", "printed")
-PESSIMISM_VALUES = ("online", "mixed", "logsumexp")
 
 
 def pessimism(q_data: torch.Tensor, v_o: torch.Tensor, sign: str = "conservative") -> torch.Tensor:
