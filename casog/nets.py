@@ -261,14 +261,16 @@ class EnsembleMLP(nn.Module):
                 dt = torch.float64
             else:
                 dt = torch.bfloat16 if self.bf16_hidden and i < n - 1 else torch.float32
-            x, w, b = x.to(dt), w.to(dt), b.to(dt)
+            x, b = x.to(dt), b.to(dt)
             if x.dim() == 2:
                 # A shared input (B, in): all members in one GEMM, x @ [W_1 | ... | W_E] — one large
-                # matmul instead of E small ones, and no copy of x per member.
+                # matmul instead of E small ones, and no copy of x per member. The cast and the
+                # [W_1 | ... | W_E] layout are one copy (and one in the backward), not two.
                 e, d_in, d_out = w.shape
-                x = (x @ w.permute(1, 0, 2).reshape(d_in, e * d_out)).view(-1, e, d_out).transpose(0, 1) + b
+                w_cat = w.permute(1, 0, 2).to(dt, memory_format=torch.contiguous_format).reshape(d_in, e * d_out)
+                x = (x @ w_cat).view(-1, e, d_out).transpose(0, 1) + b
             else:
-                x = torch.baddbmm(b, x, w)  # (E, B, in) @ (E, in, out)
+                x = torch.baddbmm(b, x, w.to(dt))  # (E, B, in) @ (E, in, out)
             if i < n - 1:
                 x = F.relu(x)
         return x

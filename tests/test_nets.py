@@ -19,7 +19,7 @@ from casog.nets import (
     shift_bilinear,
     shift_separable,
 )
-from casog.train.data import unpack_bits
+from casog.train.data import unpack_bits, unpack_bits_channels_last
 
 torch.set_num_threads(1)
 
@@ -112,6 +112,23 @@ def test_fused_kernel_matches_the_reference(channels_last, dtype, delta):
         tol = dict(atol=2e-6, rtol=1e-5) if dtype == torch.float32 else dict(atol=0.06, rtol=0.02)
         torch.testing.assert_close(out.float(), ref.float(), **tol)
         torch.testing.assert_close(ga.float(), gb.float(), **tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_alix_gradient_of_a_flattened_channels_last_map_stays_channels_last(dtype, shift_impl):
+    """The gradient of a flattened map arrives in (C, H, W) order, here a slice of a wider input's
+    gradient as in the heads; ∂L/∂z is still the adjoint's (the reference's) and keeps z's layout."""
+    torch.manual_seed(0)
+    z = torch.randn(3, 8, 9, 7).to(dtype).contiguous(memory_format=torch.channels_last)
+    s, extra = torch.tensor([0.6, -1.4]), torch.randn(3, 5).to(dtype)
+    w = torch.randn(3, 8 * 9 * 7 + 5).to(dtype)
+    za, zb = z.clone().requires_grad_(), z.clone().requires_grad_()
+    # autograd.grad hands back the gradient as computed (.grad would be laid out as z regardless)
+    (ga,) = torch.autograd.grad((torch.cat([shift_bilinear(za, s).flatten(1), extra], 1) * w).sum(), za)
+    (gb,) = torch.autograd.grad((torch.cat([shift_separable(zb, s).flatten(1), extra], 1) * w).sum(), zb)
+    assert ga.is_contiguous(memory_format=torch.channels_last)
+    tol = dict(atol=2e-6, rtol=1e-5) if dtype == torch.float32 else dict(atol=0.06, rtol=0.02)
+    torch.testing.assert_close(ga.float(), gb.float(), **tol)
 
 
 def z_format(z: torch.Tensor) -> torch.memory_format:
@@ -305,6 +322,16 @@ def test_unpack_bits_inverts_numpy_packbits():
     packed = np.packbits(bits, axis=1)
     out = unpack_bits(torch.from_numpy(packed), bits.shape[1]).numpy()
     np.testing.assert_array_equal(out, bits.astype(np.uint8))
+
+
+def test_unpack_bits_channels_last_is_unpack_bits_with_the_channel_innermost():
+    """The (N, C, n_bytes) planes unpacked into (N, n_bits, C): pixel p of channel c is bit p of plane c."""
+    rng = np.random.default_rng(1)
+    bits = rng.random((3, 4, 7 * 9)) < 0.5  # 63 bits: the last byte is padding
+    packed = torch.from_numpy(np.packbits(bits, axis=2))
+    out = unpack_bits_channels_last(packed, 63)
+    assert out.shape == (3, 63, 4)
+    np.testing.assert_array_equal(out.numpy(), bits.transpose(0, 2, 1).astype(np.uint8))
 
 
 def test_bf16_conv_path_close_to_float32():

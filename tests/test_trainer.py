@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from casog.algos import loss_dict
 from casog.algos import losses as L
+from casog.nets import NetConfig
 from casog.train import ALGOS, load_policy, make_config, td_errors, train
 from casog.train import checkpoint as ck
 from casog.train.data import DeviceData, FeatureTable
@@ -712,3 +713,15 @@ def test_pretrain_critic_after_reaches_the_same_encoder_and_policy_and_trains_th
     assert phases == ["pretrain"] * 3 + ["critic"] * 3
     assert "imitation" in lines[0] and "critic" not in lines[0]
     assert "critic" in [x for x in lines if x["phase"] == "critic"][0]
+
+
+def test_a_channels_last_bf16_batch_holds_the_float32_batchs_images(toy):
+    """DeviceData unpacks straight into NHWC for channels_last; the pixels are the NCHW unpacking's."""
+    idx = torch.tensor([0, 5, 3, len(toy) - 1])
+    plain = DeviceData(toy, CPU, NetConfig(image_shape=tuple(toy.image_shape)))
+    fast = DeviceData(toy, CPU, NetConfig(image_shape=tuple(toy.image_shape), bf16=True, channels_last=True))
+    a, b = plain.batch(idx).obs, fast.batch(idx).obs
+    assert a.dtype == torch.float32 and a.is_contiguous()
+    assert b.dtype == torch.bfloat16 and b.is_contiguous(memory_format=torch.channels_last)
+    assert a.shape == b.shape == (8, 4, *toy.image_shape) and a.sum() > 0
+    assert torch.equal(a, b.float())

@@ -118,10 +118,16 @@ def _like(t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 
 def _setup_context(ctx, inputs, output) -> None:
     ctx.save_for_backward(inputs[1])
+    ctx.channels_last = _is_channels_last(inputs[0])
 
 
 def _backward(ctx, g: torch.Tensor):
     (shift,) = ctx.saved_tensors
+    if ctx.channels_last and not _is_channels_last(g):
+        # The gradient of a flattened channels_last map arrives in the logical (C, H, W) order (the
+        # backward of flatten, often a slice of a wider input's gradient): laid out as the map again,
+        # the kernel takes its vectorised NHWC path and hands the conv below the layout it computes in.
+        g = g.contiguous(memory_format=torch.channels_last)
     return _shift_backward_op(g, shift), None
 
 

@@ -26,6 +26,15 @@ def unpack_bits(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
     return bits.flatten(-2)[..., :n_bits]
 
 
+def unpack_bits_channels_last(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
+    """``unpack_bits`` of (N, C, n_bytes) planes into (N, n_bits, C), channel innermost: the NHWC order a
+    channels_last map keeps, so that nothing transposes the unpacked (C times larger) pixels. The bytes
+    are transposed instead — 1/8 of the pixels, uint8."""
+    shifts = torch.arange(7, -1, -1, device=packed.device, dtype=torch.uint8).view(8, 1)
+    bits = (packed.transpose(1, 2).contiguous().unsqueeze(-2) >> shifts) & 1  # (N, n_bytes, 8, C)
+    return bits.flatten(1, 2)[:, :n_bits]
+
+
 def pack_bits(bits: torch.Tensor) -> torch.Tensor:
     """``np.packbits`` (big bit order, zero-padded) on the device: (..., n_bits) {0,1} → (..., ⌈n/8⌉) uint8."""
     n = bits.shape[-1]
@@ -81,7 +90,11 @@ class DeviceData:
         prev, cur, nxt = (self.frames[f[idx]] for f in (self.prev_frame, self.frame, self.next_frame))
         rows = torch.cat([torch.stack([v, cur, v, prev], 1),  # o_t = [vessel, wire_t; vessel, wire_{t−1}]
                           torch.stack([v, nxt, v, cur], 1)])  # o_{t+1}
-        obs = unpack_bits(rows, h * w).view(-1, 4, h, w).to(self.dtype, memory_format=self.memory_format)
+        if self.memory_format == torch.channels_last:
+            nhwc = unpack_bits_channels_last(rows, h * w).view(-1, h, w, 4)
+            obs = nhwc.to(self.dtype, memory_format=torch.contiguous_format).permute(0, 3, 1, 2)
+        else:
+            obs = unpack_bits(rows, h * w).view(-1, 4, h, w).to(self.dtype)
         return Batch(obs=obs, prev_action=self.prev_action[idx], action=self.action[idx],
                      reward=self.reward[idx], done=self.done[idx], idx=idx)
 
