@@ -13,7 +13,9 @@ on a shared machine):
    fused kernel and with the reference shift;
 2. FLOP/s of one CASOG offline-RL update at the paper's shape (140×140, batch 128), counted by
    ``torch.utils.flop_counter`` (convolutions and matmuls: the model's FLOPs; A-LIX's gathers count
-   none), as a fraction of a bf16 matmul's FLOP/s timed in the same process;
+   none), as a fraction of a bf16 matmul's FLOP/s timed in the same process; and the median of that
+   ratio over rounds that time the update and the matmul in turn (this VM's matmul throughput swings
+   2× within minutes, so a ratio of two best-ofs taken minutes apart moves with it);
 3. our discrete CQL against d3rlpy's ``DiscreteCQL`` with the same conv encoder + 2×256 MLP, twin
    critics, batch and input, alternated in the same process (d3rlpy: ``pip install --no-deps d3rlpy``
    plus gym, h5py, structlog, colorama, dataclasses-json, scikit-learn; not a project dependency);
@@ -52,6 +54,7 @@ from casog.train.toy import toy_transitions  # noqa: E402
 from casog.train.trainer import build_algorithm, load_transitions, mean_abs_td, rl_data  # noqa: E402
 
 REPEATS = 3  # best of: this machine is shared
+PAIRED_ROUNDS = 5  # section 2: update and matmul timed in turn, the ratio's median
 
 
 def config(algo: str, preset: str, device: torch.device, **kw):
@@ -145,6 +148,20 @@ def matmul_flops(device, dtype, n: int) -> float:
     return best
 
 
+def paired_ratio(run, flop_per_step: float, steps: int, device, dtype, sizes) -> tuple[float, float, float, str]:
+    """The update's FLOP/s over the matmul's, measured in alternation ``PAIRED_ROUNDS`` times (this VM's
+    matmul throughput was seen to swing 2× within minutes): median, min and max of the rounds' ratios,
+    and the matmul's range."""
+    ratios, mms = [], []
+    for _ in range(PAIRED_ROUNDS):
+        r = rate(run, steps, warmup=1)
+        mm = max(matmul_flops(device, dtype, s) for s in sizes)
+        ratios.append(flop_per_step * r / mm)
+        mms.append(mm)
+    ratios.sort()
+    return ratios[len(ratios) // 2], ratios[0], ratios[-1], f"{min(mms) / 1e9:.0f}–{max(mms) / 1e9:.0f} GFLOP/s"
+
+
 def paper_shape(t, device, steps: int) -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -167,11 +184,15 @@ def paper_shape(t, device, steps: int) -> None:
           f"40k + 50k steps ≈ {(cfg.pretrain_steps / r_pre + cfg.rl_steps / r_rl) / 3600:.1f} h")
     print(f"CASOG rl update: {per_step / 1e9:.1f} GFLOP × {r_rl:.2f} steps/s = {ours / 1e9:.0f} GFLOP/s")
     print(f"matmul: bf16 {mm16 / 1e9:.0f} GFLOP/s, float32 {mm32 / 1e9:.0f} GFLOP/s")
+    mm_dtype = torch.bfloat16 if cfg.net.bf16 else torch.float32
+    med, lo, hi, mm_range = paired_ratio(run, per_step, n_steps, device, mm_dtype, sizes)
     if cfg.net.bf16:
         print(f"ratio: the update reaches {100 * ours / mm16:.1f} % of the bf16 matmul's FLOP/s")
     else:  # no bf16 matrix unit: bf16 is emulated, the update trains in float32; compare like with like
         print(f"ratio: the update (float32: no bf16 matrix unit here) reaches {100 * ours / mm32:.1f} % of the "
               "float32 matmul's FLOP/s")
+    print(f"paired ({PAIRED_ROUNDS} rounds of update then matmul): median {100 * med:.1f} % "
+          f"(rounds {100 * lo:.1f}–{100 * hi:.1f} %; the {str(mm_dtype)[6:]} matmul ranged {mm_range})")
     print(f"A-LIX shift: {'fused CPU kernel (casog/kernels)' if alix_fused(device) else 'reference (shift_separable)'}")
     if alix_fused(device):
         # The same update with the reference shift (CASOG_ALIX_KERNEL=torch): what the kernel gains.
@@ -182,10 +203,13 @@ def paper_shape(t, device, steps: int) -> None:
     # The same update without the A-LIX layers (casog-no-alix): how much of the gap is A-LIX's
     # memory-bound shifting, which adds no FLOPs.
     cfg = config("casog-no-alix", "paper", device)
-    r_plain = rate(stepper(cfg, t, device, "rl")[2], n_steps, warmup=2)
+    plain = stepper(cfg, t, device, "rl")[2]
+    r_plain = rate(plain, n_steps, warmup=2)
+    med, lo, hi, _ = paired_ratio(plain, per_step, n_steps, device, mm_dtype, sizes)
     print(f"without A-LIX (casog-no-alix): rl {r_plain:.2f}/s = {per_step * r_plain / 1e9:.0f} GFLOP/s, "
           f"{100 * per_step * r_plain / (mm16 if cfg.net.bf16 else mm32):.1f} % of the "
-          f"{'bf16' if cfg.net.bf16 else 'float32'} matmul")
+          f"{'bf16' if cfg.net.bf16 else 'float32'} matmul; paired: median {100 * med:.1f} % "
+          f"({100 * lo:.1f}–{100 * hi:.1f} %)")
 
 
 def alix_fused(device) -> bool:

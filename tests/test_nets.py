@@ -327,11 +327,12 @@ def test_unpack_bits_inverts_numpy_packbits():
 def test_unpack_bits_channels_last_is_unpack_bits_with_the_channel_innermost():
     """The (N, C, n_bytes) planes unpacked into (N, n_bits, C): pixel p of channel c is bit p of plane c."""
     rng = np.random.default_rng(1)
-    bits = rng.random((3, 4, 7 * 9)) < 0.5  # 63 bits: the last byte is padding
-    packed = torch.from_numpy(np.packbits(bits, axis=2))
-    out = unpack_bits_channels_last(packed, 63)
-    assert out.shape == (3, 63, 4)
-    np.testing.assert_array_equal(out.numpy(), bits.transpose(0, 2, 1).astype(np.uint8))
+    for c in (4, 3):  # 4: the network's planes, unpacked as int32 words; 3: the general path
+        bits = rng.random((3, c, 7 * 9)) < 0.5  # 63 bits: the last byte is padding
+        packed = torch.from_numpy(np.packbits(bits, axis=2))
+        out = unpack_bits_channels_last(packed, 63)
+        assert out.shape == (3, 63, c)
+        np.testing.assert_array_equal(out.numpy(), bits.transpose(0, 2, 1).astype(np.uint8))
 
 
 def test_bf16_conv_path_close_to_float32():

@@ -10,6 +10,8 @@ encoder converts nothing. Nothing here synchronises with the host.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -28,11 +30,19 @@ def unpack_bits(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
 
 def unpack_bits_channels_last(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
     """``unpack_bits`` of (N, C, n_bytes) planes into (N, n_bits, C), channel innermost: the NHWC order a
-    channels_last map keeps, so that nothing transposes the unpacked (C times larger) pixels. The bytes
-    are transposed instead — 1/8 of the pixels, uint8."""
-    shifts = torch.arange(7, -1, -1, device=packed.device, dtype=torch.uint8).view(8, 1)
-    bits = (packed.transpose(1, 2).contiguous().unsqueeze(-2) >> shifts) & 1  # (N, n_bytes, 8, C)
-    return bits.flatten(1, 2)[:, :n_bits]
+    channels_last map keeps, so that nothing transposes the unpacked (C times larger) pixels; the bytes
+    are transposed instead (1/8 of the pixels). With C = 4 on a little-endian machine the 4 bytes of a
+    position are one int32 (plane c in byte c), and ``word >> (7 − j) & 0x01010101`` holds pixel j's 4
+    channel bits in its 4 bytes: 8 int32 operations per 32 pixels instead of 32 uint8 ones."""
+    n, c, n_bytes = packed.shape
+    planes_last = packed.transpose(1, 2).contiguous()  # (N, n_bytes, C)
+    if c == 4 and sys.byteorder == "little":
+        shifts = torch.arange(7, -1, -1, device=packed.device, dtype=torch.int32)
+        bits = ((planes_last.view(torch.int32) >> shifts) & 0x01010101).view(torch.uint8)  # (N, n_bytes, 32)
+    else:
+        shifts = torch.arange(7, -1, -1, device=packed.device, dtype=torch.uint8).view(8, 1)
+        bits = (planes_last.unsqueeze(-2) >> shifts) & 1  # (N, n_bytes, 8, C)
+    return bits.reshape(n, n_bytes * 8, c)[:, :n_bits]
 
 
 def pack_bits(bits: torch.Tensor) -> torch.Tensor:
