@@ -100,12 +100,15 @@ class ALIX(nn.Module):
         s = self.shift_range.detach().to(device)
         return (2 * torch.rand(2, device=device) - 1) * s
 
-    def forward(self, z: torch.Tensor, measure: bool = False, shift: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, measure: bool = False, shift: torch.Tensor | None = None,
+                relu: bool = False) -> torch.Tensor:
+        """ẑ = shift(z); with ``relu``, z is a pre-activation and ẑ = shift(ReLU(z)) (one fused pass on
+        CPU). The ND is always that of ∂L/∂ẑ."""
         if not self.training:
-            return z
+            return F.relu(z) if relu else z
         if shift is None:
             shift = self.sample_shift(z.device)
-        out = shift_bilinear(z, shift, self.shift_max)
+        out = shift_bilinear(z, shift, self.shift_max, relu=relu)
         if measure and out.requires_grad:
             out.register_hook(self._capture_nd)
         return out
@@ -117,15 +120,15 @@ class ALIX(nn.Module):
         return f"shift_max={self.shift_max}, nd_denominator={self.nd_denominator!r}"
 
 
-def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5) -> torch.Tensor:
+def shift_bilinear(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5, relu: bool = False) -> torch.Tensor:
     """ẑ(c, h, w) = bilinear z(c, h + δ_h, w + δ_w), replicate border; (B, C, H, W) → same dtype and
-    memory format. CPU maps go to the fused kernel of ``casog/kernels`` (a custom operator, so
-    ``torch.compile`` calls it too)
-    (one pass each way, f kept in float32), everything else to :func:`shift_separable`, the reference
-    it is tested against (CUDA, whose gathers are fast; ``CASOG_ALIX_KERNEL=torch``)."""
+    memory format; with ``relu``, of ReLU(z). CPU maps go to the fused kernel of ``casog/kernels`` (a
+    custom operator, so ``torch.compile`` calls it too; one pass each way, ReLU and its derivative
+    included, f kept in float32), everything else to :func:`shift_separable` after ``F.relu``, the
+    reference it is tested against (CUDA, whose gathers are fast; ``CASOG_ALIX_KERNEL=torch``)."""
     if fused_shift_applies(z):
-        return fused_shift(z, shift)
-    return shift_separable(z, shift, max_shift)
+        return fused_shift(z, shift, relu)
+    return shift_separable(F.relu(z) if relu else z, shift, max_shift)
 
 
 def shift_separable(z: torch.Tensor, shift: torch.Tensor, max_shift: float = 2.5) -> torch.Tensor:
@@ -226,9 +229,8 @@ class Encoder(nn.Module):
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
             last = len(self.convs) - 1
             for i, conv in enumerate(self.convs):
-                x = F.relu(conv(x))
-                if self.alix is not None:
-                    x = self.alix(x, measure=i == last)
+                x = conv(x)
+                x = F.relu(x) if self.alix is None else self.alix(x, measure=i == last, relu=True)
         return x.flatten(1)  # logical (C, H, W) order whatever the memory format
 
 

@@ -66,6 +66,7 @@ def test_alix_integer_shift_is_a_translation_and_eval_is_identity(shift_impl):
     torch.testing.assert_close(out[..., :-1, 2:], z[..., 1:, :-2], atol=1e-5, rtol=1e-5)
     alix = ALIX().eval()
     assert alix(z) is z
+    torch.testing.assert_close(alix(z, relu=True), F.relu(z), rtol=0, atol=0)  # the encoder's call
 
 
 @pytest.mark.parametrize("shape", [(2, 3, 7, 6), (1, 2, 2, 5), (1, 1, 1, 4)])
@@ -93,9 +94,11 @@ def test_alix_keeps_channels_last_and_bf16(shift_impl):
 @pytest.mark.parametrize("channels_last", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("delta", [(0.37, -1.81), (-2.5, 2.5), (2.0, -0.0), (-0.001, 0.999)])
-def test_fused_kernel_matches_the_reference(channels_last, dtype, delta):
+@pytest.mark.parametrize("relu", [False, True])
+def test_fused_kernel_matches_the_reference(channels_last, dtype, delta, relu):
     """The fused CPU kernel (one pass each way) computes the reference's values and gradients, at the
-    shapes A-LIX sees (odd sizes, maps smaller than the shift), keeping dtype and memory format."""
+    shapes A-LIX sees (odd sizes, maps smaller than the shift), keeping dtype and memory format; with
+    relu, those of F.relu then the reference (ReLU's derivative included)."""
     alix_shift_kernel.cache_clear()
     assert alix_shift_kernel() is not None, "the fused A-LIX kernel did not build (C++ compiler, ninja)"
     torch.manual_seed(0)
@@ -106,7 +109,7 @@ def test_fused_kernel_matches_the_reference(channels_last, dtype, delta):
             z = z.contiguous(memory_format=torch.channels_last)
         g = torch.randn(shape).to(dtype)
         za, zb = z.clone().requires_grad_(), z.clone().requires_grad_()
-        out, ref = shift_bilinear(za, s), shift_separable(zb, s)
+        out, ref = shift_bilinear(za, s, relu=relu), shift_separable(F.relu(zb) if relu else zb, s)
         assert out.dtype == dtype and out.is_contiguous(memory_format=z_format(z)), shape
         (ga,), (gb,) = torch.autograd.grad(out, za, g), torch.autograd.grad(ref, zb, g)
         tol = dict(atol=2e-6, rtol=1e-5) if dtype == torch.float32 else dict(atol=0.06, rtol=0.02)

@@ -50,8 +50,11 @@ def alix_shift_kernel() -> ModuleType | None:
         # The vector ISA torch itself dispatches to here, named in the build: a cache shared by
         # machines with different CPUs keeps one build per ISA (no -march=native).
         isa = torch.backends.cpu.get_cpu_capability().lower()
+        # at::parallel_for is OpenMP in torch's own build; without -fopenmp its pragma is dropped and
+        # the kernel runs on one thread (2.6x slower on 2 cores; nothing else changes).
+        omp = ["-fopenmp"] if torch._C.has_openmp else []
         return load(f"casog_alix_shift_{isa}", [str(Path(__file__).with_name("alix_shift.cpp"))],
-                    extra_cflags=["-O3", *ISA_FLAGS.get(isa, [])], verbose=False)
+                    extra_cflags=["-O3", *ISA_FLAGS.get(isa, []), *omp], extra_ldflags=omp, verbose=False)
     except Exception as exc:  # no compiler, no ninja, a failed build: the reference still works
         log.warning("A-LIX's fused CPU kernel could not be built (%s); using the reference shift", exc)
         return None
@@ -84,13 +87,16 @@ def _is_channels_last(t: torch.Tensor) -> bool:
     return not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last)
 
 
-def _run(fn: str, t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-    """The kernel's ``fn`` on ``t`` (B, C, H, W) by ``shift`` = (δ_h, δ_w), returned with the strides of
+def _run(fn: str, t: torch.Tensor, shift: torch.Tensor, extra) -> torch.Tensor:
+    """The kernel's ``fn`` on ``t`` (B, C, H, W) by ``shift`` = (δ_h, δ_w), ``extra`` its last argument
+    (forward: relu, a bool; backward: the pre-activation or None), returned with the strides of
     ``torch.empty_like(t)`` (what the compiler is told, :func:`_like`)."""
     dh, dw = (float(v) for v in shift.detach().tolist())  # a CPU tensor: no device sync
     kh, kw = math.floor(dh), math.floor(dw)
     channels_last = _is_channels_last(t)
-    out = getattr(alix_shift_kernel(), fn)(_as_nhwc(t, channels_last), kh, dh - kh, kw, dw - kw)
+    if isinstance(extra, torch.Tensor):  # the pre-activation, read in the gradient's layout
+        extra = _as_nhwc(extra, channels_last)
+    out = getattr(alix_shift_kernel(), fn)(_as_nhwc(t, channels_last), kh, dh - kh, kw, dw - kw, extra)
     b, c, h, w = t.shape
     out = out.permute(0, 3, 1, 2) if channels_last else out.view(b, c, h, w)
     if out.stride() != (like := torch.empty_like(t)).stride():  # a map in neither layout (rare)
@@ -99,42 +105,49 @@ def _run(fn: str, t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 
 
 @torch.library.custom_op("casog::alix_shift", mutates_args=())
-def _shift_op(z: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-    """z (B, C, H, W) shifted by (δ_h, δ_w) — the same function as ``casog.nets.shift_bilinear``."""
-    return _run("shift_forward", z, shift)
+def _shift_op(z: torch.Tensor, shift: torch.Tensor, relu: bool) -> torch.Tensor:
+    """z (B, C, H, W) shifted by (δ_h, δ_w) — the same function as ``casog.nets.shift_bilinear`` — or,
+    with ``relu``, ReLU(z) shifted, in the same pass."""
+    return _run("shift_forward", z, shift, relu)
 
 
 @torch.library.custom_op("casog::alix_shift_backward", mutates_args=())
-def _shift_backward_op(g: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-    """The adjoint of ``casog::alix_shift``: ∂L/∂z from ∂L/∂ẑ = ``g``."""
-    return _run("shift_backward", g, shift)
+def _shift_backward_op(g: torch.Tensor, shift: torch.Tensor, pre: torch.Tensor | None) -> torch.Tensor:
+    """The adjoint of ``casog::alix_shift``: ∂L/∂z from ∂L/∂ẑ = ``g``; times [pre > 0] when the forward
+    applied ReLU to the pre-activation ``pre``."""
+    return _run("shift_backward", g, shift, pre)
 
 
 @_shift_op.register_fake
+def _like(t: torch.Tensor, shift: torch.Tensor, relu: bool) -> torch.Tensor:
+    return torch.empty_like(t)
+
+
 @_shift_backward_op.register_fake
-def _like(t: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+def _like_backward(t: torch.Tensor, shift: torch.Tensor, pre: torch.Tensor | None) -> torch.Tensor:
     return torch.empty_like(t)
 
 
 def _setup_context(ctx, inputs, output) -> None:
-    ctx.save_for_backward(inputs[1])
-    ctx.channels_last = _is_channels_last(inputs[0])
+    z, shift, relu = inputs
+    ctx.save_for_backward(shift, z if relu else None)
+    ctx.channels_last = _is_channels_last(z)
 
 
 def _backward(ctx, g: torch.Tensor):
-    (shift,) = ctx.saved_tensors
+    shift, pre = ctx.saved_tensors
     if ctx.channels_last and not _is_channels_last(g):
         # The gradient of a flattened channels_last map arrives in the logical (C, H, W) order (the
         # backward of flatten, often a slice of a wider input's gradient): laid out as the map again,
         # the kernel takes its vectorised NHWC path and hands the conv below the layout it computes in.
         g = g.contiguous(memory_format=torch.channels_last)
-    return _shift_backward_op(g, shift), None
+    return _shift_backward_op(g, shift, pre), None, None
 
 
 _shift_op.register_autograd(_backward, setup_context=_setup_context)
 
 
-def fused_shift(z: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-    """A-LIX's shift of ``z`` by ``shift`` = (δ_h, δ_w) with the fused kernel (see :func:`fused_shift_applies`);
-    ``shift`` is a CPU tensor and gets no gradient."""
-    return _shift_op(z, shift.detach())
+def fused_shift(z: torch.Tensor, shift: torch.Tensor, relu: bool = False) -> torch.Tensor:
+    """A-LIX's shift of ``z`` (of ReLU(z) with ``relu``) by ``shift`` = (δ_h, δ_w) with the fused kernel
+    (see :func:`fused_shift_applies`); ``shift`` is a CPU tensor and gets no gradient."""
+    return _shift_op(z, shift.detach(), relu)

@@ -10,6 +10,10 @@
 // The backward is the adjoint: each output's gradient goes to its four taps with the same weights,
 // accumulated per n (one thread owns one n: no races), in opmath (float for bf16/float, double for
 // double). casog/nets.py's shift_bilinear is the reference this kernel is tested against.
+//
+// With relu, x is a pre-activation and the kernel computes shift(ReLU(x)) in the same pass (ReLU on
+// each tap as it is read), and the backward multiplies by ReLU's derivative [x > 0] as it writes:
+// the two passes over the map that ReLU and its backward would make on their own are saved.
 #include <torch/extension.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
@@ -29,10 +33,14 @@ inline void interior(int64_t k, int64_t W, int64_t& lo, int64_t& hi) {
   hi = std::max<int64_t>(std::min<int64_t>(W - 1 - k, W), lo);
 }
 
-template <typename T>
+template <typename A>
+inline A relu_if(A v, bool relu) { return relu && v < A(0) ? A(0) : v; }  // NaN stays NaN, as torch.relu
+
+template <typename T, bool RELU>
 void forward_impl(const T* x, T* out, int64_t N, int64_t H, int64_t W, int64_t C,
                   int64_t kh, double fh_, int64_t kw, double fw_) {
   using acc_t = at::opmath_type<T>;
+  auto ld = [](T v) { return relu_if(acc_t(v), RELU); };
   const acc_t fh = static_cast<acc_t>(fh_), fw = static_cast<acc_t>(fw_);
   const int64_t row = W * C;
   int64_t lo, hi;
@@ -47,8 +55,8 @@ void forward_impl(const T* x, T* out, int64_t N, int64_t H, int64_t W, int64_t C
       auto one = [&](int64_t w) {  // a border column: clamped taps
         const int64_t w0 = clamp_index(w + kw, W) * C, w1 = clamp_index(w + kw + 1, W) * C;
         for (int64_t i = 0; i < C; ++i) {
-          const acc_t top = acc_t(r0[w0 + i]) + fw * (acc_t(r0[w1 + i]) - acc_t(r0[w0 + i]));
-          const acc_t bot = acc_t(r1[w0 + i]) + fw * (acc_t(r1[w1 + i]) - acc_t(r1[w0 + i]));
+          const acc_t top = ld(r0[w0 + i]) + fw * (ld(r0[w1 + i]) - ld(r0[w0 + i]));
+          const acc_t bot = ld(r1[w0 + i]) + fw * (ld(r1[w1 + i]) - ld(r1[w0 + i]));
           o[w * C + i] = static_cast<T>(top + fh * (bot - top));
         }
       };
@@ -59,8 +67,8 @@ void forward_impl(const T* x, T* out, int64_t N, int64_t H, int64_t W, int64_t C
       const T* __restrict__ d = r1 + (kw + 1) * C;
       T* __restrict__ oo = o;
       for (int64_t j = lo * C; j < hi * C; ++j) {
-        const acc_t top = acc_t(a[j]) + fw * (acc_t(b[j]) - acc_t(a[j]));
-        const acc_t bot = acc_t(c[j]) + fw * (acc_t(d[j]) - acc_t(c[j]));
+        const acc_t top = ld(a[j]) + fw * (ld(b[j]) - ld(a[j]));
+        const acc_t bot = ld(c[j]) + fw * (ld(d[j]) - ld(c[j]));
         oo[j] = static_cast<T>(top + fh * (bot - top));
       }
       for (int64_t w = hi; w < W; ++w) one(w);
@@ -82,8 +90,9 @@ inline void scatter_row(A* __restrict__ acc, const T* __restrict__ g, A wt, int6
     for (int64_t i = 0; i < C; ++i) acc[(W - 1) * C + i] += wt * A(g[w * C + i]);
 }
 
+// x: the pre-activation when the forward applied ReLU (the gradient is kept where x > 0), else null.
 template <typename T>
-void backward_impl(const T* g, T* gx, int64_t N, int64_t H, int64_t W, int64_t C,
+void backward_impl(const T* g, const T* x, T* gx, int64_t N, int64_t H, int64_t W, int64_t C,
                    int64_t kh, double fh_, int64_t kw, double fw_) {
   using acc_t = at::opmath_type<T>;
   const acc_t fh = static_cast<acc_t>(fh_), fw = static_cast<acc_t>(fw_);
@@ -102,8 +111,13 @@ void backward_impl(const T* g, T* gx, int64_t N, int64_t H, int64_t W, int64_t C
         scatter_row(r1, gh, w10, kw, W, C);
         scatter_row(r1, gh, w11, kw + 1, W, C);
       }
-      T* out = gx + n * plane;
-      for (int64_t j = 0; j < plane; ++j) out[j] = static_cast<T>(acc[j]);
+      T* __restrict__ out = gx + n * plane;
+      if (x != nullptr) {
+        const T* __restrict__ xn = x + n * plane;
+        for (int64_t j = 0; j < plane; ++j) out[j] = static_cast<T>(acc_t(xn[j]) > acc_t(0) ? acc[j] : acc_t(0));
+      } else {
+        for (int64_t j = 0; j < plane; ++j) out[j] = static_cast<T>(acc[j]);
+      }
     }
   });
 }
@@ -115,27 +129,35 @@ void check(const torch::Tensor& x) {
 
 }  // namespace
 
-torch::Tensor shift_forward(torch::Tensor x, int64_t kh, double fh, int64_t kw, double fw) {
+torch::Tensor shift_forward(torch::Tensor x, int64_t kh, double fh, int64_t kw, double fw, bool relu) {
   check(x);
   auto out = torch::empty_like(x);
   AT_DISPATCH_FLOATING_TYPES_AND(at::kBFloat16, x.scalar_type(), "alix_shift_forward", [&] {
-    forward_impl<scalar_t>(x.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), x.size(0), x.size(1),
-                           x.size(2), x.size(3), kh, fh, kw, fw);
+    auto f = relu ? forward_impl<scalar_t, true> : forward_impl<scalar_t, false>;
+    f(x.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), x.size(0), x.size(1), x.size(2), x.size(3), kh, fh, kw, fw);
   });
   return out;
 }
 
-torch::Tensor shift_backward(torch::Tensor g, int64_t kh, double fh, int64_t kw, double fw) {
+// pre: the forward's pre-activation when it applied ReLU, else an undefined tensor.
+torch::Tensor shift_backward(torch::Tensor g, int64_t kh, double fh, int64_t kw, double fw,
+                             c10::optional<torch::Tensor> pre) {
   check(g);
+  const bool relu = pre.has_value() && pre->defined();
+  if (relu) {
+    check(*pre);
+    TORCH_CHECK(pre->sizes() == g.sizes() && pre->scalar_type() == g.scalar_type(),
+                "alix_shift: the pre-activation must match the gradient's shape and dtype");
+  }
   auto gx = torch::empty_like(g);
   AT_DISPATCH_FLOATING_TYPES_AND(at::kBFloat16, g.scalar_type(), "alix_shift_backward", [&] {
-    backward_impl<scalar_t>(g.data_ptr<scalar_t>(), gx.data_ptr<scalar_t>(), g.size(0), g.size(1),
-                            g.size(2), g.size(3), kh, fh, kw, fw);
+    backward_impl<scalar_t>(g.data_ptr<scalar_t>(), relu ? pre->data_ptr<scalar_t>() : nullptr,
+                            gx.data_ptr<scalar_t>(), g.size(0), g.size(1), g.size(2), g.size(3), kh, fh, kw, fw);
   });
   return gx;
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("shift_forward", &shift_forward, "A-LIX shift, forward (N, H, W, C)");
+  m.def("shift_forward", &shift_forward, "A-LIX shift (of ReLU(x) with relu), forward (N, H, W, C)");
   m.def("shift_backward", &shift_backward, "A-LIX shift, backward: the adjoint of shift_forward");
 }
