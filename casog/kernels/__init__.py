@@ -1,6 +1,7 @@
 """Fused CPU kernels, built from C++ source on first use (``torch.utils.cpp_extension``).
 
-One so far: A-LIX's batch-shared bilinear shift (``alix_shift.cpp``). At the paper's shape the shift of
+One so far: A-LIX's batch-shared bilinear shift (``alix_shift.cpp``), with the encoder's ReLU before it
+fused in. At the paper's shape the shift of
 the four feature maps, forward and backward, took more of an offline-RL update than its convolutions
 and matmuls (``bench/train.py``, section 2): the reference in ``casog/nets.py`` (``shift_bilinear``)
 makes about ten passes over each map with gathers and lerps; this kernel makes one each way.
