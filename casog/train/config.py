@@ -254,13 +254,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # AMX), the update compiled (1.2× here, ~40 s of compiling per loop). 10k imitation steps: the
     # smallest budget at which BC read the tip; what is left of the 15 minutes goes to offline RL.
     # Imitation is faster (2e-4), and α's rate is raised so that α can reach its range within the budget.
-    # CASOG's own departures at this budget, chosen on seed 100 (docs/results/README.md, "Pilot on
+    # CASOG's own departures at this budget, chosen on seed 100 (docs/results/pilots.md, "Pilot on
     # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
     # RL, A-LIX is off (at 70×70 its 1.25-px shift kept the imitation from reading the tip), and J(π)
     # carries TD3+BC's behaviour term (λ = 8 ≈ E|Q|/2.5) with H̄ = 0.5 (the pretrained entropy, ~0.6).
     # BC reads none of these keys; CQL reads pretrain_encoder and rl_encoder (its pretraining is
     # CASOG's; on seed 100 CQL delivered 80 % greedy with them against 14 % at the end of the paper's
-    # pretraining, docs/results/README.md, "Pilot on seed 100 (3)"). BCQ's encoder learns from G's
+    # pretraining, docs/results/pilots.md, "Pilot on seed 100 (3)"). BCQ's encoder learns from G's
     # loss alone, the same rule (bcq_encoder; chosen on seed 100, "Pilot on seed 100 (4)"). With that
     # encoder rule pretraining's J(Q) steps run after imitation, on cached features (pretrain_critic:
     # the same encoder and π, a better critic; "Pilot on seed 100 (6)"). The RL actor's rate is
