@@ -9,6 +9,8 @@ and says how many that is. Nothing is trained or evaluated.
 
 ``--extra LABEL=FOLDER:ALGO`` appends a row from another ``casog reproduce`` folder (a variant trained
 with ``--set`` overrides, whose result files carry the method's own name), after the ablations.
+``--outcomes PNG`` also draws how each row's deliveries ended (success, or the 200 steps run out, a
+torque stop, the tip leaving the model), greedy beside sampled, over the seeds it has.
 """
 
 from __future__ import annotations
@@ -20,19 +22,68 @@ import typer
 app = typer.Typer(add_completion=False)
 
 
+def _found(out: Path, algo: str, seeds: list[int], sample: bool) -> list[tuple[int, object, float]]:
+    """(seed, SeedResult, training hours) of each of ``seeds`` whose result file ``out`` holds."""
+    from casog.reproduce import _load_result, _result_path
+
+    return [(s, *_load_result(_result_path(out, algo, s, sample))) for s in seeds
+            if _result_path(out, algo, s, sample).exists()]
+
+
 def _row(label: str, out: Path, algo: str, seeds: list[int], sample: bool):
     """The row of ``algo``'s results in ``out`` over the seeds it has, and "n (seeds: success rates)";
     None if it has none."""
     from casog.evaluate import table_row
-    from casog.reproduce import _load_result, _result_path
 
-    found = [s for s in seeds if _result_path(out, algo, s, sample).exists()]
+    found = _found(out, algo, seeds, sample)
     if not found:
         return None, ""
-    loaded = [_load_result(_result_path(out, algo, s, sample)) for s in found]
-    rates = ", ".join(f"{100 * r.success_rate:.0f} %" for r, _ in loaded)
-    return table_row(label, [r for r, _ in loaded], [h for _, h in loaded]), \
-        f"{len(found)} ({', '.join(map(str, found))}: {rates})"
+    rates = ", ".join(f"{100 * r.success_rate:.0f} %" for _, r, _ in found)
+    return table_row(label, [r for _, r, _ in found], [h for _, _, h in found]), \
+        f"{len(found)} ({', '.join(str(s) for s, _, _ in found)}: {rates})"
+
+
+OUTCOMES = {"success": ("success", "C2"), "truncated": ("200 steps run out (a loop)", "C1"),
+            "torque": ("torque stop", "C3"), "exit": ("left the model", "C7")}
+
+
+def outcome_shares(results) -> dict[str, float]:
+    """The share of each outcome among the deliveries of ``results`` (SeedResults), in OUTCOMES' order."""
+    ends = [d.outcome for r in results for d in r.deliveries]
+    return {o: ends.count(o) / len(ends) for o in OUTCOMES} if ends else {}
+
+
+def outcomes_figure(rows: list[tuple[str, dict, dict]], path: Path) -> None:
+    """Stacked bars, one pair per row: (label, greedy shares, sampled shares) → a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import PercentFormatter
+
+    fig, ax = plt.subplots(figsize=(9, 0.62 * len(rows) + 1.2))
+    ticks, names = [], []
+    for i, (label, greedy, sampled) in enumerate(rows):
+        for j, (mode, shares) in enumerate((("greedy", greedy), ("sampled", sampled))):
+            y = -(3 * i + j)
+            left = 0.0
+            for o, (name, colour) in OUTCOMES.items():
+                w = shares.get(o, 0.0)
+                ax.barh(y, w, left=left, color=colour, height=0.9, label=name if (i, j) == (0, 0) else None)
+                if w >= 0.06:
+                    ax.text(left + w / 2, y, f"{100 * w:.0f}", ha="center", va="center", fontsize=7)
+                left += w
+            ticks.append(y)
+            names.append(f"{label}, {mode}" if shares else f"{label}, {mode} (none yet)")
+    ax.set_yticks(ticks, names, fontsize=7)
+    ax.set_xlim(0, 1)
+    ax.xaxis.set_major_formatter(PercentFormatter(1.0))
+    ax.set_xlabel("share of the row's deliveries (50 per seed; bars labelled in %)")
+    ax.legend(fontsize=7, ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def _parse_extra(spec: str) -> tuple[str, Path, str]:
@@ -49,7 +100,9 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
          sample: bool = typer.Option(False, "--sample", help="the sampled-action results"),
          seeds: str = typer.Option("1,2,3", help="seeds to look for"),
          extra: list[str] = typer.Option([], "--extra", help="LABEL=FOLDER:ALGO: one more row, from another "
-                                         "reproduce folder (repeatable)")) -> None:
+                                         "reproduce folder (repeatable)"),
+         outcomes: Path = typer.Option(None, help="also draw how each row's deliveries ended, greedy and "
+                                       "sampled, into this PNG")) -> None:
     from casog.data import load_dataset
     from casog.evaluate import format_results, human_row
     from casog.reproduce import METHODS
@@ -66,6 +119,11 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
     rows.insert(n_main, human_row(load_dataset(data).episodes))
     typer.echo("seeds per row: " + ", ".join(counts) + "\n")
     typer.echo(format_results(rows))
+    if outcomes is not None:
+        shares = [(label, *(outcome_shares([r for _, r, _ in _found(folder, algo, wanted, m)]) for m in (False, True)))
+                  for label, folder, algo in sources]
+        outcomes_figure([s for s in shares if s[1] or s[2]], outcomes)
+        typer.echo(f"wrote {outcomes}")
 
 
 if __name__ == "__main__":
