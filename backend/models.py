@@ -289,6 +289,10 @@ class Evaluation(Base):
     torque_stop_rate: Mapped[float | None] = mapped_column(Float)
     """Share of the deliveries that ended in a torque stop (−100, the safety event); None: an evaluation
     from before it was recorded, which the deployment gate does not accept."""
+    selection: Mapped[str] = mapped_column(String(10), default="greedy", server_default="greedy")
+    """How the policy chose its actions in these deliveries (``casog.evaluate.SELECTIONS``): ``greedy``
+    (the argmax, the paper's evaluation) or ``sampled`` (drawn from π). The gate judges a deployment on
+    the latest evaluation of the selection it deploys."""
     details: Mapped[dict[str, Any]]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
@@ -340,6 +344,8 @@ class Deployment(Base):
     """The id of that token (kept as a plain number: the record outlives the token)."""
     override_reason: Mapped[str | None] = mapped_column(Text)
     """Why: required for an override."""
+    selection: Mapped[str] = mapped_column(String(10), default="greedy", server_default="greedy")
+    """How the policy endpoint picks each action from the model's π: ``greedy`` or ``sampled``."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     model: Mapped[Model] = relationship()

@@ -8,8 +8,10 @@ process that finds a newer deployment there swaps to it before answering.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
+import secrets
 import sys
 import threading
 import time
@@ -62,6 +64,8 @@ class Loaded:
     deployment_id: int | None
     policy: Any
     shape: tuple[int, int]
+    selection: str = "greedy"
+    """How ``policy`` picks its action from π: ``greedy`` or ``sampled`` (the deployment's)."""
 
 
 def check_answer(action: Any, probs: Any) -> tuple[int, list[float]]:
@@ -87,12 +91,18 @@ class PolicyServer:
     def current(self) -> Loaded | None:
         return self._current
 
-    def load(self, db: Session, model_id: int, deployment_id: int | None = None) -> Loaded:
-        """Load and test a model without serving it; raises :class:`InvalidInput` if it is unusable."""
+    def load(self, db: Session, model_id: int, deployment_id: int | None = None,
+             selection: str = "greedy") -> Loaded:
+        """Load and test a model without serving it; raises :class:`InvalidInput` if it is unusable.
+
+        The loader (``CASOG_POLICY_LOADER``) is called as ``loader(folder)`` for a greedy deployment and
+        as ``loader(folder, sample=True, seed=S)`` for a sampled one (S: fresh from the OS, so that
+        processes and restarts draw independently); its policy then draws each action from π."""
         row = registry.get(db, model_id)
         folder = registry.materialise(self.rt.blobs, row, self.rt.models_dir)
         try:
-            policy = resolve(self.rt.settings.policy_loader)(folder)
+            loader = resolve(self.rt.settings.policy_loader)
+            policy = loader(folder) if selection == "greedy" else loader(folder, sample=True, seed=secrets.randbits(63))
             _limit_torch_threads(self.rt.settings.policy_threads)
             shape = input_shape(policy, row.config)
             obs = np.zeros((2, *shape), dtype=np.uint8)
@@ -100,16 +110,16 @@ class PolicyServer:
         except Exception as e:
             raise InvalidInput(f"model {registry.label(row)} failed to load or to answer a test inference: "
                                f"{type(e).__name__}: {e}", field="model_id") from None
-        return Loaded(row.id, registry.label(row), deployment_id, policy, shape)
+        return Loaded(row.id, registry.label(row), deployment_id, policy, shape, selection)
 
     def deploy(self, db: Session, model_id: int, decision: registry.GateDecision) -> models.Deployment:
         """Load and test, record the deployment with how it passed the gate (``registry.decide``), then
         switch (the serving model is untouched on failure)."""
         with self._swap_lock:
-            loaded = self.load(db, model_id)
+            loaded = self.load(db, model_id, selection=decision.verdict.selection)
             dep = registry.record_deployment(db, model_id, decision)
-            self._current = Loaded(loaded.model_id, loaded.label, dep.id, loaded.policy, loaded.shape)
-            log.info("now serving %s (deployment %s)", loaded.label, dep.id)
+            self._current = dataclasses.replace(loaded, deployment_id=dep.id)
+            log.info("now serving %s, %s (deployment %s)", loaded.label, loaded.selection, dep.id)
             return dep
 
     def sync(self, db: Session, force: bool = False) -> Loaded | None:
@@ -126,7 +136,7 @@ class PolicyServer:
             if self._current is not cur:
                 return self._current
             try:
-                loaded = self.load(db, dep.model_id, dep.id)
+                loaded = self.load(db, dep.model_id, dep.id, dep.selection)
             except InvalidInput as e:
                 self._failed[dep.id] = e.message
                 log.error("deployment %s not loaded, still serving %s: %s", dep.id, cur and cur.label, e.message)

@@ -78,6 +78,10 @@ class Settings(BaseSettings):
     max_attempts: int = 3
     eval_episodes: int = 50
     eval_seeds: list[int] = Field(default_factory=lambda: [0])
+    eval_sampled: bool = True
+    """Evaluate every trained model twice: greedy (π's argmax, the paper's evaluation) and with actions
+    drawn from π, so that either can pass the deployment gate (``POST /deployments`` ``selection``). At the
+    ``cpu`` preset sampling delivered more than the argmax for every CASOG variant (docs/results)."""
 
     deploy_min_success: float = Field(0.9, ge=0.0, le=1.0)
     """The deployment gate: the success rate a model's latest evaluation in the simulator must reach for

@@ -184,6 +184,10 @@ def _nan(v: float | None) -> float:
     return math.nan if v is None else float(v)
 
 
+SELECTIONS = ("greedy", "sampled")
+"""How a policy picks its action from π: the argmax, or a draw (``Policy(sample=True)``)."""
+
+
 @dataclass(frozen=True)
 class EvalReport:
     """One model's evaluation: the one JSON schema of ``casog eval --json``, of each (method, seed)
@@ -214,9 +218,17 @@ class EvalReport:
     per_seed: list[SeedResult]
     training_hours: float | None = None
     """Training wall time, when the writer knows it (``casog reproduce``, the service's worker)."""
+    selection: str = "greedy"
+    """How the policy chose each action (``SELECTIONS``): its argmax (the paper's evaluation) or a draw
+    from π. A report written before this field existed is greedy."""
+
+    def __post_init__(self) -> None:
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}, not {self.selection!r}")
 
     @classmethod
-    def of(cls, results: list[SeedResult], training_hours: float | None = None) -> EvalReport:
+    def of(cls, results: list[SeedResult], training_hours: float | None = None,
+           selection: str = "greedy") -> EvalReport:
         row = table_row("", results)
         ends = [d.outcome for r in results for d in r.deliveries]
         return cls(n_episodes=len(ends), seeds=[r.seed for r in results], success_rate=row.success[0],
@@ -225,7 +237,7 @@ class EvalReport:
                    episode_reward_mean=row.reward_mean[0], episode_reward_std=_finite(row.reward_std[0]) or 0.0,
                    torque_stop_rate=ends.count("torque") / max(1, len(ends)),
                    outcomes={o: ends.count(o) for o in sorted(set(ends))}, per_seed=list(results),
-                   training_hours=training_hours)
+                   training_hours=training_hours, selection=selection)
 
     def to_dict(self) -> dict:
         """JSON-ready: NaN as None; ``training_hours`` only when known."""

@@ -73,8 +73,9 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
     return spent / 3600
 
 
-def _save_result(path: Path, result: SeedResult, hours: float) -> None:
-    atomic_write_text(path, EvalReport.of([result], training_hours=hours).to_json())
+def _save_result(path: Path, result: SeedResult, hours: float, sample: bool = False) -> None:
+    report = EvalReport.of([result], training_hours=hours, selection="sampled" if sample else "greedy")
+    atomic_write_text(path, report.to_json())
 
 
 def _load_result(path: Path) -> tuple[SeedResult, float]:
@@ -102,7 +103,7 @@ def _run_one(algo: str, seed: int, preset: str, data: Path, out: Path, n: int, d
     dev = "cpu" if device == "auto" else device
     [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(load_dataset(data)),
                               sample=sample)
-    _save_result(_result_path(out, algo, seed, sample), result, h)
+    _save_result(_result_path(out, algo, seed, sample), result, h, sample)
 
 
 def _run_pending(pending: list[tuple[str, int]], jobs: int, *args) -> None:

@@ -96,3 +96,18 @@ def test_eval_report_is_one_json_schema_that_round_trips():
     assert table_row("back", back.per_seed) == row  # the per-seed results give the same table row
     timed = EvalReport.from_dict(json.loads(EvalReport.of(res[:1], training_hours=0.5).to_json()))
     assert timed.training_hours == 0.5 and timed.per_seed[0].deliveries == res[0].deliveries
+
+
+def test_eval_report_says_how_the_actions_were_chosen():
+    """``selection``: greedy unless the deliveries drew from π; a report from before the field is greedy."""
+    import json
+
+    from casog.evaluate import EvalReport
+
+    res = evaluate(always(action_index(-1, 0)), n=1, seeds=(0,))
+    d = json.loads(EvalReport.of(res, selection="sampled").to_json())
+    assert d["selection"] == "sampled" and EvalReport.from_dict(d).selection == "sampled"
+    del d["selection"]
+    assert EvalReport.from_dict(d).selection == "greedy"
+    with pytest.raises(ValueError, match="selection"):
+        EvalReport.of(res, selection="argmax")

@@ -12,6 +12,9 @@ from pydantic import (
 
 from backend.schemas.common import Public, RowId
 
+Selection = Literal["greedy", "sampled"]
+"""How the policy picks its action from π (``casog.evaluate.SELECTIONS``)."""
+
 
 class EvaluationPublic(Public):
     id: int
@@ -25,6 +28,8 @@ class EvaluationPublic(Public):
     episode_reward_std: float
     training_hours: float | None
     torque_stop_rate: float | None = Field(None, description="share of deliveries ended by a torque stop")
+    selection: Selection = Field("greedy", description="greedy: each delivery took π's argmax (the paper's "
+                                 "evaluation); sampled: it drew each action from π")
     created_at: dt.datetime
 
 
@@ -53,6 +58,7 @@ class GatePublic(BaseModel):
     min_success: float
     max_torque_stop_rate: float
     min_episodes: int
+    selection: Selection = Field("greedy", description="the evaluations judged: those with this selection")
     override: GateOverridePublic | None = None
 
 
@@ -70,11 +76,15 @@ class ModelPublic(Public):
     created_at: dt.datetime
     evaluations: list[EvaluationPublic]
     deployed: bool = False
-    gate: GatePublic | None = None
+    gate: GatePublic | None = Field(None, description="the gate's verdict for a greedy deployment")
+    gate_sampled: GatePublic | None = Field(None, description="the gate's verdict for a sampled deployment")
 
 
 class DeploymentCreate(BaseModel):
     model_id: RowId = Field(examples=[1])
+    selection: Selection = Field("greedy", description="how the policy endpoint picks each action from the "
+                                 "model's π: its argmax (greedy, the paper's evaluation) or a draw (sampled); "
+                                 "the gate judges the latest evaluation with the same selection")
     override_reason: str | None = Field(
         None, max_length=1000, pattern=r"^[^\x00]*$", examples=["bench test on the phantom, operator at the stop button"],
         description="deploy a model that does not pass the deployment gate: why (required then; recorded with "
@@ -88,5 +98,6 @@ class DeploymentPublic(BaseModel):
     model_version: int
     created_at: dt.datetime
     gate: str = Field("passed", description="passed, overridden, or unchecked (deployed before the gate existed)")
+    selection: Selection = "greedy"
     override_by: str | None = None
     override_reason: str | None = None

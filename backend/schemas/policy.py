@@ -11,6 +11,7 @@ from pydantic import (
 )
 
 from backend.schemas.common import NO_CONTROL_CHARS, Key, Note
+from backend.schemas.models import Selection
 
 
 class PolicySessionCreate(BaseModel):
@@ -49,6 +50,8 @@ class ActPublic(BaseModel):
     probs: list[float]
     model_id: int | None
     model_version: str | None = Field(examples=["casog-job3:v1"])
+    selection: Selection = Field("greedy", description="how the deployment picked ``action`` "
+                                                    "from ``probs``: their argmax, or a draw")
     safety: bool = Field(description="true: the torque was over the threshold and the answer is a retract")
     safety_reason: str | None = None
     server_ms: float

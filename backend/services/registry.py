@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session, selectinload
 from backend import models
 from backend.blobs import BlobStore, blob_batch
 from backend.errors import Conflict, InvalidInput, NotFound
+from casog.evaluate import SELECTIONS
 from casog.sim.actions import N_ACTIONS
 
 if TYPE_CHECKING:
@@ -97,8 +98,12 @@ def add_evaluation(db: Session, model_id: int, result: dict) -> models.Evaluatio
         v = result.get(key)
         return None if v is None else float(v)
 
+    selection = result.get("selection", "greedy")  # a report from before selections were recorded: greedy
+    if selection not in SELECTIONS:
+        raise ValueError(f"evaluation selection must be one of {SELECTIONS}, not {selection!r}")
     row = models.Evaluation(
         model_id=model_id, n_episodes=int(result.get("n_episodes", 0)), seeds=list(result.get("seeds", [])),
+        selection=selection,
         success_rate=float(result["success_rate"]), backward_steps_mean=num("backward_steps_mean"),
         backward_steps_std=num("backward_steps_std"), episode_reward_mean=float(result["episode_reward_mean"]),
         episode_reward_std=float(result.get("episode_reward_std", 0.0)), training_hours=num("training_hours"),
@@ -243,6 +248,8 @@ class GateVerdict:
     n_episodes: int | None = None
     success_rate: float | None = None
     torque_stop_rate: float | None = None
+    selection: str = "greedy"
+    """Which evaluations it judged: those whose actions were chosen as the deployment would choose them."""
 
     @property
     def passed(self) -> bool:
@@ -267,7 +274,7 @@ class GateDecision:
         object.__setattr__(self, "record", {
             "gate": self.gate, "evaluation_id": self.verdict.evaluation_id, "gate_report": self.verdict.as_dict(),
             "override_by": self.override_by, "override_token_id": self.override_token_id,
-            "override_reason": self.override_reason})
+            "override_reason": self.override_reason, "selection": self.verdict.selection})
 
 
 class GateRefused(Conflict):
@@ -289,15 +296,19 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f} %"
 
 
-def latest_evaluation(row: models.Model) -> models.Evaluation | None:
-    return max(row.evaluations, key=lambda e: e.id, default=None)
+def latest_evaluation(row: models.Model, selection: str = "greedy") -> models.Evaluation | None:
+    """The model's latest evaluation whose actions were chosen by ``selection``."""
+    return max((e for e in row.evaluations if e.selection == selection), key=lambda e: e.id, default=None)
 
 
-def judge(row: models.Model, limits: GateThresholds) -> GateVerdict:
-    """The gate's verdict on a model's latest evaluation (each training job stores one)."""
-    ev = latest_evaluation(row)
+def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy") -> GateVerdict:
+    """The gate's verdict on a model's latest evaluation with ``selection``'s actions (each training job
+    stores a greedy one, and a sampled one unless ``CASOG_EVAL_SAMPLED`` is off): a deployment that
+    samples is judged on sampled deliveries, one that takes the argmax on greedy ones."""
+    ev = latest_evaluation(row, selection)
     if ev is None:
-        return GateVerdict("not_evaluated", ["the model has no evaluation in the simulator"], limits)
+        what = "the model has no evaluation in the simulator" + ("" if selection == "greedy" else f" with {selection} actions")
+        return GateVerdict("not_evaluated", [what], limits, selection=selection)
     reasons = []
     if ev.n_episodes < limits.min_episodes:
         reasons.append(f"{ev.n_episodes} evaluated deliveries < {limits.min_episodes} (CASOG_DEPLOY_MIN_EPISODES)")
@@ -309,35 +320,41 @@ def judge(row: models.Model, limits: GateThresholds) -> GateVerdict:
     elif torque > limits.max_torque_stop_rate:
         reasons.append(f"torque stops in {_pct(torque)} of deliveries > {_pct(limits.max_torque_stop_rate)} "
                        "(CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)")
-    return GateVerdict("fail" if reasons else "pass", reasons, limits, ev.id, ev.n_episodes, ev.success_rate, torque)
+    return GateVerdict("fail" if reasons else "pass", reasons, limits, ev.id, ev.n_episodes, ev.success_rate, torque,
+                       selection)
 
 
 def decide(db: Session, model_id: int, limits: GateThresholds, token: models.ApiToken | None,
-           override_reason: str | None) -> GateDecision:
-    """Let a deployment through the gate, or raise :class:`GateRefused` (409) with the verdict.
+           override_reason: str | None, selection: str = "greedy") -> GateDecision:
+    """Let a deployment with ``selection``'s actions through the gate, or raise :class:`GateRefused`
+    (409) with the verdict.
 
     A model that fails (or has no evaluation) goes through only with ``override_reason``; the decision
     then names who gave it: the token's name and id (``no token`` when authentication is off)."""
     row = get(db, model_id)
-    verdict = judge(row, limits)
+    verdict = judge(row, limits, selection)
     if verdict.passed:
         return GateDecision("passed", verdict)
     reason = (override_reason or "").strip()
     if not reason:
         why = "; ".join(verdict.reasons)
-        raise GateRefused(f"{label(row)} does not pass the deployment gate: {why}. To deploy it anyway, send "
+        how = "" if selection == "greedy" else f" with {selection} actions"
+        raise GateRefused(f"{label(row)}{how} does not pass the deployment gate: {why}. To deploy it anyway, send "
                           "an override_reason (who overrides and why is recorded and shown).", verdict)
     by = token.name if token is not None else "no token (authentication off)"
     return GateDecision("overridden", verdict, override_by=by, override_token_id=None if token is None else token.id,
                         override_reason=reason)
 
 
-def overrides(db: Session, model_ids: list[int] | None = None) -> dict[int, models.Deployment]:
-    """The latest overriding deployment of each model (of ``model_ids``, or of all)."""
+def overrides(db: Session, model_ids: list[int] | None = None) -> dict[int, dict[str, models.Deployment]]:
+    """The latest overriding deployment of each model (of ``model_ids``, or of all), per selection."""
     q = select(models.Deployment).where(models.Deployment.gate == "overridden")
     if model_ids is not None:
         q = q.where(models.Deployment.model_id.in_(model_ids))
-    return {d.model_id: d for d in db.scalars(q.order_by(models.Deployment.id))}
+    out: dict[int, dict[str, models.Deployment]] = {}
+    for d in db.scalars(q.order_by(models.Deployment.id)):
+        out.setdefault(d.model_id, {})[d.selection] = d
+    return out
 
 
 def record_deployment(db: Session, model_id: int, decision: GateDecision) -> models.Deployment:

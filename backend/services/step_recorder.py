@@ -141,7 +141,8 @@ class StepRecorder:
         self._start()
         self._wake.set()
         return {"session_id": session_id, "t": t, "action": action, "action_name": ACTION_NAMES[action],
-                "probs": probs, "model_id": loaded.model_id, "model_version": loaded.label, "safety": safety,
+                "probs": probs, "model_id": loaded.model_id, "model_version": loaded.label,
+                "selection": loaded.selection, "safety": safety,
                 "safety_reason": reason, "server_ms": server_ms, "inference_ms": inference_ms}
 
     def _claim(self, db: Session, session_id: str, n_steps: int) -> _Delivery:

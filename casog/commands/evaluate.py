@@ -28,7 +28,7 @@ def eval_command(
     results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, sample=sample)
     typer.echo(format_results([table_row(model.name, results)]))
     if json_out is not None:
-        atomic_write_text(json_out, EvalReport.of(results).to_json())
+        atomic_write_text(json_out, EvalReport.of(results, selection="sampled" if sample else "greedy").to_json())
 
 
 def register(app: typer.Typer) -> None:

@@ -1,7 +1,9 @@
-// models.html: model versions with their evaluations in the paper's results-table layout, the deployed one
-// marked, the deployment gate's verdict (pass / fail with the numbers / overridden by whom and why / not
-// evaluated), and a Deploy button (POST /deployments) — for a model the gate refuses, "Deploy anyway…"
-// asks for the reason the server records with the token's name.
+// models.html: model versions with their greedy evaluations in the paper's results-table layout, the
+// deployed one marked, the deployment gate's verdict (pass / fail with the numbers / overridden by whom and
+// why / not evaluated), and a Deploy button (POST /deployments) — for a model the gate refuses, "Deploy
+// anyway…" asks for the reason the server records with the token's name. The "Sampled from π" column does
+// the same for a deployment that draws each action from π (selection "sampled"), judged on the model's
+// sampled evaluations.
 import {
   api, clear, clearError, el, fmtDateTime, fmtHours, fmtNum, fmtPct, hasScope, renderNav, requireSignIn, showError,
   showNotice,
@@ -22,16 +24,18 @@ function over(evals, key, fmt) {
   return xs.length === 1 ? fmt(xs[0]) : `${fmt(mean(xs))} ± ${fmt(std(xs))}`;
 }
 
-async function deploy(model, btn, overrideReason) {
+const isSampled = (e) => e.selection === "sampled";
+
+async function deploy(model, selection, btn, overrideReason) {
   clearError();
   const label = btn.textContent;
   btn.disabled = true;
   btn.textContent = "Deploying…";
   try {
-    const json = { model_id: model.id };
+    const json = { model_id: model.id, selection };
     if (overrideReason !== undefined) json.override_reason = overrideReason;
     const dep = await api("/deployments", { method: "POST", json });
-    showNotice(`Now serving ${dep.model_name}:v${dep.model_version}` +
+    showNotice(`Now serving ${dep.model_name}:v${dep.model_version}${dep.selection === "sampled" ? ", sampling from π" : ""}` +
       (dep.gate === "overridden" ? ` (gate overridden by ${dep.override_by}).` : "."));
     await load();
   } catch (err) {
@@ -45,14 +49,13 @@ const GATE_LABEL = { pass: "pass", fail: "fail", not_evaluated: "not evaluated",
 const GATE_PILL = { pass: "ok", fail: "bad", not_evaluated: "warn", overridden: "warn" };
 
 /** The gate's verdict: a pill, the numbers it judged against the thresholds, why it fails, who overrode it and why. */
-function gateCell(m) {
-  const g = m.gate;
-  if (!g) return el("td", {}, "—");
-  const numbers = g.evaluation_id == null ? null
+function gateVerdict(g, cls) {
+  if (!g) return el(cls === "gate" ? "td" : "div", {}, "—");
+  const numbers = g.evaluation_id == null || cls !== "gate" ? null  // the sampled column shows its success above
     : `${fmtPct(g.success_rate, 1)} success (≥ ${fmtPct(g.min_success, 1)}), ` +
       `${g.torque_stop_rate == null ? "torque stops not recorded" : fmtPct(g.torque_stop_rate, 1) + " torque stops"} ` +
       `(≤ ${fmtPct(g.max_torque_stop_rate, 1)}), ${g.n_episodes} deliveries (≥ ${g.min_episodes})`;
-  return el("td", { class: "gate", dataset: { gate: g.status } },
+  return el(cls === "gate" ? "td" : "div", { class: cls, dataset: { gate: g.status } },
     el("span", { class: `pill ${GATE_PILL[g.status] || ""}` }, GATE_LABEL[g.status] || g.status),
     numbers && el("div", { class: "small muted gate-numbers" }, numbers),
     g.status !== "pass" && g.reasons.length
@@ -61,34 +64,50 @@ function gateCell(m) {
       ` (${fmtDateTime(g.override.at)}): `, el("q", {}, g.override.reason)));
 }
 
-/** Deploy for a model that passes; for one that does not, "Deploy anyway…" opens a reason field first. */
-function deployControls(m) {
+/** Deploy for a model that passes; for one that does not, "Deploy anyway…" opens a reason field first.
+ * ``selection``: "greedy" (π's argmax) or "sampled" (a draw from π), each judged by its own gate. */
+function deployControls(m, selection) {
+  const sampled = selection === "sampled";
   const name = `${m.name}:v${m.version}`;
-  const title = canDeploy ? "Serve this model on the policy endpoint" : "your token lacks the deploy scope";
-  if (m.gate?.status === "pass") {
+  const what = sampled ? `${name} with sampled actions` : name;
+  const verb = sampled ? "Deploy sampled" : "Deploy";
+  const title = !canDeploy ? "your token lacks the deploy scope" : sampled
+    ? "Serve this model on the policy endpoint, drawing each action from π" : "Serve this model on the policy endpoint";
+  if ((sampled ? m.gate_sampled : m.gate)?.status === "pass") {
     const btn = el("button", { type: "button", class: "primary", disabled: !canDeploy, title,
-      "aria-label": `Deploy ${name}` }, "Deploy");
-    btn.addEventListener("click", () => deploy(m, btn));
+      "aria-label": `Deploy ${what}` }, verb);
+    btn.addEventListener("click", () => deploy(m, selection, btn));
     return btn;
   }
   const open = el("button", { type: "button", disabled: !canDeploy, title: canDeploy
     ? "It does not pass the deployment gate: deploy it only with a reason (recorded with your token's name)" : title,
-  "aria-label": `Deploy ${name} anyway` }, "Deploy anyway…");
-  const reason = el("textarea", { id: `override-${m.id}`, rows: 2, maxlength: 1000,
+  "aria-label": `Deploy ${what} anyway` }, `${verb} anyway…`);
+  const id = `override-${sampled ? "sampled-" : ""}${m.id}`;
+  const reason = el("textarea", { id, rows: 2, maxlength: 1000,
     placeholder: "why this model may steer the robot anyway" });
-  const submit = el("button", { type: "submit", class: "primary" }, "Deploy with override");
+  const submit = el("button", { type: "submit", class: "primary" }, `${verb} with override`);
   const form = el("form", { class: "override-form", hidden: true },
-    el("label", { htmlFor: `override-${m.id}` }, `Reason for overriding the gate (${name})`), reason,
+    el("label", { htmlFor: id }, `Reason for overriding the gate (${what})`), reason,
     el("div", { class: "small muted" }, "Recorded with your token's name and shown here."),
     submit, " ", el("button", { type: "button", class: "link", on: { click: () => { form.hidden = true; open.hidden = false; } } },
       "Cancel"));
-  form.addEventListener("submit", (e) => { e.preventDefault(); deploy(m, submit, reason.value); });
+  form.addEventListener("submit", (e) => { e.preventDefault(); deploy(m, selection, submit, reason.value); });
   open.addEventListener("click", () => { open.hidden = true; form.hidden = false; reason.focus(); });
   return el("div", {}, open, form);
 }
 
-function modelRow(m, datasets) {
-  const ev = m.evaluations;
+/** The sampled column: success over the sampled evaluations, their gate, and the sampled deploy controls. */
+function sampledCell(m, deployedHow) {
+  const ev = m.evaluations.filter(isSampled);
+  return el("td", { class: "sampled-cell" },
+    el("div", { class: "num" }, ev.length ? over(ev, "success_rate", (x) => fmtPct(x, 2)) : "not evaluated"),
+    gateVerdict(m.gate_sampled, "gate-sampled"),
+    deployedHow === "sampled" ? el("span", { class: "pill deployed" }, "deployed, sampled") : deployControls(m, "sampled"));
+}
+
+function modelRow(m, datasets, current) {
+  const ev = m.evaluations.filter((e) => !isSampled(e));  // the paper's table: greedy deliveries
+  const deployedHow = m.deployed ? (current?.selection ?? "greedy") : null;
   const hours = m.training_hours ?? (ev.find((e) => e.training_hours != null)?.training_hours ?? null);
   return el("tr", { id: `model-${m.id}`, class: m.deployed ? "selected" : null, dataset: { modelId: m.id, deployed: String(m.deployed) } },
     el("th", { scope: "row" }, `${m.name}:v${m.version}`,
@@ -101,8 +120,10 @@ function modelRow(m, datasets) {
     el("td", { class: "num" }, over(ev, "episode_reward_std", (x) => fmtNum(x, 2))),
     el("td", { class: "num", title: hours != null ? fmtHours(hours) : null }, hours != null ? fmtNum(hours, 3) : "—"),
     el("td", { class: "num" }, ev.length ? `${ev.reduce((a, e) => a + e.n_episodes, 0)}${ev.length > 1 ? ` (${ev.length}×)` : ""}` : "not evaluated"),
-    gateCell(m),
-    el("td", { class: "deploy-cell" }, m.deployed ? el("span", { class: "pill deployed" }, "deployed") : deployControls(m)),
+    gateVerdict(m.gate, "gate"),
+    sampledCell(m, deployedHow),
+    el("td", { class: "deploy-cell" }, deployedHow === "greedy" ? el("span", { class: "pill deployed" }, "deployed")
+      : deployControls(m, "greedy")),
   );
 }
 
@@ -115,7 +136,8 @@ function humanRow(stats) {
     el("td", { class: "num" }, fmtPct(o.success_rate, 2)),
     el("td", { class: "num" }, fmtNum(o.mean_backward_steps, 2)), el("td", { class: "num" }, "—"),
     el("td", { class: "num" }, fmtNum(o.mean_episode_reward, 2)), el("td", { class: "num" }, "—"),
-    el("td", { class: "num" }, "—"), el("td", { class: "num" }, o.episodes), el("td", {}, ""), el("td", {}, ""));
+    el("td", { class: "num" }, "—"), el("td", { class: "num" }, o.episodes), el("td", {}, ""), el("td", {}, ""),
+    el("td", {}, ""));
 }
 
 async function load() {
@@ -125,12 +147,12 @@ async function load() {
   ]);
   const byId = new Map(datasets.map((d) => [d.id, d]));
   const body = document.querySelector("#models tbody");
-  clear(body, list.length ? list.map((m) => modelRow(m, byId))
-    : el("tr", {}, el("td", { colspan: 11, class: "empty-state" }, "No models yet: a finished job registers one (Jobs page).")),
+  clear(body, list.length ? list.map((m) => modelRow(m, byId, current))
+    : el("tr", {}, el("td", { colspan: 12, class: "empty-state" }, "No models yet: a finished job registers one (Jobs page).")),
   humanRow(stats));
   clear(document.getElementById("current"), current
     ? [el("span", { class: "muted" }, "Serving "), el("strong", { id: "serving" }, `${current.model_name}:v${current.model_version}`),
-      el("span", { class: "muted" }, ` since ${fmtDateTime(current.created_at)}`)]
+      el("span", { class: "muted" }, `${current.selection === "sampled" ? ", drawing each action from π," : ""} since ${fmtDateTime(current.created_at)}`)]
     : el("span", { class: "muted", id: "serving" }, "No model deployed: the policy endpoint answers 503."));
   if (location.hash) document.querySelector(location.hash)?.scrollIntoView({ block: "center" });
 }

@@ -1,7 +1,8 @@
 """Test doubles that are real code paths: episodes in the library's format, and a policy loader.
 
 The fake policy reads its model folder's ``config.json``: ``{"fake": {"action": 2, "broken": "load" |
-"infer", "sleep": 0.2}}``.
+"infer", "sleep": 0.2}}``. Loaded with ``sample=True`` (a sampled deployment) it draws its action from
+its probabilities with its own generator (``seed``), as the library's ``Policy`` does.
 """
 
 from __future__ import annotations
@@ -54,9 +55,11 @@ class FakePolicy:
     image_shape = (140, 140)
     """(H, W) it takes, as the library's ``Policy`` says."""
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: dict, sample: bool = False, seed: int | None = None):
         self.cfg = cfg
         self.calls = 0
+        self.sample = sample
+        self.rng = np.random.default_rng(seed)
 
     def act(self, obs: np.ndarray, prev_obs: np.ndarray, prev_action: int) -> tuple[int, np.ndarray]:
         assert obs.dtype == np.uint8 and obs.ndim == 3 and obs.shape[0] == 2, obs.shape
@@ -68,14 +71,14 @@ class FakePolicy:
         a = int(self.cfg.get("action", 0))
         probs = np.full(N_ACTIONS, 0.02)
         probs[a] = 1 - 0.02 * (N_ACTIONS - 1)
-        return a, probs
+        return (int(self.rng.choice(N_ACTIONS, p=probs)) if self.sample else a), probs
 
 
-def load_policy(model_dir: str | Path) -> FakePolicy:
+def load_policy(model_dir: str | Path, sample: bool = False, seed: int | None = None) -> FakePolicy:
     cfg = json.loads((Path(model_dir) / "config.json").read_text()).get("fake", {})
     if cfg.get("broken") == "load":
         raise RuntimeError("this checkpoint is corrupt")
-    return FakePolicy(cfg)
+    return FakePolicy(cfg, sample, seed)
 
 
 def upload(client, episodes: list[Episode], **meta):

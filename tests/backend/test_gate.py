@@ -170,3 +170,29 @@ def test_thresholds_come_from_settings(db_url: str, tmp_path: Path) -> None:
             assert c.get(f"/api/v1/models/{mid}").json()["gate"]["min_success"] == 0.1
     finally:
         rt.close()
+
+
+def test_each_selection_is_judged_on_its_own_evaluation(gated, tmp_path: Path) -> None:
+    """A model whose argmax loops (greedy 70 %) and whose draws from π deliver (sampled 96 %): a greedy
+    deployment is refused, a sampled one passes on the sampled evaluation and is recorded as sampled."""
+    c, rt, _ = gated
+    mid = model_with(rt, tmp_path, {"n_episodes": 50, "success_rate": 0.7, "torque_stop_rate": 0.0})
+    m = c.get(f"/api/v1/models/{mid}").json()
+    assert (m["gate"]["status"], m["gate"]["selection"]) == ("fail", "greedy")
+    assert m["gate_sampled"]["status"] == "not_evaluated"
+    r = c.post("/api/v1/deployments", json={"model_id": mid, "selection": "sampled"})
+    assert r.status_code == 409 and "no evaluation in the simulator with sampled actions" in r.json()["error"]["message"]
+    with rt.sessions() as db:
+        sampled = registry.add_evaluation(db, mid, {**GOOD, "seeds": [0], "episode_reward_mean": 10.0,
+                                                    "selection": "sampled"}).id
+    m = c.get(f"/api/v1/models/{mid}").json()
+    assert m["gate"]["status"] == "fail" and (m["gate_sampled"]["status"], m["gate_sampled"]["evaluation_id"]) == \
+        ("pass", sampled)
+    assert c.post("/api/v1/deployments", json={"model_id": mid}).status_code == 409  # greedy still fails
+    r = c.post("/api/v1/deployments", json={"model_id": mid, "selection": "sampled"})
+    assert r.status_code == 201 and (r.json()["gate"], r.json()["selection"]) == ("passed", "sampled"), r.text
+    [dep] = deployments(rt)
+    assert (dep.selection, dep.evaluation_id, dep.gate_report["selection"]) == ("sampled", sampled, "sampled")
+    assert c.post("/api/v1/deployments", json={"model_id": mid, "selection": "argmax"}).status_code == 422
+    with rt.sessions() as db, pytest.raises(ValueError, match="selection"):
+        registry.add_evaluation(db, mid, {**GOOD, "episode_reward_mean": 1.0, "selection": "argmax"})

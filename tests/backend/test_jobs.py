@@ -67,8 +67,11 @@ def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: in
     assert [m["step"] for m in job["metrics"]] == [1, 2, 3, 4] and job["attempts"] == 1
     model = client.get(f"/api/v1/models/{job['model_id']}").json()
     assert (model["name"], model["version"], model["algorithm"], model["job_id"]) == ("casog", 1, "casog", job["id"])
-    [ev] = model["evaluations"]
-    assert ev["success_rate"] == 0.9 and ev["n_episodes"] == 3 and ev["training_hours"] > 0
+    greedy, sampled = model["evaluations"]  # the worker evaluates with the argmax and with draws from π
+    assert greedy["selection"] == "greedy" and sampled["selection"] == "sampled"
+    assert greedy["success_rate"] == 0.9 and sampled["success_rate"] == 0.96  # the fake trainer's figures
+    assert greedy["n_episodes"] == sampled["n_episodes"] == 3 and greedy["training_hours"] > 0
+    assert model["gate"]["evaluation_id"] == greedy["id"] and model["gate_sampled"]["evaluation_id"] == sampled["id"]
     ckpt = client.get(f"/api/v1/models/{model['id']}/checkpoint.safetensors")
     assert ckpt.status_code == 200 and len(ckpt.content) > 0
     ep_id = client.get("/api/v1/episodes").json()["items"][1]["id"]

@@ -375,3 +375,30 @@ def test_recorder_is_bounded(client, runtime: Runtime, tmp_path: Path) -> None:
     assert client.post(f"/api/v1/policy/sessions/{d}/act", json=packed(*masks(0), 0.1)).json()["t"] == 0
     assert len(runtime.recorder) == 2 and runtime.recorder.n_steps(a) is None and runtime.recorder.n_steps(d) == 1
     assert client.post(f"/api/v1/policy/sessions/{a}/act", json=packed(*masks(1), 0.1)).json()["t"] == 1
+
+
+def test_a_sampled_deployment_draws_each_action_from_pi(client, runtime: Runtime, tmp_path: Path) -> None:
+    """The fake policy puts 0.82 on action 3 and 0.02 on each other: greedy always answers 3; sampled
+    answers 3 about 82 % of the time and another action otherwise, and says which it did."""
+    mid = add_model(runtime, tmp_path, action=3)
+    with runtime.sessions() as db:
+        registry.add_evaluation(db, mid, {**PASSING_EVALUATION, "selection": "sampled"})
+    v, w = masks()
+
+    def served(n: int) -> list[dict]:
+        sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+        out = [client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(v, w, 0.1)).json() for _ in range(n)]
+        client.post(f"/api/v1/policy/sessions/{sid}/close", json={"outcome": "stopped"})
+        return out
+
+    assert client.post("/api/v1/deployments", json={"model_id": mid}).status_code == 201
+    greedy = served(20)
+    assert {a["action"] for a in greedy} == {3} and {a["selection"] for a in greedy} == {"greedy"}
+    r = client.post("/api/v1/deployments", json={"model_id": mid, "selection": "sampled"})
+    assert r.status_code == 201 and r.json()["selection"] == "sampled", r.text
+    assert client.get("/api/v1/deployments/current").json()["selection"] == "sampled"
+    sampled = served(60)
+    actions = [a["action"] for a in sampled]
+    assert {a["selection"] for a in sampled} == {"sampled"}
+    # P(every one of 60 draws is 3) = 0.82^60 < 1e-5; P(fewer than half are 3) is smaller still
+    assert any(a != 3 for a in actions) and actions.count(3) > 30

@@ -56,12 +56,15 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             ran, spec = TrainConfig.from_dict(model["config"]), TrainConfig.from_dict(job["config"])
             assert spec == make_config("casog", "smoke", seed=0) and ran.total_steps == job["total_steps"]
             assert dataclasses.replace(ran, net=dataclasses.replace(ran.net, bf16=False, channels_last=False)) == spec
-            [ev] = model["evaluations"]
-            assert ev["n_episodes"] == 2 and 0 <= ev["success_rate"] <= 1
-            with rt.sessions() as db:  # one eval schema: the row holds the EvalReport `casog eval --json` wrote
-                report = EvalReport.from_dict(db.get(models.Evaluation, ev["id"]).details)
-            assert report.n_episodes == 2 and len(report.per_seed[0].deliveries) == 2
-            assert report.success_rate == ev["success_rate"] and report.training_hours == ev["training_hours"]
+            evs = model["evaluations"]  # greedy, then with actions drawn from π
+            assert [e["selection"] for e in evs] == ["greedy", "sampled"]
+            for ev in evs:
+                assert ev["n_episodes"] == 2 and 0 <= ev["success_rate"] <= 1
+                with rt.sessions() as db:  # one eval schema: the row holds the EvalReport `casog eval --json` wrote
+                    report = EvalReport.from_dict(db.get(models.Evaluation, ev["id"]).details)
+                assert report.n_episodes == 2 and len(report.per_seed[0].deliveries) == 2
+                assert report.success_rate == ev["success_rate"] and report.training_hours == ev["training_hours"]
+                assert report.selection == ev["selection"]
             ep_id = client.get("/api/v1/episodes").json()["items"][0]["id"]
             steps = client.get(f"/api/v1/episodes/{ep_id}", params={"td_model_id": model["id"]}).json()["steps"]
             tds = [s["td_error"] for s in steps]
@@ -81,5 +84,14 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
             assert r.status_code == 200, r.text
             assert 0 <= r.json()["action"] < 10 and sum(r.json()["probs"]) == pytest.approx(1, abs=1e-4)
+            assert r.json()["action"] == int(np.argmax(r.json()["probs"])) and r.json()["selection"] == "greedy"
+
+            # the library's loader serves a sampled deployment: Policy(sample=True) draws from π
+            r = client.post("/api/v1/deployments", json={"model_id": model["id"], "selection": "sampled",
+                                                          "override_reason": "pipeline smoke test, sampled"})
+            assert r.status_code == 201 and r.json()["selection"] == "sampled", r.text
+            r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
+            assert r.status_code == 200 and r.json()["selection"] == "sampled", r.text
+            assert r.json()["probs"][r.json()["action"]] > 0
     finally:
         rt.close()

@@ -346,8 +346,10 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     row = page.locator(f"#model-{job['model_id']}")
     expect(row).to_contain_text(ds["name"])
     model = api_json(live_server, "GET", f"/models/{job['model_id']}")
-    [ev] = model["evaluations"]
+    ev, sampled = model["evaluations"]  # greedy (the table's columns) and sampled (its own column)
     expect(row.locator("td").nth(1)).to_have_text(f"{100 * ev['success_rate']:.2f} %")
+    expect(row.locator("td.sampled-cell > .num")).to_have_text(f"{100 * sampled['success_rate']:.2f} %")
+    expect(row.locator(".gate-sampled")).to_have_attribute("data-gate", model["gate_sampled"]["status"])
     expect(row.locator("td").nth(4)).to_have_text(f"{ev['episode_reward_mean']:.2f}")
     # A smoke model evaluated on 3 deliveries fails the deployment gate: deployed only with a reason.
     assert model["gate"]["status"] == "fail", model["gate"]
@@ -356,12 +358,13 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     expect(gate.locator(".gate-reasons li")).to_have_text(model["gate"]["reasons"])
     expect(gate).to_contain_text("3 deliveries (≥ 20)")
     expect(row.get_by_role("button", name=re.compile(r"^Deploy \S+ anyway"))).to_be_visible()
-    row.get_by_role("button", name=re.compile("anyway")).click()
+    row.get_by_role("button", name=re.compile(r"^Deploy \S+ anyway")).click()
     row.get_by_role("button", name="Deploy with override").click()  # no reason: the server refuses
     refused = error_message(live_server, "POST", "/deployments", json={"model_id": model["id"]})
     expect(banner(page)).to_contain_text(refused)
     assert "does not pass the deployment gate" in refused
-    row.get_by_label(re.compile("Reason for overriding the gate")).fill("browser smoke test of the pipeline")
+    row.get_by_label(f"Reason for overriding the gate ({model['name']}:v{model['version']})", exact=True).fill(
+        "browser smoke test of the pipeline")
     row.get_by_role("button", name="Deploy with override").click()
     expect(row).to_have_attribute("data-deployed", "true", timeout=60_000)
     expect(row.locator(".pill.deployed")).to_have_text("deployed")
@@ -413,16 +416,21 @@ def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, 
         expect(cell).to_have_attribute("data-gate", status)
         expect(cell.locator(".pill")).to_have_text(status.replace("_", " "))
     expect(page.locator(f"#model-{ids['pass']} td.gate")).to_contain_text("96.0 % success (≥ 90.0 %)")
-    expect(page.locator(f"#model-{ids['pass']}").get_by_role("button", name=f"Deploy gate-pass-{tag}:v1")).to_be_visible()
-    expect(page.locator(f"#model-{ids['fail']} .gate-reasons li")).to_have_text(
+    expect(page.locator(f"#model-{ids['pass']}").get_by_role("button", name=f"Deploy gate-pass-{tag}:v1", exact=True)).to_be_visible()
+    expect(page.locator(f"#model-{ids['fail']} td.gate .gate-reasons li")).to_have_text(
         ["success rate 14.0 % < 90.0 % (CASOG_DEPLOY_MIN_SUCCESS)",
          "torque stops in 6.0 % of deliveries > 2.0 % (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)"])
     fail_row = page.locator(f"#model-{ids['fail']}")
     expect(fail_row.get_by_role("button", name="Deploy with override")).to_be_hidden()  # only after "anyway"
     fail_row.get_by_role("button", name=f"Deploy gate-fail-{tag}:v1 anyway").click()
-    expect(fail_row.get_by_label(re.compile("Reason for overriding the gate"))).to_be_visible()
+    expect(fail_row.get_by_label(f"Reason for overriding the gate (gate-fail-{tag}:v1)", exact=True)).to_be_visible()
     expect(fail_row.get_by_role("button", name="Deploy with override")).to_be_visible()
     expect(page.locator(f"#model-{ids['not_evaluated']} td.gate")).to_contain_text("no evaluation in the simulator")
+    # the sampled column judges the sampled evaluations alone: none here, so "not evaluated" and its override
+    sampled = page.locator(f"#model-{ids['pass']} td.sampled-cell")
+    expect(sampled.locator(".gate-sampled")).to_have_attribute("data-gate", "not_evaluated")
+    expect(sampled).to_contain_text("no evaluation in the simulator with sampled actions")
+    expect(sampled.get_by_role("button", name=f"Deploy gate-pass-{tag}:v1 with sampled actions anyway")).to_be_visible()
     page.locator(f"#model-{ids['fail']}").scroll_into_view_if_needed()
     shot(page, "models-gate")
 

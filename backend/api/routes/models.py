@@ -18,6 +18,7 @@ from backend.schemas.models import (
     ModelPublic,
 )
 from backend.services import registry
+from casog.evaluate import SELECTIONS
 
 router = APIRouter(prefix="/models", tags=["models"])
 deployments_router = APIRouter(prefix="/deployments", tags=["deployments"])
@@ -32,13 +33,16 @@ def gate_public(verdict: registry.GateVerdict, override: models.Deployment | Non
     return GatePublic(status=status, reasons=verdict.reasons, evaluation_id=verdict.evaluation_id,
                       n_episodes=verdict.n_episodes, success_rate=verdict.success_rate,
                       torque_stop_rate=verdict.torque_stop_rate, min_success=t.min_success,
-                      max_torque_stop_rate=t.max_torque_stop_rate, min_episodes=t.min_episodes, override=over)
+                      max_torque_stop_rate=t.max_torque_stop_rate, min_episodes=t.min_episodes,
+                      selection=verdict.selection, override=over)
 
 
 def public(row: models.Model, deployed_id: int | None, limits: registry.GateThresholds,
-           override: models.Deployment | None) -> ModelPublic:
+           overrides: dict[str, models.Deployment]) -> ModelPublic:
+    """``overrides``: the model's latest overriding deployment per selection."""
+    gates = {s: gate_public(registry.judge(row, limits, s), overrides.get(s)) for s in SELECTIONS}
     return ModelPublic.model_validate(row, from_attributes=True).model_copy(
-        update={"deployed": row.id == deployed_id, "gate": gate_public(registry.judge(row, limits), override)})
+        update={"deployed": row.id == deployed_id, "gate": gates["greedy"], "gate_sampled": gates["sampled"]})
 
 
 def _deployed_id(db: Session) -> int | None:
@@ -50,7 +54,7 @@ def _deployed_id(db: Session) -> int | None:
 def list_models(db: SessionDep, rt: RuntimeDep) -> list[ModelPublic]:
     """Model versions with their evaluations (rows of the paper's results table) and the gate's verdict."""
     dep, limits, over = _deployed_id(db), registry.GateThresholds.from_settings(rt.settings), registry.overrides(db)
-    return [public(m, dep, limits, over.get(m.id)) for m in registry.list_all(db)]
+    return [public(m, dep, limits, over.get(m.id, {})) for m in registry.list_all(db)]
 
 
 @router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic, responses=responses(404))
@@ -58,7 +62,7 @@ def get_model(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> ModelPublic:
     """One model version, with the deployment gate's verdict."""
     row = registry.get(db, model_id)
     return public(row, _deployed_id(db), registry.GateThresholds.from_settings(rt.settings),
-                  registry.overrides(db, [row.id]).get(row.id))
+                  registry.overrides(db, [row.id]).get(row.id, {}))
 
 
 @router.get("/{model_id}/checkpoint.safetensors", dependencies=[READ], response_class=Response,
@@ -72,17 +76,18 @@ def get_checkpoint(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> Response
 def deployment_public(dep: models.Deployment, row: models.Model) -> DeploymentPublic:
     return DeploymentPublic(id=dep.id, model_id=row.id, model_name=row.name, model_version=row.version,
                             created_at=dep.created_at, gate=dep.gate, override_by=dep.override_by,
-                            override_reason=dep.override_reason)
+                            override_reason=dep.override_reason, selection=dep.selection)
 
 
 @deployments_router.post("", dependencies=[DEPLOY], response_model=DeploymentPublic, status_code=201,
                          responses={404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 def deploy(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: DeploymentCreate) -> DeploymentPublic:
-    """Serve this model if it passes the deployment gate (409 with the numbers if not), or with an
+    """Serve this model, taking π's argmax or drawing from π (``selection``), if it passes the
+    deployment gate on its latest evaluation with that selection (409 with the numbers if not), or with an
     ``override_reason`` (recorded with the token's name). It is loaded and test-run first; on failure
     the serving model stays (422)."""
     decision = registry.decide(db, body.model_id, registry.GateThresholds.from_settings(rt.settings), token,
-                               body.override_reason)
+                               body.override_reason, body.selection)
     dep = rt.policy.deploy(db, body.model_id, decision)
     return deployment_public(dep, registry.get(db, dep.model_id))
 
