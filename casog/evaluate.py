@@ -188,6 +188,11 @@ SELECTIONS = ("greedy", "sampled")
 """How a policy picks its action from π: the argmax, or a draw (``Policy(sample=True)``)."""
 
 
+def selection_of(sample: bool) -> str:
+    """The ``SELECTIONS`` name of ``Policy(sample=...)``."""
+    return SELECTIONS[1] if sample else SELECTIONS[0]
+
+
 @dataclass(frozen=True)
 class EvalReport:
     """One model's evaluation: the one JSON schema of ``casog eval --json``, of each (method, seed)

@@ -32,6 +32,7 @@ from casog.evaluate import (
     format_results,
     human_row,
     results_csv,
+    selection_of,
     table_row,
 )
 from casog.files import atomic_write_text
@@ -74,7 +75,7 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
 
 
 def _save_result(path: Path, result: SeedResult, hours: float, sample: bool = False) -> None:
-    report = EvalReport.of([result], training_hours=hours, selection="sampled" if sample else "greedy")
+    report = EvalReport.of([result], training_hours=hours, selection=selection_of(sample))
     atomic_write_text(path, report.to_json())
 
 

@@ -296,6 +296,11 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f} %"
 
 
+def _with(selection: str) -> str:
+    """How a gate message names a selection: nothing for greedy (the default), " with sampled actions"."""
+    return "" if selection == "greedy" else f" with {selection} actions"
+
+
 def latest_evaluation(row: models.Model, selection: str = "greedy") -> models.Evaluation | None:
     """The model's latest evaluation whose actions were chosen by ``selection``."""
     return max((e for e in row.evaluations if e.selection == selection), key=lambda e: e.id, default=None)
@@ -307,8 +312,8 @@ def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy") 
     samples is judged on sampled deliveries, one that takes the argmax on greedy ones."""
     ev = latest_evaluation(row, selection)
     if ev is None:
-        what = "the model has no evaluation in the simulator" + ("" if selection == "greedy" else f" with {selection} actions")
-        return GateVerdict("not_evaluated", [what], limits, selection=selection)
+        return GateVerdict("not_evaluated", [f"the model has no evaluation in the simulator{_with(selection)}"], limits,
+                           selection=selection)
     reasons = []
     if ev.n_episodes < limits.min_episodes:
         reasons.append(f"{ev.n_episodes} evaluated deliveries < {limits.min_episodes} (CASOG_DEPLOY_MIN_EPISODES)")
@@ -338,8 +343,7 @@ def decide(db: Session, model_id: int, limits: GateThresholds, token: models.Api
     reason = (override_reason or "").strip()
     if not reason:
         why = "; ".join(verdict.reasons)
-        how = "" if selection == "greedy" else f" with {selection} actions"
-        raise GateRefused(f"{label(row)}{how} does not pass the deployment gate: {why}. To deploy it anyway, send "
+        raise GateRefused(f"{label(row)}{_with(selection)} does not pass the deployment gate: {why}. To deploy it anyway, send "
                           "an override_reason (who overrides and why is recorded and shown).", verdict)
     by = token.name if token is not None else "no token (authentication off)"
     return GateDecision("overridden", verdict, override_by=by, override_token_id=None if token is None else token.id,

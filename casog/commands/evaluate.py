@@ -17,7 +17,7 @@ def eval_command(
     sample: bool = typer.Option(False, "--sample", help="Sample actions from the policy instead of the greedy argmax."),
 ) -> None:
     """Run N deliveries per seed with the model's policy (greedy by default); print the results-table row."""
-    from casog.evaluate import EvalReport, evaluate_model, format_results, table_row
+    from casog.evaluate import EvalReport, evaluate_model, format_results, selection_of, table_row
     from casog.files import atomic_write_text
 
     if device == "auto":
@@ -28,7 +28,7 @@ def eval_command(
     results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, sample=sample)
     typer.echo(format_results([table_row(model.name, results)]))
     if json_out is not None:
-        atomic_write_text(json_out, EvalReport.of(results, selection="sampled" if sample else "greedy").to_json())
+        atomic_write_text(json_out, EvalReport.of(results, selection=selection_of(sample)).to_json())
 
 
 def register(app: typer.Typer) -> None:
