@@ -65,7 +65,7 @@ class Loaded:
     policy: Any
     shape: tuple[int, int]
     selection: str = "greedy"
-    """How ``policy`` picks its action from π: ``greedy`` or ``sampled`` (the deployment's)."""
+    """How ``policy`` picks its action from π (``casog.evaluate.SELECTIONS``; the deployment's)."""
 
 
 def check_answer(action: Any, probs: Any) -> tuple[int, list[float]]:
@@ -96,13 +96,14 @@ class PolicyServer:
         """Load and test a model without serving it; raises :class:`InvalidInput` if it is unusable.
 
         The loader (``CASOG_POLICY_LOADER``) is called as ``loader(folder)`` for a greedy deployment and
-        as ``loader(folder, sample=True, seed=S)`` for a sampled one (S: fresh from the OS, so that
-        processes and restarts draw independently); its policy then draws each action from π."""
+        as ``loader(folder, selection=S, seed=N)`` for another (``casog.evaluate.SELECTIONS``; N: fresh
+        from the OS, so that processes and restarts of a sampled deployment draw independently)."""
         row = registry.get(db, model_id)
         folder = registry.materialise(self.rt.blobs, row, self.rt.models_dir)
         try:
             loader = resolve(self.rt.settings.policy_loader)
-            policy = loader(folder) if selection == "greedy" else loader(folder, sample=True, seed=secrets.randbits(63))
+            policy = (loader(folder) if selection == "greedy"
+                      else loader(folder, selection=selection, seed=secrets.randbits(63)))
             _limit_torch_threads(self.rt.settings.policy_threads)
             shape = input_shape(policy, row.config)
             obs = np.zeros((2, *shape), dtype=np.uint8)

@@ -11,7 +11,8 @@ while most of the probability says rotate. On every dataset transition this prin
 and for the model's greedy action, how often a retraction (and a push) rotates; at the states where
 the greedy action does not rotate, how much of π's mass on that translation rotates. Then the same
 for the **per-control mode**: the translation by its marginal, then rotate or not by its conditional
-marginal, then the direction, then the speed (``controls_mode``).
+marginal, then the direction, then the speed (``casog.train.policy.controls_mode``, the library's
+``controls`` selection).
 
 ``--simulate N`` also runs N deliveries of evaluation seed ``--seed`` (not 1–3: a decoding rule is a
 choice, and choices are made on disjoint seeds) with each rule and prints how they end (the loops are
@@ -24,30 +25,23 @@ import collections
 from pathlib import Path
 
 import numpy as np
+import torch
 import typer
+
+from casog.train.policy import N_ROTATIONS
+from casog.train.policy import controls_mode as _controls_mode
 
 app = typer.Typer(add_completion=False)
 
-N_ROT = 5  # none, slow CW, fast CW, slow CCW, fast CCW (casog/sim/actions.py)
-
 
 def controls_mode(p: np.ndarray) -> np.ndarray:
-    """(N, 10) action probabilities → (N,) the per-control mode: b = argmax_b Σ_r π(b, r); rotate iff
-    Σ_{r≠0} π(b, r) > π(b, 0); then the direction (CW: r ∈ {1, 2}, CCW: {3, 4}) of the larger mass; then
-    its speed of the larger probability."""
-    q = p.reshape(len(p), 2, N_ROT)
-    b = q.sum(-1).argmax(-1)
-    r = q[np.arange(len(p)), b]  # (N, 5): π(b*, ·)
-    rotate = r[:, 1:].sum(-1) > r[:, 0]
-    ccw = r[:, 3:].sum(-1) > r[:, 1:3].sum(-1)
-    pair = np.where(ccw[:, None], r[:, 3:], r[:, 1:3])
-    rot = np.where(rotate, 1 + 2 * ccw + pair.argmax(-1), 0)
-    return N_ROT * b + rot
+    """``casog.train.policy.controls_mode`` on numpy (N, 10) probabilities."""
+    return _controls_mode(torch.from_numpy(np.ascontiguousarray(p))).numpy()
 
 
 def _shares(actions: np.ndarray) -> str:
-    back = actions >= N_ROT
-    rot = actions % N_ROT != 0
+    back = actions >= N_ROTATIONS
+    rot = actions % N_ROTATIONS != 0
     return (f"retractions {back.mean():6.1%}, of which rotate {rot[back].mean():6.1%}; "
             f"pushes rotate {rot[~back].mean():6.1%}")
 
@@ -73,8 +67,8 @@ def main(run: Path = typer.Argument(..., help="a trained model folder"),
     for name, a in (("volunteers", np.asarray(t.action)), ("greedy (joint mode)", greedy),
                     ("per-control mode", per_control)):
         print(f"  {name:20s} {_shares(a)}")
-    plain = greedy % N_ROT == 0
-    q = probs.reshape(len(probs), 2, N_ROT)[np.arange(len(probs)), greedy // N_ROT]
+    plain = greedy % N_ROTATIONS == 0
+    q = probs.reshape(len(probs), 2, N_ROTATIONS)[np.arange(len(probs)), greedy // N_ROTATIONS]
     rot_mass = q[:, 1:].sum(-1) / q.sum(-1)
     print(f"greedy does not rotate at {plain.mean():.1%} of states; there π's mass on rotating, given that "
           f"translation: mean {rot_mass[plain].mean():.2f}, above one half at {(rot_mass[plain] > 0.5).mean():.1%}")

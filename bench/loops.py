@@ -1,6 +1,6 @@
 """Why a policy's deliveries run out the steps: the action cycle each one ends in. Prints, asserts nothing.
 
-    .venv/bin/python bench/loops.py RUN [--seed 1] [--n 50] [--sample] [--tail 40]
+    .venv/bin/python bench/loops.py RUN [--seed 1] [--n 50] [--selection sampled] [--tail 40]
 
 Replays the paper's evaluation of one model folder (the same ``n`` deliveries of evaluation seed
 ``--seed`` as ``casog eval`` / ``casog reproduce``), records every action, and for each delivery that
@@ -29,13 +29,13 @@ def period(actions: list[int], longest: int = 20) -> int | None:
 @app.command()
 def main(run: Path = typer.Argument(..., help="a trained model folder"),
          seed: int = typer.Option(1, help="evaluation seed"), n: int = typer.Option(50, help="deliveries"),
-         sample: bool = typer.Option(False, help="sample from π instead of greedy actions"),
+         selection: str = typer.Option("greedy", help="greedy, sampled or controls (casog.evaluate.SELECTIONS)"),
          tail: int = typer.Option(40, help="how many last actions must repeat")) -> None:
     from casog.evaluate import simulate_deliveries
     from casog.sim.actions import ACTION_NAMES
     from casog.train.policy import Policy
 
-    policy = Policy.load(str(run), device="cpu", sample=sample, seed=seed)
+    policy = Policy.load(str(run), device="cpu", selection=selection, seed=seed)
     calls: list[np.ndarray] = []
 
     def act(o, po, pa):

@@ -1,7 +1,8 @@
 """Pilot a configuration choice on a seed disjoint from the reported ones (docs/results: 1, 2, 3).
 
 Trains one (method, preset, overrides) run at ``--seed`` and evaluates it with the paper's protocol
-at the end of imitation pretraining and at the end of training, greedy and sampled, on that same seed.
+at the end of imitation pretraining and at the end of training, with each way of picking the action
+(``casog.evaluate.SELECTIONS``: greedy, sampled, the per-control mode), on that same seed.
 Prints one JSON line per evaluation and appends it to the run folder's evaluations.jsonl (beside
 metrics.jsonl). Resumable (re-run the same command). Use it to choose hyperparameters, never on the reported seeds.
 
@@ -38,12 +39,12 @@ CRITIC_ONLY = {"pessimism_value", "pessimism_sign", "beta"}
 
 
 def _evaluate(model_dir: Path, seed: int, n: int, label: str, log: Path) -> None:
-    """Evaluate greedy and sampled; print each result as a JSON line and append it to ``log``."""
-    from casog.evaluate import evaluate_model
+    """Evaluate with each selection; print each result as a JSON line and append it to ``log``."""
+    from casog.evaluate import SELECTIONS, evaluate_model
 
-    for sample in (False, True):
-        (r,) = evaluate_model(str(model_dir), n=n, seeds=(seed,), sample=sample)
-        line = json.dumps({"at": label, "sample": sample, "n": n, "success": r.success_rate,
+    for selection in SELECTIONS:
+        (r,) = evaluate_model(str(model_dir), n=n, seeds=(seed,), selection=selection)
+        line = json.dumps({"at": label, "selection": selection, "n": n, "success": r.success_rate,
                            "reward_mean": round(r.reward_mean, 2)})
         print(line, flush=True)
         with log.open("a") as f:

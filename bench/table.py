@@ -4,7 +4,7 @@
 while a reproduction runs across sessions this prints the rows that exist, each over the seeds it has,
 and says how many that is. Nothing is trained or evaluated.
 
-    python bench/table.py --out runs/repro2 --data data/demos [--sample]
+    python bench/table.py --out runs/repro2 --data data/demos [--selection sampled|controls]
         [--extra "CASOG with A-LIX=runs/alix:casog"]
 
 ``--extra LABEL=FOLDER:ALGO`` appends a row from another ``casog reproduce`` folder (a variant trained
@@ -22,20 +22,20 @@ import typer
 app = typer.Typer(add_completion=False)
 
 
-def _found(out: Path, algo: str, seeds: list[int], sample: bool) -> list[tuple[int, object, float]]:
+def _found(out: Path, algo: str, seeds: list[int], selection: str) -> list[tuple[int, object, float]]:
     """(seed, SeedResult, training hours) of each of ``seeds`` whose result file ``out`` holds."""
     from casog.reproduce import _load_result, _result_path
 
-    return [(s, *_load_result(_result_path(out, algo, s, sample))) for s in seeds
-            if _result_path(out, algo, s, sample).exists()]
+    return [(s, *_load_result(_result_path(out, algo, s, selection))) for s in seeds
+            if _result_path(out, algo, s, selection).exists()]
 
 
-def _row(label: str, out: Path, algo: str, seeds: list[int], sample: bool):
+def _row(label: str, out: Path, algo: str, seeds: list[int], selection: str):
     """The row of ``algo``'s results in ``out`` over the seeds it has, and "n (seeds: success rates)";
     None if it has none."""
     from casog.evaluate import table_row
 
-    found = _found(out, algo, seeds, sample)
+    found = _found(out, algo, seeds, selection)
     if not found:
         return None, ""
     rates = ", ".join(f"{100 * r.success_rate:.0f} %" for _, r, _ in found)
@@ -97,21 +97,24 @@ def _parse_extra(spec: str) -> tuple[str, Path, str]:
 @app.command()
 def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
          data: Path = typer.Option(..., help="the dataset folder (for the Human row)"),
-         sample: bool = typer.Option(False, "--sample", help="the sampled-action results"),
+         selection: str = typer.Option("greedy", "--selection", help="whose results: greedy, sampled or controls"),
+         sample: bool = typer.Option(False, "--sample", help="the sampled-action results: --selection sampled"),
          seeds: str = typer.Option("1,2,3", help="seeds to look for"),
          extra: list[str] = typer.Option([], "--extra", help="LABEL=FOLDER:ALGO: one more row, from another "
                                          "reproduce folder (repeatable)"),
          outcomes: Path = typer.Option(None, help="also draw how each row's deliveries ended, greedy and "
                                        "sampled, into this PNG")) -> None:
+    from casog.commands import selection_of
     from casog.data import load_dataset
     from casog.evaluate import format_results, human_row
     from casog.reproduce import METHODS
 
+    selection = selection_of(selection, sample)
     wanted = [int(x) for x in seeds.split(",")]
     sources = [(label, out, algo) for label, algo in METHODS] + [_parse_extra(e) for e in extra]
     rows, counts = [], []
     for label, folder, algo in sources:
-        row, found = _row(label, folder, algo, wanted, sample)
+        row, found = _row(label, folder, algo, wanted, selection)
         if row is not None:
             rows.append(row)
             counts.append(f"{label} {found}")
@@ -120,7 +123,8 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
     typer.echo("seeds per row: " + ", ".join(counts) + "\n")
     typer.echo(format_results(rows))
     if outcomes is not None:
-        shares = [(label, *(outcome_shares([r for _, r, _ in _found(folder, algo, wanted, m)]) for m in (False, True)))
+        shares = [(label, *(outcome_shares([r for _, r, _ in _found(folder, algo, wanted, m)])
+                             for m in ("greedy", "sampled")))
                   for label, folder, algo in sources]
         outcomes_figure([s for s in shares if s[1] or s[2]], outcomes)
         typer.echo(f"wrote {outcomes}")

@@ -100,12 +100,13 @@ def evaluate(act: BatchPolicy, n: int = 50, seeds: Sequence[int] = (0, 1, 2), ph
 
 
 def evaluate_model(model_dir: str, n: int = 50, seeds: Sequence[int] = (0, 1, 2), device: str = "cpu",
-                   phantom: Phantom | None = None, sample: bool = False) -> list[SeedResult]:
+                   phantom: Phantom | None = None, selection: str = "greedy") -> list[SeedResult]:
     """Evaluate a trained model folder: greedy actions by default (the paper does not say whether it
-    sampled; the greedy action is the usual deterministic evaluation), ``sample=True`` draws from π."""
+    sampled; the greedy action is the usual deterministic evaluation); ``selection`` (``SELECTIONS``)
+    ``sampled`` draws from π, ``controls`` takes the per-control mode."""
     from casog.train.policy import Policy
 
-    policy = Policy.load(model_dir, device=device, sample=sample, seed=int(seeds[0]) if len(seeds) else 0)
+    policy = Policy.load(model_dir, device=device, selection=selection, seed=int(seeds[0]) if len(seeds) else 0)
     return evaluate(lambda o, po, pa: policy.act_batch(o, po, pa)[0], n, seeds, phantom)
 
 
@@ -184,13 +185,17 @@ def _nan(v: float | None) -> float:
     return math.nan if v is None else float(v)
 
 
-SELECTIONS = ("greedy", "sampled")
-"""How a policy picks its action from π: the argmax, or a draw (``Policy(sample=True)``)."""
+SELECTIONS = ("greedy", "sampled", "controls")
+"""How a policy picks its action from π (``casog.train.policy.Policy(selection=...)``): ``greedy``, the
+argmax (the paper's evaluation); ``sampled``, a draw; ``controls``, the per-control mode (each gamepad
+control by its own marginal: ``casog.train.policy.controls_mode``)."""
 
 
-def selection_of(sample: bool) -> str:
-    """The ``SELECTIONS`` name of ``Policy(sample=...)``."""
-    return SELECTIONS[1] if sample else SELECTIONS[0]
+def selection_suffix(selection: str) -> str:
+    """How file names tell a selection's results apart: ``""`` for greedy, else ``-sampled``, ``-controls``."""
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}, not {selection!r}")
+    return "" if selection == "greedy" else f"-{selection}"
 
 
 @dataclass(frozen=True)
@@ -224,8 +229,8 @@ class EvalReport:
     training_hours: float | None = None
     """Training wall time, when the writer knows it (``casog reproduce``, the service's worker)."""
     selection: str = "greedy"
-    """How the policy chose each action (``SELECTIONS``): its argmax (the paper's evaluation) or a draw
-    from π. A report written before this field existed is greedy."""
+    """How the policy chose each action (``SELECTIONS``): its argmax (the paper's evaluation), a draw
+    from π or the per-control mode. A report written before this field existed is greedy."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:

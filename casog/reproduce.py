@@ -32,7 +32,7 @@ from casog.evaluate import (
     format_results,
     human_row,
     results_csv,
-    selection_of,
+    selection_suffix,
     table_row,
 )
 from casog.files import atomic_write_text
@@ -74,8 +74,8 @@ def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, devic
     return spent / 3600
 
 
-def _save_result(path: Path, result: SeedResult, hours: float, sample: bool = False) -> None:
-    report = EvalReport.of([result], training_hours=hours, selection=selection_of(sample))
+def _save_result(path: Path, result: SeedResult, hours: float, selection: str = "greedy") -> None:
+    report = EvalReport.of([result], training_hours=hours, selection=selection)
     atomic_write_text(path, report.to_json())
 
 
@@ -90,11 +90,11 @@ def _load_result(path: Path) -> tuple[SeedResult, float]:
     return result, float(report.training_hours or 0.0)
 
 
-def _result_path(out: Path, algo: str, seed: int, sample: bool) -> Path:
-    return out / "results" / f"{algo}-s{seed}{'-sampled' if sample else ''}.json"
+def _result_path(out: Path, algo: str, seed: int, selection: str) -> Path:
+    return out / "results" / f"{algo}-s{seed}{selection_suffix(selection)}.json"
 
 
-def _run_one(algo: str, seed: int, preset: str, data: Path, out: Path, n: int, device: str, sample: bool,
+def _run_one(algo: str, seed: int, preset: str, data: Path, out: Path, n: int, device: str, selection: str,
              overrides: dict | None, progress: bool) -> None:
     """Train (or resume) one (method, seed), evaluate it and save its result file."""
     from casog.data import load_dataset
@@ -103,8 +103,8 @@ def _run_one(algo: str, seed: int, preset: str, data: Path, out: Path, n: int, d
     h = _train_timed(algo, preset, data, run, seed, device, overrides, progress=progress)
     dev = "cpu" if device == "auto" else device
     [result] = evaluate_model(str(run), n=n, seeds=(seed,), device=dev, phantom=_phantom(load_dataset(data)),
-                              sample=sample)
-    _save_result(_result_path(out, algo, seed, sample), result, h, sample)
+                              selection=selection)
+    _save_result(_result_path(out, algo, seed, selection), result, h, selection)
 
 
 def _run_pending(pending: list[tuple[str, int]], jobs: int, *args) -> None:
@@ -129,12 +129,13 @@ def _run_pending(pending: list[tuple[str, int]], jobs: int, *args) -> None:
 
 def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, ...] = (0, 1, 2), n: int = 50,
               algos: tuple[str, ...] | None = None, device: str = "auto", figures: bool = True,
-              progress: bool = True, sample: bool = False, jobs: int = 1,
+              progress: bool = True, selection: str = "greedy", jobs: int = 1,
               overrides: dict | None = None) -> list[TableRow]:
     """Train, evaluate and tabulate; returns the table rows (Human row included).
 
-    ``sample``: evaluate by sampling from π instead of the greedy action; the trained runs are shared,
-    the results and tables are kept apart (``results/*-sampled.json``, ``table-sampled.md``).
+    ``selection`` (``casog.evaluate.SELECTIONS``): how the evaluation picks each action from π; the
+    trained runs are shared, the results and tables are kept apart (``results/*-sampled.json``,
+    ``table-sampled.md``; ``-controls`` for the per-control mode).
     ``jobs``: how many (method, seed) runs train at once, each in its own process. ``overrides``
     (``{"rl_steps": 1000, ...}``) apply to every run.
     """
@@ -144,16 +145,16 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
     (out / "results").mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(data)
     methods = [(label, a) for label, a in METHODS if algos is None or a in algos]
-    pending = [(a, s) for _, a in methods for s in seeds if not _result_path(out, a, s, sample).exists()]
-    _run_pending(pending, jobs, preset, data, out, n, device, sample, overrides, progress)
+    pending = [(a, s) for _, a in methods for s in seeds if not _result_path(out, a, s, selection).exists()]
+    _run_pending(pending, jobs, preset, data, out, n, device, selection, overrides, progress)
     rows: list[TableRow] = []
     for label, algo in methods:
-        loaded = [_load_result(_result_path(out, algo, seed, sample)) for seed in seeds]
+        loaded = [_load_result(_result_path(out, algo, seed, selection)) for seed in seeds]
         rows.append(table_row(label, [r for r, _ in loaded], [h for _, h in loaded]))
     # the paper's order: CASOG and the baselines, then Human, then the ablations
     n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
     rows.insert(n_main, human_row(dataset.episodes))
-    stem = "table-sampled" if sample else "table"
+    stem = "table" + selection_suffix(selection)
     (out / f"{stem}.md").write_text(format_results(rows) + "\n")
     (out / f"{stem}.csv").write_text(results_csv(rows))
     if figures:

@@ -1,5 +1,5 @@
 """bench/table.py's outcome shares and figure (how each row's deliveries ended), and bench/argmax.py's
-per-control mode of the gamepad's controls."""
+per-control mode of the gamepad's controls (the library's, pinned in tests/test_trainer.py)."""
 
 import importlib.util
 from pathlib import Path
@@ -38,13 +38,11 @@ def test_outcomes_figure_writes_a_png(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_per_control_mode_rotates_where_most_of_the_translations_mass_rotates():
+def test_argmax_script_decodes_with_the_librarys_per_control_mode():
+    import torch
+
+    from casog.train.policy import controls_mode
+
     argmax = _bench("argmax")
-    #          forward: none  sCW   fCW   sCCW  fCCW | backward: none  sCW   fCW  sCCW fCCW
-    p = np.array([[0.30, 0.20, 0.10, 0.05, 0.05, 0.25, 0.05, 0.0, 0.0, 0.0],   # joint mode: forward
-                  [0.60, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.0],  # forward, little rotation
-                  [0.10, 0.0, 0.0, 0.0, 0.0, 0.20, 0.10, 0.05, 0.25, 0.30]]) # backward, CCW, fast
-    assert p.argmax(-1).tolist() == [0, 0, 9]
-    # row 0: forward 0.7 > 0.3; rotating 0.4 > 0.3; CW 0.3 > CCW 0.1; slow 0.2 > fast 0.1 -> forward_slow_cw
-    # row 1: rotating 0.2 < 0.6 -> forward; row 2: backward 0.9; rotating 0.7 > 0.2; CCW 0.55 > CW 0.15; fast
-    assert argmax.controls_mode(p).tolist() == [1, 0, 9]
+    p = np.random.default_rng(0).dirichlet(np.ones(10) * 0.3, size=64).astype(np.float32)
+    assert argmax.controls_mode(p).tolist() == controls_mode(torch.from_numpy(p)).tolist()

@@ -18,6 +18,7 @@ from casog.nets import NetConfig
 from casog.train import ALGOS, load_policy, make_config, td_errors, train
 from casog.train import checkpoint as ck
 from casog.train.data import DeviceData, FeatureTable
+from casog.train.policy import controls_mode
 from casog.train.runtime import resolve_precision
 from casog.train.toy import right_actions, toy_transitions
 from casog.train.trainer import build_algorithm
@@ -167,9 +168,27 @@ def test_save_load_round_trip_gives_same_actions(toy, tmp_path):
     assert a == a1[2] and np.allclose(p, q1[2], atol=1e-6)
     a0, _ = p1.act(obs[0])  # first step: o_0 = o_1, a_0 = start token
     assert a0 == p1.act_batch(obs[:1], obs[:1], [10])[0][0]
-    sampler = load_policy(tmp_path, sample=True, seed=0)
+    sampler = load_policy(tmp_path, selection="sampled", seed=0)
     draws = np.stack([sampler.act_batch(obs, prev, pa)[0] for _ in range(30)])
     assert draws.min() >= 0 and draws.max() < 10
+    per_control = load_policy(tmp_path, selection="controls")
+    a3, q3 = per_control.act_batch(obs, prev, pa)
+    np.testing.assert_array_equal(a3, controls_mode(torch.from_numpy(q3)).numpy())
+    with pytest.raises(ValueError, match="selection"):
+        load_policy(tmp_path, selection="argmax")
+
+
+def test_per_control_mode_picks_each_control_by_its_own_marginal():
+    #                forward: none  sCW   fCW   sCCW  fCCW | backward: none  sCW   fCW  sCCW fCCW
+    p = torch.tensor([[0.30, 0.20, 0.10, 0.05, 0.05, 0.25, 0.05, 0.0, 0.0, 0.0],   # joint mode: forward
+                      [0.60, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.0],  # forward, little rotation
+                      [0.10, 0.0, 0.0, 0.0, 0.0, 0.20, 0.10, 0.05, 0.25, 0.30]])  # backward, CCW, fast
+    assert p.argmax(-1).tolist() == [0, 0, 9]
+    # row 0: forward 0.7 > 0.3; rotating 0.4 > 0.3; CW 0.3 > CCW 0.1; slow 0.2 > fast 0.1 -> forward_slow_cw
+    # row 1: rotating 0.2 < 0.6 -> forward; row 2: backward 0.9; rotating 0.7 > 0.2; CCW 0.55 > CW 0.15; fast
+    assert controls_mode(p).tolist() == [1, 0, 9]
+    # ties keep the simpler control: no rotation at equal mass, the first direction and speed
+    assert controls_mode(torch.tensor([[0.5, 0.125, 0.125, 0.125, 0.125, 0, 0, 0, 0, 0]])).tolist() == [0]
 
 
 def test_resume_continues_to_the_same_result(toy, tmp_path):
@@ -484,6 +503,15 @@ def test_cli_trains_from_a_run_spec_and_evaluates_to_the_report_schema(dataset_d
     assert res.exit_code == 0, res.output
     report = EvalReport.from_dict(json.loads((tmp_path / "eval.json").read_text()))
     assert report.n_episodes == 4 and report.seeds == [0, 1] and len(report.per_seed[1].deliveries) == 2
+    assert report.selection == "greedy"
+    for args, selection in ((["--selection", "controls"], "controls"), (["--sample"], "sampled")):
+        res = runner.invoke(app, ["eval", str(out), "--n", "1", "--seeds", "0", "--json", str(tmp_path / "e.json"),
+                                  *args])
+        assert res.exit_code == 0, res.output
+        assert json.loads((tmp_path / "e.json").read_text())["selection"] == selection
+    for args in (["--selection", "argmax"], ["--sample", "--selection", "controls"]):
+        res = runner.invoke(app, ["eval", str(out), "--n", "1", "--seeds", "0", *args])
+        assert res.exit_code != 0 and "selection" in res.output
 
 
 def _moved_by_one_update(cfg, toy, phase):

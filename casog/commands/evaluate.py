@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from casog.commands import SELECTION_HELP, selection_of
+
 
 def eval_command(
     model: Path = typer.Argument(..., help="A trained model folder (model.safetensors + config.json)."),
@@ -14,21 +16,23 @@ def eval_command(
     device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:N, or auto (CUDA when present)."),
     json_out: Path | None = typer.Option(None, "--json", "--out", help="Also write the evaluation as JSON here "
                                          "(casog.evaluate.EvalReport: the summary and every seed's deliveries)."),
-    sample: bool = typer.Option(False, "--sample", help="Sample actions from the policy instead of the greedy argmax."),
+    selection: str = typer.Option("greedy", "--selection", help=SELECTION_HELP),
+    sample: bool = typer.Option(False, "--sample", help="Sample actions from the policy: --selection sampled."),
 ) -> None:
     """Run N deliveries per seed with the model's policy (greedy by default); print the results-table row."""
-    from casog.evaluate import EvalReport, evaluate_model, format_results, selection_of, table_row
+    from casog.evaluate import EvalReport, evaluate_model, format_results, table_row
     from casog.files import atomic_write_text
 
     if device == "auto":
         from casog.train.runtime import resolve_device
 
         device = str(resolve_device(device))
+    selection = selection_of(selection, sample)
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, sample=sample)
+    results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, selection=selection)
     typer.echo(format_results([table_row(model.name, results)]))
     if json_out is not None:
-        atomic_write_text(json_out, EvalReport.of(results, selection=selection_of(sample)).to_json())
+        atomic_write_text(json_out, EvalReport.of(results, selection=selection).to_json())
 
 
 def register(app: typer.Typer) -> None:

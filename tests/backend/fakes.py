@@ -1,7 +1,7 @@
 """Test doubles that are real code paths: episodes in the library's format, and a policy loader.
 
 The fake policy reads its model folder's ``config.json``: ``{"fake": {"action": 2, "broken": "load" |
-"infer", "sleep": 0.2}}``. Loaded with ``sample=True`` (a sampled deployment) it draws its action from
+"infer", "sleep": 0.2}}``. Loaded with ``selection="sampled"`` (a sampled deployment) it draws its action from
 its probabilities with its own generator (``seed``), as the library's ``Policy`` does.
 """
 
@@ -55,10 +55,10 @@ class FakePolicy:
     image_shape = (140, 140)
     """(H, W) it takes, as the library's ``Policy`` says."""
 
-    def __init__(self, cfg: dict, sample: bool = False, seed: int | None = None):
+    def __init__(self, cfg: dict, selection: str = "greedy", seed: int | None = None):
         self.cfg = cfg
         self.calls = 0
-        self.sample = sample
+        self.selection = selection
         self.rng = np.random.default_rng(seed)
 
     def act(self, obs: np.ndarray, prev_obs: np.ndarray, prev_action: int) -> tuple[int, np.ndarray]:
@@ -71,14 +71,14 @@ class FakePolicy:
         a = int(self.cfg.get("action", 0))
         probs = np.full(N_ACTIONS, 0.02)
         probs[a] = 1 - 0.02 * (N_ACTIONS - 1)
-        return (int(self.rng.choice(N_ACTIONS, p=probs)) if self.sample else a), probs
+        return (int(self.rng.choice(N_ACTIONS, p=probs)) if self.selection == "sampled" else a), probs
 
 
-def load_policy(model_dir: str | Path, sample: bool = False, seed: int | None = None) -> FakePolicy:
+def load_policy(model_dir: str | Path, selection: str = "greedy", seed: int | None = None) -> FakePolicy:
     cfg = json.loads((Path(model_dir) / "config.json").read_text()).get("fake", {})
     if cfg.get("broken") == "load":
         raise RuntimeError("this checkpoint is corrupt")
-    return FakePolicy(cfg, sample, seed)
+    return FakePolicy(cfg, selection, seed)
 
 
 def upload(client, episodes: list[Episode], **meta):

@@ -86,7 +86,7 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             assert 0 <= r.json()["action"] < 10 and sum(r.json()["probs"]) == pytest.approx(1, abs=1e-4)
             assert r.json()["action"] == int(np.argmax(r.json()["probs"])) and r.json()["selection"] == "greedy"
 
-            # the library's loader serves a sampled deployment: Policy(sample=True) draws from π
+            # the library's loader serves a sampled deployment: Policy(selection="sampled") draws from π
             r = client.post("/api/v1/deployments", json={"model_id": model["id"], "selection": "sampled",
                                                           "override_reason": "pipeline smoke test, sampled"})
             assert r.status_code == 201 and r.json()["selection"] == "sampled", r.text
