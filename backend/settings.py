@@ -78,10 +78,13 @@ class Settings(BaseSettings):
     max_attempts: int = 3
     eval_episodes: int = 50
     eval_seeds: list[int] = Field(default_factory=lambda: [0])
-    eval_sampled: bool = True
-    """Evaluate every trained model twice: greedy (π's argmax, the paper's evaluation) and with actions
-    drawn from π, so that either can pass the deployment gate (``POST /deployments`` ``selection``). At the
-    ``cpu`` preset sampling delivered more than the argmax for every CASOG variant (docs/results)."""
+    eval_selections: Annotated[list[Literal["greedy", "sampled", "controls"]], NoDecode] = Field(
+        default_factory=lambda: ["greedy", "sampled", "controls"], min_length=1)
+    """How each trained model is evaluated (``casog.evaluate.SELECTIONS``; one evaluation each, so that a
+    deployment of that selection can pass the gate: ``POST /deployments`` ``selection``): greedy (π's
+    argmax, the paper's evaluation), sampled (a draw from π), controls (the per-control mode). At the
+    ``cpu`` preset sampling delivered more than the argmax for every CASOG variant (docs/results).
+    ``CASOG_EVAL_SELECTIONS=greedy,sampled`` (or JSON)."""
 
     deploy_min_success: float = Field(0.9, ge=0.0, le=1.0)
     """The deployment gate: the success rate a model's latest evaluation in the simulator must reach for
@@ -128,7 +131,7 @@ class Settings(BaseSettings):
     so a proxy never shows another deployment's viewer that happens to hold the port. Unset: derived
     from the viewer secret and the database, which the viewer process and the API processes share."""
 
-    @field_validator("allowed_hosts", "allowed_origins", mode="before")
+    @field_validator("allowed_hosts", "allowed_origins", "eval_selections", mode="before")
     @classmethod
     def _comma_separated(cls, v):  # CASOG_ALLOWED_HOSTS=a.example,b.example (or JSON)
         if isinstance(v, str):

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 from backend import models
 from backend.db import session_scope
 from backend.services import datasets, jobs, phantoms, registry
+from casog.evaluate import selection_suffix
 
 if TYPE_CHECKING:
     from backend.runtime import Runtime
@@ -83,11 +84,11 @@ def train_command(trainer: list[str], spec: Path, data_dir: Path, out_dir: Path,
 
 
 def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], out: Path,
-                 sample: bool = False) -> list[str]:
-    """``casog eval --json [--sample]``: writes a ``casog.evaluate.EvalReport`` (a GPU worker evaluates on
-    its GPU); ``sample``: actions drawn from π instead of its argmax."""
+                 selection: str = "greedy") -> list[str]:
+    """``casog eval --json [--selection S]``: writes a ``casog.evaluate.EvalReport`` (a GPU worker evaluates
+    on its GPU); ``selection``: how each action is picked from π (``casog.evaluate.SELECTIONS``)."""
     return [*trainer, "eval", str(model_dir), "--n", str(episodes), "--seeds", ",".join(str(s) for s in seeds),
-            "--device", "auto", "--json", str(out), *(["--sample"] if sample else [])]
+            "--device", "auto", "--json", str(out), *(["--selection", selection] if selection != "greedy" else [])]
 
 
 def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -> list[str]:
@@ -280,18 +281,18 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
     s = rt.settings
     trainer = s.resolved_trainer_command
     warnings = []
-    for sample in (False, True) if s.eval_sampled else (False,):
-        name = "eval-sampled" if sample else "eval"
+    for selection in s.eval_selections:
+        name = "eval" + selection_suffix(selection)
         eval_json = work / f"{name}.json"
         rc = _watch(rt, job_id, worker, eval_command(trainer, model_dir, s.eval_episodes, s.eval_seeds, eval_json,
-                                                     sample), work / f"{name}.log", stop, "evaluating")
+                                                     selection), work / f"{name}.log", stop, "evaluating")
         if rc == 0 and eval_json.is_file():
             result = json.loads(eval_json.read_text())
             result.setdefault("training_hours", hours)
             with session_scope(rt.sessions) as db:
                 registry.add_evaluation(db, model_id, result)
         else:
-            what = "sampled evaluation" if sample else "evaluation"
+            what = "evaluation" if selection == "greedy" else f"{selection} evaluation"
             warnings.append(f"{what} failed (exit {rc}): {_tail(work / f'{name}.log')[-500:]}")
     td_json = work / "td.json"
     rc = _watch(rt, job_id, worker, td_command(trainer, model_dir, data_dir, td_json), work / "td.log", stop, "td")

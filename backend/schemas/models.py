@@ -12,7 +12,7 @@ from pydantic import (
 
 from backend.schemas.common import Public, RowId
 
-Selection = Literal["greedy", "sampled"]
+Selection = Literal["greedy", "sampled", "controls"]
 """How the policy picks its action from π (``casog.evaluate.SELECTIONS``)."""
 
 
@@ -29,7 +29,8 @@ class EvaluationPublic(Public):
     training_hours: float | None
     torque_stop_rate: float | None = Field(None, description="share of deliveries ended by a torque stop")
     selection: Selection = Field("greedy", description="greedy: each delivery took π's argmax (the paper's "
-                                 "evaluation); sampled: it drew each action from π")
+                                 "evaluation); sampled: it drew each action from π; controls: it took the "
+                                 "per-control mode (each gamepad control by its own marginal)")
     created_at: dt.datetime
 
 
@@ -78,12 +79,15 @@ class ModelPublic(Public):
     deployed: bool = False
     gate: GatePublic | None = Field(None, description="the gate's verdict for a greedy deployment")
     gate_sampled: GatePublic | None = Field(None, description="the gate's verdict for a sampled deployment")
+    gate_controls: GatePublic | None = Field(None, description="the gate's verdict for a per-control-mode "
+                                             "deployment")
 
 
 class DeploymentCreate(BaseModel):
     model_id: RowId = Field(examples=[1])
     selection: Selection = Field("greedy", description="how the policy endpoint picks each action from the "
-                                 "model's π: its argmax (greedy, the paper's evaluation) or a draw (sampled); "
+                                 "model's π: its argmax (greedy, the paper's evaluation), a draw (sampled) or "
+                                 "the per-control mode (controls); "
                                  "the gate judges the latest evaluation with the same selection")
     override_reason: str | None = Field(
         None, max_length=1000, pattern=r"^[^\x00]*$", examples=["bench test on the phantom, operator at the stop button"],

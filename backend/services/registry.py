@@ -297,8 +297,9 @@ def _pct(x: float) -> str:
 
 
 def _with(selection: str) -> str:
-    """How a gate message names a selection: nothing for greedy (the default), " with sampled actions"."""
-    return "" if selection == "greedy" else f" with {selection} actions"
+    """How a gate message names a selection: nothing for greedy (the default), " with sampled actions",
+    " with per-control-mode actions"."""
+    return {"greedy": "", "controls": " with per-control-mode actions"}.get(selection, f" with {selection} actions")
 
 
 def latest_evaluation(row: models.Model, selection: str = "greedy") -> models.Evaluation | None:
@@ -308,8 +309,8 @@ def latest_evaluation(row: models.Model, selection: str = "greedy") -> models.Ev
 
 def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy") -> GateVerdict:
     """The gate's verdict on a model's latest evaluation with ``selection``'s actions (each training job
-    stores a greedy one, and a sampled one unless ``CASOG_EVAL_SAMPLED`` is off): a deployment that
-    samples is judged on sampled deliveries, one that takes the argmax on greedy ones."""
+    stores one per ``CASOG_EVAL_SELECTIONS``): a deployment that samples is judged on sampled deliveries,
+    one that takes the argmax on greedy ones."""
     ev = latest_evaluation(row, selection)
     if ev is None:
         return GateVerdict("not_evaluated", [f"the model has no evaluation in the simulator{_with(selection)}"], limits,

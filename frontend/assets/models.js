@@ -1,9 +1,10 @@
 // models.html: model versions with their greedy evaluations in the paper's results-table layout, the
 // deployed one marked, the deployment gate's verdict (pass / fail with the numbers / overridden by whom and
 // why / not evaluated), and a Deploy button (POST /deployments) — for a model the gate refuses, "Deploy
-// anyway…" asks for the reason the server records with the token's name. The "Sampled from π" column does
-// the same for a deployment that draws each action from π (selection "sampled"), judged on the model's
-// sampled evaluations.
+// anyway…" asks for the reason the server records with the token's name. The "Sampled from π" and
+// "Per-control mode" columns do the same for a deployment that draws each action from π (selection
+// "sampled") or takes each gamepad control's own mode (selection "controls"), each judged on the model's
+// evaluations with that selection.
 import {
   api, clear, clearError, el, fmtDateTime, fmtHours, fmtNum, fmtPct, hasScope, renderNav, requireSignIn, showError,
   showNotice,
@@ -24,7 +25,14 @@ function over(evals, key, fmt) {
   return xs.length === 1 ? fmt(xs[0]) : `${fmt(mean(xs))} ± ${fmt(std(xs))}`;
 }
 
-const isSampled = (e) => e.selection === "sampled";
+/** The selections beside the paper's greedy columns: how each names itself, and its gate's field. */
+const OTHER = {
+  sampled: { gate: "gate_sampled", verb: "Deploy sampled", what: "with sampled actions", serving: "drawing each action from π",
+    title: "Serve this model on the policy endpoint, drawing each action from π" },
+  controls: { gate: "gate_controls", verb: "Deploy per-control", what: "with the per-control mode",
+    serving: "taking each control's own mode",
+    title: "Serve this model on the policy endpoint, taking each gamepad control by its own marginal of π" },
+};
 
 async function deploy(model, selection, btn, overrideReason) {
   clearError();
@@ -35,7 +43,7 @@ async function deploy(model, selection, btn, overrideReason) {
     const json = { model_id: model.id, selection };
     if (overrideReason !== undefined) json.override_reason = overrideReason;
     const dep = await api("/deployments", { method: "POST", json });
-    showNotice(`Now serving ${dep.model_name}:v${dep.model_version}${dep.selection === "sampled" ? ", sampling from π" : ""}` +
+    showNotice(`Now serving ${dep.model_name}:v${dep.model_version}${OTHER[dep.selection] ? ", " + OTHER[dep.selection].serving : ""}` +
       (dep.gate === "overridden" ? ` (gate overridden by ${dep.override_by}).` : "."));
     await load();
   } catch (err) {
@@ -51,7 +59,7 @@ const GATE_PILL = { pass: "ok", fail: "bad", not_evaluated: "warn", overridden: 
 /** The gate's verdict: a pill, the numbers it judged against the thresholds, why it fails, who overrode it and why. */
 function gateVerdict(g, cls) {
   if (!g) return el(cls === "gate" ? "td" : "div", {}, "—");
-  const numbers = g.evaluation_id == null || cls !== "gate" ? null  // the sampled column shows its success above
+  const numbers = g.evaluation_id == null || cls !== "gate" ? null  // the other columns show their success above
     : `${fmtPct(g.success_rate, 1)} success (≥ ${fmtPct(g.min_success, 1)}), ` +
       `${g.torque_stop_rate == null ? "torque stops not recorded" : fmtPct(g.torque_stop_rate, 1) + " torque stops"} ` +
       `(≤ ${fmtPct(g.max_torque_stop_rate, 1)}), ${g.n_episodes} deliveries (≥ ${g.min_episodes})`;
@@ -65,15 +73,15 @@ function gateVerdict(g, cls) {
 }
 
 /** Deploy for a model that passes; for one that does not, "Deploy anyway…" opens a reason field first.
- * ``selection``: "greedy" (π's argmax) or "sampled" (a draw from π), each judged by its own gate. */
+ * ``selection``: "greedy" (π's argmax), "sampled" (a draw from π) or "controls" (the per-control mode), each
+ * judged by its own gate. */
 function deployControls(m, selection) {
-  const sampled = selection === "sampled";
+  const other = OTHER[selection];
   const name = `${m.name}:v${m.version}`;
-  const what = sampled ? `${name} with sampled actions` : name;
-  const verb = sampled ? "Deploy sampled" : "Deploy";
-  const title = !canDeploy ? "your token lacks the deploy scope" : sampled
-    ? "Serve this model on the policy endpoint, drawing each action from π" : "Serve this model on the policy endpoint";
-  if ((sampled ? m.gate_sampled : m.gate)?.status === "pass") {
+  const what = other ? `${name} ${other.what}` : name;
+  const verb = other ? other.verb : "Deploy";
+  const title = !canDeploy ? "your token lacks the deploy scope" : other ? other.title : "Serve this model on the policy endpoint";
+  if (m[other ? other.gate : "gate"]?.status === "pass") {
     const btn = el("button", { type: "button", class: "primary", disabled: !canDeploy, title,
       "aria-label": `Deploy ${what}` }, verb);
     btn.addEventListener("click", () => deploy(m, selection, btn));
@@ -82,7 +90,7 @@ function deployControls(m, selection) {
   const open = el("button", { type: "button", disabled: !canDeploy, title: canDeploy
     ? "It does not pass the deployment gate: deploy it only with a reason (recorded with your token's name)" : title,
   "aria-label": `Deploy ${what} anyway` }, `${verb} anyway…`);
-  const id = `override-${sampled ? "sampled-" : ""}${m.id}`;
+  const id = `override-${other ? selection + "-" : ""}${m.id}`;
   const reason = el("textarea", { id, rows: 2, maxlength: 1000,
     placeholder: "why this model may steer the robot anyway" });
   const submit = el("button", { type: "submit", class: "primary" }, `${verb} with override`);
@@ -96,17 +104,17 @@ function deployControls(m, selection) {
   return el("div", {}, open, form);
 }
 
-/** The sampled column: success over the sampled evaluations, their gate, and the sampled deploy controls. */
-function sampledCell(m, deployedHow) {
-  const ev = m.evaluations.filter(isSampled);
-  return el("td", { class: "sampled-cell" },
+/** A column of another selection: success over its evaluations, their gate, and its deploy controls. */
+function selectionCell(m, selection, deployedHow) {
+  const ev = m.evaluations.filter((e) => e.selection === selection);
+  return el("td", { class: `selection-cell ${selection}-cell` },
     el("div", { class: "num" }, ev.length ? over(ev, "success_rate", (x) => fmtPct(x, 2)) : "not evaluated"),
-    gateVerdict(m.gate_sampled, "gate-sampled"),
-    deployedHow === "sampled" ? el("span", { class: "pill deployed" }, "deployed, sampled") : deployControls(m, "sampled"));
+    gateVerdict(m[OTHER[selection].gate], `gate-${selection}`),
+    deployedHow === selection ? el("span", { class: "pill deployed" }, `deployed, ${selection}`) : deployControls(m, selection));
 }
 
 function modelRow(m, datasets, current) {
-  const ev = m.evaluations.filter((e) => !isSampled(e));  // the paper's table: greedy deliveries
+  const ev = m.evaluations.filter((e) => !OTHER[e.selection]);  // the paper's table: greedy deliveries
   const deployedHow = m.deployed ? (current?.selection ?? "greedy") : null;
   const hours = m.training_hours ?? (ev.find((e) => e.training_hours != null)?.training_hours ?? null);
   return el("tr", { id: `model-${m.id}`, class: m.deployed ? "selected" : null, dataset: { modelId: m.id, deployed: String(m.deployed) } },
@@ -121,7 +129,7 @@ function modelRow(m, datasets, current) {
     el("td", { class: "num", title: hours != null ? fmtHours(hours) : null }, hours != null ? fmtNum(hours, 3) : "—"),
     el("td", { class: "num" }, ev.length ? `${ev.reduce((a, e) => a + e.n_episodes, 0)}${ev.length > 1 ? ` (${ev.length}×)` : ""}` : "not evaluated"),
     gateVerdict(m.gate, "gate"),
-    sampledCell(m, deployedHow),
+    ...Object.keys(OTHER).map((s) => selectionCell(m, s, deployedHow)),
     el("td", { class: "deploy-cell" }, deployedHow === "greedy" ? el("span", { class: "pill deployed" }, "deployed")
       : deployControls(m, "greedy")),
   );
@@ -136,8 +144,8 @@ function humanRow(stats) {
     el("td", { class: "num" }, fmtPct(o.success_rate, 2)),
     el("td", { class: "num" }, fmtNum(o.mean_backward_steps, 2)), el("td", { class: "num" }, "—"),
     el("td", { class: "num" }, fmtNum(o.mean_episode_reward, 2)), el("td", { class: "num" }, "—"),
-    el("td", { class: "num" }, "—"), el("td", { class: "num" }, o.episodes), el("td", {}, ""), el("td", {}, ""),
-    el("td", {}, ""));
+    el("td", { class: "num" }, "—"), el("td", { class: "num" }, o.episodes), el("td", {}, ""),
+    ...Object.keys(OTHER).map(() => el("td", {}, "")), el("td", {}, ""));
 }
 
 async function load() {
@@ -148,11 +156,11 @@ async function load() {
   const byId = new Map(datasets.map((d) => [d.id, d]));
   const body = document.querySelector("#models tbody");
   clear(body, list.length ? list.map((m) => modelRow(m, byId, current))
-    : el("tr", {}, el("td", { colspan: 12, class: "empty-state" }, "No models yet: a finished job registers one (Jobs page).")),
+    : el("tr", {}, el("td", { colspan: 13, class: "empty-state" }, "No models yet: a finished job registers one (Jobs page).")),
   humanRow(stats));
   clear(document.getElementById("current"), current
     ? [el("span", { class: "muted" }, "Serving "), el("strong", { id: "serving" }, `${current.model_name}:v${current.model_version}`),
-      el("span", { class: "muted" }, `${current.selection === "sampled" ? ", drawing each action from π," : ""} since ${fmtDateTime(current.created_at)}`)]
+      el("span", { class: "muted" }, `${OTHER[current.selection] ? `, ${OTHER[current.selection].serving},` : ""} since ${fmtDateTime(current.created_at)}`)]
     : el("span", { class: "muted", id: "serving" }, "No model deployed: the policy endpoint answers 503."));
   if (location.hash) document.querySelector(location.hash)?.scrollIntoView({ block: "center" });
 }

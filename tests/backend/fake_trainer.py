@@ -9,8 +9,8 @@ It follows the same contract as the real CLI the worker runs (see ``backend/work
   with ``step`` and, like the real trainer's lines, no total: the worker takes it from the spec), a
   checkpoint it can ``--resume`` from, and at the end ``model.safetensors`` + ``config.json`` (the config
   it ran, with the model format marker, and ``fake.action`` for the fake policy).
-- ``eval MODEL --n N --seeds S,... --device D --json FILE [--sample]`` writes a fixed
-  ``casog.evaluate.EvalReport``: 90 % success greedy, 96 % with ``--sample`` (selection "sampled").
+- ``eval MODEL --n N --seeds S,... --device D --json FILE [--selection S]`` writes a fixed
+  ``casog.evaluate.EvalReport``: 90 % success greedy, 96 % sampled, 93 % with the per-control mode.
 
 What no config field says comes from the environment, which the worker's trainer inherits:
 ``FAKE_TRAINER_SLEEP`` (seconds per step, default 0.05), ``FAKE_TRAINER_FAIL`` (non-empty: exit 3 at
@@ -70,14 +70,18 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
+SUCCESS = {"greedy": 0.9, "sampled": 0.96, "controls": 0.93}
+"""The fixed success rate of each selection's evaluation."""
+
+
 def evaluate(args: argparse.Namespace) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     n = args.n * len(seeds)
-    success = 0.96 if args.sample else 0.9
+    success = SUCCESS[args.selection]
     report = EvalReport(n_episodes=n, seeds=seeds, success_rate=success, success_rate_std=0.0,
                         backward_steps_mean=14.0, backward_steps_std=2.0, episode_reward_mean=120.0,
                         episode_reward_std=10.0, torque_stop_rate=0.0, outcomes={"success": n}, per_seed=[],
-                        selection="sampled" if args.sample else "greedy")
+                        selection=args.selection)
     Path(args.json).write_text(report.to_json())
     return 0
 
@@ -112,7 +116,7 @@ def main() -> int:
     e.add_argument("--seeds", default="0,1,2")
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", required=True)
-    e.add_argument("--sample", action="store_true")
+    e.add_argument("--selection", choices=sorted(SUCCESS), default="greedy")
     d = sub.add_parser("td")
     d.add_argument("--model", required=True)
     d.add_argument("--data", required=True)

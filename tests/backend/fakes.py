@@ -2,7 +2,8 @@
 
 The fake policy reads its model folder's ``config.json``: ``{"fake": {"action": 2, "broken": "load" |
 "infer", "sleep": 0.2}}``. Loaded with ``selection="sampled"`` (a sampled deployment) it draws its action from
-its probabilities with its own generator (``seed``), as the library's ``Policy`` does.
+its probabilities with its own generator (``seed``), as the library's ``Policy`` does; greedy and
+``controls`` (the per-control mode) both give ``action`` (where 0.82 of π is).
 """
 
 from __future__ import annotations

@@ -193,6 +193,17 @@ def test_each_selection_is_judged_on_its_own_evaluation(gated, tmp_path: Path) -
     assert r.status_code == 201 and (r.json()["gate"], r.json()["selection"]) == ("passed", "sampled"), r.text
     [dep] = deployments(rt)
     assert (dep.selection, dep.evaluation_id, dep.gate_report["selection"]) == ("sampled", sampled, "sampled")
+    m = c.get(f"/api/v1/models/{mid}").json()
+    # the per-control mode is judged on its own deliveries too
+    assert m["gate_controls"]["status"] == "not_evaluated"
+    r = c.post("/api/v1/deployments", json={"model_id": mid, "selection": "controls"})
+    assert r.status_code == 409 and "with per-control-mode actions" in r.json()["error"]["message"], r.text
+    with rt.sessions() as db:
+        controls = registry.add_evaluation(db, mid, {**GOOD, "seeds": [0], "episode_reward_mean": 10.0,
+                                                     "selection": "controls"}).id
+    assert c.get(f"/api/v1/models/{mid}").json()["gate_controls"]["evaluation_id"] == controls
+    r = c.post("/api/v1/deployments", json={"model_id": mid, "selection": "controls"})
+    assert r.status_code == 201 and (r.json()["gate"], r.json()["selection"]) == ("passed", "controls"), r.text
     assert c.post("/api/v1/deployments", json={"model_id": mid, "selection": "argmax"}).status_code == 422
     with rt.sessions() as db, pytest.raises(ValueError, match="selection"):
         registry.add_evaluation(db, mid, {**GOOD, "episode_reward_mean": 1.0, "selection": "argmax"})

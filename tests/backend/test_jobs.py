@@ -55,6 +55,21 @@ def done(job: dict) -> bool:
     return job["status"] not in ("queued", "running")
 
 
+def test_eval_selections_read_from_the_environment(monkeypatch, tmp_path: Path) -> None:
+    """``CASOG_EVAL_SELECTIONS``: comma-separated (or JSON); a name outside ``SELECTIONS`` and an empty
+    list are refused when the settings load, not when a job finishes."""
+    from pydantic import ValidationError
+
+    monkeypatch.setenv("CASOG_EVAL_SELECTIONS", "greedy, controls")
+    assert make_settings("sqlite://", tmp_path).eval_selections == ["greedy", "controls"]
+    monkeypatch.setenv("CASOG_EVAL_SELECTIONS", '["sampled"]')
+    assert make_settings("sqlite://", tmp_path).eval_selections == ["sampled"]
+    for bad in ("greedy,argmax", ""):
+        monkeypatch.setenv("CASOG_EVAL_SELECTIONS", bad)
+        with pytest.raises(ValidationError, match="eval_selections"):
+            make_settings("sqlite://", tmp_path)
+
+
 def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int, monkeypatch) -> None:
     monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.02")
     job = queue_job(client, dataset_id, **spec_steps(4))
@@ -67,11 +82,13 @@ def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: in
     assert [m["step"] for m in job["metrics"]] == [1, 2, 3, 4] and job["attempts"] == 1
     model = client.get(f"/api/v1/models/{job['model_id']}").json()
     assert (model["name"], model["version"], model["algorithm"], model["job_id"]) == ("casog", 1, "casog", job["id"])
-    greedy, sampled = model["evaluations"]  # the worker evaluates with the argmax and with draws from π
-    assert greedy["selection"] == "greedy" and sampled["selection"] == "sampled"
-    assert greedy["success_rate"] == 0.9 and sampled["success_rate"] == 0.96  # the fake trainer's figures
-    assert greedy["n_episodes"] == sampled["n_episodes"] == 3 and greedy["training_hours"] > 0
+    # the worker evaluates with the argmax, with draws from π and with the per-control mode
+    greedy, sampled, controls = model["evaluations"]
+    assert [e["selection"] for e in model["evaluations"]] == ["greedy", "sampled", "controls"]
+    assert [e["success_rate"] for e in model["evaluations"]] == [0.9, 0.96, 0.93]  # the fake trainer's figures
+    assert greedy["n_episodes"] == sampled["n_episodes"] == controls["n_episodes"] == 3 and greedy["training_hours"] > 0
     assert model["gate"]["evaluation_id"] == greedy["id"] and model["gate_sampled"]["evaluation_id"] == sampled["id"]
+    assert model["gate_controls"]["evaluation_id"] == controls["id"]
     ckpt = client.get(f"/api/v1/models/{model['id']}/checkpoint.safetensors")
     assert ckpt.status_code == 200 and len(ckpt.content) > 0
     ep_id = client.get("/api/v1/episodes").json()["items"][1]["id"]

@@ -11,11 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from backend import models
 from backend.runtime import Runtime
 from casog.evaluate import EvalReport
 from casog.train import TrainConfig, make_config
+from casog.train.policy import controls_mode
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import upload
 
@@ -56,8 +58,8 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             ran, spec = TrainConfig.from_dict(model["config"]), TrainConfig.from_dict(job["config"])
             assert spec == make_config("casog", "smoke", seed=0) and ran.total_steps == job["total_steps"]
             assert dataclasses.replace(ran, net=dataclasses.replace(ran.net, bf16=False, channels_last=False)) == spec
-            evs = model["evaluations"]  # greedy, then with actions drawn from π
-            assert [e["selection"] for e in evs] == ["greedy", "sampled"]
+            evs = model["evaluations"]  # greedy, with actions drawn from π, with the per-control mode
+            assert [e["selection"] for e in evs] == ["greedy", "sampled", "controls"]
             for ev in evs:
                 assert ev["n_episodes"] == 2 and 0 <= ev["success_rate"] <= 1
                 with rt.sessions() as db:  # one eval schema: the row holds the EvalReport `casog eval --json` wrote
@@ -93,5 +95,14 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
             assert r.status_code == 200 and r.json()["selection"] == "sampled", r.text
             assert r.json()["probs"][r.json()["action"]] > 0
+
+            # ... and one with the per-control mode: the action is controls_mode of the π it answers with
+            r = client.post("/api/v1/deployments", json={"model_id": model["id"], "selection": "controls",
+                                                          "override_reason": "pipeline smoke test, per-control"})
+            assert r.status_code == 201 and r.json()["selection"] == "controls", r.text
+            r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
+            assert r.status_code == 200 and r.json()["selection"] == "controls", r.text
+            probs = torch.tensor([r.json()["probs"]])
+            assert r.json()["action"] == int(controls_mode(probs)[0])
     finally:
         rt.close()

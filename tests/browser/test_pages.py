@@ -346,10 +346,13 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     row = page.locator(f"#model-{job['model_id']}")
     expect(row).to_contain_text(ds["name"])
     model = api_json(live_server, "GET", f"/models/{job['model_id']}")
-    ev, sampled = model["evaluations"]  # greedy (the table's columns) and sampled (its own column)
+    ev, *others = model["evaluations"]  # greedy (the table's columns), sampled and per-control (a column each)
     expect(row.locator("td").nth(1)).to_have_text(f"{100 * ev['success_rate']:.2f} %")
-    expect(row.locator("td.sampled-cell > .num")).to_have_text(f"{100 * sampled['success_rate']:.2f} %")
-    expect(row.locator(".gate-sampled")).to_have_attribute("data-gate", model["gate_sampled"]["status"])
+    assert [e["selection"] for e in others] == ["sampled", "controls"]
+    for other in others:
+        s = other["selection"]
+        expect(row.locator(f"td.{s}-cell > .num")).to_have_text(f"{100 * other['success_rate']:.2f} %")
+        expect(row.locator(f".gate-{s}")).to_have_attribute("data-gate", model[f"gate_{s}"]["status"])
     expect(row.locator("td").nth(4)).to_have_text(f"{ev['episode_reward_mean']:.2f}")
     # A smoke model evaluated on 3 deliveries fails the deployment gate: deployed only with a reason.
     assert model["gate"]["status"] == "fail", model["gate"]
@@ -431,6 +434,10 @@ def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, 
     expect(sampled.locator(".gate-sampled")).to_have_attribute("data-gate", "not_evaluated")
     expect(sampled).to_contain_text("no evaluation in the simulator with sampled actions")
     expect(sampled.get_by_role("button", name=f"Deploy gate-pass-{tag}:v1 with sampled actions anyway")).to_be_visible()
+    controls = page.locator(f"#model-{ids['pass']} td.controls-cell")  # and so does the per-control column
+    expect(controls.locator(".gate-controls")).to_have_attribute("data-gate", "not_evaluated")
+    expect(controls).to_contain_text("no evaluation in the simulator with per-control-mode actions")
+    expect(controls.get_by_role("button", name=f"Deploy gate-pass-{tag}:v1 with the per-control mode anyway")).to_be_visible()
     page.locator(f"#model-{ids['fail']}").scroll_into_view_if_needed()
     shot(page, "models-gate")
 

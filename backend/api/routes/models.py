@@ -42,7 +42,8 @@ def public(row: models.Model, deployed_id: int | None, limits: registry.GateThre
     """``overrides``: the model's latest overriding deployment per selection."""
     gates = {s: gate_public(registry.judge(row, limits, s), overrides.get(s)) for s in SELECTIONS}
     return ModelPublic.model_validate(row, from_attributes=True).model_copy(
-        update={"deployed": row.id == deployed_id, "gate": gates["greedy"], "gate_sampled": gates["sampled"]})
+        update={"deployed": row.id == deployed_id, "gate": gates["greedy"], "gate_sampled": gates["sampled"],
+                "gate_controls": gates["controls"]})
 
 
 def _deployed_id(db: Session) -> int | None:
