@@ -83,13 +83,13 @@ function deployControls(m, selection) {
   const title = !canDeploy ? "your token lacks the deploy scope" : other ? other.title : "Serve this model on the policy endpoint";
   if (m[other ? other.gate : "gate"]?.status === "pass") {
     const btn = el("button", { type: "button", class: "primary", disabled: !canDeploy, title,
-      "aria-label": `Deploy ${what}` }, verb);
+      "aria-label": `Deploy ${what}` }, "Deploy");  // the column says which selection
     btn.addEventListener("click", () => deploy(m, selection, btn));
     return btn;
   }
   const open = el("button", { type: "button", disabled: !canDeploy, title: canDeploy
     ? "It does not pass the deployment gate: deploy it only with a reason (recorded with your token's name)" : title,
-  "aria-label": `Deploy ${what} anyway` }, `${verb} anyway…`);
+  "aria-label": `Deploy ${what} anyway` }, "Deploy anyway…");
   const id = `override-${other ? selection + "-" : ""}${m.id}`;
   const reason = el("textarea", { id, rows: 2, maxlength: 1000,
     placeholder: "why this model may steer the robot anyway" });
