@@ -10,7 +10,8 @@ and says how many that is. Nothing is trained or evaluated.
 ``--extra LABEL=FOLDER:ALGO`` appends a row from another ``casog reproduce`` folder (a variant trained
 with ``--set`` overrides, whose result files carry the method's own name), after the ablations.
 ``--outcomes PNG`` also draws how each row's deliveries ended (success, or the 200 steps run out, a
-torque stop, the tip leaving the model), greedy beside sampled, over the seeds it has.
+torque stop, the tip leaving the model), with each selection it has results of (greedy, sampled, the
+per-control mode), over the seeds it has.
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def _row(label: str, out: Path, algo: str, seeds: list[int], selection: str):
         f"{len(found)} ({', '.join(str(s) for s, _, _ in found)}: {rates})"
 
 
+SELECTION_NAMES = {"greedy": "greedy", "sampled": "sampled", "controls": "per-control mode"}
+
 OUTCOMES = {"success": ("success", "C2"), "truncated": ("200 steps run out (a loop)", "C1"),
             "torque": ("torque stop", "C3"), "exit": ("left the model", "C7")}
 
@@ -53,28 +56,29 @@ def outcome_shares(results) -> dict[str, float]:
     return {o: ends.count(o) / len(ends) for o in OUTCOMES} if ends else {}
 
 
-def outcomes_figure(rows: list[tuple[str, dict, dict]], path: Path) -> None:
-    """Stacked bars, one pair per row: (label, greedy shares, sampled shares) → a PNG."""
+def outcomes_figure(rows: list[tuple[str, dict[str, dict]]], path: Path) -> None:
+    """Stacked bars, one per (row, selection) that has results: (label, {selection: shares}) → a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import PercentFormatter
 
-    fig, ax = plt.subplots(figsize=(9, 0.62 * len(rows) + 1.2))
-    ticks, names = [], []
-    for i, (label, greedy, sampled) in enumerate(rows):
-        for j, (mode, shares) in enumerate((("greedy", greedy), ("sampled", sampled))):
-            y = -(3 * i + j)
-            left = 0.0
-            for o, (name, colour) in OUTCOMES.items():
-                w = shares.get(o, 0.0)
-                ax.barh(y, w, left=left, color=colour, height=0.9, label=name if (i, j) == (0, 0) else None)
-                if w >= 0.06:
-                    ax.text(left + w / 2, y, f"{100 * w:.0f}", ha="center", va="center", fontsize=7)
-                left += w
-            ticks.append(y)
-            names.append(f"{label}, {mode}" if shares else f"{label}, {mode} (none yet)")
+    bars = [(label, mode, shares) for label, by_mode in rows for mode, shares in by_mode.items() if shares]
+    gaps = len(rows)
+    fig, ax = plt.subplots(figsize=(9, 0.31 * (len(bars) + gaps) + 1.2))
+    ticks, names, y, last = [], [], 0.0, None
+    for k, (label, mode, shares) in enumerate(bars):
+        y -= 1.0 if last in (None, label) else 2.0  # a gap between rows
+        last, left = label, 0.0
+        for o, (name, colour) in OUTCOMES.items():
+            w = shares.get(o, 0.0)
+            ax.barh(y, w, left=left, color=colour, height=0.9, label=name if k == 0 else None)
+            if w >= 0.06:
+                ax.text(left + w / 2, y, f"{100 * w:.0f}", ha="center", va="center", fontsize=7)
+            left += w
+        ticks.append(y)
+        names.append(f"{label}, {SELECTION_NAMES.get(mode, mode)}")
     ax.set_yticks(ticks, names, fontsize=7)
     ax.set_xlim(0, 1)
     ax.xaxis.set_major_formatter(PercentFormatter(1.0))
@@ -102,11 +106,11 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
          seeds: str = typer.Option("1,2,3", help="seeds to look for"),
          extra: list[str] = typer.Option([], "--extra", help="LABEL=FOLDER:ALGO: one more row, from another "
                                          "reproduce folder (repeatable)"),
-         outcomes: Path = typer.Option(None, help="also draw how each row's deliveries ended, greedy and "
-                                       "sampled, into this PNG")) -> None:
+         outcomes: Path = typer.Option(None, help="also draw how each row's deliveries ended, with each "
+                                       "selection it has results of, into this PNG")) -> None:
     from casog.commands import selection_of
     from casog.data import load_dataset
-    from casog.evaluate import format_results, human_row
+    from casog.evaluate import SELECTIONS, format_results, human_row
     from casog.reproduce import METHODS
 
     selection = selection_of(selection, sample)
@@ -123,10 +127,9 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
     typer.echo("seeds per row: " + ", ".join(counts) + "\n")
     typer.echo(format_results(rows))
     if outcomes is not None:
-        shares = [(label, *(outcome_shares([r for _, r, _ in _found(folder, algo, wanted, m)])
-                             for m in ("greedy", "sampled")))
+        shares = [(label, {m: outcome_shares([r for _, r, _ in _found(folder, algo, wanted, m)]) for m in SELECTIONS})
                   for label, folder, algo in sources]
-        outcomes_figure([s for s in shares if s[1] or s[2]], outcomes)
+        outcomes_figure([s for s in shares if any(s[1].values())], outcomes)
         typer.echo(f"wrote {outcomes}")
 
 

@@ -34,7 +34,8 @@ def test_outcome_shares_pool_every_seeds_deliveries():
 def test_outcomes_figure_writes_a_png(tmp_path):
     shares = table.outcome_shares([_result(1, ["success", "torque"])])
     path = tmp_path / "figs" / "outcomes.png"
-    table.outcomes_figure([("CASOG", shares, {}), ("BC", shares, shares)], path)
+    table.outcomes_figure([("CASOG", {"greedy": shares, "sampled": {}}),
+                           ("BC", {"greedy": shares, "sampled": shares, "controls": shares})], path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
