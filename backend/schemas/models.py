@@ -11,9 +11,10 @@ from pydantic import (
 )
 
 from backend.schemas.common import Public, RowId
+from casog.evaluate import SELECTIONS
 
-Selection = Literal["greedy", "sampled", "controls"]
-"""How the policy picks its action from π (``casog.evaluate.SELECTIONS``)."""
+Selection = Literal[SELECTIONS]
+"""How the policy picks its action from π: one of ``casog.evaluate.SELECTIONS``."""
 
 
 class EvaluationPublic(Public):

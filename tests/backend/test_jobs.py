@@ -68,6 +68,15 @@ def test_eval_selections_read_from_the_environment(monkeypatch, tmp_path: Path) 
         monkeypatch.setenv("CASOG_EVAL_SELECTIONS", bad)
         with pytest.raises(ValidationError, match="eval_selections"):
             make_settings("sqlite://", tmp_path)
+    # the settings, the API's schema and the library name the same selections
+    from typing import get_args
+
+    from backend.schemas.models import Selection
+    from backend.settings import Settings
+    from casog.evaluate import SELECTIONS
+
+    [item] = get_args(Settings.model_fields["eval_selections"].annotation)  # list[Literal[...]]
+    assert get_args(item) == get_args(Selection) == SELECTIONS
 
 
 def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: int, monkeypatch) -> None:
