@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -138,6 +139,13 @@ class Tree:
     child_angle: dict[int, np.ndarray]  # branching node -> angle of each child relative to heading
     pixel: np.ndarray  # (N,) int64 flat pixel index (y * W + x) of each node
 
+    @cached_property
+    def py(self) -> TreeLists:
+        """The per-node arrays the per-step physics reads one element at a time, as Python lists: the same
+        float64 / int / bool values, read ~10× faster than a NumPy scalar index."""
+        return TreeLists(self.parent.tolist(), self.depth.tolist(), self.cum_turn.tolist(),
+                         self.on_path.tolist(), self.outlet.tolist())
+
     @classmethod
     def build(cls, ph: Phantom) -> Tree:
         n = len(ph.nodes)
@@ -211,6 +219,17 @@ class Tree:
             child_angle,
             yi * w + xi,
         )
+
+
+@dataclass(frozen=True)
+class TreeLists:
+    """:attr:`Tree.py`: plain-list copies of some of :class:`Tree`'s per-node arrays."""
+
+    parent: list[int]
+    depth: list[float]
+    cum_turn: list[float]
+    on_path: list[bool]
+    outlet: list[bool]
 
 
 def _wrap(a: float) -> float:

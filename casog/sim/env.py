@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, replace
+from dataclasses import replace
 from typing import Any
 
 import gymnasium as gym
@@ -11,6 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from casog.sim.actions import N_ACTIONS
+from casog.sim.observation import obs_channels, target_mask
 from casog.sim.phantom import Phantom
 from casog.sim.physics import (
     Events,
@@ -38,8 +39,10 @@ class GuidewireDeliveryEnv(gym.Env):
 
     ## Observation space
     ``Box(0, 1, (2, H, W), uint8)``: channel 0 the vessel mask, channel 1 the guidewire mask
-    (H = W = 140 for the default phantom). ``render()`` (``render_mode="rgb_array"``) gives a
-    camera-like RGB frame that ``casog.sim.preprocess`` turns back into the two masks.
+    (H = W = 140 for the default phantom). With ``observation="target"``, ``(3, H, W)``: channel 2 the
+    target marked on the roadmap (``casog.sim.observation.target_mask``). ``render()``
+    (``render_mode="rgb_array"``) gives a camera-like RGB frame that ``casog.sim.preprocess`` turns back
+    into the two masks.
 
     ## Rewards
     As the paper's "Reward" paragraph: the decrease of the Dijkstra distance to the target while on
@@ -48,6 +51,9 @@ class GuidewireDeliveryEnv(gym.Env):
 
     ## Starting state
     Tip 10–15 px from the outset along the correct path; tip roll uniformly random.
+    ``reset(options={"target": t})`` sends this delivery to another target of the same vessels (a node
+    index or an (x, y) point, :meth:`Phantom.with_target`): the correct path, the reward and the success
+    test follow it; without the option the delivery goes to the phantom's own target.
     ``reset(seed=s, options={"start_actions": a})`` starts instead at the state a delivery reaches after
     the actions ``a`` from ``reset(seed=s)`` — the whole hidden state (tip, rolls, backlash, pressure,
     carried travel) and the random stream as that delivery has them there, so that the same actions go
@@ -60,10 +66,12 @@ class GuidewireDeliveryEnv(gym.Env):
 
     ## Arguments
     ``phantom`` (default ``Phantom.default()``), ``params`` (:class:`SimParams`), ``render_mode``,
-    and any :class:`SimParams` field as a keyword (e.g. ``branch_noise_deg=0``).
+    ``observation`` (``"paper"`` or ``"target"``), and any :class:`SimParams` field as a keyword (e.g.
+    ``branch_noise_deg=0``).
 
     ## Version history
-    v0: first version.
+    v0: first version; the ``observation`` argument and the ``target`` reset option were added within
+    it (the default observation is unchanged). ``info["events"]`` is the :class:`Events` object.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
@@ -73,26 +81,46 @@ class GuidewireDeliveryEnv(gym.Env):
         phantom: Phantom | None = None,
         params: SimParams | None = None,
         render_mode: str | None = None,
+        observation: str = "paper",
         **param_overrides: Any,
     ):
-        self.phantom = phantom if phantom is not None else Phantom.default()
+        self.base_phantom = phantom if phantom is not None else Phantom.default()
         self.params = replace(params or SimParams(), **param_overrides)
         self.render_mode = render_mode
-        self.tree = self.phantom.tree
-        h, w = self.phantom.shape
-        self.observation_space = spaces.Box(0, 1, (2, h, w), np.uint8)
+        self.observation = observation
+        self.n_channels = obs_channels(observation)
+        h, w = self.base_phantom.shape
+        self.observation_space = spaces.Box(0, 1, (self.n_channels, h, w), np.uint8)
         self.action_space = spaces.Discrete(N_ACTIONS)
-        self._vessel = self.phantom.vessel_mask.astype(np.uint8).reshape(-1)
         self._shaft = np.zeros(h * w, dtype=np.int32)  # how many shaft nodes cover each pixel
+        # the observation without the tip: [vessel, shaft > 0 (kept up to date with _shaft), target]
+        self._frame = np.zeros((self.n_channels, h * w), dtype=np.uint8)
+        self._frame[0] = self.base_phantom.vessel_mask.reshape(-1)
+        self._wire = self._frame[1]
         self._tip_px: list[int] = []
+        self._targets: dict[int, tuple[Phantom, np.ndarray]] = {}  # target node -> (phantom, its channel)
+        self._use_target(self.base_phantom.target_node)
         self.state: WireState | None = None
         self._outcome = ""
 
     # ------------------------------------------------------------------ gymnasium API
+    def _use_target(self, target) -> None:
+        """Make ``target`` (a node or an (x, y) point) the current delivery's: phantom, tree and channel."""
+        node = self.base_phantom.with_target(target).target_node
+        if node not in self._targets:
+            ph = self.base_phantom.with_target(node)
+            self._targets[node] = (ph, target_mask(ph.shape, ph.target).astype(np.uint8).reshape(-1))
+        self.phantom, channel = self._targets[node]
+        if self.n_channels == 3:
+            self._frame[2] = channel
+        self.tree = self.phantom.tree
+        self.target = self.phantom.target  # (x, y) of the current delivery's target
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.state = reset_state(self.phantom, self.params, self.np_random)
         options = options or {}
+        self._use_target(options.get("target", self.base_phantom.target_node))
+        self.state = reset_state(self.phantom, self.params, self.np_random)
         still = self._still()
         if "start_actions" in options:
             if "tip_node" in options or "tip_roll" in options:
@@ -145,6 +173,7 @@ class GuidewireDeliveryEnv(gym.Env):
         while node >= 0:
             self._shaft[self.tree.pixel[node]] += 1
             node = int(self.tree.parent[node])
+        np.greater(self._shaft, 0, out=self._wire, casting="unsafe")
         self._tip_px = tip_pixels(self.phantom, self.params, self.state)
 
     def _still(self) -> Events:
@@ -189,17 +218,16 @@ class GuidewireDeliveryEnv(gym.Env):
         return camera_frame(self.phantom.vessel_mask, self.wire_mask(), self.np_random, scale=scale)
 
     def wire_mask(self) -> np.ndarray:
-        m = self._shaft > 0
+        m = self._wire.astype(bool)
         m[self._tip_px] = True
         return m.reshape(self.phantom.shape)
 
     def _obs(self) -> np.ndarray:
-        h, w = self.phantom.shape
-        obs = np.empty((2, h * w), dtype=np.uint8)
-        obs[0] = self._vessel
-        np.greater(self._shaft, 0, out=obs[1], casting="unsafe")
-        obs[1, self._tip_px] = 1
-        return obs.reshape(2, h, w)
+        obs = self._frame.copy()
+        wire = obs[1]
+        for px in self._tip_px:  # a few pixels: a loop is faster than fancy indexing with a list
+            wire[px] = 1
+        return obs.reshape(self.n_channels, *self.phantom.shape)
 
     def _move_shaft(self, old: int, new: int) -> None:
         """Follow the leader: add the nodes the tip advanced over, remove those it retracted from."""
@@ -208,25 +236,31 @@ class GuidewireDeliveryEnv(gym.Env):
             node, sign, stop = new, 1, old
         else:
             node, sign, stop = old, -1, new
+        shaft, wire = self._shaft, self._wire
         while node != stop and node >= 0:
-            self._shaft[pixel[node]] += sign
-            node = int(parent[node])
+            px = pixel[node]
+            shaft[px] += sign
+            wire[px] = shaft[px] > 0
+            node = parent[node]
 
     def _info(self, ev: Events, terms: dict[str, float]) -> dict[str, Any]:
+        # On every step's path: plain floats and the frozen Events object itself, no copies
         s = self.state
-        x, y = self.phantom.nodes[s.tip]
+        tip = s.tip
+        x, y = self.phantom.nodes[tip].tolist()
         return {
-            "tip": (float(x), float(y)),
-            "tip_node": int(s.tip),
-            "roll": float(math.remainder(s.tip_roll, 2 * math.pi)),
+            "tip": (x, y),
+            "tip_node": tip,
+            "roll": math.remainder(s.tip_roll, 2 * math.pi),
             "motor_roll": float(s.motor_roll),
             "torque": float(ev.torque),
-            "on_path": bool(self.tree.on_path[s.tip]),
+            "on_path": bool(self.tree.on_path[tip]),
             "distance": float(ev.distance),
-            "inserted_px": float(self.tree.depth[s.tip]),
+            "inserted_px": float(self.tree.depth[tip]),
             "success": bool(ev.success),
             "outcome": self._outcome,
-            "step": int(s.steps),
+            "step": s.steps,
             "reward_terms": terms,
-            "events": asdict(ev),
+            "events": ev,
+            "target": self.target,
         }

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -41,6 +41,14 @@ from casog.sim.phantom_random import random_tree
 
 IMAGE_SIZE = 140  # px; the model is 15 x 15 cm, about 1.07 mm/px
 MM_PER_PX = 150.0 / IMAGE_SIZE
+MIN_PATH_PX = 25.0
+"""Shortest correct path a phantom may have: past the start (10–15 px in) and the success radius (5 px),
+so that a delivery has at least a few steps to make. Shorter is degenerate (:meth:`Phantom.check`)."""
+MIN_TARGET_BIFURCATIONS = 2
+"""A target other than a phantom's own must lie at least this many bifurcations from the inlet."""
+TARGET_BACK_PX = 6.0
+"""A vessel end offered as a target (:meth:`Phantom.target_candidates`) sits this far back from the end, so
+that the tip reaches the success radius (5 px) before it meets the dead end or leaves the model."""
 
 
 @dataclass
@@ -139,12 +147,22 @@ class Phantom:
     @classmethod
     def generate(cls, seed: int, min_path: float = 110.0, max_path: float = 170.0) -> Phantom:
         """A random vessel tree of the default's kind: an inlet on the bottom edge, 3-5 bifurcations
-        on the way to the target (the last one a triple), dead ends and open outlets."""
-        rng = np.random.default_rng(seed)
+        on the way to the target (the last one a triple), dead ends and open outlets; id
+        ``generated-<seed>``. The same seed gives the same phantom. Every returned phantom passes
+        :meth:`check`; a seed for which none is found in 200 layouts raises :class:`PhantomError` (a
+        ``ValueError``), as does a seed that is not a non-negative integer."""
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise PhantomError(f"a phantom seed must be a non-negative integer, not {seed!r}")
+        rng = np.random.default_rng(int(seed))
         for _attempt in range(200):
-            ph = random_tree(cls, rng, f"generated-{seed}", IMAGE_SIZE)
-            if ph is not None and min_path <= ph.correct_path_length <= max_path:
-                return ph
+            ph = random_tree(cls, rng, f"generated-{int(seed)}", IMAGE_SIZE)
+            if ph is None or not min_path <= ph.correct_path_length <= max_path:
+                continue
+            try:
+                ph.check()
+            except PhantomError:
+                continue
+            return ph
         raise PhantomError(f"could not generate a phantom for seed {seed}")
 
     @classmethod
@@ -194,6 +212,80 @@ class Phantom:
             comp,
             name=stem,
         )
+
+    # ------------------------------------------------------------------ targets and validity
+    def check(self) -> Phantom:
+        """Raise :class:`PhantomError` on degenerate geometry (what a registry must refuse): non-finite or
+        out-of-image nodes, non-positive radii, an outset or target node outside the mask, outset and
+        target unconnected or closer along the vessels than :data:`MIN_PATH_PX`. Returns ``self``."""
+        h, w = self.shape
+        if len(self.nodes) < 2 or len(self.edges) < 1:
+            raise PhantomError("a phantom needs at least two centerline nodes and one edge")
+        if not np.isfinite(self.nodes).all() or not np.isfinite(self.radius).all():
+            raise PhantomError("centerline nodes and radii must be finite")
+        x, y = self.nodes[:, 0], self.nodes[:, 1]
+        if x.min() < -1 or y.min() < -1 or x.max() > w or y.max() > h:
+            raise PhantomError(f"centerline nodes must lie inside the {w}x{h} image")
+        if (self.radius <= 0).any():
+            raise PhantomError("vessel radii must be positive")
+        for label, node in (("outset", self.outset_node), ("target", self.target_node)):
+            xi = min(max(round(float(self.nodes[node, 0])), 0), w - 1)
+            yi = min(max(round(float(self.nodes[node, 1])), 0), h - 1)
+            if not self.vessel_mask[yi, xi]:
+                raise PhantomError(f"the {label} node {node} is not inside the vessel mask")
+        length = self.correct_path_length  # builds the tree: raises when outset and target are unconnected
+        if not math.isfinite(length) or length < MIN_PATH_PX:
+            raise PhantomError(f"the correct path is {length:.1f} px long; a delivery needs at least "
+                               f"{MIN_PATH_PX:.0f} px from the outset to the target")
+        if not np.isfinite(self.distance_map.flat[self.tree.pixel[self.outset_node]]):
+            raise PhantomError("the target cannot be reached from the outset through the vessel mask")
+        return self
+
+    def with_target(self, target: int | tuple[float, float] | list[float]) -> Phantom:
+        """The same vessels with another target: a node index, or an (x, y) point (its nearest node).
+        The tree's correct path, the reward's Dijkstra map and the success test follow the new target;
+        the id stays (the target is an episode's, not the phantom's). Raises :class:`PhantomError` when
+        the target is out of range or the result is degenerate (:meth:`check`)."""
+        if isinstance(target, (int, np.integer)) and not isinstance(target, bool):
+            node = int(target)
+            if not 0 <= node < len(self.nodes):
+                raise PhantomError(f"target node {node} out of range (0 to {len(self.nodes) - 1})")
+        else:
+            xy = tuple(float(v) for v in target)
+            if len(xy) != 2 or not all(math.isfinite(v) for v in xy):
+                raise PhantomError(f"a target is a node index or an (x, y) point, not {target!r}")
+            node = _nearest_node(self.nodes, xy)
+        if node == self.target_node:
+            return self
+        return replace(self, target_node=node).check()
+
+    def target_candidates(self, min_bifurcations: int = MIN_TARGET_BIFURCATIONS) -> list[int]:
+        """Target nodes other phantoms' deliveries may be sent to: each vessel end (a dead end or an open
+        outlet), :data:`TARGET_BACK_PX` back from the end, with at least ``min_bifurcations``
+        bifurcations on its path from the outset and a path of at least :data:`MIN_PATH_PX`; sorted by
+        node index. The phantom's own target need not be among them."""
+        t = self.tree
+        out = []
+        for leaf in range(len(self.nodes)):
+            if t.children[leaf] or t.parent[leaf] < 0:
+                continue
+            node = leaf
+            while t.parent[node] >= 0 and t.depth[leaf] - t.depth[node] < TARGET_BACK_PX:
+                node = int(t.parent[node])
+            if t.depth[node] < MIN_PATH_PX or self.bifurcations_to(node) < min_bifurcations:
+                continue
+            out.append(node)
+        return sorted(set(out))
+
+    def bifurcations_to(self, node: int) -> int:
+        """How many branching nodes (two or more children) lie on the tree path from the outset to
+        ``node``, ``node`` itself excluded."""
+        t = self.tree
+        count, v = 0, int(t.parent[node])
+        while v >= 0:
+            count += len(t.children[v]) >= 2
+            v = int(t.parent[v])
+        return count
 
     # ------------------------------------------------------------------ serialisation
     def to_json(self) -> dict:
@@ -263,6 +355,12 @@ class Phantom:
     def distance_map(self) -> np.ndarray:
         """(H, W) float32: Dijkstra distance (px, 8-connected) to the target over vessel pixels; inf elsewhere."""
         return pixel_dijkstra(self.vessel_mask, self.target)
+
+    @cached_property
+    def node_distance(self) -> list[float]:
+        """(N,) the Dijkstra distance of each centerline node's pixel to the target, as a list (the
+        per-step reward reads one at a time)."""
+        return self.distance_map.reshape(-1)[self.tree.pixel].tolist()
 
     @cached_property
     def correct_path_pixels(self) -> np.ndarray:

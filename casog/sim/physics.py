@@ -28,7 +28,7 @@ Model (``docs/simulator.md`` says why each choice was made):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -135,23 +135,22 @@ def deflection(params: SimParams, roll: float) -> float:
 
 def backlash(params: SimParams, tree: Tree, node: int) -> float:
     """Dead band (rad) of the roll transmission with the tip at ``node``."""
+    t = tree.py
     return math.radians(
         params.backlash_deg
-        + params.backlash_per_100px_deg * tree.depth[node] / 100.0
-        + params.backlash_per_rad_deg * tree.cum_turn[node]
+        + params.backlash_per_100px_deg * t.depth[node] / 100.0
+        + params.backlash_per_rad_deg * t.cum_turn[node]
     )
 
 
 def friction(params: SimParams, tree: Tree, node: int) -> float:
-    return (
-        params.friction_per_100px * tree.depth[node] / 100.0 + params.friction_per_rad * tree.cum_turn[node]
-    )
+    t = tree.py
+    return params.friction_per_100px * t.depth[node] / 100.0 + params.friction_per_rad * t.cum_turn[node]
 
 
 def tip_distance(phantom: Phantom, node: int) -> float:
     """Dijkstra distance (px over vessel pixels) from the tip's pixel to the target."""
-    px = int(phantom.tree.pixel[node])
-    return float(phantom.distance_map.flat[px])
+    return phantom.node_distance[node]
 
 
 def last_on_path_distance(phantom: Phantom, node: int) -> float:
@@ -178,7 +177,7 @@ def reset_state(phantom: Phantom, params: SimParams, rng: np.random.Generator) -
     tree = phantom.tree
     start = rng.uniform(params.start_min_px, params.start_max_px)
     path = tree.correct_path
-    node = int(path[np.searchsorted(tree.depth[path], start)])
+    node = int(path[min(int(np.searchsorted(tree.depth[path], start)), len(path) - 1)])
     roll = float(rng.uniform(-math.pi, math.pi))
     return WireState(node, roll, roll, 0.0, tip_distance(phantom, node))
 
@@ -215,11 +214,12 @@ def transition(
     """Apply one 0.5 s action; returns the new state and what happened."""
     tree = phantom.tree
     a = ACTIONS[action]
-    s = replace(state, steps=state.steps + 1)
-    was_on_path = bool(tree.on_path[s.tip])
-    rot_total = math.radians(params.fast_rotation_deg if a.fast else params.slow_rotation_deg) * np.sign(
-        a.rotation
-    )
+    s = WireState(state.tip, state.tip_roll, state.motor_roll, state.pressure, state.last_on_path_distance,
+                  state.steps + 1, state.carry)
+    t = tree.py
+    was_on_path = t.on_path[s.tip]
+    sign = (a.rotation > 0) - (a.rotation < 0)
+    rot_total = math.radians(params.fast_rotation_deg if a.fast else params.slow_rotation_deg) * sign
     travel = s.carry + params.translation_px
     n = int(travel)
     s.carry = travel - n
@@ -228,7 +228,7 @@ def transition(
         if a.translation > 0:
             kids = tree.children[s.tip]
             if not kids:
-                if tree.outlet[s.tip]:
+                if t.outlet[s.tip]:
                     exited = True
                 else:
                     blocked = True  # dead end
@@ -238,9 +238,9 @@ def transition(
                 blocked = True  # carina
                 break
         else:
-            if tree.depth[s.tip] <= params.min_inserted_px or tree.parent[s.tip] < 0:
+            if t.depth[s.tip] <= params.min_inserted_px or t.parent[s.tip] < 0:
                 break
-            nxt = int(tree.parent[s.tip])
+            nxt = t.parent[s.tip]
         s.tip = nxt
         moved += 1
         _rotate(params, tree, s, rot_total / n)  # rotation takes effect only while translating
@@ -249,7 +249,7 @@ def transition(
     elif moved:
         s.pressure *= params.pressure_release
     torque = friction(params, tree, s.tip) + s.pressure
-    on_path = bool(tree.on_path[s.tip])
+    on_path = t.on_path[s.tip]
     dist = tip_distance(phantom, s.tip)
     progress, s.last_on_path_distance = telescoped_progress(s.last_on_path_distance, dist, on_path)
     tx, ty = phantom.nodes[s.tip]
@@ -314,10 +314,13 @@ def tip_pixels(phantom: Phantom, params: SimParams, state: WireState) -> list[in
     psi = deflection(params, state.tip_roll)
     proj = math.hypot(math.cos(b), math.sin(b) * math.cos(state.tip_roll))  # foreshortening
     ang = tree.heading[state.tip] + psi
-    x0, y0 = phantom.nodes[state.tip]
+    x0, y0 = phantom.nodes[state.tip]  # float32: x0 + k·cos is float32 arithmetic (NEP 50)
+    c, s = math.cos(ang), math.sin(ang)
+    vessel = phantom.vessel_mask
     out = []
     for k in range(1, int(round(params.tip_length_px * proj)) + 1):
-        x, y = int(round(x0 + k * math.cos(ang))), int(round(y0 + k * math.sin(ang)))
-        if 0 <= x < w and 0 <= y < h and phantom.vessel_mask[y, x]:
+        # round(float(v)) is round(v) for a float32 v (both half to even), without numpy's slow __round__
+        x, y = round(float(x0 + k * c)), round(float(y0 + k * s))
+        if 0 <= x < w and 0 <= y < h and vessel[y, x]:
             out.append(y * w + x)
     return out
