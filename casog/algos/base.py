@@ -62,6 +62,9 @@ class ImitationLoss:
 
     imitation: torch.Tensor  # J_im
     entropy: torch.Tensor  # E[H[π(o)]]
+    nd: torch.Tensor | None = None  # ND at the last A-LIX layer (set by update, after backward)
+    shift: torch.Tensor | None = None  # S, pixels
+    shift_loss: torch.Tensor | None = None  # J(S) (alix_adapt="encoder")
 
 
 def loss_dict(loss: Any) -> dict[str, torch.Tensor]:

@@ -5,7 +5,8 @@ prioritised transition weights. The ablations are configuration switches of this
 Per step (one forward over [o_t; o_{t+1}] of the online net, one of the target net):
 
 * pretraining:  J_im(π) → encoder, policy (imitation Adam);  J(Q) → encoder, Q (main Adam);
-  α, S and the transition weights frozen. Both gradients are taken at the same parameters.
+  α, S and the transition weights frozen (S: ``alix_adapt="encoder"`` adapts it wherever the
+  encoder learns, pretraining included). Both gradients are taken at the same parameters.
   (``pretrain_encoder="imitation"``: J(Q) → Q only, on detached features; with ``pretrain_critic=
   "after"`` too, J_im runs alone for the pretraining steps, then phase "critic" runs as many J(Q)
   steps on the final encoder's features, π frozen.)
@@ -146,22 +147,32 @@ class Casog(Algorithm):
             self.step_pretrain(loss.imitation, total)
         else:
             self.step(total)
+        loss = self.adapt_shift(loss, phase)
         if total is None:  # J_im alone (pretrain_critic="after"): the critic has not moved
             self.update_target()
             return loss, None
         self.net.q.project_l2_(self.cfg.q_l2_bound)  # ATAC: after every critic step
-        if alix is not None and alix.nd is not None:
-            j_s = None
-            if phase == "rl":
-                j_s = L.shift_loss(alix.shift_range, alix.nd, self.cfg.nd_target)
-                self.shift_optimizer.zero_grad(set_to_none=True)
-                j_s.backward()
-                self.shift_optimizer.step()
-                alix.project_()
-            loss = replace(loss, nd=alix.nd, shift=alix.shift_range.detach(), shift_loss=j_s)
         self.update_target()
         # Transition weights are frozen in pretraining (Algorithm 1).
         return loss, (td_rows if phase == "rl" else None)
+
+    def adapt_shift(self, loss, phase: str):
+        """J(S) = −S·(ND − ND̄) → S, from the ND that this step's backward left at the last A-LIX layer
+        (``alix.nd``; None where no gradient reached the encoder: a frozen encoder, whose S has
+        nothing to adapt). Taken in offline RL (``alix_adapt="rl"``, the paper: S frozen in
+        pretraining) or after every step that trains the encoder (``"encoder"``). → ``loss`` with ND,
+        S and J(S) logged."""
+        alix = self.net.alix
+        if alix is None or alix.nd is None:
+            return loss
+        j_s = None
+        if phase == "rl" or self.cfg.alix_adapt == "encoder":
+            j_s = L.shift_loss(alix.shift_range, alix.nd, self.cfg.nd_target)
+            self.shift_optimizer.zero_grad(set_to_none=True)
+            j_s.backward()
+            self.shift_optimizer.step()
+            alix.project_()
+        return replace(loss, nd=alix.nd, shift=alix.shift_range.detach(), shift_loss=j_s)
 
     @torch.no_grad()
     def td_error(self, b: Batch) -> torch.Tensor:

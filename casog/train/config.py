@@ -105,6 +105,16 @@ class TrainConfig:
     """A-LIX's random shift in imitation pretraining too (the paper: A-LIX throughout). False: the A-LIX
     layers are identities in pretraining and shift only in offline RL (a departure, docs/algorithms.md:
     at 70×70 the initial S = 1.25 px keeps the imitation from reading the tip)."""
+    alix_adapt: str = "rl"
+    """Where J(S) adapts A-LIX's S. "rl": in offline RL only, frozen in pretraining (the paper: "α, S,
+    and transition weights are frozen in imitation pretraining loop"); J(S) reads the ND of the
+    gradient that reaches the last A-LIX layer, so with ``rl_encoder="frozen"`` no gradient does and
+    S stays at ``net.shift_init`` for the whole run (a fixed-shift augmentation). "encoder": after
+    every step whose backward reaches the encoder, wherever that is — pretraining (J_im, with J(Q)
+    where it trains the encoder) and offline RL where J(Q) trains it; where the encoder is frozen
+    (``rl_encoder="frozen"`` in offline RL, pretraining's "critic" phase) no gradient reaches it and
+    S has nothing to adapt (a departure, docs/algorithms.md; the cpu preset's, so that its "with
+    A-LIX" variant adapts S in the imitation that trains its encoder)."""
     rl_encoder: str = "critic"
     """Who trains the encoder in offline RL. "critic": J(Q), with π on detached features (the paper,
     SAC-AE's rule); "frozen": nobody — the encoder keeps its pretrained weights and both heads learn on
@@ -156,6 +166,19 @@ class TrainConfig:
     eval_batch: int = 256
     checkpoint_every: int = 5000
     """Save a resumable checkpoint (and re-seed the RNG from (seed, step)) every this many steps."""
+    curve_every: int = 0
+    """The learning curve (casog/train/curve.py; ``casog train --eval-every``): every this many steps,
+    and at the end of imitation and of the run, the current policy delivers ``curve_n`` times in the
+    simulator, once per ``curve_selections``; a "curve" line of metrics.jsonl each. 0: no curve. Not
+    ``eval_every``, which times the TD evaluation. Does not change the training's random stream."""
+    curve_n: int = 50
+    """Deliveries per curve point and selection."""
+    curve_seed: int = 1000
+    """Evaluation seed of the curve's deliveries: disjoint from the reported seeds (1–3) and the
+    pilots' (100–103); the curve is for watching a run, never for choosing reported figures."""
+    curve_selections: tuple[str, ...] = ("greedy", "controls")
+    """How the curve's policy picks each action (``casog.evaluate.SELECTIONS``): the argmax (the
+    paper's evaluation) and the per-control mode."""
     compile: bool = False
     """torch.compile the loss computation of ``update`` (opt-in)."""
     tensorboard: bool = True
@@ -206,6 +229,8 @@ class TrainConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
+        if "curve_selections" in d:  # a JSON list
+            d["curve_selections"] = tuple(d["curve_selections"])
         return cls(net=net, **d)
 
     def to_json(self) -> str:
@@ -229,6 +254,7 @@ class TrainConfig:
         choices = {"pessimism_sign": ("conservative", "printed"), "pessimism_value": ("online", "mixed", "logsumexp"),
                    "pretrain_encoder": ("summed", "separate", "imitation"),
                    "rl_encoder": ("critic", "frozen"), "pretrain_critic": ("joint", "after"),
+                   "alix_adapt": ("rl", "encoder"),
                    "bcq_encoder": ("summed", "imitation"), "precision": ("auto", "bf16", "fp32")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -241,6 +267,14 @@ class TrainConfig:
             raise ValueError("pretrain_critic_steps must be >= 0")
         if self.actor_imitation < 0:
             raise ValueError("actor_imitation must be >= 0")
+        if self.curve_every < 0 or self.curve_n <= 0:
+            raise ValueError("curve_every must be >= 0 and curve_n > 0")
+        if self.curve_every:
+            from casog.evaluate import SELECTIONS
+
+            bad = [s for s in self.curve_selections if s not in SELECTIONS]
+            if bad or not self.curve_selections:
+                raise ValueError(f"curve_selections must be some of {SELECTIONS}, not {self.curve_selections!r}")
         if self.total_steps <= 0 or self.batch_size <= 0:
             raise ValueError("need a positive number of steps and batch size")
 
@@ -249,6 +283,20 @@ class TrainConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's table exactly: 40k + 50k steps, batch 128, full 140×140 input.
     "paper": {},
+    # The paper's method and budget at the cpu preset's input size (issue 30, B): CASOG as printed —
+    # J_im + J(Q) summed into the encoder in pretraining, J(Q) training the encoder in offline RL, no
+    # behaviour term (λ = 0), critic 2e-4 against actor 1e-5 (two timescales), one actor rate 1e-5
+    # for imitation too, α's rate 2e-4, H̄ = 1.0, A-LIX on in both loops with S adapted by J(S) in
+    # offline RL and frozen in pretraining, PER — at 40k imitation + 50k offline-RL steps. What
+    # differs from "paper" is what the input size forces, and the batch: 70×70 input (max-pooled
+    # once, as "cpu"), A-LIX's shift halved with it (S₀ = 0.625 px, S ≤ 1.25 px: the same fraction of
+    # the feature map as the paper's 1.25 / 2.5 px at 140×140, as the "with A-LIX" row scaled it), and
+    # batch 64 (the cpu preset's; the paper's is 128). Checkpoints every 2k steps, so a killed run
+    # (≈ 2.5 h here) loses little.
+    "paper70": {
+        "batch_size": 64, "net.downsample": 2, "net.shift_init": 0.625, "net.shift_max": 1.25,
+        "checkpoint_every": 2000,
+    },
     # About 15 minutes for one CASOG run on this 2-core CPU (docs/algorithms.md has the measurements):
     # 70×70 input (max-pooled once, on the device), batch 64, precision auto (bf16 + channels_last on
     # AMX), the update compiled (1.2× here, ~40 s of compiling per loop). 10k imitation steps: the
@@ -267,11 +315,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 2.5e-4, the paper's bound on its total movement (lr × steps = 1e-5 × 50k) at 2k steps: a departure
     # from the paper's two timescales, chosen on seeds 101–103 ("Pilot on seeds 101–103 (10)": 81.2 %
     # greedy against 58.0 % at 1e-5, paired on the same pretraining; most of it is more imitation, λ = 8).
+    # Its CASOG is therefore labelled "CASOG + BC term (cpu)" in tables (casog/reproduce.py). With
+    # A-LIX switched on (--set net.alix=true, the "with A-LIX" variant) S adapts where its encoder
+    # learns, i.e. in imitation (alix_adapt="encoder"; issue 30: before, it never adapted).
     "cpu": {
         "pretrain_steps": 10_000, "rl_steps": 2_000, "batch_size": 64, "threads": 2, "compile": True,
         "lr_imitation": 2e-4, "lr_actor": 2.5e-4, "lr_alpha": 3e-3,
         "pretrain_encoder": "imitation", "rl_encoder": "frozen", "pretrain_critic": "after", "actor_imitation": 8.0,
-        "target_entropy": 0.5, "net.alix": False,
+        "target_entropy": 0.5, "net.alix": False, "alix_adapt": "encoder",
         "bcq_encoder": "imitation",
         "log_every": 100, "eval_every": 1000, "checkpoint_every": 1000,
         "net.downsample": 2,

@@ -9,8 +9,15 @@
 * offline RL with a frozen encoder (and no A-LIX) trains both heads on the encoder's features of every
   transition, computed once at the phase change (``FeatureTable``): no convolution per step; so do
   pretraining's J(Q) steps when they follow imitation (``pretrain_critic="after"``);
+* every ``curve_every`` steps (and at the end of imitation and of the run): the learning curve, the
+  current policy delivering in the simulator (casog/train/curve.py), without touching the training's
+  random stream;
 * every ``checkpoint_every`` steps: a resumable checkpoint, and the RNG is re-seeded from
-  (seed, step) so that a resumed run draws the same batches and shifts as an uninterrupted one.
+  (seed, step) so that a resumed run draws the same batches and shifts as an uninterrupted one. A
+  checkpoint holds both networks, α, S, every optimiser's state, the sampler's transition weights,
+  the RNG states (for a stop between checkpoint boundaries: ``stop_at``), the running sums of the
+  metrics line in progress and the learning curve so far: a run resumed from it computes the same
+  values as one left uninterrupted (tests/test_resume.py).
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from casog.algos import ALGORITHMS, Algorithm, loss_dict
 from casog.data.transitions import Transitions
 from casog.train import checkpoint as ck
 from casog.train.config import TrainConfig
+from casog.train.curve import curve_due, curve_points
 from casog.train.data import DeviceData, FeatureTable
 from casog.train.per import TransitionSampler
 from casog.train.runtime import keep_freed_memory, resolve_device, resolve_precision
@@ -103,6 +111,14 @@ class _Running:
             self.sums[k] = self.sums[k] + v if k in self.sums else v.clone()
         self.count += 1
 
+    def state(self) -> tuple[dict[str, torch.Tensor], int]:
+        """(sums, count) of the line in progress, for a checkpoint taken between log lines."""
+        return {f"running.{k}": v for k, v in self.sums.items()}, self.count
+
+    def load(self, tensors: dict[str, torch.Tensor], count: int) -> None:
+        self.sums = {k[len("running."):]: v.clone() for k, v in tensors.items() if k.startswith("running.")}
+        self.count = count
+
     def flush(self) -> dict[str, float]:
         if not self.count:
             return {}
@@ -140,6 +156,8 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
     ``resume`` continues from ``out/checkpoint`` (with the config saved there). ``stop_at`` ends the
     call after that many total steps (a checkpoint is written), as a preemption would. ``callback``
     gets (step, metrics line) at every log line — the service's progress/heartbeat hook.
+    With ``cfg.curve_every`` the learning curve's lines ("kind": "curve", casog/train/curve.py) are
+    written too, evaluated on the dataset's first phantom (a bare ``Transitions``: the default one).
     """
     out = Path(out)
     cfg.validate()
@@ -156,6 +174,12 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
 
+    if isinstance(data, (str, os.PathLike)):
+        from casog.data import load_dataset
+
+        data = load_dataset(data)
+    phantoms = getattr(data, "phantoms", None)
+    phantom = next(iter(phantoms.values())) if phantoms else None  # where the learning curve delivers
     transitions = load_transitions(data, cfg.successful_only)
     train_t, valid_t = split_episodes(transitions, cfg.valid_fraction, cfg.split_seed)
     cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, image_shape=tuple(transitions.image_shape)))
@@ -169,15 +193,20 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
                                 eps1=cfg.per_eps1, eps2=cfg.per_eps2, tau=cfg.per_tau, k=cfg.per_k)
 
     start, best = 0, float("inf")
+    running = _Running()
+    curve: list[dict] = []  # the learning curve's lines so far (a checkpoint keeps them)
     state = ck.load_checkpoint(out, device) if resume else None
     if state is not None:
         meta, tensors, optim = state
-        algo.load_state_tensors({k: v for k, v in tensors.items() if not k.startswith("sampler.")})
+        algo.load_state_tensors({k: v for k, v in tensors.items() if not k.startswith(_TRAINER_STATE)})
         sampler.weights = tensors["sampler.weights"].clone()
         for name, opt in algo.optimizers.items():
             ck.load_optimizer(name, opt, optim, meta["optimizers"][name])
         start = int(meta["step"])
         best = float(meta["best_valid"]) if meta.get("best_valid") is not None else float("inf")
+        _load_rng(tensors, device)
+        running.load(tensors, int(meta.get("running_count", 0)))
+        curve = list(meta.get("curve", []))
     out.mkdir(parents=True, exist_ok=True)
     (out / ck.CONFIG_FILE).write_text(json.dumps({"format": ck.FORMAT, **cfg.to_dict()}, indent=2))
     metrics_path = out / METRICS_FILE
@@ -197,7 +226,6 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
 
     total = cfg.total_steps
     end = min(total, stop_at) if stop_at is not None else total
-    running = _Running()
     bar = tqdm(total=total, initial=start, disable=not progress, desc=cfg.algo, unit="step")
     # The offline-RL loop of a frozen encoder trains on its features, computed once (FeatureTable).
     train_src, valid_src, in_rl = train_data, valid_data, False
@@ -219,6 +247,10 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
             line = {"step": s, "phase": phase, "kind": "train", **running.flush()}
             emit(line)
             bar.set_postfix({k: f"{v:.3g}" for k, v in line.items() if k in ("critic", "imitation", "actor")})
+        if curve_due(cfg, s):  # before the eval line, so that a run's last line stays its "eval"
+            for point in curve_points(algo.net, cfg, s, phase, phantom, device):
+                curve.append(point)
+                emit(point)
         if s % cfg.eval_every == 0 or s == total:
             line = {"step": s, "phase": phase, "kind": "eval"}
             if algo.has_q:
@@ -241,7 +273,7 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
                 line["weight_mean"], line["weight_max"] = float(w.mean()), float(w.max())
             emit(line)
         if s % cfg.checkpoint_every == 0 or s == end:
-            _save(out, cfg, algo, sampler, s, best)
+            _save(out, cfg, algo, sampler, s, best, running, curve)
     bar.close()
     if tb is not None:
         tb.close()
@@ -270,17 +302,45 @@ def write_scalars(writer: Any, line: dict) -> None:
     """One scalar per numeric key of a metrics line, tagged "<kind>/<key>" ("train/critic",
     "eval/td_train") at the line's step; by kind rather than phase, so that a loss logged in both
     phases stays one curve. Flushed per line (lines come every ``log_every`` steps)."""
+    # a curve line per selection: "curve/greedy/success_rate"; its n and seed are no curves
+    prefix = f"{line['kind']}/{line['selection']}" if "selection" in line else line["kind"]
     for key, value in line.items():
-        if key == "step" or isinstance(value, bool) or not isinstance(value, (int, float)):
+        if key in ("step", "n", "seed") or isinstance(value, bool) or not isinstance(value, (int, float)):
             continue
-        writer.add_scalar(f"{line['kind']}/{key}", value, line["step"])
+        writer.add_scalar(f"{prefix}/{key}", value, line["step"])
     writer.flush()
 
 
-def _save(out: Path, cfg: TrainConfig, algo: Algorithm, sampler: TransitionSampler, step: int, best: float) -> None:
+_TRAINER_STATE = ("sampler.", "rng.", "running.")
+"""Checkpoint tensors that are the trainer's, not the algorithm's."""
+
+
+def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
+    """The RNG states a step draws from: torch's CPU generator and, on CUDA, the device's."""
+    out = {"rng.cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        out["rng.cuda"] = torch.cuda.get_rng_state(device)
+    return out
+
+
+def _load_rng(tensors: dict[str, torch.Tensor], device: torch.device) -> None:
+    """Restore :func:`_rng_state` (a checkpoint written before it was kept has none: the re-seeding at
+    every ``checkpoint_every`` boundary covers those)."""
+    if "rng.cpu" in tensors:
+        torch.set_rng_state(tensors["rng.cpu"].cpu().to(torch.uint8))
+    if "rng.cuda" in tensors and device.type == "cuda":
+        torch.cuda.set_rng_state(tensors["rng.cuda"].cpu().to(torch.uint8), device)
+
+
+def _save(out: Path, cfg: TrainConfig, algo: Algorithm, sampler: TransitionSampler, step: int, best: float,
+          running: _Running, curve: list[dict]) -> None:
     state = algo.state_tensors()
     state["sampler.weights"] = sampler.weights
-    ck.save_checkpoint(out, step, state, algo.optimizers, {"best_valid": best if best < float("inf") else None})
+    state.update(_rng_state(sampler.weights.device))
+    sums, count = running.state()
+    state.update(sums)
+    ck.save_checkpoint(out, step, state, algo.optimizers, {"best_valid": best if best < float("inf") else None,
+                                                           "running_count": count, "curve": curve})
     if cfg.family != "bc" or not (out / ck.MODEL_FILE).exists() or best == float("inf"):
         ck.save_model(out, algo.net, cfg.to_dict())
     if algo.has_q:
