@@ -129,8 +129,11 @@ class PolicyServer:
         if not force and now - self._last_sync < SYNC_EVERY_S:
             return self._current
         self._last_sync = now
-        dep = registry.current_deployment(db)
+        # What this process serves, read BEFORE the table: a swap by this process between the two reads
+        # then shows as a changed reference under the lock below; read after, it would look like a newer
+        # serving model than the deployment just read, and that (older) deployment would be loaded over it.
         cur = self._current
+        dep = registry.current_deployment(db)
         if dep is None or (cur is not None and cur.deployment_id == dep.id) or dep.id in self._failed:
             return cur
         with self._swap_lock:

@@ -161,59 +161,113 @@ def test_another_process_follows_the_deployment(client, runtime: Runtime, tmp_pa
 def test_hot_swap_under_concurrent_requests_fails_none(client, runtime: Runtime, tmp_path: Path) -> None:
     """Four bridges hammer /act while the deployment switches A → B → A: every request answers 200, each
     bridge sees the versions change in deployment order, and a request sent after a switch returned never
-    gets the old model."""
+    gets the old model.
+
+    Ordering, not timing: each answer keeps when its request was sent and when its answer came back (one
+    clock), each switch when its POST was sent and when it returned. A request in flight while a switch is
+    in flight may be answered by either model; one sent after switch k returned and answered before switch
+    k + 1 was sent must be answered by switch k's model, however slowly the machine runs."""
+    import time
+
     first = add_model(runtime, tmp_path, action=1, sleep=0.005)
     second = add_model(runtime, tmp_path, action=2, sleep=0.005)
     assert client.post("/api/v1/deployments", json={"model_id": first}).status_code == 201
     v, w = masks(2)
     body = packed(v, w, 0.1)
     stop = threading.Event()
+    answered = threading.Condition()
     failures: list[str] = []
-    seen: dict[int, list[tuple[float, int]]] = {}  # bridge -> (time the request was sent, model id)
-    import time
+    seen: dict[int, list[tuple[float, float, int]]] = {i: [] for i in range(4)}  # bridge -> (sent, back, model)
 
     def bridge(i: int) -> None:
-        sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
-        seen[i] = []
-        while not stop.is_set():
-            sent = time.monotonic()
-            r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
-            if r.status_code != 200:
-                failures.append(f"{r.status_code} {r.text}")
-                continue
-            a = r.json()
-            if a["action"] != {first: 1, second: 2}[a["model_id"]]:
-                failures.append(f"model {a['model_id']} answered action {a['action']}")
-            seen[i].append((sent, a["model_id"]))
+        try:
+            sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+            while not stop.is_set():
+                sent = time.monotonic()
+                r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=body)
+                back = time.monotonic()
+                with answered:
+                    if r.status_code != 200:
+                        failures.append(f"{r.status_code} {r.text}")
+                    elif (a := r.json())["action"] != {first: 1, second: 2}[a["model_id"]]:
+                        failures.append(f"model {a['model_id']} answered action {a['action']}")
+                    else:
+                        seen[i].append((sent, back, a["model_id"]))
+                    answered.notify_all()
+                if failures:
+                    return
+        except BaseException as e:  # noqa: BLE001 - reported by the test, not lost in the thread
+            with answered:
+                failures.append(f"bridge {i}: {type(e).__name__}: {e}")
+                answered.notify_all()
 
     threads = [threading.Thread(target=bridge, args=(i,)) for i in range(4)]
     for t in threads:
         t.start()
 
     def until_each_bridge_answered(n: int) -> None:
-        deadline = time.monotonic() + 30
-        counts = {i: len(seen.get(i, [])) for i in range(4)}
-        while any(len(seen.get(i, [])) < counts[i] + n for i in range(4)):
-            assert time.monotonic() < deadline and not failures, failures[:3]
-            time.sleep(0.01)
+        """Wait (on the answers, not a clock) until every bridge has n more; the bound only catches a hang."""
+        with answered:
+            counts = {i: len(a) for i, a in seen.items()}
+            done = answered.wait_for(lambda: failures or all(len(seen[i]) >= counts[i] + n for i in seen),
+                                     timeout=HANG_BOUND_S)
+            assert done and not failures, (f"no {n} answers per bridge within {HANG_BOUND_S} s" if not done
+                                           else failures[:3])
 
-    switched: list[float] = []
-    until_each_bridge_answered(5)
-    for model_id in (second, first):
-        assert client.post("/api/v1/deployments", json={"model_id": model_id}).status_code == 201
-        switched.append(time.monotonic())
+    switches: list[tuple[float, float, int]] = []  # (POST sent, POST returned, model deployed)
+    try:
         until_each_bridge_answered(5)
-    stop.set()
-    for t in threads:
-        t.join()
+        for model_id in (second, first):
+            sent = time.monotonic()
+            assert client.post("/api/v1/deployments", json={"model_id": model_id}).status_code == 201
+            switches.append((sent, time.monotonic(), model_id))
+            until_each_bridge_answered(5)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
     assert failures == []
     for answers in seen.values():
-        ids = [m for _, m in answers]
+        ids = [m for _, _, m in answers]
         changes = [m for k, m in enumerate(ids) if k == 0 or ids[k - 1] != m]
         assert changes == [first, second, first], changes
-        # a request in flight during a switch may finish on the old model; one sent after it may not
-        assert all(m == second for at, m in answers if switched[0] < at and at + 0.2 < switched[1])
-        assert all(m == first for at, m in answers if at > switched[1])
+        for k, (_, returned, model_id) in enumerate(switches):
+            next_sent = switches[k + 1][0] if k + 1 < len(switches) else float("inf")
+            # a request in flight during a switch may finish on either model; one sent after it may not
+            late = [(sent, back, m) for sent, back, m in answers if sent > returned and back < next_sent and m != model_id]
+            assert late == [], (k, switches, late)
+
+
+def test_a_sync_that_read_the_table_before_a_swap_does_not_undo_it(client, runtime: Runtime, tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """A request's sync reads the latest deployment (A); before it compares that with what it serves, a
+    deployment of B in this process commits and switches. The sync must not load A back over B: that
+    would serve the old model, after the switch returned, until the next sync."""
+    a, b = add_model(runtime, tmp_path, action=1), add_model(runtime, tmp_path, action=2)
+    assert client.post("/api/v1/deployments", json={"model_id": a}).status_code == 201
+    read = registry.current_deployment
+    raced: list[int] = []
+
+    def read_then_swap(db):
+        dep = read(db)
+        if not raced:  # the swap lands between the sync's read and the rest of the sync, once
+            raced.append(client.post("/api/v1/deployments", json={"model_id": b}).status_code)
+        return dep
+
+    monkeypatch.setattr(registry, "current_deployment", read_then_swap)
+    with runtime.sessions() as db:
+        runtime.policy.sync(db, force=True)
+    assert raced == [201] and runtime.policy.current.model_id == b
+    monkeypatch.setattr(registry, "current_deployment", read)
+    sid = client.post("/api/v1/policy/sessions", json={}).json()["id"]
+    v, w = masks(3)
+    r = client.post(f"/api/v1/policy/sessions/{sid}/act", json=packed(v, w, 0.0)).json()
+    assert (r["model_id"], r["action"]) == (b, 2)
+
+
+HANG_BOUND_S = 300
+"""How long a wait on answers may take before the test calls it a hang: a bound, far above what any
+machine needs (a few seconds), so that a busy machine is never mistaken for a failure."""
 
 
 def _recording(loaded) -> list[tuple[np.ndarray, np.ndarray, int]]:
