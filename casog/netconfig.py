@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from casog.sim.actions import N_ACTION_TOKENS
+from casog.sim.observation import check_observation, obs_channels
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,12 @@ class NetConfig:
     heads' output layers, ND, the losses and the transition weights stay float32."""
     channels_last: bool = False
     """Feed the conv part in channels_last memory format."""
+    observation: str = "paper"
+    """What the policy sees (``casog.sim.observation``): "paper" (vessel, wire; the encoder's input is
+    (o_t, o_{t−1}) as 4 channels) or "target" (also the target disc: a fifth input channel)."""
+
+    def __post_init__(self) -> None:
+        check_observation(self.observation)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -51,6 +58,16 @@ class NetConfig:
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
+
+    @property
+    def obs_channels(self) -> int:
+        """Channels of one observation as the env gives it: 2, or 3 with the target."""
+        return obs_channels(self.observation)
+
+    @property
+    def in_channels(self) -> int:
+        """The encoder's input channels: [vessel, wire_t, vessel, wire_{t−1}] (+ [target])."""
+        return 2 + self.obs_channels
 
     @property
     def input_shape(self) -> tuple[int, int]:

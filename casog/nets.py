@@ -202,12 +202,13 @@ class _AxisShift(torch.autograd.Function):
 
 
 class Encoder(nn.Module):
-    """(o_t, o_{t−1}) as 4 binary channels → flattened conv features (B, C·H′·W′) in ``dtype``."""
+    """(o_t, o_{t−1}) as 4 binary channels (5 with the target: ``cfg.observation``) → flattened conv
+    features (B, C·H′·W′) in ``dtype``."""
 
     def __init__(self, cfg: NetConfig):
         super().__init__()
         self.cfg = cfg
-        chans = (4, *cfg.channels)
+        chans = (cfg.in_channels, *cfg.channels)
         self.convs = nn.ModuleList(nn.Conv2d(chans[i], chans[i + 1], cfg.kernel, stride=cfg.strides[i])
                                    for i in range(len(cfg.channels)))
         self.alix = ALIX(cfg.shift_init, cfg.shift_max, cfg.nd_denominator) if cfg.alix else None
@@ -218,7 +219,7 @@ class Encoder(nn.Module):
         return torch.bfloat16 if self.cfg.bf16 else torch.float32
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: (B, 4, H, W) in {0, 1}. Training batches arrive already in the compute dtype and memory
+        # x: (B, 4 or 5, H, W) in {0, 1}. Training batches arrive already in the compute dtype and memory
         # format (casog/train/data.py), so these conversions are no-ops there.
         if x.dtype != torch.float64:
             x = x.to(self.dtype)
@@ -307,8 +308,9 @@ class CasogNet(nn.Module):
         return self.encoder.alix
 
     def preprocess(self, obs: torch.Tensor, prev_obs: torch.Tensor) -> torch.Tensor:
-        """Two (B, 2, H, W) binary observations (any dtype) → (B, 4, H/k, W/k) float network input."""
-        return self.prepare(torch.cat([obs, prev_obs], dim=1))
+        """Two (B, 2, H, W) binary observations (any dtype) → (B, 4, H/k, W/k) float network input; with
+        the target, (B, 3, H, W) each → (B, 5, H/k, W/k): [vessel, wire_t, vessel, wire_{t−1}, target_t]."""
+        return self.prepare(torch.cat([obs[:, :2], prev_obs[:, :2], obs[:, 2:]], dim=1))
 
     def prepare(self, x: torch.Tensor) -> torch.Tensor:
         """Binary image channels (B, C, H, W), any dtype → float, max-pooled by ``downsample``."""

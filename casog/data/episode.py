@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import zipfile
 from dataclasses import dataclass, field
@@ -182,6 +183,11 @@ def _meta(path: Path, meta: Any) -> dict[str, Any]:
             raise EpisodeFormatError(path, f"meta.{key}", "missing")
     if meta["outcome"] not in OUTCOMES:
         raise EpisodeFormatError(path, "meta.outcome", f"{meta['outcome']!r} not one of {OUTCOMES}")
+    target = meta.get("target")
+    if target is not None and not (
+            isinstance(target, list) and len(target) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in target)):
+        raise EpisodeFormatError(path, "meta.target", f"must be an [x, y] pair of finite numbers, not {target!r}")
     return meta
 
 

@@ -4,6 +4,9 @@ Each transition is (o_{t-1}, a_{t-1}, o_t, a_t, r_t, o_{t+1}, done). At an episo
 o_{t-1} = o_t and a_{t-1} is the start action. The images stay bit-packed: ``frames`` holds every
 observed guidewire mask once (packed rows), ``vessels`` one packed mask per phantom, and transitions
 hold indices into them, so the whole dataset fits on the device at a few bytes per pixel row.
+``targets`` holds one packed target disc (``casog.sim.observation.target_mask``) per (phantom, target)
+pair the episodes go to, built here from each episode's ``meta.target`` (the phantom's own target when
+absent), and ``goal`` indexes it: what ``observation="target"`` networks see as a fifth channel.
 ``done`` is true only for terminal states (success, torque limit, leaving the model): a truncated
 episode's last transition still bootstraps.
 """
@@ -16,6 +19,7 @@ import numpy as np
 
 from casog.data.episode import Episode
 from casog.sim.actions import START_ACTION
+from casog.sim.observation import target_mask
 from casog.sim.phantom import Phantom
 
 
@@ -35,6 +39,8 @@ class Transitions:
     episode: np.ndarray  # (N,) int64 episode index
     step: np.ndarray  # (N,) int64 t within the episode (0-based)
     tip: np.ndarray  # (N, 2) float32 tip pixel (x, y) at o_t
+    goal: np.ndarray | None = None  # (N,) int64 index into targets: where the transition's episode goes
+    targets: np.ndarray | None = None  # (G, ceil(H*W/8)) uint8: packed target disc per (phantom, target)
     episode_success: np.ndarray | None = None  # (n_episodes,) bool outcome == "success", by episode index
 
     PER_TRANSITION = (
@@ -49,6 +55,7 @@ class Transitions:
         "episode",
         "step",
         "tip",
+        "goal",
     )
 
     def __len__(self) -> int:
@@ -65,6 +72,10 @@ class Transitions:
         shape = episodes[0].image_shape
         pids = sorted({e.meta["phantom_id"] for e in episodes})
         vessels = np.stack([np.packbits(phantoms[p].vessel_mask.reshape(-1)) for p in pids])
+        goals = [episode_phantom(e, phantoms) for e in episodes]
+        keys = sorted({(ph.id, ph.target_node) for ph in goals})
+        by_key = {(g.id, g.target_node): g for g in goals}
+        targets = np.stack([np.packbits(target_mask(by_key[k].shape, by_key[k].target).reshape(-1)) for k in keys])
         cols: dict[str, list[np.ndarray]] = {k: [] for k in cls.PER_TRANSITION}
         frames, offset = [], 0
         for i, ep in enumerate(episodes):
@@ -86,22 +97,25 @@ class Transitions:
             cols["episode"].append(np.full(t, i))
             cols["step"].append(steps)
             cols["tip"].append(ep.tip[:-1])
+            cols["goal"].append(np.full(t, keys.index((goals[i].id, goals[i].target_node))))
             offset += t + 1
         arrays = {k: np.concatenate(v) for k, v in cols.items()}
-        for k in ("prev_frame", "frame", "next_frame", "phantom", "prev_action", "action", "episode", "step"):
+        for k in ("prev_frame", "frame", "next_frame", "phantom", "prev_action", "action", "episode", "step",
+                  "goal"):
             arrays[k] = arrays[k].astype(np.int64)
         arrays["reward"] = arrays["reward"].astype(np.float32)
         arrays["tip"] = arrays["tip"].astype(np.float32)
         success = np.array([e.success for e in episodes], dtype=bool)
         return cls(frames=np.concatenate(frames), vessels=vessels, image_shape=shape, episode_success=success,
-                   **arrays)
+                   targets=targets, **arrays)
 
     def select_episodes(self, keep: np.ndarray) -> Transitions:
         """The transitions of the episodes whose index is in ``keep`` (frames are shared, not copied)."""
         mask = np.isin(self.episode, keep)
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
         for k in self.PER_TRANSITION:
-            kw[k] = kw[k][mask]
+            if kw[k] is not None:
+                kw[k] = kw[k][mask]
         return Transitions(**kw)
 
     def split(self, valid_fraction: float = 0.2, seed: int = 0) -> tuple[Transitions, Transitions]:
@@ -114,3 +128,13 @@ class Transitions:
             raise ValueError("need at least 2 episodes to hold some out")
         n_valid = min(len(ids) - 1, max(1, round(valid_fraction * len(ids))))
         return self.select_episodes(ids[n_valid:]), self.select_episodes(ids[:n_valid])
+
+
+def episode_phantom(episode: Episode, phantoms: dict[str, Phantom]) -> Phantom:
+    """The phantom an episode was recorded in, sent to the episode's target: ``meta.target`` ((x, y) px, as
+    the roadmap marks it) when present, else the phantom's own target (every episode written before
+    targets existed). Raises ``KeyError`` for an unknown phantom, ``PhantomError`` for a target the phantom
+    cannot take (:meth:`Phantom.with_target`)."""
+    phantom = phantoms[episode.meta["phantom_id"]]
+    target = episode.meta.get("target")
+    return phantom if target is None else phantom.with_target(tuple(target))

@@ -3,6 +3,13 @@
 An inlet on the bottom edge, 3-5 bifurcations on the way to the target (the last one a triple), side
 branches that end blind or run out of the model; a layout is rejected when distinct vessels touch,
 the tree cannot be built or fewer than three bifurcations lie on the correct path.
+
+The triple bifurcation is laid out as the default phantom's (``Phantom.default``, the paper's Fig. 1):
+the target branch turns 34–46° to one side, straight on is a short dead end, and the third branch turns
+46–57° to the other side. (Until 2026-12-22 the target branch went straight on between two side
+branches; the scripted volunteers, who line the bend up with the branch they want, then delivered only
+about half of the time: a bend lined up with the straight branch is the one the camera foreshortens
+most.)
 """
 
 from __future__ import annotations
@@ -30,8 +37,9 @@ def random_tree(cls: type[Phantom], rng: np.random.Generator, pid: str, size: in
     seg_len = rng.uniform(18, 30, size=n_bif + 1)
     seg_len[-1] = rng.uniform(16, 26)
     radius = main_r
+    side_c = 1
     for k in range(n_bif + 1):
-        turn = rng.uniform(-0.5, 0.5)
+        turn = rng.uniform(-0.5, 0.5) if k < n_bif else side_c * rng.uniform(0.0, 0.3)
         mid_h = heading + turn / 2
         mid = (p[0] + math.cos(mid_h) * seg_len[k] / 2, p[1] + math.sin(mid_h) * seg_len[k] / 2)
         heading = heading + turn
@@ -43,10 +51,13 @@ def random_tree(cls: type[Phantom], rng: np.random.Generator, pid: str, size: in
             target = q
             break
         triple = k == n_bif - 1
-        sides = (-1, 1) if triple else (int(rng.choice([-1, 1])),)
-        for s in sides:
-            ang = heading + s * rng.uniform(0.6, 1.0)
-            to_edge = rng.random() < 0.5
+        if triple:  # the target branch turns to side_c; straight on a dead end; the other side turns more
+            side_c = int(rng.choice([-1, 1]))
+            branches = [(rng.uniform(-0.1, 0.1), False), (-side_c * rng.uniform(0.8, 1.0), rng.random() < 0.5)]
+        else:
+            branches = [(int(rng.choice([-1, 1])) * rng.uniform(0.6, 1.0), rng.random() < 0.5)]
+        for offset, to_edge in branches:
+            ang = heading + offset
             pts = [q]
             h2, cur = ang, q
             length = rng.uniform(15, 30) if not to_edge else 400
@@ -62,8 +73,8 @@ def random_tree(cls: type[Phantom], rng: np.random.Generator, pid: str, size: in
                 pts.append(nxt)
                 cur = nxt
             polylines.append((pts, small_r if triple else side_r))
-        if triple:  # the correct continuation of a triple bifurcation turns too
-            heading += float(rng.choice([-1, 1])) * rng.uniform(0.0, 0.3)
+        if triple:  # the correct continuation of the triple bifurcation turns to side_c, as the default's
+            heading += side_c * rng.uniform(0.6, 0.8)
         radius = side_r if k >= 1 else main_r
         if k == n_bif - 1:
             radius = small_r

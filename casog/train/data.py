@@ -4,8 +4,9 @@ Only the packed frames and the per-transition index arrays live on the device. T
 max-pooled to the network's input size once, when the data is loaded (a max of binary masks is their
 OR, so pooling then packing again loses nothing), not per batch. A batch gathers 4 packed rows per
 observation — [vessel, wire_t, vessel, wire_{t−1}] for o_t and [vessel, wire_{t+1}, vessel, wire_t]
-for o_{t+1} — and unpacks them straight into the network's compute dtype and memory format, so the
-encoder converts nothing. Nothing here synchronises with the host.
+for o_{t+1}, and the target disc as a fifth with ``observation="target"`` — and unpacks them straight
+into the network's compute dtype and memory format, so the encoder converts nothing. Nothing here
+synchronises with the host.
 """
 
 from __future__ import annotations
@@ -80,6 +81,13 @@ class DeviceData:
             frames, vessels = pool_packed(frames, (h, w), k), pool_packed(vessels, (h, w), k)
         self.frames = frames  # (F, n_bytes) at the input size
         self.vessels = vessels  # (P, n_bytes)
+        self.channels = net.in_channels
+        if net.observation == "target":
+            if t.targets is None or t.goal is None:
+                raise ValueError("observation='target' needs transitions with targets (Transitions.from_episodes)")
+            targets = as_t(t.targets, torch.uint8)
+            self.targets = pool_packed(targets, (h, w), k) if k > 1 else targets  # (G, n_bytes)
+            self.goal = as_t(t.goal, torch.int64)
         self.dtype = torch.bfloat16 if net.bf16 else torch.float32
         self.memory_format = torch.channels_last if net.channels_last else torch.contiguous_format
         self.prev_frame = as_t(t.prev_frame, torch.int64)
@@ -98,13 +106,18 @@ class DeviceData:
         h, w = self.image_shape
         v = self.vessels[self.phantom[idx]]
         prev, cur, nxt = (self.frames[f[idx]] for f in (self.prev_frame, self.frame, self.next_frame))
-        rows = torch.cat([torch.stack([v, cur, v, prev], 1),  # o_t = [vessel, wire_t; vessel, wire_{t−1}]
-                          torch.stack([v, nxt, v, cur], 1)])  # o_{t+1}
+        now, then = [v, cur, v, prev], [v, nxt, v, cur]  # o_t = [vessel, wire_t; vessel, wire_{t−1}], o_{t+1}
+        if self.channels == 5:
+            g = self.targets[self.goal[idx]]  # the episode's target, the same at t and t+1
+            now.append(g)
+            then.append(g)
+        rows = torch.cat([torch.stack(now, 1), torch.stack(then, 1)])
+        c = self.channels
         if self.memory_format == torch.channels_last:
-            nhwc = unpack_bits_channels_last(rows, h * w).view(-1, h, w, 4)
+            nhwc = unpack_bits_channels_last(rows, h * w).view(-1, h, w, c)
             obs = nhwc.to(self.dtype, memory_format=torch.contiguous_format).permute(0, 3, 1, 2)
         else:
-            obs = unpack_bits(rows, h * w).view(-1, 4, h, w).to(self.dtype)
+            obs = unpack_bits(rows, h * w).view(-1, c, h, w).to(self.dtype)
         return Batch(obs=obs, prev_action=self.prev_action[idx], action=self.action[idx],
                      reward=self.reward[idx], done=self.done[idx], idx=idx)
 

@@ -76,12 +76,20 @@ class Policy:
     def image_shape(self) -> tuple[int, int]:
         return self.cfg.net.image_shape
 
+    @property
+    def observation(self) -> str:
+        """What the network sees (``casog.sim.observation``): "paper" or "target"."""
+        return self.cfg.net.observation
+
     @torch.no_grad()
     def probs(self, obs, prev_obs=None, prev_action=None) -> torch.Tensor:
-        """Action distribution (N, 10) for batched inputs (N, 2, H, W), (N, 2, H, W) | None, (N,) | None."""
+        """Action distribution (N, 10) for batched inputs (N, C, H, W), (N, C, H, W) | None, (N,) | None;
+        C = 2 ([vessel, wire]) or, for an ``observation="target"`` network, 3 ([vessel, wire, target])."""
         obs = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs, device=self.device)
-        if obs.dim() != 4 or tuple(obs.shape[1:]) != (2, *self.image_shape):
-            raise ValueError(f"obs must be (N, 2, {self.image_shape[0]}, {self.image_shape[1]}), got {tuple(obs.shape)}")
+        c = self.cfg.net.obs_channels
+        if obs.dim() != 4 or tuple(obs.shape[1:]) != (c, *self.image_shape):
+            raise ValueError(f"obs must be (N, {c}, {self.image_shape[0]}, {self.image_shape[1]}), "
+                             f"got {tuple(obs.shape)}")
         prev = obs if prev_obs is None else torch.as_tensor(
             np.asarray(prev_obs) if not torch.is_tensor(prev_obs) else prev_obs, device=self.device)
         if prev.shape != obs.shape:
