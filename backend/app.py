@@ -33,7 +33,16 @@ from backend.api.routes import (
     viewer,
 )
 from backend.db import check_reachable, session_scope
-from backend.errors import API_ROUTE, OutOfMemory, ServiceError, TooLarge, responses
+from backend.errors import (
+    API_ROUTE,
+    DISK_FULL_MESSAGE,
+    InsufficientStorage,
+    OutOfMemory,
+    ServiceError,
+    TooLarge,
+    disk_full,
+    responses,
+)
 from backend.runtime import Runtime
 from backend.security import HostOriginGuard, SecurityHeaders, mount_docs
 from backend.settings import Settings, get_settings
@@ -95,7 +104,7 @@ async def _send_error(send: Send, err: ServiceError) -> None:
 def startup(rt: Runtime) -> None:
     """Migrate, register the default phantom and the admin token, clean up after killed uploads."""
     from backend import migrate
-    from backend.services import phantoms, tokens
+    from backend.services import archives, phantoms, tokens
 
     s = rt.settings
     check_reachable(rt.engine)  # one line naming the database, not a driver traceback
@@ -108,8 +117,12 @@ def startup(rt: Runtime) -> None:
             phantoms.register(db, rt.blobs, Phantom.default())
         if s.admin_token is not None:
             tokens.ensure(db, "admin", s.admin_token.get_secret_value())
+    from backend.services import algorithms
+
+    algorithms.catalog_json()  # GET /algorithms answers a constant: built here, once per process
     # Workers of a shared queue may be mid-commit: only old journals are theirs to lose.
     rt.recover(min_age_s=600.0 if s.queue_url else 0.0)
+    archives.sweep(s.data_dir, min_age_s=600.0 if s.queue_url else 0.0)  # what killed exports/imports left
     with rt.sessions() as db:
         rt.policy.sync(db, force=True)
 
@@ -156,6 +169,20 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
         log.error("out of memory answering %s %s", request.method, request.url.path)
         err = OutOfMemory("the server has not the memory for this request now; retry later or send less")
         return JSONResponse(err.body(), status_code=err.status)
+
+    async def disk_full_error(request: Request, exc: Exception) -> JSONResponse:
+        """A full disk (uploads, imports, registrations, a closed delivery: wherever blobs or rows are
+        written) is a 507 the client can act on; any other OSError or database error stays a 500."""
+        if not disk_full(exc):
+            raise exc
+        log.error("disk full answering %s %s: %s", request.method, request.url.path, exc)
+        err = InsufficientStorage(DISK_FULL_MESSAGE)
+        return JSONResponse(err.body(), status_code=err.status)
+
+    from sqlalchemy.exc import DBAPIError
+
+    app.add_exception_handler(OSError, disk_full_error)
+    app.add_exception_handler(DBAPIError, disk_full_error)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -4,8 +4,10 @@ Export: a dataset's folder (``datasets.export_folder``, the one ``casog train --
 in the chosen format by the library (:func:`casog.data.interchange.export_dataset`: LeRobotDataset v3 or
 Minari) and zipped, with ``annotations.json`` beside it: each episode's flags, notes and span
 annotations, which none of the three formats has a field for. Import: a zip of a LeRobot or Minari
-dataset folder is unpacked with every size bounded, read by the library (which checks every episode
-as the episode loader does), and stored as one demonstration session through the upload path.
+dataset folder is unpacked member by member with every size bounded (``archives.unpack``), read by the
+library with the upload limits (the episode count first, every declared size from metadata before
+anything is decoded, strict dtypes), and stored as one demonstration session through the upload path.
+Both write their temporary files under ``<data>/tmp`` (swept at start), never the system's.
 
 A training job's TensorBoard event files leave as a zip too (:func:`tensorboard_archive`).
 
@@ -17,10 +19,9 @@ from __future__ import annotations
 
 import io
 import json
-import shutil
-import tempfile
 import zipfile
-from pathlib import Path, PurePosixPath
+from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -29,9 +30,9 @@ from backend import models
 from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, NotInstalled, TooLarge
 from backend.schemas.sessions import SessionCreate
+from backend.services import archives, uploads
 from backend.services import datasets as datasets_service
 from backend.services import phantoms as phantoms_service
-from backend.services import uploads
 
 EXPORT_FORMATS = ("npz", "lerobot", "minari")
 IMPORT_FORMATS = ("lerobot", "minari")
@@ -78,7 +79,8 @@ def _zip_folder(root: Path, target: Path, extra: dict[str, bytes]) -> None:
 
 
 def export_archive(db: Session, blobs: BlobStore, dataset_id: int, fmt: str, work: Path) -> Path:
-    """Write the dataset in ``fmt`` as a zip under ``work`` (a folder the caller removes); returns it."""
+    """Write the dataset in ``fmt`` as a zip under ``work`` (a folder the caller removes, made by
+    :func:`backend.services.archives.new_workdir` under the data folder); returns it."""
     if fmt not in EXPORT_FORMATS:
         raise InvalidInput(f"format must be one of {', '.join(EXPORT_FORMATS)}", field="format")
     datasets_service.get(db, dataset_id)
@@ -93,38 +95,6 @@ def export_archive(db: Session, blobs: BlobStore, dataset_id: int, fmt: str, wor
     notes = json.dumps(annotations(db, dataset_id), indent=1, sort_keys=True).encode()
     _zip_folder(root, target, {ANNOTATIONS_FILE: notes})
     return target
-
-
-def _unpack(data: bytes, dest: Path, limits: uploads.Limits) -> None:
-    """Unpack a zip into ``dest`` with the upload limits: member count and every declared size checked
-    before a byte is read, names that would leave ``dest`` refused, and the reading itself bounded (a
-    member whose data runs past its declared size is cut off and refused)."""
-    try:
-        zf = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile as e:
-        raise InvalidInput(f"not a zip archive ({e})", field="archive") from None
-    with zf:
-        infos = [i for i in zf.infolist() if not i.is_dir()]
-        if len(infos) > MAX_ARCHIVE_MEMBERS:
-            raise TooLarge(f"{len(infos)} files in the archive, more than {MAX_ARCHIVE_MEMBERS}", field="archive")
-        total = sum(i.file_size for i in infos)
-        if total > limits.max_total_bytes:
-            raise TooLarge(f"the archive unpacks to {total} bytes, more than {limits.max_total_bytes}",
-                           field="archive")
-        for info in infos:
-            name = PurePosixPath(info.filename)
-            if name.is_absolute() or ".." in name.parts or "\\" in info.filename:
-                raise InvalidInput(f"archive member {info.filename!r} would leave the dataset folder",
-                                   field="archive")
-            target = dest.joinpath(*name.parts)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with zf.open(info) as src, open(target, "wb") as out:
-                copied = 0
-                while chunk := src.read(1 << 20):
-                    copied += len(chunk)
-                    if copied > info.file_size:
-                        raise TooLarge(f"{info.filename}: more data than the archive declares", field="archive")
-                    out.write(chunk)
 
 
 def _dataset_root(tmp: Path, fmt: str) -> Path:
@@ -148,24 +118,54 @@ def _check_phantom(db: Session, blobs: BlobStore, pid: str, ph) -> None:
                        field="phantom_id")
 
 
+def _refusal(e: Exception, tmp: Path, root: Path, fmt: str) -> InvalidInput | TooLarge:
+    """The library's refusal as the client's 4xx: the member named as in the archive, no server path."""
+    from casog.data.interchange import DatasetTooLarge, InterchangeError
+
+    prefix = root.relative_to(tmp).as_posix()
+    if isinstance(e, InterchangeError):
+        member = e.member if prefix == "." else f"{prefix}/{e.member}"
+        cls = TooLarge if isinstance(e, DatasetTooLarge) else InvalidInput
+        return cls(f"{member}: {_scrubbed(e.problem, tmp)}", file=member, field=e.field or "archive")
+    return InvalidInput(f"not a readable {fmt} dataset ({type(e).__name__}: {_scrubbed(str(e), tmp)})"[:500],
+                        field="archive")
+
+
+def _scrubbed(message: str, tmp: Path) -> str:
+    """``message`` without the server's temporary folder (a file is named relative to the archive)."""
+    for path in (str(tmp.resolve()), str(tmp)):
+        message = message.replace(path + "/", "").replace(path, "<archive>")
+    return message
+
+
 def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, fmt: str,
-                   archive: bytes, limits: uploads.Limits) -> uploads.Stored:
-    """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing)."""
+                   archive: BinaryIO | bytes, limits: uploads.Limits, data_dir: Path) -> uploads.Stored:
+    """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing).
+
+    The archive (a file, e.g. the upload's spooled part) is unpacked into ``<data>/tmp`` with every size
+    bounded (:func:`backend.services.archives.unpack`), then read by the library with the upload limits
+    (episode count first, then the declared sizes, all before decoding) and stored through the upload
+    path. Runs in a worker thread."""
     if fmt not in IMPORT_FORMATS:
         raise InvalidInput(f"format must be one of {', '.join(IMPORT_FORMATS)}", field="format")
     library = _library(fmt)
-    if len(archive) > limits.max_total_bytes:
-        raise TooLarge(f"{len(archive)} bytes, more than {limits.max_total_bytes}", field="archive")
-    tmp = Path(tempfile.mkdtemp(prefix="casog-import-"))
-    try:
-        _unpack(archive, tmp, limits)
+    f = io.BytesIO(archive) if isinstance(archive, bytes) else archive
+    f.seek(0, io.SEEK_END)
+    if f.tell() > limits.max_total_bytes:
+        raise TooLarge(f"{f.tell()} bytes, more than {limits.max_total_bytes}", field="archive")
+    f.seek(0)
+    member_limits = archives.ArchiveLimits(MAX_ARCHIVE_MEMBERS, limits.max_total_bytes, limits.max_total_bytes)
+    with archives.workdir(data_dir, "import") as tmp:
+        for _ in archives.unpack(f, tmp, member_limits):
+            pass
+        root = _dataset_root(tmp, fmt)
+        read_limits = library.ReadLimits(max_episodes=limits.max_files, max_bytes=limits.max_total_bytes)
         try:
-            dataset = library.read_dataset(_dataset_root(tmp, fmt), fmt)
-        except (ValueError, KeyError, OSError, FileNotFoundError) as e:
-            raise InvalidInput(f"not a readable {fmt} dataset: {e}", field="archive") from None
-        if len(dataset.episodes) > limits.max_files:
-            raise TooLarge(f"{len(dataset.episodes)} episodes, more than the limit of {limits.max_files}",
-                           field="archive")
+            dataset = library.read_dataset(root, fmt, limits=read_limits)
+        except MemoryError:
+            raise
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError, OSError, AssertionError) as e:
+            raise _refusal(e, tmp, root, fmt) from None
         if len(dataset.phantoms) > 1:
             raise InvalidInput(f"the dataset holds episodes of {len(dataset.phantoms)} phantoms; a session is "
                                "recorded on one", field="archive")
@@ -173,8 +173,6 @@ def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
             _check_phantom(db, blobs, pid, ph)
         return uploads.ingest_episodes(db, blobs, journal_dir, meta, dataset.episodes,
                                        [p.name for p in dataset.paths], limits)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 TENSORBOARD_DIR = "tensorboard"  # casog.train.trainer.TENSORBOARD_DIR, without importing torch here

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import hashlib
 import io
 import math
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import NamedTuple
+from typing import BinaryIO, NamedTuple
 
 import numpy as np
 from sqlalchemy import insert, select
@@ -35,6 +36,7 @@ from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas.operators import OperatorCreate
 from backend.schemas.sessions import SessionCreate
+from backend.services import archives
 from casog.data.episode import Episode, EpisodeFormatError, check_episode, episode_bytes, episode_from_npz
 from casog.data.stats import episode_stats
 
@@ -49,8 +51,31 @@ class Stored(NamedTuple):
 
 @dataclass
 class UploadedFile:
+    """One episode file of an upload: its bytes, or the file on disk that holds them (an upload's parts
+    and archive members are spooled to ``<data>/tmp``, :func:`spool`, never held in memory all at once)."""
+
     name: str
-    data: bytes
+    data: bytes = b""
+    path: Path | None = None
+
+    @property
+    def size(self) -> int:
+        return self.path.stat().st_size if self.path is not None else len(self.data)
+
+    def open(self) -> BinaryIO:
+        return open(self.path, "rb") if self.path is not None else io.BytesIO(self.data)
+
+    def read(self) -> bytes:
+        return self.path.read_bytes() if self.path is not None else self.data
+
+    def sha256(self) -> str:
+        if self.path is None:
+            return sha256_hex(self.data)
+        h = hashlib.sha256()
+        with open(self.path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -67,41 +92,48 @@ class CheckedEpisode:
 
     name: str
     """The file name errors and the episode row's name come from (``<name>.npz``)."""
-    data: bytes
-    """The episode's ``.npz``, stored as its blob."""
+    data: bytes | Path
+    """The episode's ``.npz``, stored as its blob: its bytes, or the file that holds them (an upload)."""
     sha: str
     """``sha256`` of ``data``: the blob key."""
     episode: Episode
     """The checked episode without its masks (``wire`` is (0, H, W)): they stay in ``data``."""
 
+    def read(self) -> bytes:
+        return self.data.read_bytes() if isinstance(self.data, Path) else self.data
 
-def files_from_archive(archive: UploadedFile, limits: Limits) -> list[UploadedFile]:
-    """The ``*.npz`` members of a zip archive (e.g. a zipped dataset folder), sizes checked before reading."""
-    try:
-        zf = zipfile.ZipFile(io.BytesIO(archive.data))
-    except zipfile.BadZipFile as e:
-        raise InvalidInput(f"not a zip archive ({e})", file=archive.name, field="<file>") from None
-    with zf:
-        infos = [i for i in zf.infolist() if not i.is_dir() and i.filename.endswith(".npz")
-                 and not PurePosixPath(i.filename).name.startswith(".")]
-        if len(infos) > limits.max_files:
-            raise TooLarge(f"{len(infos)} episode files, more than the limit of {limits.max_files}",
-                           file=archive.name)
-        total = 0
-        out = []
-        for info in infos:
-            if info.file_size > limits.max_episode_bytes:
-                raise TooLarge(f"{info.file_size} bytes unpacked, more than {limits.max_episode_bytes}",
-                               file=info.filename)
-            total += info.file_size
-            if total > limits.max_total_bytes:
-                raise TooLarge(f"archive unpacks to more than {limits.max_total_bytes} bytes", file=archive.name)
-            out.append(UploadedFile(info.filename, zf.read(info)))
-    return out
+
+def _is_episode_member(info: zipfile.ZipInfo) -> bool:
+    return info.filename.endswith(".npz") and not PurePosixPath(info.filename).name.startswith(".")
+
+
+def spool(parts: Sequence[tuple[str, str, BinaryIO]], dest: Path, limits: Limits) -> Iterator[UploadedFile]:
+    """An upload's file parts as files under ``dest`` (a folder of ``<data>/tmp``), one at a time: each
+    ``("files", name, f)`` copied, each ``("archive", name, f)`` a zip whose ``*.npz`` members are unpacked
+    one by one (:func:`backend.services.archives.unpack`: count, names and declared sizes checked first,
+    real sizes and CRCs while unpacking). Runs in a worker thread: nothing here is for the event loop."""
+    member_limits = archives.ArchiveLimits(limits.max_files, limits.max_episode_bytes, limits.max_total_bytes)
+    for k, (key, name, f) in enumerate(parts):
+        if key == "archive":
+            folder = dest / f"archive-{k}"
+            folder.mkdir()
+            for member, path in archives.unpack(f, folder, member_limits, name, select=_is_episode_member, flat=True):
+                yield UploadedFile(member, path=path)
+            continue
+        path = dest / f"file-{k}"
+        with open(path, "wb") as out:
+            copied = 0
+            while chunk := f.read(1 << 20):
+                copied += len(chunk)
+                if copied > limits.max_episode_bytes:
+                    raise TooLarge(f"more than the limit of {limits.max_episode_bytes} bytes", file=name)
+                out.write(chunk)
+        yield UploadedFile(name, path=path)
 
 
 ZIP_MAGIC = b"PK\x03\x04"
 NPY_HEADER_MAX = 10_000  # numpy's own bound on an .npy header
+NPZ_MAX_MEMBERS = 64  # an episode has 9 arrays; a directory of a million members is a bomb of its own
 
 
 def _member_field(member: str) -> str:
@@ -118,15 +150,22 @@ def check_npz_members(f: UploadedFile, max_unpacked: int) -> None:
     member is an ``.npy`` of a plain dtype whose declared shape accounts for exactly its unpacked
     bytes. After this, loading a member allocates at most its unpacked size.
     """
-    if not f.data.startswith(ZIP_MAGIC):
-        head = f.data[:16]
-        raise InvalidInput(f"not an .npz archive: an episode file is a zip of .npy arrays (np.savez), "
-                           f"this one starts with {head!r}" if head else "the file is empty",
-                           file=f.name, field="<file>")
+    with f.open() as fh:
+        head = fh.read(16)
+        if not head.startswith(ZIP_MAGIC):
+            raise InvalidInput(f"not an .npz archive: an episode file is a zip of .npy arrays (np.savez), "
+                               f"this one starts with {head!r}" if head else "the file is empty",
+                               file=f.name, field="<file>")
+        _check_npz_members(f, fh, max_unpacked)
+
+
+def _check_npz_members(f: UploadedFile, fh: BinaryIO, max_unpacked: int) -> None:
     try:
-        zf = zipfile.ZipFile(io.BytesIO(f.data))
-    except (zipfile.BadZipFile, ValueError, EOFError) as e:
-        raise InvalidInput(f"not a readable .npz archive ({e})", file=f.name, field="<file>") from None
+        zf = archives.open_zip(fh, archives.ArchiveLimits(NPZ_MAX_MEMBERS, max_unpacked, max_unpacked), f.name)
+    except InvalidInput as e:
+        raise InvalidInput(f"not a readable .npz archive ({e.message})", file=f.name, field="<file>") from None
+    except TooLarge as e:
+        raise TooLarge(f"not an episode file: {e.message}", file=f.name, field="<file>") from None
     with zf:
         total = 0
         for info in zf.infolist():
@@ -170,7 +209,7 @@ def parse_episode(f: UploadedFile, max_unpacked: int) -> Episode:
     bounded by ``max_unpacked`` plus the masks unpacked (8 bytes per packed byte)."""
     check_npz_members(f, max_unpacked)
     try:
-        with np.load(io.BytesIO(f.data), allow_pickle=False) as z:
+        with f.open() as fh, np.load(fh, allow_pickle=False) as z:
             return episode_from_npz(z, f.name)
     except EpisodeFormatError as e:
         raise InvalidInput(e.problem, file=f.name, field=e.field) from None
@@ -245,11 +284,12 @@ def _bound_count(n: int, limits: Limits) -> None:
         raise TooLarge(f"{n} files, more than the limit of {limits.max_files}")
 
 
-def _bound_bytes(name: str, data: bytes, limits: Limits, seen: dict[str, str]) -> str:
+def _bound_bytes(f: UploadedFile, limits: Limits, seen: dict[str, str]) -> str:
     """Bound an episode's stored bytes and refuse a second copy in one session; returns their ``sha256``."""
-    if len(data) > limits.max_episode_bytes:
-        raise TooLarge(f"{len(data)} bytes, more than the limit of {limits.max_episode_bytes}", file=name)
-    sha = sha256_hex(data)
+    name, size = f.name, f.size
+    if size > limits.max_episode_bytes:
+        raise TooLarge(f"{size} bytes, more than the limit of {limits.max_episode_bytes}", file=name)
+    sha = f.sha256()
     if sha in seen:
         raise InvalidInput(f"same content as {seen[sha]!r}", file=name, field="<file>")
     seen[sha] = name
@@ -261,14 +301,19 @@ def _without_masks(ep: Episode) -> Episode:
     return dataclasses.replace(ep, wire=np.empty((0, *ep.image_shape), dtype=bool))
 
 
-def parse_upload(files: list[UploadedFile], limits: Limits) -> list[CheckedEpisode]:
-    """The edge: bound an upload's files and parse each with the library; errors name the file and field."""
-    _bound_count(len(files), limits)
+def parse_upload(files: Iterable[UploadedFile], limits: Limits) -> list[CheckedEpisode]:
+    """The edge: bound an upload's files and parse each with the library; errors name the file and field.
+    ``files`` may be a generator (:func:`spool`): each file is parsed before the next is unpacked."""
+    if isinstance(files, Sequence):
+        _bound_count(len(files), limits)
     seen: dict[str, str] = {}
     out = []
     for f in files:
-        sha = _bound_bytes(f.name, f.data, limits, seen)  # before the file is parsed
-        out.append(CheckedEpisode(f.name, f.data, sha, _without_masks(parse_episode(f, limits.max_episode_bytes))))
+        _bound_count(len(out) + 1, limits)
+        sha = _bound_bytes(f, limits, seen)  # before the file is parsed
+        data = f.path if f.path is not None else f.data
+        out.append(CheckedEpisode(f.name, data, sha, _without_masks(parse_episode(f, limits.max_episode_bytes))))
+    _bound_count(len(out), limits)
     return out
 
 
@@ -287,12 +332,12 @@ def check_episodes(episodes: Sequence[Episode], names: Sequence[str], limits: Li
         except EpisodeFormatError as e:
             raise InvalidInput(e.problem, file=name, field=e.field) from None
         data = episode_bytes(ep)
-        out.append(CheckedEpisode(name, data, _bound_bytes(name, data, limits, seen), _without_masks(ep)))
+        out.append(CheckedEpisode(name, data, _bound_bytes(UploadedFile(name, data), limits, seen), _without_masks(ep)))
     return out
 
 
 def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
-                   files: list[UploadedFile], limits: Limits, kind: str = "demonstration",
+                   files: Iterable[UploadedFile], limits: Limits, kind: str = "demonstration",
                    ) -> Stored:
     """An upload: :func:`parse_upload`, then :func:`ingest`."""
     return ingest(db, blobs, journal_dir, meta, parse_upload(files, limits), kind)
@@ -349,7 +394,7 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
             db.add(session)
             db.flush()
             for i, c in enumerate(checked):
-                key = batch.put(c.data)
+                key = batch.put(c.read())  # one episode's bytes in memory at a time
                 ep = c.episode
                 row = models.Episode(
                     session_id=session.id, index=i, name=PurePosixPath(c.name).stem, blob_key=key,

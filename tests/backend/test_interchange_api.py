@@ -142,8 +142,9 @@ def test_import_refuses_bad_archives_and_stores_nothing(client) -> None:
     assert r.status_code == 422 and r.json()["error"]["field"] == "archive"
     r = _import(client, _zip({"../escape.json": b"{}"}))
     assert r.status_code == 422 and "leave" in r.json()["error"]["message"]
-    r = _import(client, _zip({"meta/info.json": b"{}"}))  # not a LeRobot dataset
-    assert r.status_code == 422 and r.json()["error"]["field"] == "archive"
+    r = _import(client, _zip({"meta/info.json": b"{}"}))  # not a LeRobot dataset: the member and its field named
+    assert r.status_code == 422 and (r.json()["error"]["file"], r.json()["error"]["field"]) == \
+        ("meta/info.json", "codebase_version")
     r = _import(client, _zip({"x.json": b"{}"}), fmt="rlds")
     assert r.status_code == 422 and r.json()["error"]["field"] == "format"
     r = client.post("/api/v1/imports", data={"format": "lerobot"})

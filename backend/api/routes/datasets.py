@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import shutil
-import tempfile
-from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response
@@ -17,7 +15,7 @@ from backend.api.deps import READ, TRAIN, RuntimeDep, SessionDep
 from backend.api.params import IdPath, content_disposition
 from backend.errors import responses
 from backend.schemas.datasets import DatasetCreate, DatasetPublic
-from backend.services import datasets, interchange
+from backend.services import archives, datasets, interchange
 from backend.services.interchange import EXPORT_FORMATS
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
@@ -71,7 +69,7 @@ def export_dataset(db: SessionDep, rt: RuntimeDep, dataset_id: IdPath,
                    ) -> FileResponse:
     """The dataset zipped in a format, with ``annotations.json`` (flags, notes, spans per episode file)."""
     ds = datasets.get(db, dataset_id)
-    work = Path(tempfile.mkdtemp(prefix="casog-export-"))
+    work = archives.new_workdir(rt.settings.data_dir, "export")  # under the data folder: a kill leaves it to the sweep
     try:
         archive = interchange.export_archive(db, rt.blobs, dataset_id, format, work)
     except BaseException:

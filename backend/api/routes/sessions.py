@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+from typing import BinaryIO
 
 from fastapi import APIRouter, Request, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import UploadFile
+from starlette.datastructures import FormData, UploadFile
 from starlette.formparsers import MultiPartException
 
 from backend import models
@@ -16,7 +17,7 @@ from backend.api.params import IdPath, Limit, Offset
 from backend.errors import InvalidInput, TooLarge, responses
 from backend.schemas.common import ErrorBody
 from backend.schemas.sessions import SessionCreate, SessionPublic
-from backend.services import interchange, uploads
+from backend.services import archives, interchange, uploads
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 imports_router = APIRouter(prefix="/imports", tags=["sessions"])
@@ -41,32 +42,39 @@ def _public(s: models.DemoSession, created: bool) -> SessionPublic:
                          episode_ids=[e.id for e in s.episodes], created=created)
 
 
-async def _read_form(request: Request, limits: uploads.Limits) -> tuple[SessionCreate, list[uploads.UploadedFile]]:
-    try:
-        form = await request.form(max_files=limits.max_files + 1, max_fields=10)
-    except MultiPartException as e:
-        raise InvalidInput(f"unreadable multipart body: {e}", field="body") from None
-    raw = form.get("metadata")
+def _metadata(raw: object, required: bool) -> SessionCreate:
+    if raw is None and not required:
+        return SessionCreate()
     if not isinstance(raw, str):
-        raise InvalidInput("the form needs a 'metadata' field with the session's JSON", field="metadata")
+        raise InvalidInput("the form needs a 'metadata' field with the session's JSON" if required else
+                           "'metadata' must be a text field", field="metadata")
     try:
-        meta = SessionCreate.model_validate_json(raw)
+        return SessionCreate.model_validate_json(raw) if raw or required else SessionCreate()
     except ValidationError as e:
         first = e.errors()[0]
         raise InvalidInput(f"metadata: {first['msg']}",
                            field="metadata." + ".".join(str(p) for p in first["loc"])) from None
-    files = []
+
+
+async def _form(request: Request, max_files: int) -> FormData:
+    """The multipart form; its file parts stay in their spooled files (nothing read into memory here)."""
+    try:
+        return await request.form(max_files=max_files, max_fields=10)
+    except MultiPartException as e:
+        raise InvalidInput(f"unreadable multipart body: {e}", field="body") from None
+
+
+def _file_parts(form: FormData, limits: uploads.Limits) -> list[tuple[str, str, BinaryIO]]:
+    """(key, name, spooled file) of each ``files`` and ``archive`` part, sizes bounded from the form."""
+    parts = []
     for key in ("files", "archive"):
         for item in form.getlist(key):
             if not isinstance(item, UploadFile):
                 raise InvalidInput(f"'{key}' must be a file part", field=key)
             if item.size is not None and item.size > limits.max_total_bytes:
                 raise TooLarge(f"{item.size} bytes, more than {limits.max_total_bytes}", file=item.filename)
-            data = await item.read()
-            f = uploads.UploadedFile(item.filename or f"{key}{len(files)}", data)
-            files.extend(uploads.files_from_archive(f, limits) if key == "archive" else [f])
-    await form.close()
-    return meta, files
+            parts.append((key, item.filename or f"{key}{len(parts)}", item.file))
+    return parts
 
 
 @router.post("", dependencies=[UPLOAD], response_model=SessionPublic, status_code=201, openapi_extra=UPLOAD_BODY,
@@ -74,14 +82,22 @@ async def _read_form(request: Request, limits: uploads.Limits) -> tuple[SessionC
                         409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 async def upload_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
     """Upload a session: metadata plus its episode files; all of it is stored, or nothing."""
-    meta, files = await _read_form(request, limits)
+    form = await _form(request, limits.max_files + 1)
+    try:
+        meta = _metadata(form.get("metadata"), required=True)
+        parts = _file_parts(form, limits)
 
-    def ingest() -> SessionPublic:
-        with rt.ingest_slots, rt.sessions() as db:  # one at a time: robot control first
-            session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits)
-            return _public(session, created)
+        def ingest() -> SessionPublic:
+            # one at a time (robot control first); unpacking, parsing and the database work all run here,
+            # in a worker thread, the episode files spooled to <data>/tmp one by one
+            with rt.ingest_slots, archives.workdir(rt.settings.data_dir, "upload") as tmp, rt.sessions() as db:
+                files = uploads.spool(parts, tmp, limits)
+                session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits)
+                return _public(session, created)
 
-    out = await run_in_threadpool(ingest)  # validation and the database work stay off the event loop
+        out = await run_in_threadpool(ingest)
+    finally:
+        await form.close()
     if not out.created:
         response.status_code = 200
     return out
@@ -105,34 +121,28 @@ IMPORT_BODY = {
                         **responses(409, 413, 501)})
 async def import_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
     """Import a LeRobot or Minari dataset (zipped) as one session; all of it is stored, or nothing."""
+    form = await _form(request, 1)
     try:
-        form = await request.form(max_files=1, max_fields=10)
-    except MultiPartException as e:
-        raise InvalidInput(f"unreadable multipart body: {e}", field="body") from None
-    raw, fmt, item = form.get("metadata"), form.get("format"), form.get("archive")
-    if raw is not None and not isinstance(raw, str):
-        raise InvalidInput("'metadata' must be a text field", field="metadata")
-    try:
-        meta = SessionCreate.model_validate_json(raw) if raw else SessionCreate()
-    except ValidationError as e:
-        first = e.errors()[0]
-        raise InvalidInput(f"metadata: {first['msg']}",
-                           field="metadata." + ".".join(str(p) for p in first["loc"])) from None
-    if fmt not in interchange.IMPORT_FORMATS:
-        raise InvalidInput(f"'format' must be one of {', '.join(interchange.IMPORT_FORMATS)}", field="format")
-    if not isinstance(item, UploadFile):
-        raise InvalidInput("the form needs an 'archive' file part (a .zip of the dataset folder)", field="archive")
-    if item.size is not None and item.size > limits.max_total_bytes:
-        raise TooLarge(f"{item.size} bytes, more than {limits.max_total_bytes}", field="archive")
-    data = await item.read()
-    await form.close()
+        meta = _metadata(form.get("metadata"), required=False)
+        fmt, item = form.get("format"), form.get("archive")
+        if fmt not in interchange.IMPORT_FORMATS:
+            raise InvalidInput(f"'format' must be one of {', '.join(interchange.IMPORT_FORMATS)}", field="format")
+        if not isinstance(item, UploadFile):
+            raise InvalidInput("the form needs an 'archive' file part (a .zip of the dataset folder)",
+                               field="archive")
+        if item.size is not None and item.size > limits.max_total_bytes:
+            raise TooLarge(f"{item.size} bytes, more than {limits.max_total_bytes}", field="archive")
 
-    def ingest() -> SessionPublic:
-        with rt.ingest_slots, rt.sessions() as db:
-            session, created = interchange.import_session(db, rt.blobs, rt.journal_dir, meta, fmt, data, limits)
-            return _public(session, created)
+        def ingest() -> SessionPublic:
+            # unpacked to <data>/tmp, read and stored in a worker thread, one import or upload at a time
+            with rt.ingest_slots, rt.sessions() as db:
+                session, created = interchange.import_session(db, rt.blobs, rt.journal_dir, meta, fmt, item.file,
+                                                              limits, rt.settings.data_dir)
+                return _public(session, created)
 
-    out = await run_in_threadpool(ingest)
+        out = await run_in_threadpool(ingest)
+    finally:
+        await form.close()
     if not out.created:
         response.status_code = 200
     return out

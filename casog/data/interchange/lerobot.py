@@ -34,9 +34,21 @@ import numpy as np
 
 from casog.data.dataset import Dataset
 from casog.data.episode import Episode
-from casog.data.interchange import mask_to_png, png_to_mask, unique_stems
+from casog.data.interchange import (
+    MAX_PHANTOMS,
+    DatasetFormatError,
+    DatasetTooLarge,
+    ReadLimits,
+    checked_phantom,
+    decoded_bytes,
+    image_shape,
+    mask_to_png,
+    png_to_mask,
+    read_json,
+    relative,
+    unique_stems,
+)
 from casog.sim.actions import ACTION_NAMES, N_ACTIONS
-from casog.sim.phantom import Phantom
 
 CODEBASE_VERSION = "v3.0"
 FPS = 2  # one action every 0.5 s
@@ -351,43 +363,143 @@ The last observation `o_T` (after the last action) has no row; it is kept in the
 
 
 # ---------------------------------------------------------------------------------------- read
-def _read_parquets(pq: Any, pa: Any, folder: Path) -> Any:
-    paths = sorted(folder.glob("chunk-*/file-*.parquet"))
+FRAME_COLUMNS = ("observation.images.wire", "observation.state", "action", "next.reward", "next.done",
+                 "next.truncated", "frame_index", "episode_index")
+EPISODE_COLUMNS = ("episode_index", "length", "casog/name", "casog/meta", "final/observation.images.wire",
+                   "final/observation.state")
+
+
+def _parquet_files(pq: Any, src: Path, folder: str) -> list[tuple[str, Any]]:
+    """(name relative to ``src``, ``pq.ParquetFile``) of ``folder/chunk-*/file-*.parquet``: footers only."""
+    paths = sorted((src / folder).glob("chunk-*/file-*.parquet"))
     if not paths:
-        raise FileNotFoundError(f"{folder}: no parquet files (chunk-*/file-*.parquet)")
-    return pa.concat_tables([pq.read_table(p) for p in paths], promote_options="default")
+        raise DatasetFormatError(folder, "no parquet files (chunk-*/file-*.parquet)")
+    out = []
+    for p in paths:
+        member = relative(p, src)
+        try:
+            out.append((member, pq.ParquetFile(p)))
+        except (OSError, ValueError) as e:
+            raise DatasetFormatError(member, f"not a readable parquet file ({type(e).__name__})") from None
+    return out
 
 
-def read_lerobot(src: str | os.PathLike) -> Dataset:
+def _declared_bytes(f: Any) -> int:
+    """The uncompressed bytes a parquet file declares (each row group's total, or its columns' sum if
+    that is more): what reading it whole would allocate."""
+    md, total = f.metadata, 0
+    for i in range(md.num_row_groups):
+        rg = md.row_group(i)
+        columns = sum(max(0, rg.column(j).total_uncompressed_size) for j in range(rg.num_columns))
+        total += max(rg.total_byte_size, columns, 0)
+    return total
+
+
+def _check_types(pa: Any, member: str, schema: Any, columns: tuple[str, ...]) -> None:
+    """Each column we read has the type we write (strict: a float or string action is refused, never cast)."""
+    t = pa.types
+    rules = {
+        "action": (t.is_integer, "integers (indices into the action table)"),
+        "frame_index": (t.is_integer, "integers"),
+        "episode_index": (t.is_integer, "integers"),
+        "length": (t.is_integer, "integers"),
+        "next.reward": (lambda x: t.is_floating(x) or t.is_integer(x), "numbers"),
+        "next.done": (t.is_boolean, "booleans"),
+        "next.truncated": (t.is_boolean, "booleans"),
+        "observation.state": (lambda x: (t.is_list(x) or t.is_fixed_size_list(x)) and t.is_floating(x.value_type),
+                              "lists of floats"),
+        "final/observation.state": (lambda x: (t.is_list(x) or t.is_fixed_size_list(x))
+                                    and (t.is_floating(x.value_type) or t.is_integer(x.value_type)),
+                                    "lists of numbers"),
+        "casog/name": (lambda x: t.is_string(x) or t.is_large_string(x) or t.is_null(x), "strings"),
+        "casog/meta": (lambda x: t.is_string(x) or t.is_large_string(x) or t.is_null(x), "strings"),
+        "final/observation.images.wire": (lambda x: t.is_binary(x) or t.is_large_binary(x), "PNG bytes"),
+        "observation.images.wire": (lambda x: t.is_struct(x) and x.get_field_index("bytes") >= 0
+                                    and (t.is_binary(x.field("bytes").type) or t.is_large_binary(x.field("bytes").type)),
+                                    "images ({bytes, path})"),
+    }
+    names = set(schema.names)
+    for col in columns:
+        if col not in names:
+            if col == "casog/name" or col == "casog/meta":
+                continue
+            raise DatasetFormatError(member, f"column {col!r} missing (not a casog export)", col)
+        ok, what = rules[col]
+        typ = schema.field(col).type
+        if not ok(typ):
+            raise DatasetFormatError(member, f"column {col!r} is {typ}; it must hold {what}", col)
+
+
+def read_lerobot(src: str | os.PathLike, limits: ReadLimits | None = None) -> Dataset:
     """Read a LeRobotDataset v3.0 folder written by :func:`write_lerobot` back into episodes.
 
     It needs our features (wire masks, state, action, reward) and the phantoms in
-    ``meta/casog/phantoms``; anything else is refused with a message naming what is missing."""
+    ``meta/casog/phantoms``; anything else is refused with a message naming what is missing. With
+    ``limits``, the episode count (``info.json``, then the episode files' row counts) and the declared
+    sizes (image sides, row groups uncompressed, masks decoded) are checked before any row is read."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    limits = limits or ReadLimits()
     src = Path(src)
-    info_path = src / "meta" / "info.json"
-    if not info_path.exists():
-        raise FileNotFoundError(f"{src}: not a LeRobot dataset (no meta/info.json)")
-    info = json.loads(info_path.read_text())
+    info_name = "meta/info.json"
+    if not (src / info_name).exists():
+        raise DatasetFormatError(info_name, "missing: not a LeRobot dataset")
+    info = read_json(src / info_name, src)
     if not str(info.get("codebase_version", "")).startswith("v3."):
-        raise ValueError(f"{info_path}: codebase_version {info.get('codebase_version')!r}; only v3.x is read")
-    feats = info.get("features", {})
+        raise DatasetFormatError(info_name, f"codebase_version {str(info.get('codebase_version'))[:40]!r}; only v3.x "
+                                 "is read", "codebase_version")
+    total = info.get("total_episodes")
+    if not isinstance(total, int) or isinstance(total, bool) or total < 0:
+        raise DatasetFormatError(info_name, f"total_episodes is {str(total)[:40]!r}, not a count", "total_episodes")
+    limits.episodes(info_name, total, "total_episodes")  # first: before any episode is looked at
+    feats = info.get("features")
+    feats = feats if isinstance(feats, dict) else {}
     missing = [k for k in ("observation.images.wire", "observation.state", "action", "next.reward",
                            "next.done", "next.truncated") if k not in feats]
     if missing:
-        raise ValueError(f"{info_path}: features {missing} missing (not a casog export)")
-    h, w = (int(s) for s in feats["observation.images.wire"]["shape"][:2])
+        raise DatasetFormatError(info_name, f"features {missing} missing (not a casog export)", "features")
+    wire_ft = feats["observation.images.wire"]
+    h, w = image_shape(info_name, wire_ft.get("shape") if isinstance(wire_ft, dict) else None,
+                       "features.observation.images.wire.shape")
+
+    episode_files = _parquet_files(pq, src, "meta/episodes")
+    n_episodes = sum(f.metadata.num_rows for _, f in episode_files)
+    limits.episodes(episode_files[0][0], n_episodes, "episodes")
+    if n_episodes != total:
+        raise DatasetFormatError(episode_files[0][0], f"{n_episodes} episode rows, info.json says {total}", "episodes")
+    data_files = _parquet_files(pq, src, "data")
+    n_frames = sum(f.metadata.num_rows for _, f in data_files)
+    declared = 0
+    for member, f in episode_files + data_files:
+        declared += _declared_bytes(f)
+        limits.bytes(member, declared, "the parquet files unpack to more (row groups' uncompressed sizes)")
+    masks = decoded_bytes((n_frames + n_episodes, h, w))
+    limits.bytes(data_files[0][0], declared + masks, f"{n_frames + n_episodes} masks of {h}x{w} decoded, with "
+                 "the parquet files")
+    for member, f in episode_files:
+        _check_types(pa, member, f.schema_arrow, EPISODE_COLUMNS)
+    for member, f in data_files:
+        _check_types(pa, member, f.schema_arrow, FRAME_COLUMNS)
+
+    phantom_jsons = sorted((src / PHANTOMS_DIR).glob("*.json"))
+    if len(phantom_jsons) > MAX_PHANTOMS:
+        raise DatasetTooLarge(PHANTOMS_DIR, f"{len(phantom_jsons)} phantoms, more than {MAX_PHANTOMS}")
     phantoms = {}
-    for p in sorted((src / PHANTOMS_DIR).glob("*.json")):
-        ph = Phantom.load(p)
+    for p in phantom_jsons:
+        ph = checked_phantom(p, src)
         phantoms[ph.id] = ph
     if not phantoms:
-        raise FileNotFoundError(f"{src / PHANTOMS_DIR}: no phantoms (not a casog export)")
+        raise DatasetFormatError(PHANTOMS_DIR, "no phantoms (not a casog export)")
 
-    episodes_table = _read_parquets(pq, pa, src / "meta" / "episodes").to_pylist()
-    data = _read_parquets(pq, pa, src / "data")
+    def read(files: list[tuple[str, Any]], columns: tuple[str, ...]) -> Any:
+        return pa.concat_tables([f.read(columns=[c for c in columns if c in f.schema_arrow.names])
+                                 for _, f in files], promote_options="default")
+
+    episodes_table = read(episode_files, EPISODE_COLUMNS).to_pylist()
+    data = read(data_files, FRAME_COLUMNS)
+    data_member = data_files[0][0] if len(data_files) == 1 else "data"
+    ep_member = episode_files[0][0] if len(episode_files) == 1 else "meta/episodes"
     ep_index = data.column("episode_index").to_numpy()
     frame_index = data.column("frame_index").to_numpy()
     order = np.lexsort((frame_index, ep_index))
@@ -395,26 +507,37 @@ def read_lerobot(src: str | os.PathLike) -> Dataset:
     episodes, names = [], []
     for row in sorted(episodes_table, key=lambda r: r["episode_index"]):
         e, t = int(row["episode_index"]), int(row["length"])
-        where = f"{src}: episode {e}"
+        where = f"episode {e}"
         lo, hi = np.searchsorted(ep_sorted, [e, e + 1])
         idx = order[lo:hi]
         if len(idx) != t or not np.array_equal(frame_index[idx], np.arange(t)):
-            raise ValueError(f"{where}: {len(idx)} rows with frame_index 0..{t - 1} expected")
+            raise DatasetFormatError(data_member, f"{where}: {len(idx)} rows with frame_index 0..{t - 1} expected",
+                                     "frame_index")
         rows = data.take(pa.array(idx))
         wire_png = [d["bytes"] for d in rows.column("observation.images.wire").to_pylist()]
-        wire_png.append(row["final/observation.images.wire"])
-        wire = np.stack([png_to_mask(b, (h, w), f"{where}: wire mask {i}") for i, b in enumerate(wire_png)])
-        state = np.concatenate([np.asarray(rows.column("observation.state").to_pylist(), dtype=np.float32)
-                                .reshape(t, len(STATE_NAMES)),
-                                np.asarray(row["final/observation.state"], dtype=np.float32).reshape(1, -1)])
+        wire = [png_to_mask(b, (h, w), f"{where}: wire mask {i}", data_member, "observation.images.wire")
+                for i, b in enumerate(wire_png)]
+        wire.append(png_to_mask(row["final/observation.images.wire"], (h, w), f"{where}: final wire mask",
+                                ep_member, "final/observation.images.wire"))
+        try:
+            state = np.concatenate([np.asarray(rows.column("observation.state").to_pylist(), dtype=np.float32)
+                                    .reshape(t, len(STATE_NAMES)),
+                                    np.asarray(row["final/observation.state"], dtype=np.float32).reshape(1, -1)])
+        except (ValueError, TypeError):
+            raise DatasetFormatError(data_member, f"{where}: observation.state is not {len(STATE_NAMES)} numbers a "
+                                     "row", "observation.state") from None
         done = rows.column("next.done").to_numpy(zero_copy_only=False).astype(bool)
         trunc = rows.column("next.truncated").to_numpy(zero_copy_only=False).astype(bool)
         if done[:-1].any() or trunc[:-1].any():
-            raise ValueError(f"{where}: next.done/next.truncated set before the last row")
-        meta = json.loads(row["casog/meta"]) if row.get("casog/meta") else {}
+            raise DatasetFormatError(data_member, f"{where}: next.done/next.truncated set before the last row",
+                                     "next.done")
+        try:
+            meta = json.loads(row["casog/meta"]) if row.get("casog/meta") else {}
+        except ValueError:
+            raise DatasetFormatError(ep_member, f"{where}: casog/meta is not JSON", "casog/meta") from None
         episodes.append(Episode(
-            wire=wire,
-            actions=rows.column("action").to_numpy().astype(np.int64),
+            wire=np.stack(wire),
+            actions=rows.column("action").to_numpy(),  # integer-typed (checked above); the episode checks the range
             rewards=rows.column("next.reward").to_numpy().astype(np.float32),
             tip=state[:, :2].copy(),
             torque=state[:, 2].copy(),

@@ -38,7 +38,19 @@ import numpy as np
 import casog
 from casog.data.dataset import Dataset
 from casog.data.episode import Episode
-from casog.data.interchange import mask_to_png, png_to_mask, unique_stems
+from casog.data.interchange import (
+    MAX_PHANTOMS,
+    DatasetFormatError,
+    DatasetTooLarge,
+    ReadLimits,
+    decoded_bytes,
+    image_shape,
+    mask_to_png,
+    png_to_mask,
+    read_json,
+    relative,
+    unique_stems,
+)
 from casog.sim import ENV_ID, N_ACTIONS, Phantom
 
 DATASET_ID = "casog/guidewire/demos-v0"
@@ -164,40 +176,136 @@ def find_data_path(src: str | os.PathLike, dataset_id: str | None = None) -> Pat
     return found[0]
 
 
-def read_minari(src: str | os.PathLike, dataset_id: str | None = None) -> Dataset:
-    """Read a Minari dataset written by :func:`write_minari` back into episodes."""
+MAX_ITEMS_PER_EPISODE = 64  # an episode group holds 8 datasets (observations, actions, ..., infos/*)
+HDF5_FILTERS = (None, "gzip", "lzf")
+
+
+def _check_metadata(path: Path, root: Path, limits: ReadLimits) -> None:
+    """``metadata.json``: the episode count first, then the data format and the observations' image size."""
+    member = relative(path / "metadata.json", root)
+    meta = read_json(path / "metadata.json", root)
+    total = meta.get("total_episodes")
+    if not isinstance(total, int) or isinstance(total, bool) or total < 0:
+        raise DatasetFormatError(member, f"total_episodes is {str(total)[:40]!r}, not a count", "total_episodes")
+    limits.episodes(member, total, "total_episodes")
+    if meta.get("data_format", "hdf5") != "hdf5":
+        raise DatasetFormatError(member, f"data_format {str(meta.get('data_format'))[:40]!r}: only hdf5 is read",
+                                 "data_format")
+    space = meta.get("observation_space")
+    try:
+        shape = json.loads(space).get("shape") if isinstance(space, str) else None
+    except (ValueError, AttributeError):
+        shape = None
+    if not isinstance(shape, list) or len(shape) != 3 or shape[0] != 2:
+        raise DatasetFormatError(member, f"observation_space shape {str(shape)[:60]}, expected [2, H, W]",
+                                 "observation_space")
+    image_shape(member, shape[1:], "observation_space.shape")
+
+
+def _check_hdf5(path: Path, root: Path, limits: ReadLimits) -> None:
+    """``main_data.hdf5`` from h5py's metadata alone, nothing read: the episode groups' count, every
+    dataset's compression and declared size (shape x item size, summed), the observations' image sides
+    and the dtypes (actions integers, rewards numbers)."""
+    import h5py
+
+    member = relative(path, root)
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise DatasetFormatError(member, "not a readable HDF5 file") from None
+    with f:
+        names = list(f.keys())
+        limits.episodes(member, len(names), "episodes")
+        total = 0
+        for name in names:
+            group = f.get(name)
+            if not isinstance(group, h5py.Group):
+                raise DatasetFormatError(member, f"{name[:80]!r} is not an episode group")
+            items: list[tuple[str, h5py.Dataset]] = []
+
+            def visit(key: str, obj, items=items, name=name) -> None:
+                if len(items) >= MAX_ITEMS_PER_EPISODE:
+                    raise DatasetFormatError(member, f"{name}: more than {MAX_ITEMS_PER_EPISODE} datasets")
+                if isinstance(obj, h5py.Dataset):
+                    items.append((key, obj))
+
+            group.visititems(visit)
+            for key, ds in items:
+                where = f"{name}/{key}"
+                if ds.compression not in HDF5_FILTERS:
+                    raise DatasetFormatError(member, f"{where}: compression {ds.compression!r}; "
+                                             f"{', '.join(str(c) for c in HDF5_FILTERS[1:])} or none are read", key)
+                total += decoded_bytes(ds.shape, itemsize=ds.dtype.itemsize)
+                limits.bytes(member, total, f"{where} declares {ds.shape} of {ds.dtype}: the datasets unpack to more",
+                             key)
+            by_key = dict(items)
+            obs, actions, rewards = by_key.get("observations"), by_key.get("actions"), by_key.get("rewards")
+            if obs is None or actions is None or rewards is None:
+                raise DatasetFormatError(member, f"{name}: observations, actions and rewards expected")
+            if len(obs.shape) != 4 or obs.shape[1] != 2:
+                raise DatasetFormatError(member, f"{name}/observations: shape {obs.shape}, expected (T+1, 2, H, W)",
+                                         "observations")
+            image_shape(member, list(obs.shape[2:]), f"{name}/observations")
+            if obs.dtype != np.uint8:
+                raise DatasetFormatError(member, f"{name}/observations: {obs.dtype}, expected uint8", "observations")
+            if actions.dtype.kind not in "iu":
+                raise DatasetFormatError(member, f"{name}/actions: {actions.dtype}; actions are integers (indices "
+                                         "into the action table)", "actions")
+            if rewards.dtype.kind not in "fiu":
+                raise DatasetFormatError(member, f"{name}/rewards: {rewards.dtype}; rewards are numbers", "rewards")
+
+
+def read_minari(src: str | os.PathLike, dataset_id: str | None = None, limits: ReadLimits | None = None) -> Dataset:
+    """Read a Minari dataset written by :func:`write_minari` back into episodes. With ``limits``, the
+    episode count (``metadata.json``, then the HDF5 file's groups) and every declared size are checked
+    from metadata before minari reads an episode."""
     import minari
 
+    limits = limits or ReadLimits()
+    src = Path(src)
     path = find_data_path(src, dataset_id)
+    _check_metadata(path, src, limits)
+    hdf5 = path / "main_data.hdf5"
+    if not hdf5.is_file():
+        raise DatasetFormatError(relative(hdf5, src), "missing")
+    _check_hdf5(hdf5, src, limits)
+    member = relative(hdf5, src)
+    meta_member = relative(path / "metadata.json", src)
     ds = minari.MinariDataset(path)
     info = ds.storage.metadata.get("casog")
-    if not isinstance(info, dict) or "phantoms" not in info:
-        raise ValueError(f"{path}: no 'casog' metadata (phantoms); not a casog export")
+    if not isinstance(info, dict) or not isinstance(info.get("phantoms"), list):
+        raise DatasetFormatError(meta_member, "no 'casog' metadata (phantoms); not a casog export", "casog")
+    if len(info["phantoms"]) > MAX_PHANTOMS:
+        raise DatasetTooLarge(meta_member, f"{len(info['phantoms'])} phantoms, more than {MAX_PHANTOMS}", "casog")
     phantoms = {}
     for rec in info["phantoms"]:
-        shape = tuple(int(s) for s in rec["json"]["shape"])
-        mask = png_to_mask(base64.b64decode(rec["vessel_png_base64"]), shape, f"{path}: phantom vessel mask")
+        shape = image_shape(meta_member, rec["json"].get("shape"), "casog.phantoms.shape")
+        mask = png_to_mask(base64.b64decode(rec["vessel_png_base64"]), shape, "phantom vessel mask", meta_member,
+                           "casog.phantoms")
         ph = Phantom.from_json(rec["json"], mask)
         phantoms[ph.id] = ph
     metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
     episodes, names = [], []
     for i, (e, m) in enumerate(zip(ds.iterate_episodes(), metas, strict=True)):
-        where = f"{path}: episode {i}"
+        where = f"episode {i}"
         meta = json.loads(m["casog_meta"]) if "casog_meta" in m else {}
         obs = np.asarray(e.observations)
         t = len(e.rewards)
         if obs.ndim != 4 or obs.shape[:2] != (t + 1, 2) or obs.dtype != np.uint8 or obs.max(initial=0) > 1:
-            raise ValueError(f"{where}: observations {obs.dtype} {obs.shape}, expected uint8 0/1 {(t + 1, 2, '…')}")
+            raise DatasetFormatError(member, f"{where}: observations {obs.dtype} {obs.shape}, expected uint8 0/1 "
+                                     f"{(t + 1, 2, '…')}", "observations")
         ph = phantoms.get(meta.get("phantom_id"))
         if ph is not None and not np.array_equal(obs[:, 0].astype(bool), np.broadcast_to(ph.vessel_mask, obs[:, 0].shape)):
-            raise ValueError(f"{where}: observation channel 0 differs from phantom {ph.id!r}'s vessel mask")
+            raise DatasetFormatError(member, f"{where}: observation channel 0 differs from phantom {ph.id!r}'s vessel "
+                                     "mask", "observations")
         term = np.asarray(e.terminations, dtype=bool)
         trunc = np.asarray(e.truncations, dtype=bool)
         if term[:-1].any() or trunc[:-1].any():
-            raise ValueError(f"{where}: terminations/truncations set before the last step")
+            raise DatasetFormatError(member, f"{where}: terminations/truncations set before the last step",
+                                     "terminations")
         episodes.append(Episode(
             wire=obs[:, 1].astype(bool),
-            actions=np.asarray(e.actions).astype(np.int64),
+            actions=np.asarray(e.actions),  # integer-typed (checked from the file); the episode checks the range
             rewards=np.asarray(e.rewards).astype(np.float32),
             tip=np.asarray(e.infos["tip"], dtype=np.float32),
             torque=np.asarray(e.infos["torque"], dtype=np.float32),
