@@ -8,6 +8,10 @@ seeds (so "Backward Steps STD 12.51 ± 2.14" is the across-seed spread of the wi
 too few).
 
 All N deliveries of a seed run in lockstep, so the policy sees one batch per time step.
+
+On many phantoms (:func:`evaluate_model` with ``phantoms``, ``casog eval --phantoms``) each (phantom,
+seed) pair is one :class:`SeedResult`, and the summary's figures are means over all of them; a model
+trained with ``observation="target"`` is sent to each phantom's own target, marked in its observation.
 """
 
 from __future__ import annotations
@@ -26,8 +30,8 @@ from casog.sim.phantom import Phantom
 from casog.sim.physics import SimParams
 
 BatchPolicy = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray]
-"""(obs (N,2,H,W), prev_obs (N,2,H,W) | None, prev_action (N,) | None) -> actions (N,)."""
-
+"""(obs (N,C,H,W), prev_obs (N,C,H,W) | None, prev_action (N,) | None) -> actions (N,); C = 2, or 3 with
+the target channel."""
 
 
 @dataclass(frozen=True)
@@ -52,13 +56,16 @@ class SeedResult:
     reward_mean: float
     reward_std: float
     deliveries: list[SimDelivery] = field(default_factory=list, repr=False)
+    phantom: str = ""
+    """The phantom's id when the evaluation spans phantoms; "" for the one phantom of an evaluation."""
 
 
 def simulate_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | None = None,
-                   params: SimParams | None = None) -> list[SimDelivery]:
-    """``n`` deliveries from the env's random initial states (seeded ``seed``), the policy batched."""
+                        params: SimParams | None = None, observation: str = "paper") -> list[SimDelivery]:
+    """``n`` deliveries from the env's random initial states (seeded ``seed``), the policy batched, to the
+    phantom's target; ``observation`` is what the policy sees (``casog.sim.observation``)."""
     phantom = phantom or Phantom.default()
-    envs = [GuidewireDeliveryEnv(phantom, params) for _ in range(n)]
+    envs = [GuidewireDeliveryEnv(phantom, params, observation=observation) for _ in range(n)]
     seeds = np.random.SeedSequence(seed).generate_state(n)
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
     prev_obs = obs.copy()
@@ -86,28 +93,42 @@ def simulate_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | 
             for i in range(n)]
 
 
-def summarise_seed(seed: int, deliveries: list[SimDelivery]) -> SeedResult:
+def summarise_seed(seed: int, deliveries: list[SimDelivery], phantom: str = "") -> SeedResult:
     ok = [d.backward_steps for d in deliveries if d.success]
     rew = [d.reward for d in deliveries]
     return SeedResult(seed, float(np.mean([d.success for d in deliveries])),
                       float(np.mean(ok)) if ok else math.nan, float(np.std(ok)) if ok else math.nan,
-                      float(np.mean(rew)), float(np.std(rew)), deliveries)
+                      float(np.mean(rew)), float(np.std(rew)), deliveries, phantom)
 
 
 def evaluate(act: BatchPolicy, n: int = 50, seeds: Sequence[int] = (0, 1, 2), phantom: Phantom | None = None,
-             params: SimParams | None = None) -> list[SeedResult]:
-    return [summarise_seed(s, simulate_deliveries(act, n, s, phantom, params)) for s in seeds]
+             params: SimParams | None = None, observation: str = "paper",
+             phantoms: Sequence[Phantom] | None = None) -> list[SeedResult]:
+    """Each seed's ``n`` deliveries on ``phantom`` (default: the default phantom), or, with ``phantoms``,
+    on each of them in turn (results in phantom order, then seed order, each naming its phantom)."""
+    if phantoms is None:
+        return [summarise_seed(s, simulate_deliveries(act, n, s, phantom, params, observation)) for s in seeds]
+    return [summarise_seed(s, simulate_deliveries(act, n, s, ph, params, observation), ph.id)
+            for ph in phantoms for s in seeds]
 
 
 def evaluate_model(model_dir: str, n: int = 50, seeds: Sequence[int] = (0, 1, 2), device: str = "cpu",
-                   phantom: Phantom | None = None, selection: str = "greedy") -> list[SeedResult]:
+                   phantom: Phantom | None = None, selection: str = "greedy",
+                   phantoms: Sequence[Phantom] | None = None) -> list[SeedResult]:
     """Evaluate a trained model folder: greedy actions by default (the paper does not say whether it
     sampled; the greedy action is the usual deterministic evaluation); ``selection`` (``SELECTIONS``)
-    ``sampled`` draws from π, ``controls`` takes the per-control mode."""
+    ``sampled`` draws from π, ``controls`` takes the per-control mode. ``phantoms``: on each of these
+    instead of ``phantom`` (e.g. ``generated_phantoms(HELD_OUT_PHANTOM_SEEDS)``)."""
     from casog.train.policy import Policy
 
     policy = Policy.load(model_dir, device=device, selection=selection, seed=int(seeds[0]) if len(seeds) else 0)
-    return evaluate(lambda o, po, pa: policy.act_batch(o, po, pa)[0], n, seeds, phantom)
+    return evaluate(lambda o, po, pa: policy.act_batch(o, po, pa)[0], n, seeds, phantom,
+                    observation=policy.observation, phantoms=phantoms)
+
+
+def generated_phantoms(seeds: Sequence[int]) -> list[Phantom]:
+    """``Phantom.generate(s)`` for each seed (e.g. ``casog.sim.phantom_sets.HELD_OUT_PHANTOM_SEEDS``)."""
+    return [Phantom.generate(int(s)) for s in seeds]
 
 
 @dataclass(frozen=True)
@@ -231,6 +252,9 @@ class EvalReport:
     selection: str = "greedy"
     """How the policy chose each action (``SELECTIONS``): its argmax (the paper's evaluation), a draw
     from π or the per-control mode. A report written before this field existed is greedy."""
+    phantoms: list[str] = field(default_factory=list)
+    """The phantoms' ids when the evaluation spans phantoms (each ``per_seed`` entry names its own); empty
+    for the one phantom of an evaluation."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -241,20 +265,27 @@ class EvalReport:
            selection: str = "greedy") -> EvalReport:
         row = table_row("", results)
         ends = [d.outcome for r in results for d in r.deliveries]
-        return cls(n_episodes=len(ends), seeds=[r.seed for r in results], success_rate=row.success[0],
+        phantoms = list(dict.fromkeys(r.phantom for r in results if r.phantom))
+        seeds = list(dict.fromkeys(r.seed for r in results)) if phantoms else [r.seed for r in results]
+        return cls(n_episodes=len(ends), seeds=seeds, success_rate=row.success[0],
                    success_rate_std=_finite(row.success[1]),
                    backward_steps_mean=_finite(row.backward_mean[0]), backward_steps_std=_finite(row.backward_std[0]),
                    episode_reward_mean=row.reward_mean[0], episode_reward_std=_finite(row.reward_std[0]) or 0.0,
                    torque_stop_rate=ends.count("torque") / max(1, len(ends)),
                    outcomes={o: ends.count(o) for o in sorted(set(ends))}, per_seed=list(results),
-                   training_hours=training_hours, selection=selection)
+                   training_hours=training_hours, selection=selection, phantoms=phantoms)
 
     def to_dict(self) -> dict:
-        """JSON-ready: NaN as None; ``training_hours`` only when known."""
+        """JSON-ready: NaN as None; ``training_hours`` only when known; ``phantoms`` (and each seed's
+        ``phantom``) only when the evaluation spans phantoms."""
         d = asdict(self)
         d["per_seed"] = [{**asdict(r), **{k: _finite(getattr(r, k)) for k in _SEED_FIGURES}} for r in self.per_seed]
         if self.training_hours is None:
             del d["training_hours"]
+        if not self.phantoms:  # one phantom: the schema as before phantoms existed
+            del d["phantoms"]
+            for r in d["per_seed"]:
+                del r["phantom"]
         return d
 
     def to_json(self) -> str:

@@ -18,10 +18,15 @@ def eval_command(
                                          "(casog.evaluate.EvalReport: the summary and every seed's deliveries)."),
     selection: str = typer.Option("greedy", "--selection", help=SELECTION_HELP),
     sample: bool = typer.Option(False, "--sample", help="Sample actions from the policy: --selection sampled."),
+    phantoms: str | None = typer.Option(
+        None, "--phantoms", help="Evaluate on generated phantoms instead of the default one: 'held-out' (the "
+        "fixed list every reported table uses), 'validation', or seeds and ranges like '3,7,10-12' "
+        "(Phantom.generate(seed), each to its own target). N deliveries per phantom and seed."),
 ) -> None:
     """Run N deliveries per seed with the model's policy (greedy by default); print the results-table row."""
-    from casog.evaluate import EvalReport, evaluate_model, format_results, table_row
+    from casog.evaluate import EvalReport, evaluate_model, format_results, generated_phantoms, table_row
     from casog.files import atomic_write_text
+    from casog.sim.phantom_sets import parse_phantom_seeds
 
     if device == "auto":
         from casog.train.runtime import resolve_device
@@ -29,7 +34,12 @@ def eval_command(
         device = str(resolve_device(device))
     selection = selection_of(selection, sample)
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, selection=selection)
+    try:
+        phantom_list = None if phantoms is None else generated_phantoms(parse_phantom_seeds(phantoms))
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--phantoms") from None
+    results = evaluate_model(str(model), n=n, seeds=seed_list, device=device, selection=selection,
+                             phantoms=phantom_list)
     typer.echo(format_results([table_row(model.name, results)]))
     if json_out is not None:
         atomic_write_text(json_out, EvalReport.of(results, selection=selection).to_json())

@@ -100,10 +100,11 @@ def volunteer_episodes(
     return out
 
 
-def generate_dataset(out: str | Path, seed: int = 0, progress: bool = False) -> list[Path]:
+def generate_dataset(out: str | Path, seed: int = 0, progress: bool = False,
+                     deliveries: int = DELIVERIES_PER_VOLUNTEER) -> list[Path]:
     """Write the default dataset (7 volunteers x 6 deliveries) to ``out``."""
     phantom = Phantom.default()
-    episodes = volunteer_episodes(seed, phantom, progress=progress)
+    episodes = volunteer_episodes(seed, phantom, deliveries=deliveries, progress=progress)
     return write_dataset(out, episodes, [phantom])
 
 
