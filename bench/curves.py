@@ -13,6 +13,14 @@ to offline RL where a run has one. The paper's figure of TD error on the trainin
 
     python bench/curves.py --out td_train_valid.png --key td_train --key td_valid --sharey \
         --run "CASOG=runs/tdvalid/noalix" --run "CASOG with A-LIX=runs/tdvalid/alix"
+
+``--success`` draws the learning curve instead: success rate in the simulator against the training
+step, one panel per selection (greedy, the per-control mode), from the runs' ``"kind": "curve"`` lines
+(``casog train --eval-every K``; ``casog.reproduce.learning_curve_figure``, which ``casog reproduce``
+draws too):
+
+    python bench/curves.py --success --out docs/results/learning_curves.png \
+        --run "CASOG as printed (70×70)=runs/paper70-s1000" --run "CASOG + BC term (cpu)=runs/cpu-s1000"
 """
 
 from __future__ import annotations
@@ -44,7 +52,7 @@ def read_metrics(path: Path) -> list[dict]:
     if not path.is_file():
         raise typer.BadParameter(f"{path}: no metrics.jsonl there")
     rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
-    return [r for r in rows if r.get("kind") in ("train", "eval")]
+    return [r for r in rows if r.get("kind") in ("train", "eval", "curve")]
 
 
 def _parse_run(spec: str) -> tuple[str, Path]:
@@ -60,13 +68,25 @@ def main(out: Path = typer.Option(..., help="the PNG to write"),
          key: list[str] = typer.Option(["imitation", "entropy", "q_data", "nd"], "--key",
                                        help="metrics to plot, one panel each; repeatable"),
          title: str = typer.Option("", help="a title over the panels"),
-         sharey: bool = typer.Option(False, help="one y scale for every panel")) -> None:
+         sharey: bool = typer.Option(False, help="one y scale for every panel"),
+         success: bool = typer.Option(False, "--success", help="the learning curve (success rate against "
+                                      "step, one panel per selection) instead of --key panels")) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     runs = [(label, read_metrics(path)) for label, path in map(_parse_run, run)]
+    if success:
+        from casog.reproduce import learning_curve_figure
+
+        try:
+            learning_curve_figure(runs, out, title=title)
+        except ValueError as e:
+            raise typer.BadParameter(str(e), param_hint="--run") from e
+        typer.echo(f"wrote {out}")
+        return
+    runs = [(label, [r for r in rows if r["kind"] != "curve"]) for label, rows in runs]
     colours = {label: f"C{i}" for i, label in enumerate(dict.fromkeys(label for label, _ in runs))}
     fig, axes = plt.subplots(1, len(key), figsize=(4.3 * len(key), 3.6), squeeze=False,
                              sharey=sharey)

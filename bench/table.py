@@ -104,6 +104,8 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
          selection: str = typer.Option("greedy", "--selection", help="whose results: greedy, sampled or controls"),
          sample: bool = typer.Option(False, "--sample", help="the sampled-action results: --selection sampled"),
          seeds: str = typer.Option("1,2,3", help="seeds to look for"),
+         preset: str = typer.Option("cpu", help="the preset OUT's runs trained at: it names CASOG's rows "
+                                    "(cpu: \"CASOG + BC term (cpu)\"; casog.reproduce.method_label)"),
          extra: list[str] = typer.Option([], "--extra", help="LABEL=FOLDER:ALGO: one more row, from another "
                                          "reproduce folder (repeatable)"),
          outcomes: Path = typer.Option(None, help="also draw how each row's deliveries ended, with each "
@@ -111,18 +113,18 @@ def main(out: Path = typer.Option(..., help="a casog reproduce output folder"),
     from casog.commands import selection_of
     from casog.data import load_dataset
     from casog.evaluate import SELECTIONS, format_results, human_row
-    from casog.reproduce import METHODS
+    from casog.reproduce import MAIN_ALGOS, METHODS, method_label
 
     selection = selection_of(selection, sample)
     wanted = [int(x) for x in seeds.split(",")]
-    sources = [(label, out, algo) for label, algo in METHODS] + [_parse_extra(e) for e in extra]
-    rows, counts = [], []
-    for label, folder, algo in sources:
+    sources = [(method_label(algo, preset), out, algo) for _, algo in METHODS] + [_parse_extra(e) for e in extra]
+    rows, counts, n_main = [], [], 0
+    for i, (label, folder, algo) in enumerate(sources):
         row, found = _row(label, folder, algo, wanted, selection)
         if row is not None:
             rows.append(row)
             counts.append(f"{label} {found}")
-    n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
+            n_main += i < len(METHODS) and algo in MAIN_ALGOS
     rows.insert(n_main, human_row(load_dataset(data).episodes))
     typer.echo("seeds per row: " + ", ".join(counts) + "\n")
     typer.echo(format_results(rows))

@@ -10,8 +10,13 @@ dataset), ``td_curves.png`` (TD error over all transitions during training, per 
 Fig. "TD error during training"), ``td_by_tip.png`` (mean TD error by tip position over the phantom:
 Fig. "TD error with different distal tip positions"), ``td_train_valid.png`` (TD error on the training
 and the held-out fifth, with and without A-LIX: Fig. "TD error on the training set and the valid set"),
-``alix_shift.png`` (A-LIX's S and ND) and ``diagnosis.png`` (Q scale, entropy, α and the greedy actions
-at the bifurcations, per method).
+``alix_shift.png`` (A-LIX's S and ND), ``diagnosis.png`` (Q scale, entropy, α and the greedy actions
+at the bifurcations, per method) and, where the runs kept a learning curve (``--set curve_every=K``),
+``learning_curves.png`` (success rate in the simulator against the training step, per method and
+selection: :func:`learning_curve_figure`).
+
+Rows are labelled by what the preset trains: at ``cpu`` CASOG carries TD3+BC's behaviour term, a frozen
+encoder and no A-LIX, so its rows read "CASOG + BC term (cpu)" (:func:`method_label`).
 """
 
 from __future__ import annotations
@@ -46,8 +51,24 @@ METHODS: tuple[tuple[str, str], ...] = (
     ("CASOG w/o A-LIX", "casog-no-alix"),
     ("CASOG w/o pretraining", "casog-no-pretrain"),
 )
+MAIN_ALGOS = ("casog", "bc", "bcq", "cql")
+"""The rows above "Human" in the paper's table; the ablations follow it."""
+PRESET_CASOG = {"cpu": "CASOG + BC term (cpu)", "paper70": "CASOG as printed (70×70)"}
+"""What CASOG's rows are called at a preset whose CASOG is not the paper's table setting (issue 30:
+the cpu preset's CASOG is imitation plus a critic with TD3+BC's behaviour term, λ = 8)."""
 VALID_RUNS = ("casog", "casog-no-alix")  # trained on 4/5 with the TD error of the other fifth tracked
 VALID_FRACTION = 0.2
+
+
+def method_label(algo: str, preset: str = "paper") -> str:
+    """The table's label of ``algo`` trained at ``preset``: METHODS' label, with CASOG's name replaced
+    where the preset's CASOG is another method (``PRESET_CASOG``): "CASOG + BC term (cpu)",
+    "CASOG + BC term (cpu) w/o PER"..."""
+    label = dict((a, lab) for lab, a in METHODS)[algo]
+    name = PRESET_CASOG.get(preset)
+    if name is None or not algo.startswith("casog"):
+        return label
+    return name if algo == "casog" else name + label[len("CASOG"):]
 
 
 def _train_timed(algo: str, preset: str, data: Path, run: Path, seed: int, device: str,
@@ -144,7 +165,7 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
     data, out = Path(data), Path(out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(data)
-    methods = [(label, a) for label, a in METHODS if algos is None or a in algos]
+    methods = [(method_label(a, preset), a) for _, a in METHODS if algos is None or a in algos]
     pending = [(a, s) for _, a in methods for s in seeds if not _result_path(out, a, s, selection).exists()]
     _run_pending(pending, jobs, preset, data, out, n, device, selection, overrides, progress)
     rows: list[TableRow] = []
@@ -152,7 +173,7 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
         loaded = [_load_result(_result_path(out, algo, seed, selection)) for seed in seeds]
         rows.append(table_row(label, [r for r, _ in loaded], [h for _, h in loaded]))
     # the paper's order: CASOG and the baselines, then Human, then the ablations
-    n_main = sum(r.method in ("CASOG (ours)", "BC", "BCQ", "CQL") for r in rows)
+    n_main = sum(a in MAIN_ALGOS for _, a in methods)
     rows.insert(n_main, human_row(dataset.episodes))
     stem = "table" + selection_suffix(selection)
     (out / f"{stem}.md").write_text(format_results(rows) + "\n")
@@ -162,7 +183,12 @@ def reproduce(preset: str, data: str | Path, out: str | Path, seeds: tuple[int, 
             if algos is None or algo in algos:
                 _train_timed(algo, preset, data, out / "runs" / f"{algo}-valid-s{seeds[0]}", seeds[0], device,
                              {**(overrides or {}), "valid_fraction": VALID_FRACTION}, progress=progress)
-        make_figures(out, dataset, seeds[0], [a for _, a in methods])
+        make_figures(out, dataset, seeds[0], [a for _, a in methods], preset)
+    from casog.train.curve import read_curve
+
+    curves = [(label, _metrics(out / "runs" / f"{a}-s{s}")) for label, a in methods for s in seeds]
+    if any(read_curve(m) for _, m in curves):  # cheap: drawn with --no-figures too
+        learning_curve_figure(curves, out / "learning_curves.png")
     return rows
 
 
@@ -175,13 +201,60 @@ def _metrics(run: Path) -> list[dict]:
     return [json.loads(ln) for ln in p.read_text().splitlines() if ln] if p.exists() else []
 
 
-def make_figures(out: Path, dataset, seed: int, algos: list[str]) -> None:
+def learning_curve_figure(runs: list[tuple[str, list[dict]]], path: Path, selections: tuple[str, ...] | None = None,
+                          title: str = "") -> None:
+    """Success rate in the simulator against the training step: one panel per selection (greedy, the
+    per-control mode...), one line per run from its "curve" lines (casog/train/curve.py), runs sharing
+    a label (a method's seeds) sharing a colour; a dotted line at each run's end of imitation."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = dict((a, label) for label, a in METHODS)
+    from casog.evaluate import SELECTIONS
+    from casog.train.curve import read_curve
+
+    present = {r["selection"] for _, rows in runs for r in read_curve(rows)}
+    selections = tuple(s for s in (selections or SELECTIONS) if s in present)
+    if not selections:
+        raise ValueError("no learning-curve lines in these runs (train with curve_every / --eval-every)")
+    colours = {label: f"C{i}" for i, label in enumerate(dict.fromkeys(label for label, _ in runs))}
+    fig, axes = plt.subplots(1, len(selections), figsize=(5.2 * len(selections), 3.8), squeeze=False, sharey=True)
+    for ax, selection in zip(axes[0], selections, strict=True):
+        seen = set()
+        for label, rows in runs:
+            pts = read_curve(rows, selection)
+            if not pts:
+                continue
+            ax.plot([p["step"] for p in pts], [100 * p["success_rate"] for p in pts], marker=".", lw=1,
+                    color=colours[label], alpha=0.85, label=None if label in seen else label)
+            seen.add(label)
+            ends = [p["step"] for p in pts if p["phase"] == "pretrain"]
+            if ends and any(p["phase"] != "pretrain" for p in pts):
+                ax.axvline(max(ends), color="grey", lw=0.6, ls=":")
+        seeds = sorted({p["seed"] for _, rows in runs for p in read_curve(rows, selection)})
+        n = sorted({p["n"] for _, rows in runs for p in read_curve(rows, selection)})
+        ax.set_title(f"{selection}: success rate, {'/'.join(map(str, n))} deliveries, eval seed "
+                     f"{', '.join(map(str, seeds))}", fontsize=9)
+        ax.set_xlabel("training step (dotted: end of imitation)")
+        ax.set_ylim(-3, 103)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("success rate (%)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def make_figures(out: Path, dataset, seed: int, algos: list[str], preset: str = "paper") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {a: method_label(a, preset) for a in algos}
     # TD error over all transitions during training, per method
     fig, ax = plt.subplots(figsize=(6, 4))
     for algo in algos:
@@ -217,7 +290,7 @@ def make_figures(out: Path, dataset, seed: int, algos: list[str]) -> None:
     if (run / "model.safetensors").exists():
         td_by_tip_figure(run, dataset, out / "td_by_tip.png")
         alix_figure(run, dataset, out / "alix_shift.png")
-    diagnosis_figure(out, dataset, seed, algos, out / "diagnosis.png")
+    diagnosis_figure(out, dataset, seed, algos, out / "diagnosis.png", preset=preset)
 
 
 def td_by_tip_figure(run: Path, dataset, path: Path, cell: int = 4) -> np.ndarray:
@@ -330,7 +403,7 @@ def alix_figure(run: Path, dataset, path: Path, batch: int = 64) -> dict:
 
 
 def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path, radius: float = 6.0,
-                     batch: int = 256) -> dict[str, np.ndarray]:
+                     batch: int = 256, preset: str = "paper") -> dict[str, np.ndarray]:
     """Why a row came out as it did, from the runs of ``seed``: E[Q(o, a)], the policy's entropy and α
     over training (metrics.jsonl), and each method's greedy action distribution on the dataset's
     states whose tip lies within ``radius`` px of a bifurcation of the correct path, beside the
@@ -344,7 +417,7 @@ def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path
     from casog.sim.actions import ACTION_NAMES, N_ACTIONS
     from casog.train.policy import load_policy
 
-    labels = dict((a, label) for label, a in METHODS)
+    labels = {a: method_label(a, preset) for _, a in METHODS}
     t = Transitions.from_episodes(dataset.episodes, dataset.phantoms)
     phantom = _phantom(dataset)
     near = np.flatnonzero(phantom.near_bifurcation(t.tip, radius))
@@ -363,7 +436,7 @@ def diagnosis_figure(out: Path, dataset, seed: int, algos: list[str], path: Path
                                for i in range(0, len(near), batch)]) if len(near) else np.zeros(0, int)
         freq[labels[algo]] = np.bincount(acts, minlength=N_ACTIONS) / max(len(near), 1)
 
-    colour = {label: f"C{i}" for i, (label, _) in enumerate(METHODS)} | {"Human": "black"}  # one per method
+    colour = {labels[a]: f"C{i}" for i, (_, a) in enumerate(METHODS)} | {"Human": "black"}  # one per method
     fig, axes = plt.subplots(1, 4, figsize=(18, 4), gridspec_kw={"width_ratios": [1, 1, 1, 2.2]})
     for ax, key, title in ((axes[0], "q_data", "E[Q(o, a)] on the batch"),
                            (axes[1], "entropy", "policy entropy H[π(o)] (nats)"),

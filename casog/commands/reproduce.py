@@ -10,7 +10,8 @@ from casog.commands import SELECTION_HELP, selection_of
 
 
 def reproduce_command(
-    preset: str = typer.Option(..., "--preset", help="Training preset: paper, cpu or smoke."),
+    preset: str = typer.Option(..., "--preset", help="Training preset: paper, paper70, cpu (its CASOG rows read "
+                               "\"CASOG + BC term (cpu)\") or smoke."),
     data: Path = typer.Option(..., "--data", help="Dataset folder (e.g. from `casog dataset generate`)."),
     out: Path = typer.Option(..., "--out", help="Output folder: runs/, results/, table.md/.csv, figures."),
     seeds: str = typer.Option("0,1,2", "--seeds", help="Comma-separated training (and evaluation) seeds."),
@@ -23,11 +24,12 @@ def reproduce_command(
     sample: bool = typer.Option(False, "--sample", help="Evaluate by sampling from the policy: --selection sampled."),
     jobs: int = typer.Option(1, "--jobs", min=1, help="(method, seed) runs trained at once, one process each "
                              "(several runs on one GPU; on a CPU they share its cores)."),
-    set_: list[str] = typer.Option([], "--set", help="key=value override of every run's config (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", help="key=value override of every run's config (repeatable); "
+                                   "--set curve_every=5000 keeps each run's learning curve (learning_curves.png)."),
 ) -> None:
     """Train every method and ablation over the seeds, evaluate them with the paper's protocol and write
     the results table (Markdown, CSV) and TD-error figures. Resumable: finished (method, seed) results
-    are skipped on a rerun."""
+    are skipped on a rerun, and a killed run continues from its last checkpoint."""
     from casog.evaluate import format_results, selection_suffix
     from casog.reproduce import reproduce
     from casog.train.config import parse_set

@@ -24,13 +24,27 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint with its saved config."),
     device: str | None = typer.Option(None, "--device", help="auto (CUDA when present; the default), cpu, cuda, "
                                       "cuda:N."),
+    eval_every: int | None = typer.Option(None, "--eval-every", help="Learning curve: every K steps (and at the "
+                                          "end of imitation and of the run) the current policy delivers "
+                                          "--eval-n times in the simulator, greedy and by the per-control mode; "
+                                          "'curve' lines of metrics.jsonl (config curve_every; 0: none, the "
+                                          "default). Does not change the training."),
+    eval_n: int | None = typer.Option(None, "--eval-n", help="Deliveries per learning-curve point and selection "
+                                      "(default 50)."),
+    eval_seed: int | None = typer.Option(None, "--eval-seed", help="Evaluation seed of the learning curve "
+                                         "(default 1000: disjoint from the reported seeds 1-3 and the pilots' "
+                                         "100-103)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
-    """Train one model. Presets: paper (40k imitation + 50k offline RL steps, the paper's table),
-    cpu (about 10 minutes on 2 CPU cores), smoke (seconds)."""
+    """Train one model. Presets: paper (the paper's table: 40k imitation + 50k offline RL steps, 140x140,
+    batch 128), paper70 (the paper's method and steps at 70x70, batch 64, A-LIX's shift halved), cpu
+    ("CASOG + BC term (cpu)": 10k imitation + 2k offline RL steps with TD3+BC's behaviour term, a frozen
+    encoder and no A-LIX; about 15 minutes on 2 CPU cores), smoke (seconds)."""
     from casog.train import train
 
-    cfg = resolve_config(algo, preset, spec, seed, device, set_)
+    curve = {k: v for k, v in (("curve_every", eval_every), ("curve_n", eval_n), ("curve_seed", eval_seed))
+             if v is not None}
+    cfg = resolve_config(algo, preset, spec, seed, device, set_, curve)
     result = train(cfg, data, out, resume=resume, progress=not quiet)
     last = next((m for m in reversed(result.metrics) if m["kind"] == "eval"), {})
     summary = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if isinstance(v, float))
@@ -38,12 +52,13 @@ def train_command(
 
 
 def resolve_config(algo: str | None, preset: str | None, spec: Path | None, seed: int | None,
-                   device: str | None, set_: list[str]) -> TrainConfig:
-    """The run's config from ``--spec`` or from ``--algo``/``--preset``, then ``--seed``, ``--device``
-    and the ``--set`` overrides (typed by the fields: ``--set rl_steps=1000``)."""
+                   device: str | None, set_: list[str], extra: dict | None = None) -> TrainConfig:
+    """The run's config from ``--spec`` or from ``--algo``/``--preset``, then ``--seed``, ``--device``,
+    ``extra`` (the learning curve's options) and the ``--set`` overrides (typed by the fields:
+    ``--set rl_steps=1000``)."""
     from casog.train.config import apply_overrides, make_config, parse_set
 
-    given = {k: v for k, v in (("seed", seed), ("device", device)) if v is not None}
+    given = {k: v for k, v in (("seed", seed), ("device", device)) if v is not None} | (extra or {})
     try:
         overrides = given | parse_set(set_)
     except ValueError as e:
