@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/load.py [--configs 8x2,16x4] [--dbs sqlite,postgresql] [--seconds 30]
                                    [--inference-ms 5] [--root PATH]
+                                   [--hostile 4 --hostile-cases session-zip-bomb,hdf5-bomb,...]
 
 Per configuration (robots x uploaders, on SQLite or PostgreSQL) a fresh service is started with uvicorn
 on a free port (one process, as ``casog serve``; the tests' fake policy deployed, answering after
@@ -10,6 +11,12 @@ on a free port (one process, as ``casog serve``; the tests' fake policy deployed
 - each robot runs deliveries of ``--steps`` steps through ``/act`` at the 0.5 s control period (packed
   masks, as a bridge that segments itself does), closing each delivery as ``success``;
 - each uploader uploads sessions of 6 episodes x 200 steps (synthetic, distinct) one after another.
+
+With ``--hostile N`` (issue 31), N more clients post hostile archives back to back for the whole run,
+each going through ``--hostile-cases`` in turn: the cases of ``tests/backend/hostile.py`` at the issue's
+sizes, built before the run from this server's own LeRobot and Minari export (``session-zip-bomb`` goes
+to ``POST /sessions``, the others to ``POST /imports``). The bar under 8 robots + 4 hostile uploads: p99
+<= 100 ms and max <= 500 ms (one control period); every hostile answer a 4xx.
 
 Printed per configuration: ``/act`` p50/p99/max seen by the client, its error count (any answer but
 200, or no answer), and the lost steps: steps answered 200 that the delivery's stored episode lacks
@@ -140,6 +147,38 @@ def uploader_run(url: str, payloads: list, stop: threading.Event, start: threadi
             done.append(r.status_code)
 
 
+def hostile_run(url: str, archives: list[tuple[object, bytes]], stop: threading.Event, start: threading.Barrier,
+                done: list) -> None:
+    import httpx
+
+    from tests.backend import hostile
+
+    with httpx.Client(base_url=url, timeout=600) as http:
+        start.wait()
+        k = 0
+        while not stop.is_set():
+            case, archive = archives[k % len(archives)]
+            k += 1
+            try:
+                done.append((case.name, hostile.post(http, case, archive).status_code))
+            except httpx.HTTPError as e:
+                done.append((case.name, type(e).__name__))
+
+
+def hostile_archives(http: httpx.Client, names: list[str]) -> list[tuple[object, bytes]]:
+    """The cases ``names`` of issue 31's corpus, built from this server's own export of a small dataset."""
+    from tests.backend import hostile
+    from tests.backend.fakes import make_episode, upload
+
+    upload(http, [make_episode([0, 1, 2, 3, 4], operator="bomber", seed=1, name="h1"),
+                  make_episode([0, 2, 4, 6], operator="bomber", seed=2, name="h2")])
+    r = http.post("/api/v1/datasets", json={"name": "hostile", "filter": {"operator": "bomber"}})
+    assert r.status_code == 201, r.text
+    exports = {fmt: hostile.export(http, r.json()["id"], fmt) for fmt in ("lerobot", "minari")}
+    corpus = {c.name: c for c in hostile.corpus(full=True)}
+    return [(corpus[n], corpus[n].build(exports)) for n in names]
+
+
 def lost_steps(http: httpx.Client, robots: list[Robot]) -> tuple[int, int]:
     """(steps answered but missing from the stored episodes, deliveries checked)."""
     lost = checked = 0
@@ -171,7 +210,7 @@ def pg_database() -> tuple[str, callable]:
 
 
 def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int, inference_ms: float,
-               payloads: list, root: Path, tmp: Path) -> dict:
+               payloads: list, root: Path, tmp: Path, hostile: int = 0, hostile_cases: list[str] = ()) -> dict:
     import httpx
 
     data = tmp / f"data-{db}-{robots}x{uploaders}"
@@ -187,7 +226,8 @@ def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int,
                 httpx.Client(base_url=url, timeout=120) as http:
             r = http.post("/api/v1/deployments", json={"model_id": mid, "override_reason": "bench/load.py"})
             assert r.status_code == 201, r.text
-            stop, start = threading.Event(), threading.Barrier(robots + uploaders + 1)
+            bombs = hostile_archives(http, list(hostile_cases)) if hostile else []
+            stop, start = threading.Event(), threading.Barrier(robots + uploaders + hostile + 1)
             rbs = [Robot() for _ in range(robots)]
             uploads: list[int] = []
             per = len(payloads) // max(uploaders, 1)
@@ -196,6 +236,9 @@ def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int,
             threads += [threading.Thread(target=uploader_run,
                                          args=(url, payloads[u * per:(u + 1) * per], stop, start, uploads))
                         for u in range(uploaders)]
+            answers: list[tuple[str, object]] = []
+            threads += [threading.Thread(target=hostile_run, args=(url, bombs[h:] + bombs[:h], stop, start, answers))
+                        for h in range(hostile)]
             for t in threads:
                 t.start()
             start.wait()
@@ -212,7 +255,8 @@ def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int,
     return {"db": db, "robots": robots, "uploaders": uploaders, "acts": len(lat),
             "p50": percentile(lat, 50), "p99": percentile(lat, 99), "max": max(lat), "errors": len(errors),
             "error_kinds": sorted(set(errors))[:3], "lost": lost, "deliveries": checked,
-            "uploads": sum(c == 201 for c in uploads), "upload_failures": sum(c != 201 for c in uploads)}
+            "uploads": sum(c == 201 for c in uploads), "upload_failures": sum(c != 201 for c in uploads),
+            "hostile": len(answers), "hostile_answers": sorted({f"{n} {c}" for n, c in answers})}
 
 
 def main() -> None:
@@ -223,6 +267,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20, help="steps per delivery (then it is closed, a new one opened)")
     p.add_argument("--inference-ms", type=float, default=5.0, help="the fake policy's time per answer")
     p.add_argument("--root", type=Path, default=ROOT, help="checkout whose server code runs")
+    p.add_argument("--hostile", type=int, default=0, help="clients posting issue 31's hostile archives meanwhile")
+    p.add_argument("--hostile-cases", default="session-zip-bomb,parquet-bomb,hdf5-bomb,png-bomb,many-episodes",
+                   help="cases of tests/backend/hostile.py those clients go through")
     a = p.parse_args()
 
     configs = [tuple(int(x) for x in c.split("x")) for c in a.configs.split(",")]
@@ -231,19 +278,21 @@ def main() -> None:
     payloads = upload_payloads(max(1, most) * int(a.seconds / 2 + 2), seed=0)
     print(f"server code: {a.root.resolve()}; {a.seconds:.0f} s per configuration, deliveries of {a.steps} "
           f"steps at {PERIOD_S} s, fake policy {a.inference_ms:g} ms; uploads of 6 episodes x 200 steps "
-          f"({sum(len(d) for _, d in payloads[0]) / 1e6:.1f} MB)")
+          f"({sum(len(d) for _, d in payloads[0]) / 1e6:.1f} MB)"
+          + (f"; {a.hostile} hostile clients posting {a.hostile_cases}" if a.hostile else ""))
     print(f"{'db':10} {'robots':>6} {'upl':>4} {'acts':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
           f"{'errors':>6} {'lost':>5} {'deliv':>5} {'uploads':>7}")
     with tempfile.TemporaryDirectory(prefix="casog-bench-load-") as tmp:
         for db in a.dbs.split(","):
             for robots, uploaders in configs:
                 r = run_config(db, robots, uploaders, a.seconds, a.steps, a.inference_ms, payloads,
-                               a.root.resolve(), Path(tmp))
+                               a.root.resolve(), Path(tmp), a.hostile, a.hostile_cases.split(","))
                 print(f"{r['db']:10} {r['robots']:>6} {r['uploaders']:>4} {r['acts']:>6} {r['p50']:>7.1f} "
                       f"{r['p99']:>7.1f} {r['max']:>7.1f} {r['errors']:>6} {r['lost']:>5} {r['deliveries']:>5} "
                       f"{r['uploads']:>7}" + (f"  errors: {r['error_kinds']}" if r["errors"] else "")
-                      + (f"  upload failures: {r['upload_failures']}" if r["upload_failures"] else ""),
-                      flush=True)
+                      + (f"  upload failures: {r['upload_failures']}" if r["upload_failures"] else "")
+                      + (f"\n    {r['hostile']} hostile posts answered: {', '.join(r['hostile_answers'])}"
+                         if a.hostile else ""), flush=True)
 
 
 if __name__ == "__main__":
