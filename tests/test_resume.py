@@ -176,3 +176,19 @@ def test_reproduce_continues_a_killed_run(tmp_path):
     train(cfg, data, tmp_path / "b" / "runs" / "casog-s0", progress=False, stop_at=10)
     reproduce("smoke", data, tmp_path / "b", **kw)
     assert_same_run(tmp_path / "a" / "runs" / "casog-s0", tmp_path / "b" / "runs" / "casog-s0")
+
+
+@pytest.mark.parametrize("name", ["paper", "cpu"])
+def test_the_end_of_imitation_network_is_kept_as_a_model_folder(name, toy, tmp_path, uninterrupted):
+    """``RUN/pretrained`` is the network as imitation left it (what a run stopped there saved), loadable
+    as a policy: the end-of-imitation row of a table is the same run's."""
+    from casog.train import load_policy
+
+    cfg = _cfg(name)
+    train(cfg, toy, tmp_path, progress=False, stop_at=cfg.pretrain_steps)
+    kept, stopped = (load_file(str(p / "model.safetensors")) for p in (uninterrupted(name) / "pretrained", tmp_path))
+    assert kept.keys() == stopped.keys() and all(torch.equal(kept[k], stopped[k]) for k in kept)
+    assert load_policy(uninterrupted(name) / "pretrained").cfg.pretrain_steps == cfg.pretrain_steps
+    # BC, whose whole run is imitation, keeps none
+    bc = train(make_config("bc", "smoke"), toy, tmp_path / "bc", progress=False)
+    assert not (bc.out / "pretrained").exists()

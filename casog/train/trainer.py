@@ -50,6 +50,9 @@ log = logging.getLogger(__name__)
 METRICS_FILE = "metrics.jsonl"
 TARGET_FILE = "target.safetensors"
 TENSORBOARD_DIR = "tensorboard"
+PRETRAINED_DIR = "pretrained"
+"""A run's end-of-imitation network, as a model folder (model.safetensors + config.json), written when
+imitation pretraining ends and offline RL (or pretraining's critic steps) follows."""
 
 
 @dataclass
@@ -152,7 +155,8 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
     """Train ``cfg.algo`` on ``data`` (folder, Dataset or Transitions) into the run folder ``out``.
 
     Writes ``out/config.json``, ``out/model.safetensors`` (online net; BC: best validation model),
-    ``out/target.safetensors`` (Q̄, for TD errors), ``out/metrics.jsonl`` and ``out/checkpoint/``.
+    ``out/target.safetensors`` (Q̄, for TD errors), ``out/metrics.jsonl``, ``out/checkpoint/`` and, where
+    offline RL follows imitation, ``out/pretrained/`` (the end-of-imitation network, a model folder).
     ``resume`` continues from ``out/checkpoint`` (with the config saved there). ``stop_at`` ends the
     call after that many total steps (a checkpoint is written), as a preemption would. ``callback``
     gets (step, metrics line) at every log line — the service's progress/heartbeat hook.
@@ -272,6 +276,9 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
                 w = sampler.weights
                 line["weight_mean"], line["weight_max"] = float(w.mean()), float(w.max())
             emit(line)
+        if s == cfg.pretrain_steps and s < total and cfg.family != "bc":
+            # the run's own end-of-imitation policy, kept as a model folder (casog eval RUN/pretrained)
+            ck.save_model(out / PRETRAINED_DIR, algo.net, cfg.to_dict())
         if s % cfg.checkpoint_every == 0 or s == end:
             _save(out, cfg, algo, sampler, s, best, running, curve)
     bar.close()
