@@ -23,8 +23,19 @@ class Registered(NamedTuple):
     created: bool  # False: one with this id was stored before (returned unchanged)
 
 
+def checked(phantom: Phantom, field: str = "definition") -> Phantom:
+    """``phantom`` if a delivery can run on it (:meth:`Phantom.check`), else :class:`InvalidInput` (422)
+    saying why: a registry must never hold geometry the simulator cannot start a delivery on."""
+    try:
+        return phantom.check()
+    except PhantomError as e:
+        raise InvalidInput(f"degenerate phantom geometry: {e}", field=field) from None
+
+
 def register(db: Session, blobs: BlobStore, phantom: Phantom) -> Registered:
-    """Store ``phantom`` unless one with its id exists (then the stored one is returned, unchanged)."""
+    """Store ``phantom`` unless one with its id exists (then the stored one is returned, unchanged).
+    Degenerate geometry is refused (:func:`checked`), whether or not the id is known."""
+    checked(phantom)
     row = db.get(models.Phantom, phantom.id)
     if row is not None:
         return Registered(row, False)
