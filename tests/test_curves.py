@@ -132,3 +132,25 @@ def test_table_labels_name_what_each_preset_trains():
     assert method_label("casog-no-per", "cpu") == "CASOG + BC term (cpu) w/o PER"
     assert method_label("bc", "cpu") == "BC" and method_label("cql", "cpu") == "CQL"
     assert method_label("casog", "paper70") == "CASOG as printed (70×70)"
+
+
+def test_reproduce_labels_the_cpu_rows_and_draws_the_learning_curves(tmp_path):
+    """``casog reproduce --preset cpu --set curve_every=K``: the table names the cpu CASOG "CASOG + BC
+    term (cpu)" (BC keeps its name, Human sits after the main rows) and learning_curves.png is drawn."""
+    from casog.data.dataset import write_dataset
+    from casog.demos.generate import volunteer_episodes
+    from casog.demos.volunteers import VOLUNTEERS
+    from casog.reproduce import reproduce
+    from casog.sim.phantom import Phantom
+
+    ph = Phantom.default()
+    data = tmp_path / "data"
+    write_dataset(data, volunteer_episodes(0, ph, volunteers=VOLUNTEERS[:1], deliveries=2), [ph])
+    tiny = {"pretrain_steps": 4, "rl_steps": 2, "batch_size": 16, "compile": False, "threads": 1, "log_every": 2,
+            "eval_every": 2, "checkpoint_every": 2, "net.downsample": 4, "net.hidden": 64, "curve_every": 4,
+            "curve_n": 1}
+    rows = reproduce("cpu", data, tmp_path / "out", seeds=(0,), n=1, algos=("casog", "bc", "casog-no-per"),
+                     device="cpu", figures=False, progress=False, overrides=tiny)
+    assert [r.method for r in rows] == ["CASOG + BC term (cpu)", "BC", "Human", "CASOG + BC term (cpu) w/o PER"]
+    assert "| CASOG + BC term (cpu) |" in (tmp_path / "out" / "table.md").read_text()
+    assert (tmp_path / "out" / "learning_curves.png").stat().st_size > 0
