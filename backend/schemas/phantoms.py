@@ -66,3 +66,26 @@ class PhantomCreate(BaseModel):
     definition: PhantomDefinition
     vessel_mask_png_base64: str | None = Field(None, description="base64 of a grayscale PNG of the definition's "
                                                "shape (pixels over 127 are vessel)")
+
+
+class PhantomFromMask(BaseModel):
+    """The form fields of ``POST /phantoms/from-mask`` beside its ``image`` (a vessel-mask PNG): the new
+    phantom's id and where deliveries start and go, in the image's pixels (each snaps to its nearest
+    centreline node)."""
+
+    id: Key = Field(examples=["lab-phantom-1"])
+    name: str = Field("", max_length=200, pattern=NO_CONTROL_CHARS)
+    outset_x: Coordinate
+    outset_y: Coordinate
+    target_x: Coordinate
+    target_y: Coordinate
+
+
+class CenterlinePreview(BaseModel):
+    """A mask image skeletonized, before it is registered: the mask (grey) with its centreline (red)."""
+
+    height: int
+    width: int
+    vessel_px: int = Field(description="pixels over 127 (vessel)")
+    centerline_px: int = Field(description="pixels of the centreline (the skeleton, short spurs pruned)")
+    image: str = Field(description="data:image/png;base64,..., one pixel per mask pixel")

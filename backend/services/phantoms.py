@@ -5,7 +5,8 @@ from __future__ import annotations
 import base64
 import binascii
 import struct
-from typing import NamedTuple
+from pathlib import Path
+from typing import BinaryIO, NamedTuple
 
 import cv2
 import numpy as np
@@ -14,8 +15,11 @@ from sqlalchemy.orm import Session
 
 from backend import models
 from backend.blobs import BlobStore
-from backend.errors import InvalidInput, NotFound
+from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
+from backend.schemas.phantoms import MAX_PHANTOM_NODES, MAX_PHANTOM_SIDE
+from casog.sim.centerline import prune_spurs
 from casog.sim.phantom import Phantom, PhantomError
+from casog.sim.phantom_io import read_mask
 
 
 class Registered(NamedTuple):
@@ -67,9 +71,7 @@ def mask_from_png_base64(text: str, shape: tuple[int, int], field: str = "vessel
         data = base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError):
         raise InvalidInput("not base64 (RFC 4648, standard alphabet)", field=field) from None
-    if len(data) < 24 or not data.startswith(PNG_SIGNATURE) or data[12:16] != b"IHDR":
-        raise InvalidInput("not a PNG image", field=field)
-    width, height = struct.unpack(">II", data[16:24])
+    height, width = png_size(data, field)
     if (height, width) != tuple(shape):
         raise InvalidInput(f"the mask is {height}x{width} pixels, the definition's shape {shape[0]}x{shape[1]}",
                            field=field)
@@ -77,6 +79,80 @@ def mask_from_png_base64(text: str, shape: tuple[int, int], field: str = "vessel
     if img is None or img.shape != tuple(shape):
         raise InvalidInput("not a readable PNG image", field=field)
     return img > 127
+
+
+def png_size(head: bytes, field: str) -> tuple[int, int]:
+    """(height, width) from a PNG's header (its first 24 bytes), before anything is decoded."""
+    if len(head) < 24 or not head.startswith(PNG_SIGNATURE) or head[12:16] != b"IHDR":
+        raise InvalidInput("not a PNG image", field=field)
+    width, height = struct.unpack(">II", head[16:24])
+    return height, width
+
+
+# ----------------------------------------------------------------------------- from a mask image
+MAX_MASK_PNG_BYTES = 8 * 1024 * 1024
+"""The largest vessel-mask PNG accepted (a 1024 x 1024 grey PNG is at most about 1 MiB)."""
+SPUR_PX = 4
+"""Skeleton end branches shorter than this are noise: what :meth:`Phantom.from_mask` prunes too."""
+
+
+def save_mask_png(file: BinaryIO, dest: Path, field: str = "image") -> tuple[int, int]:
+    """Copy an uploaded vessel-mask PNG to ``dest`` (a file under ``<data>/tmp``), bounded: at most
+    :data:`MAX_MASK_PNG_BYTES`, and a side of at most :data:`MAX_PHANTOM_SIDE` px read from the PNG header
+    before anything is decoded. Returns (height, width)."""
+    data = file.read(MAX_MASK_PNG_BYTES + 1)
+    if len(data) > MAX_MASK_PNG_BYTES:
+        raise TooLarge(f"the mask image is more than {MAX_MASK_PNG_BYTES} bytes", field=field)
+    height, width = png_size(data[:24], field)
+    if not (1 <= height <= MAX_PHANTOM_SIDE and 1 <= width <= MAX_PHANTOM_SIDE):
+        raise InvalidInput(f"the mask is {height}x{width} pixels; a phantom is at most {MAX_PHANTOM_SIDE} "
+                           "pixels a side", field=field)
+    dest.write_bytes(data)
+    return height, width
+
+
+def _read_upload(path: Path, field: str) -> np.ndarray:
+    mask = read_mask(path)
+    if mask is None:
+        raise InvalidInput("not a readable PNG image", field=field)
+    if not mask.any():
+        raise InvalidInput("the mask has no vessel pixels (pixels over 127 are vessel)", field=field)
+    return mask
+
+
+def centerline_preview(path: Path, field: str = "image") -> dict:
+    """What the page shows before the outset and target are picked: the mask (grey) with its centreline
+    (the skeleton, spurs pruned as :meth:`Phantom.from_mask` does; red) as a PNG data URL, pixel for pixel."""
+    from skimage.morphology import skeletonize
+
+    mask = _read_upload(path, field)
+    skel = prune_spurs(skeletonize(mask), SPUR_PX)
+    rgb = np.zeros((*mask.shape, 3), np.uint8)  # OpenCV's BGR
+    rgb[mask] = (110, 110, 110)
+    rgb[skel] = (40, 40, 230)
+    ok, png = cv2.imencode(".png", rgb)
+    assert ok
+    return {"height": int(mask.shape[0]), "width": int(mask.shape[1]), "vessel_px": int(mask.sum()),
+            "centerline_px": int(skel.sum()), "image": "data:image/png;base64," + base64.b64encode(png).decode()}
+
+
+def from_mask(db: Session, blobs: BlobStore, path: Path, phantom_id: str, outset: tuple[float, float],
+              target: tuple[float, float], name: str = "", field: str = "image") -> models.Phantom:
+    """Skeletonize the mask image at ``path`` into a phantom (:meth:`Phantom.from_mask`) going from
+    ``outset`` to ``target`` (x, y px; each snaps to its nearest centreline node), check it and store it.
+    An id that is registered already is a :class:`Conflict`: a mask upload never returns another phantom."""
+    if db.get(models.Phantom, phantom_id) is not None:
+        raise Conflict(f"a phantom {phantom_id!r} is registered already: choose another id", field="id")
+    _read_upload(path, field)
+    try:
+        ph = Phantom.from_mask(path, outset, target, pid=phantom_id)
+    except PhantomError as e:
+        message = str(e).replace(str(path), "the mask")
+        raise InvalidInput(message, field="target" if message.startswith("target") else "outset") from None
+    if len(ph.nodes) > MAX_PHANTOM_NODES:
+        raise InvalidInput(f"the centreline has {len(ph.nodes)} nodes, more than {MAX_PHANTOM_NODES}", field=field)
+    ph.name = name or phantom_id
+    return register(db, blobs, checked(ph, field="target")).row
 
 
 def get_row(db: Session, phantom_id: str) -> models.Phantom:

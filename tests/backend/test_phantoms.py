@@ -5,6 +5,10 @@ Every test with ``client`` runs on SQLite and on PostgreSQL (``engine_kind`` in 
 
 from __future__ import annotations
 
+import base64
+
+import cv2
+import numpy as np
 import pytest
 
 from backend import models
@@ -63,3 +67,79 @@ def test_sound_phantom_registers_and_teleop_runs_on_it(client) -> None:
     r = client.post("/api/v1/teleop/step", json={"phantom_id": "generated-3", "seed": 1, "actions": [0, 0]})
     assert r.status_code == 200, r.text
     assert r.json()["step"] == 2
+
+
+# ----------------------------------------------------------------------------- from a mask image
+def _png_bytes(mask: np.ndarray) -> bytes:
+    return cv2.imencode(".png", mask.astype(np.uint8) * 255)[1].tobytes()
+
+
+def _from_mask(client, png: bytes, **fields):
+    form = {"id": "lab-1", "outset_x": "70", "outset_y": "139", "target_x": "33.5", "target_y": "30.8", **fields}
+    return client.post(f"{PHANTOMS}/from-mask", data=form, files={"image": ("mask.png", png, "image/png")})
+
+
+def test_preview_draws_the_centreline_over_the_mask(client, runtime) -> None:
+    mask = Phantom.default().vessel_mask
+    r = client.post(f"{PHANTOMS}/from-mask/preview", files={"image": ("m.png", _png_bytes(mask), "image/png")})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert (out["height"], out["width"]) == mask.shape and out["vessel_px"] == int(mask.sum())
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(out["image"].split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+    red = (img[..., 2] > 200) & (img[..., 0] < 100)
+    assert red.sum() == out["centerline_px"] > 100
+    assert mask[red].all()  # the centreline lies inside the vessels
+    assert np.array_equal(img.any(-1), mask)  # and the mask is drawn pixel for pixel
+    assert _stored_ids(client) == ["default"]  # a preview stores nothing
+    assert not list((runtime.settings.data_dir / "tmp").glob("phantom*"))  # nor leaves its temp file
+
+
+def test_register_from_mask_skeletonizes_with_the_picked_outset_and_target(client) -> None:
+    ref = Phantom.default()
+    r = _from_mask(client, _png_bytes(ref.vessel_mask), name="bench phantom")
+    assert r.status_code == 201, r.text
+    got = r.json()
+    assert got["id"] == "lab-1" and (got["height"], got["width"]) == ref.shape
+    assert abs(got["target_x"] - 33.5) <= 1.5 and abs(got["target_y"] - 30.8) <= 1.5  # snapped to the skeleton
+    assert _stored_ids(client) == ["default", "lab-1"]
+    stored = cv2.imdecode(np.frombuffer(client.get(f"{PHANTOMS}/lab-1/mask.png").content, np.uint8), 0) > 127
+    assert np.array_equal(stored, ref.vessel_mask)
+    d = client.get(f"{PHANTOMS}/lab-1/definition").json()
+    assert d["name"] == "bench phantom" and len(d["nodes"]) > 100
+    # a delivery runs on it
+    r = client.post("/api/v1/teleop/step", json={"phantom_id": "lab-1", "seed": 1, "actions": [0] * 5})
+    assert r.status_code == 200 and r.json()["step"] == 5, r.status_code
+    r = _from_mask(client, _png_bytes(ref.vessel_mask))  # the id is taken
+    assert r.status_code == 409 and r.json()["error"]["field"] == "id"
+
+
+@pytest.mark.parametrize(("fields", "field", "says"), [
+    ({"target_x": "5", "target_y": "5"}, "target", "not inside a vessel"),
+    ({"outset_x": "500"}, "outset", "not inside a vessel"),
+    ({"target_x": "70", "target_y": "130"}, "target", "correct path"),  # 9 px from the outset: degenerate
+    ({"outset_x": "nan"}, "outset_x", ""),
+    ({"id": "../x"}, "id", ""),
+])
+def test_bad_outset_target_or_id_is_422_and_nothing_stored(client, fields: dict, field: str, says: str) -> None:
+    r = _from_mask(client, _png_bytes(Phantom.default().vessel_mask), **fields)
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["field"] == field and says in err["message"], err
+    assert _stored_ids(client) == ["default"]
+
+
+def test_mask_image_is_bounded_before_it_is_decoded(client, monkeypatch) -> None:
+    from backend.services import phantoms
+
+    monkeypatch.setattr(phantoms, "MAX_MASK_PNG_BYTES", 2000)  # under the service's own body limit
+    png = bytearray(_png_bytes(np.ones((8, 8), bool)))
+    png[16:24] = (60000).to_bytes(4, "big") * 2  # a 60000 x 60000 header on a tiny file: 3.6 GB of pixels
+    for data, code, says in [(bytes(png), 422, "60000x60000"), (b"GIF89a" + bytes(40), 422, "not a PNG"),
+                             (_png_bytes(np.zeros((20, 20), bool)), 422, "no vessel pixels"),
+                             (bytes(2001), 413, "more than 2000 bytes")]:
+        r = _from_mask(client, data)
+        assert r.status_code == code and says in r.json()["error"]["message"], r.text
+        assert r.json()["error"]["field"] == "image"
+    r = client.post(f"{PHANTOMS}/from-mask", data={"id": "x"})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "image"
+    assert _stored_ids(client) == ["default"]
