@@ -292,7 +292,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # once, as "cpu"), A-LIX's shift halved with it (S₀ = 0.625 px, S ≤ 1.25 px: the same fraction of
     # the feature map as the paper's 1.25 / 2.5 px at 140×140, as the "with A-LIX" row scaled it), and
     # batch 64 (the cpu preset's; the paper's is 128). Checkpoints every 2k steps, so a killed run
-    # (≈ 2.5 h here) loses little.
+    # (≈ 5.5 h of one core here, docs/algorithms.md) loses little.
     "paper70": {
         "batch_size": 64, "net.downsample": 2, "net.shift_init": 0.625, "net.shift_max": 1.25,
         "checkpoint_every": 2000,
