@@ -12,8 +12,10 @@ on a free port (one process, as ``casog serve``; the tests' fake policy deployed
   masks, as a bridge that segments itself does), closing each delivery as ``success``;
 - each uploader uploads sessions of 6 episodes x 200 steps (synthetic, distinct) one after another.
 
-With ``--hostile N`` (issue 31), N more clients post hostile archives back to back for the whole run,
-each going through ``--hostile-cases`` in turn: the cases of ``tests/backend/hostile.py`` at the issue's
+With ``--hostile N`` (issue 31), N more clients (each a process of its own, so that their encoding of
+the bodies does not take the robots' clients' GIL) post hostile archives back to back for the whole run,
+each going through ``--hostile-cases`` in turn, one post per ``--hostile-period`` (default the control
+period, 0.5 s; an answer that takes longer is followed at once by the next post): the cases of ``tests/backend/hostile.py`` at the issue's
 sizes, built before the run from this server's own LeRobot and Minari export (``session-zip-bomb`` goes
 to ``POST /sessions``, the others to ``POST /imports``). The bar under 8 robots + 4 hostile uploads: p99
 <= 100 ms and max <= 500 ms (one control period); every hostile answer a 4xx.
@@ -31,6 +33,8 @@ import argparse
 import base64
 import io
 import json
+import multiprocessing
+import queue
 import sys
 import tempfile
 import threading
@@ -147,25 +151,30 @@ def uploader_run(url: str, payloads: list, stop: threading.Event, start: threadi
             done.append(r.status_code)
 
 
-def hostile_run(url: str, archives: list[tuple[object, bytes]], stop: threading.Event, start: threading.Barrier,
-                done: list) -> None:
+def hostile_run(url: str, archives: list[tuple[str, str, bytes]], stop, start, answers, period: float) -> None:
+    """One hostile client, in a process of its own (its encoding of the bodies must not take the GIL
+    from the robots' clients in this one): posts ``(name, endpoint, archive)`` in turn until ``stop``,
+    one every ``period`` seconds (or back to back when an answer takes longer)."""
     import httpx
 
     from tests.backend import hostile
 
+    cases = [(hostile.Case(name, endpoint, None, 0), archive) for name, endpoint, archive in archives]
     with httpx.Client(base_url=url, timeout=600) as http:
         start.wait()
         k = 0
         while not stop.is_set():
-            case, archive = archives[k % len(archives)]
+            case, archive = cases[k % len(cases)]
             k += 1
+            t0 = time.perf_counter()
             try:
-                done.append((case.name, hostile.post(http, case, archive).status_code))
+                answers.put((case.name, hostile.post(http, case, archive).status_code))
             except httpx.HTTPError as e:
-                done.append((case.name, type(e).__name__))
+                answers.put((case.name, type(e).__name__))
+            stop.wait(max(0.0, period - (time.perf_counter() - t0)))
 
 
-def hostile_archives(http: httpx.Client, names: list[str]) -> list[tuple[object, bytes]]:
+def hostile_archives(http: httpx.Client, names: list[str]) -> list[tuple[str, str, bytes]]:
     """The cases ``names`` of issue 31's corpus, built from this server's own export of a small dataset."""
     from tests.backend import hostile
     from tests.backend.fakes import make_episode, upload
@@ -176,7 +185,7 @@ def hostile_archives(http: httpx.Client, names: list[str]) -> list[tuple[object,
     assert r.status_code == 201, r.text
     exports = {fmt: hostile.export(http, r.json()["id"], fmt) for fmt in ("lerobot", "minari")}
     corpus = {c.name: c for c in hostile.corpus(full=True)}
-    return [(corpus[n], corpus[n].build(exports)) for n in names]
+    return [(n, corpus[n].endpoint, corpus[n].build(exports)) for n in names]
 
 
 def lost_steps(http: httpx.Client, robots: list[Robot]) -> tuple[int, int]:
@@ -210,7 +219,8 @@ def pg_database() -> tuple[str, callable]:
 
 
 def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int, inference_ms: float,
-               payloads: list, root: Path, tmp: Path, hostile: int = 0, hostile_cases: list[str] = ()) -> dict:
+               payloads: list, root: Path, tmp: Path, hostile: int = 0, hostile_cases: list[str] = (),
+               hostile_period: float = PERIOD_S) -> dict:
     import httpx
 
     data = tmp / f"data-{db}-{robots}x{uploaders}"
@@ -227,7 +237,7 @@ def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int,
             r = http.post("/api/v1/deployments", json={"model_id": mid, "override_reason": "bench/load.py"})
             assert r.status_code == 201, r.text
             bombs = hostile_archives(http, list(hostile_cases)) if hostile else []
-            stop, start = threading.Event(), threading.Barrier(robots + uploaders + hostile + 1)
+            stop, start = threading.Event(), threading.Barrier(robots + uploaders + 1)
             rbs = [Robot() for _ in range(robots)]
             uploads: list[int] = []
             per = len(payloads) // max(uploaders, 1)
@@ -236,16 +246,30 @@ def run_config(db: str, robots: int, uploaders: int, seconds: float, steps: int,
             threads += [threading.Thread(target=uploader_run,
                                          args=(url, payloads[u * per:(u + 1) * per], stop, start, uploads))
                         for u in range(uploaders)]
-            answers: list[tuple[str, object]] = []
-            threads += [threading.Thread(target=hostile_run, args=(url, bombs[h:] + bombs[:h], stop, start, answers))
-                        for h in range(hostile)]
+            mp = multiprocessing.get_context("spawn")
+            h_stop, h_start, h_answers = mp.Event(), mp.Event(), mp.Queue()
+            procs = [mp.Process(target=hostile_run, args=(url, bombs[h:] + bombs[:h], h_stop, h_start, h_answers,
+                                                           hostile_period))
+                     for h in range(hostile)]
+            for pr in procs:
+                pr.start()
             for t in threads:
                 t.start()
             start.wait()
+            h_start.set()
             time.sleep(seconds)
             stop.set()
+            h_stop.set()
             for t in threads:
                 t.join()
+            answers: list[tuple[str, object]] = []
+            while any(pr.is_alive() for pr in procs) or not h_answers.empty():
+                try:
+                    answers.append(h_answers.get(timeout=1))
+                except queue.Empty:
+                    pass
+            for pr in procs:
+                pr.join()
             lat = [x for rb in rbs for x in rb.latencies]
             errors = [e for rb in rbs for e in rb.errors]
             lost, checked = lost_steps(http, rbs)
@@ -270,6 +294,8 @@ def main() -> None:
     p.add_argument("--hostile", type=int, default=0, help="clients posting issue 31's hostile archives meanwhile")
     p.add_argument("--hostile-cases", default="session-zip-bomb,parquet-bomb,hdf5-bomb,png-bomb,many-episodes",
                    help="cases of tests/backend/hostile.py those clients go through")
+    p.add_argument("--hostile-period", type=float, default=PERIOD_S,
+                   help="seconds between one hostile client's posts (0: back to back)")
     a = p.parse_args()
 
     configs = [tuple(int(x) for x in c.split("x")) for c in a.configs.split(",")]
@@ -279,14 +305,15 @@ def main() -> None:
     print(f"server code: {a.root.resolve()}; {a.seconds:.0f} s per configuration, deliveries of {a.steps} "
           f"steps at {PERIOD_S} s, fake policy {a.inference_ms:g} ms; uploads of 6 episodes x 200 steps "
           f"({sum(len(d) for _, d in payloads[0]) / 1e6:.1f} MB)"
-          + (f"; {a.hostile} hostile clients posting {a.hostile_cases}" if a.hostile else ""))
+          + (f"; {a.hostile} hostile clients posting {a.hostile_cases}, one post per {a.hostile_period:g} s each"
+             if a.hostile else ""))
     print(f"{'db':10} {'robots':>6} {'upl':>4} {'acts':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
           f"{'errors':>6} {'lost':>5} {'deliv':>5} {'uploads':>7}")
     with tempfile.TemporaryDirectory(prefix="casog-bench-load-") as tmp:
         for db in a.dbs.split(","):
             for robots, uploaders in configs:
                 r = run_config(db, robots, uploaders, a.seconds, a.steps, a.inference_ms, payloads,
-                               a.root.resolve(), Path(tmp), a.hostile, a.hostile_cases.split(","))
+                               a.root.resolve(), Path(tmp), a.hostile, a.hostile_cases.split(","), a.hostile_period)
                 print(f"{r['db']:10} {r['robots']:>6} {r['uploaders']:>4} {r['acts']:>6} {r['p50']:>7.1f} "
                       f"{r['p99']:>7.1f} {r['max']:>7.1f} {r['errors']:>6} {r['lost']:>5} {r['deliveries']:>5} "
                       f"{r['uploads']:>7}" + (f"  errors: {r['error_kinds']}" if r["errors"] else "")

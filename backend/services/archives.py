@@ -202,14 +202,18 @@ def check_sizes(infos: list[zipfile.ZipInfo], limits: ArchiveLimits, what: str) 
                            f"{_shown(info.filename)!r})", file=_shown(info.filename), field="archive")
 
 
-def extract(zf: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path) -> None:
+def extract(zf: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path,
+            head: Callable[[str, bytes], None] | None = None) -> None:
     """Copy one member to ``target`` in 1 MiB pieces, no more than it declares; its CRC-32 is checked
-    at its end (by :mod:`zipfile`). A member that cannot be read whole is a 422 naming it."""
+    at its end (by :mod:`zipfile`). A member that cannot be read whole is a 422 naming it. ``head``
+    (name, first bytes) may refuse the member from its first piece, before the rest is unpacked."""
     shown = _shown(info.filename)
     try:
         with zf.open(info) as src, open(target, "wb") as out:
             copied = 0
             while chunk := src.read(CHUNK):
+                if head is not None and copied == 0:
+                    head(info.filename, chunk)
                 copied += len(chunk)
                 if copied > info.file_size:
                     raise TooLarge(f"archive member {shown!r} holds more data than it declares ({info.file_size} "
@@ -229,12 +233,12 @@ def extract(zf: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path) -> None:
 
 def unpack(f: BinaryIO, dest: Path, limits: ArchiveLimits, what: str = "archive", *,
            select: Callable[[zipfile.ZipInfo], bool] | None = None, flat: bool = False,
-           ) -> Iterator[tuple[str, Path]]:
+           head: Callable[[str, bytes], None] | None = None) -> Iterator[tuple[str, Path]]:
     """Unpack the zip ``f`` into ``dest`` member by member, yielding (its name in the archive, its path)
     as each is written (a caller may check it before the next is unpacked). ``select``: the members
     wanted (the others are neither checked for size nor written); ``flat``: each written as
-    ``dest/<index>`` rather than under its name. Names, count and declared sizes are all checked before
-    the first member is unpacked."""
+    ``dest/<index>`` rather than under its name; ``head``: see :func:`extract`. Names, count and declared
+    sizes are all checked before the first member is unpacked."""
     with open_zip(f, limits, what) as zf:
         infos = zf.infolist()
         check_names(infos)
@@ -243,5 +247,5 @@ def unpack(f: BinaryIO, dest: Path, limits: ArchiveLimits, what: str = "archive"
         for k, info in enumerate(files):
             target = dest / f"{k:06d}" if flat else dest.joinpath(*PurePosixPath(info.filename).parts)
             target.parent.mkdir(parents=True, exist_ok=True)
-            extract(zf, info, target)
+            extract(zf, info, target, head)
             yield info.filename, target

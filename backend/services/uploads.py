@@ -7,6 +7,12 @@ a served delivery, the demo seed — are checked as objects (:func:`check_episod
 be parsed again. Both give :class:`CheckedEpisode` objects that :func:`ingest` stores: the session's own
 rules (operator, phantom, image shape, duplicates) and the rows are written once, for both.
 
+An upload's parts never sit in memory together: :func:`spool` copies each file part, or unpacks each
+``.npz`` member of an archive (:mod:`backend.services.archives`: count, names and declared sizes first,
+real sizes and CRCs while copying), into a folder of ``<data>/tmp``, and :func:`parse_upload` parses each
+file before the next is unpacked; the stored bytes are read back from there one episode at a time. All
+of it runs in a worker thread behind the ingest slot (``backend/api/routes/sessions.py``).
+
 The session is idempotent by content hash: the same metadata with the same episodes returns the stored
 ids (an episode's ``.npz`` is the same bytes each time it is written, :func:`casog.data.episode.episode_bytes`).
 """
@@ -117,7 +123,8 @@ def spool(parts: Sequence[tuple[str, str, BinaryIO]], dest: Path, limits: Limits
         if key == "archive":
             folder = dest / f"archive-{k}"
             folder.mkdir()
-            for member, path in archives.unpack(f, folder, member_limits, name, select=_is_episode_member, flat=True):
+            for member, path in archives.unpack(f, folder, member_limits, name, select=_is_episode_member, flat=True,
+                                                head=check_npz_head):
                 yield UploadedFile(member, path=path)
             continue
         path = dest / f"file-{k}"
@@ -151,12 +158,17 @@ def check_npz_members(f: UploadedFile, max_unpacked: int) -> None:
     bytes. After this, loading a member allocates at most its unpacked size.
     """
     with f.open() as fh:
-        head = fh.read(16)
-        if not head.startswith(ZIP_MAGIC):
-            raise InvalidInput(f"not an .npz archive: an episode file is a zip of .npy arrays (np.savez), "
-                               f"this one starts with {head!r}" if head else "the file is empty",
-                               file=f.name, field="<file>")
+        check_npz_head(f.name, fh.read(16))
         _check_npz_members(f, fh, max_unpacked)
+
+
+def check_npz_head(name: str, head: bytes) -> None:
+    """An episode file starts as a zip does (an archive's member is refused from its first piece)."""
+    if not head.startswith(ZIP_MAGIC):
+        head = head[:16]
+        raise InvalidInput(f"not an .npz archive: an episode file is a zip of .npy arrays (np.savez), "
+                           f"this one starts with {head!r}" if head else "the file is empty",
+                           file=name, field="<file>")
 
 
 def _check_npz_members(f: UploadedFile, fh: BinaryIO, max_unpacked: int) -> None:
