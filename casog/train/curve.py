@@ -2,7 +2,8 @@
 
 Every ``curve_every`` steps — and at the end of imitation pretraining (the run's own end-of-imitation
 policy) and at the last step — the current online network is copied and delivers the guidewire
-``curve_n`` times from the initial states of evaluation seed ``curve_seed``, once per selection of
+``curve_n`` times from the initial states of evaluation seed ``curve_seed`` on the dataset's first phantom
+(to that phantom's own target: with ``observation="target"`` the network sees it), once per selection of
 ``curve_selections`` (greedy and the per-control mode by default; ``casog.evaluate.SELECTIONS``).
 Each (step, selection) is one line of the run's ``metrics.jsonl`` with ``"kind": "curve"``, which the
 readers of ``"train"`` and ``"eval"`` lines skip::
@@ -60,7 +61,9 @@ def curve_points(net: torch.nn.Module, cfg: Any, step: int, phase: str, phantom:
             frozen = copy.deepcopy(net)
             for selection in cfg.curve_selections:
                 policy = Policy(frozen, cfg, device=device, selection=selection, seed=cfg.curve_seed)
-                results = evaluate(_actions(policy), cfg.curve_n, (cfg.curve_seed,), phantom)
+                # the network's own observation: with "target", the phantom's target as the third channel
+                results = evaluate(_actions(policy), cfg.curve_n, (cfg.curve_seed,), phantom,
+                                   observation=cfg.net.observation)
                 report = EvalReport.of(results, selection=selection)
                 lines.append({
                     "step": step, "phase": phase, "kind": CURVE_KIND, "selection": selection,
