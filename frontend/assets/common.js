@@ -26,8 +26,8 @@
  *                                    redirects to signin.html?next=<this page> (and never resolves)
  *   hasScope(who, scope)             true when `who` carries the scope or admin
  *   renderNav(active)                the top bar with links to every page (active = "episodes", "operators",
- *                                    "datasets", "jobs", "models", "teleop", "demonstrate", "signin"), the
- *                                    signed-in name and a sign-out button; inserted at the top of <body> (or into #nav)
+ *                                    "datasets", "jobs", "models", "teleop", "demonstrate", "phantoms",
+ *                                    "signin"), the signed-in name and a sign-out button; inserted at the top of <body> (or into #nav)
  *   showError(err, {retry}) / clearError()
  *                                    the error banner (role="alert") at the top of <main>: a readable message
  *                                    for an ApiError or any Error/string; a 401 offers a sign-in link
@@ -61,6 +61,7 @@ export const PAGES = [
   { key: "models", href: "models.html", label: "Models" },
   { key: "teleop", href: "teleop.html", label: "Teleoperation" },
   { key: "demonstrate", href: "demonstrate.html", label: "Demonstrate" },
+  { key: "phantoms", href: "phantoms.html", label: "Phantoms" },
 ];
 
 // ----------------------------------------------------------------------------- errors and requests

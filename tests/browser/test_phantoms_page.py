@@ -1,0 +1,66 @@
+"""The Phantoms page in real headless Chromium: the list with previews, and registering a phantom from an
+uploaded mask image by clicking its outset and target on the drawn centreline (issue 29 D)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from playwright.sync_api import expect
+
+from casog.sim.phantom import Phantom
+
+
+def _click_pixel(page, x: float, y: float) -> None:
+    """Click the canvas where the mask's pixel (x, y) is drawn."""
+    box = page.locator("#pick-canvas").bounding_box()
+    scale = box["width"] / 140  # the default's mask is 140 px wide
+    page.mouse.click(box["x"] + (x + 0.5) * scale, box["y"] + (y + 0.5) * scale)
+
+
+def test_register_a_phantom_from_a_mask_by_clicking(signed_in_page, live_server, tmp_path, shot) -> None:
+    page = signed_in_page
+    mask_file = tmp_path / "bench-mask.png"
+    cv2.imwrite(str(mask_file), Phantom.default().vessel_mask.astype(np.uint8) * 255)
+    del page.casog_errors[:]  # the sign-in page's own (its 401 probe before the token is kept)
+    page.goto("/ui/phantoms.html")
+    page.locator("html[data-ready=true]").wait_for(state="attached")
+    expect(page.locator("nav a[aria-current=page]")).to_have_text("Phantoms")
+    default = page.locator("article[data-phantom=default]")
+    expect(default).to_be_visible()
+    page.wait_for_function("document.querySelector('article[data-phantom=default] img').naturalWidth === 140")
+
+    page.locator("#f-image").set_input_files(str(mask_file))
+    expect(page.locator("#pick")).to_be_visible()
+    expect(page.locator("#pick-info")).to_contain_text("140×140 px")
+    expect(page.locator("#f-id")).to_have_value("bench-mask")  # from the file name
+    expect(page.locator("#register-btn")).to_be_disabled()  # no outset and target yet
+    _click_pixel(page, 70, 139)  # the inlet, then the target
+    expect(page.locator("#outset-xy")).to_have_text("(70, 139)")
+    _click_pixel(page, 33, 31)
+    expect(page.locator("#target-xy")).to_have_text("(33, 31)")
+    page.locator("#f-id").fill("bench-from-page")
+    shot(page, "phantoms-register")
+    page.get_by_role("button", name="Register").click()
+    card = page.locator("article[data-phantom=bench-from-page]")
+    expect(card).to_be_visible()
+    expect(card).to_contain_text("140×140 px")
+    page.wait_for_function(
+        "document.querySelector('article[data-phantom=\"bench-from-page\"] img').naturalWidth === 140")
+    shot(page, "phantoms")
+    assert page.evaluate("document.documentElement.scrollWidth") <= 1366  # fits the laptop screen
+    assert page.casog_errors == []
+
+    r = live_server.api("GET", "/phantoms/bench-from-page")
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert abs(got["outset_x"] - 70) <= 1.5 and abs(got["outset_y"] - 139) <= 1.5
+    assert abs(got["target_x"] - 33) <= 1.5 and abs(got["target_y"] - 31) <= 1.5
+    # the same id again: the server's 409 is shown, nothing else changes
+    page.locator("#f-image").set_input_files(str(mask_file))
+    expect(page.locator("#pick")).to_be_visible()
+    _click_pixel(page, 70, 139)
+    _click_pixel(page, 33, 31)
+    page.locator("#f-id").fill("bench-from-page")
+    page.get_by_role("button", name="Register").click()
+    expect(page.get_by_role("alert")).to_contain_text("registered already")
+    expect(page.locator("article.phantom-card")).to_have_count(len(live_server.api("GET", "/phantoms").json()))
