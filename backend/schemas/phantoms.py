@@ -89,3 +89,14 @@ class CenterlinePreview(BaseModel):
     vessel_px: int = Field(description="pixels over 127 (vessel)")
     centerline_px: int = Field(description="pixels of the centreline (the skeleton, short spurs pruned)")
     image: str = Field(description="data:image/png;base64,..., one pixel per mask pixel")
+
+
+class PhantomTarget(BaseModel):
+    """A target deliveries on a phantom may be sent to (``Phantom.target_candidates``, and its own)."""
+
+    x: float
+    y: float
+    node: int = Field(description="the centreline node")
+    own: bool = Field(description="true: the phantom's own target")
+    bifurcations: int = Field(description="bifurcations on the way from the outset")
+    path_px: float = Field(description="length of the correct path from the outset, px")

@@ -10,9 +10,14 @@ from pydantic import (
 )
 
 from backend.schemas.common import MAX_ID, NotBool, RowId
+from backend.schemas.phantoms import Coordinate
 from casog.sim.actions import N_ACTIONS
 
 TELEOP_MAX_ACTIONS = 1000  # bounds one replay's cost; the simulator truncates at 200 steps anyway
+
+TARGET_DESCRIPTION = ("where this delivery goes: an [x, y] point on the phantom, px (it snaps to the nearest "
+                      "centreline node; GET /phantoms/{id}/targets lists the candidates); null: the phantom's own "
+                      "target, or with a start the target of the start's episode")
 
 
 InputDevice = Literal["keyboard", "gamepad", "buttons"]
@@ -42,6 +47,8 @@ class TeleopStep(BaseModel):
     action: ActionId | None = Field(None, description="append this action (the page's action buttons)")
     input: TeleopInput | None = Field(None, description="append the action this control sample maps to, if any")
     start: TeleopStart | None = Field(None, description="start at this stored state instead of the seed's start")
+    target: tuple[Coordinate, Coordinate] | None = Field(None, examples=[[33.5, 30.8]],
+                                                         description=TARGET_DESCRIPTION)
 
 
 class TeleopState(BaseModel):
@@ -65,6 +72,8 @@ class TeleopState(BaseModel):
     outcome: str | None = Field(description="success, torque, exit or truncated once done; null before")
     frame: str = Field(description="the camera frame, data:image/png;base64,...")
     start: TeleopStart | None = Field(None, description="the stored state the delivery started at (null: the seed's)")
+    target: tuple[float, float] = Field(description="the target this delivery goes to, [x, y] px (its centreline node)")
+    own_target: bool = Field(description="true: the phantom's own target")
 
 
 class TeleopSave(BaseModel):
@@ -78,6 +87,8 @@ class TeleopSave(BaseModel):
     operator_id: str | None = Field(None, min_length=1, max_length=100,
                                     description="only without a token (authentication off): who operated")
     start: TeleopStart | None = Field(None, description="the stored state the delivery started at (as in step)")
+    target: tuple[Coordinate, Coordinate] | None = Field(None, description=TARGET_DESCRIPTION + " (as in step); "
+                                                         "stored as the episode's meta.target")
 
 
 class TeleopSaved(BaseModel):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import math
 import struct
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
@@ -18,6 +19,7 @@ from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas.phantoms import MAX_PHANTOM_NODES, MAX_PHANTOM_SIDE
 from casog.sim.centerline import prune_spurs
+from casog.sim.observation import TARGET_RADIUS_PX
 from casog.sim.phantom import Phantom, PhantomError
 from casog.sim.phantom_io import read_mask
 
@@ -171,6 +173,24 @@ def load(db: Session, blobs: BlobStore, phantom_id: str) -> Phantom:
     """The library phantom, rebuilt from the stored JSON and mask."""
     row = get_row(db, phantom_id)
     return Phantom.from_json(row.definition, vessel_mask(blobs, row))
+
+
+DISTINCT_TARGET_PX = 2 * TARGET_RADIUS_PX
+"""Targets closer than this are one place on the roadmap (their discs overlap): listed once."""
+
+
+def targets(phantom: Phantom) -> list[dict]:
+    """Where deliveries on ``phantom`` may go: its own target first, then every vessel end at least
+    ``MIN_TARGET_BIFURCATIONS`` bifurcations from the inlet (:meth:`Phantom.target_candidates`)."""
+    out: list[dict] = []
+    for node in [phantom.target_node, *phantom.target_candidates()]:
+        ph = phantom.with_target(node)
+        x, y = ph.target
+        if any(math.dist((x, y), (t["x"], t["y"])) < DISTINCT_TARGET_PX for t in out):
+            continue  # the same vessel end as one listed (a candidate beside the phantom's own target)
+        out.append({"x": x, "y": y, "node": node, "own": node == phantom.target_node,
+                    "bifurcations": phantom.bifurcations_to(node), "path_px": round(ph.correct_path_length, 1)})
+    return out
 
 
 def list_all(db: Session) -> list[models.Phantom]:

@@ -21,6 +21,12 @@ put there by replaying that episode's first ``t`` actions from its seed
 (``reset(options={"start_actions": ...})``, ``docs/simulator.md``), checked against the tip the episode
 stored at ``t``; the saved demonstration holds only the volunteer's own actions, from that state on, and
 keeps where it started (``start_episode_id``/``start_t`` on its row, ``start`` in its meta).
+
+Targets (issue 29): a delivery goes to the phantom's own target, or to ``target`` ([x, y] px, snapped to
+the nearest centreline node: ``reset(options={"target": ...})``, :meth:`Phantom.with_target`); the saved
+episode keeps it as ``meta.target`` (written by :func:`~casog.demos.generate.record_episode` whenever it is
+not the phantom's own). A delivery from a stored state goes, unless told otherwise, where that state's
+episode went.
 """
 
 from __future__ import annotations
@@ -58,7 +64,7 @@ from casog.data.episode import Episode
 from casog.demos.generate import record_episode
 from casog.sim.actions import ACTION_NAMES, ACTIONS, action_index
 from casog.sim.env import GuidewireDeliveryEnv
-from casog.sim.phantom import Phantom
+from casog.sim.phantom import Phantom, PhantomError
 from casog.sim.physics import SimParams
 
 CONTROL_PERIOD_S = 0.5  # the paper's control period: the page polls the gamepad once per period
@@ -137,6 +143,7 @@ class Start:
     seed: int
     actions: list[int]
     tip: tuple[float, float]
+    target: tuple[float, float] | None = None  # the episode's meta.target (None: the phantom's own)
 
 
 TIP_TOLERANCE_PX = 1e-3  # the stored tip is float32: a replay that reaches it agrees to about 1e-5 px
@@ -163,13 +170,33 @@ def start_of(db: Session, phantom_id: str, seed: int, start: TeleopStart) -> Sta
                        .where(models.Step.episode_id == row.id, models.Step.t <= start.t)
                        .order_by(models.Step.t)).all()
     tip = (float(steps[-1].tip_x), float(steps[-1].tip_y))
-    return Start(row.id, start.t, seed, [int(s.action) for s in steps[:-1]], tip)
+    target = row.meta.get("target")
+    return Start(row.id, start.t, seed, [int(s.action) for s in steps[:-1]], tip,
+                 None if target is None else (float(target[0]), float(target[1])))
+
+
+def target_of(phantom: Phantom, target: Sequence[float] | None, start: Start | None = None,
+              field: str = "target") -> tuple[float, float] | None:
+    """The (x, y) a delivery on ``phantom`` goes to: ``target``, else the start's episode's, else None (the
+    phantom's own). One the phantom cannot take (:meth:`Phantom.with_target`: a path too short or
+    unconnected) is an :class:`InvalidInput` naming ``field``."""
+    if target is None and start is not None:
+        target = start.target
+    if target is None:
+        return None
+    xy = (float(target[0]), float(target[1]))
+    try:
+        phantom.with_target(xy)
+    except PhantomError as e:
+        raise InvalidInput(f"phantom {phantom.id!r} cannot take the target {list(xy)}: {e}", field=field) from None
+    return xy
 
 
 def replay(phantom: Phantom, seed: int, actions: Sequence[int], meta: dict | None = None,
-           start: Start | None = None) -> tuple[GuidewireDeliveryEnv, Episode]:
-    """The env after ``actions`` from ``reset(seed=seed)`` (or from ``start``), and the delivery recorded
-    as an episode.
+           start: Start | None = None, target: tuple[float, float] | None = None,
+           ) -> tuple[GuidewireDeliveryEnv, Episode]:
+    """The env after ``actions`` from ``reset(seed=seed)`` (or from ``start``), going to ``target`` (None:
+    the phantom's own; :func:`target_of` checks it), and the delivery recorded as an episode.
 
     Raises :class:`Conflict` (naming the first action that cannot be applied) when the delivery ends
     before the last action: an ended delivery takes no more actions; and when ``start`` does not replay
@@ -177,9 +204,10 @@ def replay(phantom: Phantom, seed: int, actions: Sequence[int], meta: dict | Non
     """
     env = GuidewireDeliveryEnv(phantom)
     queue = iter(actions)
-    options = None if start is None else {"start_actions": start.actions}
+    options = {**({} if start is None else {"start_actions": start.actions}),
+               **({} if target is None else {"target": target})}
     try:
-        episode = record_episode(env, lambda _obs: next(queue, None), seed, meta or {}, options=options)
+        episode = record_episode(env, lambda _obs: next(queue, None), seed, meta or {}, options=options or None)
     except ValueError as e:  # the start's own actions end the delivery: not a simulator episode
         raise Conflict(f"episode {start.episode_id} does not replay in this simulator to step {start.t}: {e}",
                        field="start.episode_id") from None
@@ -214,7 +242,8 @@ def _state(phantom_id: str, seed: int, env: GuidewireDeliveryEnv, ep: Episode, a
         tip_x=float(ep.tip[-1, 0]), tip_y=float(ep.tip[-1, 1]), on_path=bool(ep.on_path[-1]),
         terminated=bool(ep.terminated), truncated=bool(ep.truncated), done=done,
         outcome=ep.meta["outcome"] if done else None, frame=frame_data_url(env),
-        start=None if start is None else TeleopStart(episode_id=start.episode_id, t=start.t))
+        start=None if start is None else TeleopStart(episode_id=start.episode_id, t=start.t),
+        target=env.target, own_target=env.phantom.target_node == env.base_phantom.target_node)
 
 
 def step(db: Session, blobs: BlobStore, body: TeleopStep) -> TeleopState:
@@ -230,7 +259,7 @@ def step(db: Session, blobs: BlobStore, body: TeleopStep) -> TeleopState:
     actions = [*body.actions, *([] if appended is None else [appended])]
     phantom = phantoms.load(db, blobs, body.phantom_id)
     start = None if body.start is None else start_of(db, body.phantom_id, body.seed, body.start)
-    env, ep = replay(phantom, body.seed, actions, start=start)
+    env, ep = replay(phantom, body.seed, actions, start=start, target=target_of(phantom, body.target, start))
     return _state(body.phantom_id, body.seed, env, ep, appended, note, start)
 
 
@@ -263,9 +292,10 @@ def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limit
                            field="devices")
     phantom = phantoms.load(db, blobs, body.phantom_id)
     start = None if body.start is None else start_of(db, body.phantom_id, body.seed, body.start)
+    target = target_of(phantom, body.target, start)
     now = dt.datetime.now(dt.UTC)
     # Named by content, not by the clock: a retried save stores nothing new and answers the same ids.
-    where = [] if start is None else [start.episode_id, start.t]
+    where = ([] if start is None else [start.episode_id, start.t]) + ([] if target is None else [list(target)])
     digest = hashlib.sha256(json.dumps([body.actions, body.devices, body.undos, *where]).encode()).hexdigest()[:10]
     begun = "" if start is None else f"-from{start.episode_id}t{start.t}"
     name = re.sub(r"[^A-Za-z0-9_-]+", "-",
@@ -275,7 +305,7 @@ def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limit
             "control_period_s": CONTROL_PERIOD_S, "undos": body.undos}
     if start is not None:
         meta["start"] = {"episode_id": start.episode_id, "t": start.t, "tip": list(start.tip)}
-    _, ep = replay(phantom, body.seed, body.actions, meta, start)
+    _, ep = replay(phantom, body.seed, body.actions, meta, start, target)
     session_meta = SessionCreate(operator=OperatorCreate(anon_id=operator), phantom_id=body.phantom_id,
                                  date=now.date(), robot=ROBOT, notes=body.notes)
     return uploads.ingest_episodes(db, blobs, journal_dir, session_meta, [ep], [f"{name}.npz"], limits,

@@ -143,3 +143,75 @@ def test_mask_image_is_bounded_before_it_is_decoded(client, monkeypatch) -> None
     r = client.post(f"{PHANTOMS}/from-mask", data={"id": "x"})
     assert r.status_code == 422 and r.json()["error"]["field"] == "image"
     assert _stored_ids(client) == ["default"]
+
+
+# ----------------------------------------------------------------------------- targets: teleop goes anywhere
+SIDE_END = (92.5, 71.6)  # the default's dead end right of B2: two bifurcations from the inlet
+ACTIONS = [0] * 18  # from seed 4 straight up the main vessel and right at B2: into the side end's branch
+
+
+def test_targets_lists_the_own_target_first_then_vessel_ends(client) -> None:
+    r = client.get(f"{PHANTOMS}/default/targets")
+    assert r.status_code == 200, r.text
+    ts = r.json()
+    own = Phantom.default()
+    assert ts[0]["own"] and (ts[0]["x"], ts[0]["y"]) == pytest.approx(own.target, abs=1e-3)
+    assert len(ts) >= 4 and not any(t["own"] for t in ts[1:])
+    assert all(t["bifurcations"] >= 2 and t["path_px"] >= 25 for t in ts)
+    assert any(abs(t["x"] - SIDE_END[0]) < 1 and abs(t["y"] - SIDE_END[1]) < 1 for t in ts)
+    assert client.get(f"{PHANTOMS}/nope/targets").status_code == 404
+
+
+def _direct(runtime, target) -> list[float]:
+    """The rewards of ACTIONS on the stored default phantom, the env driven directly (not by the service)."""
+    from backend.services import phantoms
+    from casog.sim.env import GuidewireDeliveryEnv
+
+    with runtime.sessions() as db:
+        env = GuidewireDeliveryEnv(phantoms.load(db, runtime.blobs, "default"))
+    env.reset(seed=4, options=None if target is None else {"target": target})
+    return [float(env.step(a)[1]) for a in ACTIONS]
+
+
+def test_teleop_goes_to_the_chosen_target_and_the_episode_keeps_it(client, runtime) -> None:
+    base = {"phantom_id": "default", "seed": 4, "actions": ACTIONS}
+    own = client.post("/api/v1/teleop/step", json=base).json()
+    there = client.post("/api/v1/teleop/step", json={**base, "target": list(SIDE_END)})
+    assert there.status_code == 200, there.text
+    there = there.json()
+    assert own["own_target"] and not there["own_target"]
+    assert there["target"] == pytest.approx(SIDE_END, abs=1.0)
+    # the reward follows the target: the service's equals the env's sent there, and differs from the own's
+    assert there["total_reward"] == pytest.approx(sum(_direct(runtime, SIDE_END)), abs=1e-4)
+    assert own["total_reward"] == pytest.approx(sum(_direct(runtime, None)), abs=1e-4)
+    assert there["done"] and there["outcome"] == "success"  # the side end reached: delivered
+    assert not own["done"] and there["total_reward"] > own["total_reward"] + 20  # wrong branch for the own target
+
+    r = client.post("/api/v1/teleop/save", json={**base, "target": list(SIDE_END), "operator_id": "op-t"})
+    assert r.status_code == 201, r.text
+    ep = client.get(f"/api/v1/episodes/{r.json()['episode_id']}").json()
+    assert ep["meta"]["target"] == pytest.approx(there["target"], abs=1e-4)
+    assert r.json()["total_reward"] == pytest.approx(there["total_reward"], abs=1e-4)
+    assert r.json()["outcome"] == "success"
+    again = client.post("/api/v1/teleop/save", json={**base, "operator_id": "op-t"})  # own target: another episode
+    assert again.status_code == 201 and again.json()["episode_id"] != r.json()["episode_id"], again.text
+    assert "target" not in client.get(f"/api/v1/episodes/{again.json()['episode_id']}").json()["meta"]
+
+    # Demonstrate here from a state of that episode goes, unless told otherwise, where it went
+    start = {"episode_id": r.json()["episode_id"], "t": 3}
+    s = client.post("/api/v1/teleop/step", json={**base, "actions": [0], "start": start})
+    assert s.status_code == 200, s.text
+    assert s.json()["target"] == pytest.approx(there["target"], abs=1e-4) and not s.json()["own_target"]
+    s = client.post("/api/v1/teleop/step", json={**base, "actions": [0], "start": start,
+                                                  "target": list(Phantom.default().target)})
+    assert s.status_code == 200 and s.json()["own_target"], s.text
+
+
+@pytest.mark.parametrize("target", [[70.0, 139.0], [70.0, 130.0]])  # at the outset; 9 px from it
+def test_a_target_the_phantom_cannot_take_is_422(client, target) -> None:
+    for path in ("step", "save"):
+        r = client.post(f"/api/v1/teleop/{path}", json={"phantom_id": "default", "seed": 7, "actions": [0],
+                                                       "target": target, "operator_id": "op-t"})
+        assert r.status_code == 422, r.text
+        assert r.json()["error"]["field"] == "target" and "cannot take the target" in r.json()["error"]["message"]
+    assert client.get("/api/v1/episodes").json()["total"] == 0

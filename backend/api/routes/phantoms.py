@@ -13,7 +13,13 @@ from starlette.formparsers import MultiPartException
 from backend.api.deps import READ, UPLOAD, RuntimeDep, SessionDep
 from backend.api.params import KeyPath
 from backend.errors import InvalidInput, responses
-from backend.schemas.phantoms import CenterlinePreview, PhantomCreate, PhantomFromMask, PhantomPublic
+from backend.schemas.phantoms import (
+    CenterlinePreview,
+    PhantomCreate,
+    PhantomFromMask,
+    PhantomPublic,
+    PhantomTarget,
+)
 from backend.services import archives, phantoms
 
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])
@@ -116,6 +122,14 @@ def get_phantom(db: SessionDep, phantom_id: KeyPath):
 def get_definition(db: SessionDep, phantom_id: KeyPath) -> dict:
     """The library's phantom JSON (centerline graph with radii, outset and target nodes)."""
     return phantoms.get_row(db, phantom_id).definition
+
+
+@router.get("/{phantom_id}/targets", dependencies=[READ], response_model=list[PhantomTarget],
+            responses=responses(404))
+def get_targets(db: SessionDep, rt: RuntimeDep, phantom_id: KeyPath) -> list[dict]:
+    """Where deliveries on the phantom may be sent: its own target, then each vessel end at least two
+    bifurcations from the inlet (teleoperation's and a policy session's ``target``)."""
+    return phantoms.targets(phantoms.load(db, rt.blobs, phantom_id))
 
 
 @router.get("/{phantom_id}/mask.png", dependencies=[READ], response_class=Response,
