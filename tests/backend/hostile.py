@@ -97,6 +97,13 @@ def bad_crc(files: dict[str, bytes], victim: str | None = None) -> bytes:
     return bytes(archive)
 
 
+def replaced(export: bytes, suffix: str, data: bytes) -> bytes:
+    """The export with the member ending in ``suffix`` replaced by ``data`` (a file that is not what its name says)."""
+    files = members(export)
+    files[find(files, suffix)] = data
+    return rezip(files)
+
+
 def truncated(archive: bytes) -> bytes:
     """The archive cut off before its end (the central directory is lost)."""
     return archive[: len(archive) * 2 // 3]
@@ -287,6 +294,10 @@ def corpus(full: bool = True) -> list[Case]:
         Case("long-name", "minari", lambda e: long_name(members(e["minari"])), 422, "archive", "aaaa"),
         Case("bad-crc", "lerobot", lambda e: bad_crc(members(e["lerobot"]), INFO_JSON), 422, "archive", INFO_JSON),
         Case("truncated", "minari", lambda e: truncated(e["minari"]), 422, "archive"),
+        Case("garbage-parquet", "lerobot", lambda e: replaced(e["lerobot"], DATA_PARQUET, b"PAR1 not parquet"), 422,
+             None, DATA_PARQUET),
+        Case("garbage-hdf5", "minari", lambda e: replaced(e["minari"], "data/main_data.hdf5", b"\x89HDF not hdf5"),
+             422, None, "main_data.hdf5"),
         Case("float-actions", "lerobot", lambda e: lerobot_actions(e["lerobot"], "float"), 422, "action",
              DATA_PARQUET),
         Case("string-actions", "lerobot", lambda e: lerobot_actions(e["lerobot"], "string"), 422, "action",

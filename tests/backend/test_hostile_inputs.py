@@ -230,3 +230,19 @@ def test_at_full_size_every_case_keeps_the_servers_memory_bounded(client, tmp_pa
         if r["stored"]:
             wrong.append(f"{case.name}: stored something")
     assert [w for w in wrong if w] == [], results
+
+
+def test_an_unexpected_reader_error_shows_no_server_path(client, runtime: Runtime, monkeypatch) -> None:
+    """What a reader raises beyond its own refusals (h5py and pyarrow put file names in theirs) reaches
+    the client without the server's temporary folder: the file is named as in the archive."""
+    from casog.data import interchange as library
+
+    def failing(src, *a, **k):
+        raise OSError(f"Unable to open file (name = '{Path(src) / 'data' / 'main_data.hdf5'}', errno = 2)")
+
+    monkeypatch.setattr(library, "read_dataset", failing)
+    r = hostile.post(client, hostile.Case("x", "minari", None, 422), exports(client)["minari"])
+    assert r.status_code == 422, r.text
+    message = r.json()["error"]["message"]
+    assert "'data/main_data.hdf5'" in message and str(runtime.settings.data_dir) not in message, message
+    assert "/tmp" not in message and r.json()["error"]["field"] == "archive"
