@@ -90,6 +90,18 @@ def summary(root: Path, dest: Path) -> None:
 
     for algo, sel, n, held, train in rows:
         lines.append(f"| {algo} | {sel} | {n} | {len(held)} | {cell(held)} | {cell(train)} |")
+    # why the held-out deliveries fail: how they end, and at which bifurcation kind (SimDelivery.failed_kind)
+    lines += ["", "| method | selection | N | held-out deliveries | success | torque | exit | truncated | "
+              "failed at a two-way | at the triple | past the last |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for algo, sel, n, _, _ in rows:
+        ds = [d for s in SEEDS for f in [root / "runs" / f"{algo}-N{n}-s{s}" / f"eval-heldout-{sel}.json"]
+              if f.exists() for r in json.loads(f.read_text())["per_seed"] for d in r["deliveries"]]
+        if not ds:
+            continue
+        count = lambda key, v, ds=ds: sum(d.get(key) == v for d in ds)  # noqa: E731
+        lines.append(f"| {algo} | {sel} | {n} | {len(ds)} | " + " | ".join(
+            str(count("outcome", o)) for o in ("success", "torque", "exit", "truncated")) + " | " + " | ".join(
+            str(count("failed_kind", k)) for k in ("two-way", "triple", "past the last")) + " |")
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -45,6 +45,11 @@ class SimDelivery:
     steps: int
     backward_steps: int
     reward: float
+    failed_at: int = -1
+    """A failed delivery: the index of the correct path's first bifurcation it did not get past (where it
+    turned wrongly, or the one ahead of where it stopped; ``Phantom.bifurcation_ahead``); −1 for a success."""
+    failed_kind: str = ""
+    """That bifurcation's kind: "two-way", "triple" or "past the last"; "" for a success."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +80,7 @@ def simulate_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | 
     steps = np.zeros(n, dtype=np.int64)
     backward = np.zeros(n, dtype=np.int64)
     outcome = [""] * n
+    failed = [(-1, "")] * n
     first = True
     while active.any():
         idx = np.flatnonzero(active)
@@ -89,8 +95,10 @@ def simulate_deliveries(act: BatchPolicy, n: int, seed: int, phantom: Phantom | 
             if term or trunc:
                 active[i] = False
                 outcome[i] = info["outcome"]
-    return [SimDelivery(seed, outcome[i] == "success", outcome[i], int(steps[i]), int(backward[i]), float(rewards[i]))
-            for i in range(n)]
+                if outcome[i] != "success":
+                    failed[i] = envs[i].phantom.bifurcation_ahead(info["tip_node"])
+    return [SimDelivery(seed, outcome[i] == "success", outcome[i], int(steps[i]), int(backward[i]), float(rewards[i]),
+                        *failed[i]) for i in range(n)]
 
 
 def summarise_seed(seed: int, deliveries: list[SimDelivery], phantom: str = "") -> SeedResult:

@@ -277,6 +277,20 @@ class Phantom:
             out.append(node)
         return sorted(set(out))
 
+    def bifurcation_ahead(self, node: int) -> tuple[int, str]:
+        """Where a delivery whose tip is at ``node`` stands on the way: (index into
+        :meth:`bifurcations_on_path` of the first bifurcation not yet passed, its kind "two-way" or
+        "triple"), measured from the tip's nearest on-path ancestor (a tip in a wrong branch is at the
+        bifurcation it took wrongly); (number of bifurcations, "past the last") beyond the last one."""
+        t = self.tree
+        while not t.on_path[node] and t.parent[node] >= 0:
+            node = int(t.parent[node])
+        bifs = self.bifurcations_on_path()
+        for i, b in enumerate(bifs):
+            if t.depth[b] >= t.depth[node] - 0.5:
+                return i, "triple" if len(t.children[b]) >= 3 else "two-way"
+        return len(bifs), "past the last"
+
     def bifurcations_to(self, node: int) -> int:
         """How many branching nodes (two or more children) lie on the tree path from the outset to
         ``node``, ``node`` itself excluded."""

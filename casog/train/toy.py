@@ -39,7 +39,7 @@ def toy_transitions(n_episodes: int = 8, steps: int = 20, image_shape: tuple[int
     rng = np.random.default_rng(seed)
     h, w = image_shape
     vessels = np.stack([np.packbits(rng.random(h * w) < 0.3) for _ in range(n_phantoms)])
-    frames, cols = [], {k: [] for k in Transitions.PER_TRANSITION}
+    frames, cols = [], {k: [] for k in Transitions.PER_TRANSITION if k != "goal"}  # no targets here
     offset = 0
     success = np.zeros(n_episodes, dtype=bool)
     for e in range(n_episodes):
@@ -81,3 +81,37 @@ def right_actions(t: Transitions) -> np.ndarray:
     r = rows.argmax(1) >= h // 2
     c = cols.argmax(1) >= w // 2
     return np.asarray(RULE)[2 * r + c]
+
+
+TARGET_RULE = (0, 5)
+"""Two-target toy (:func:`two_target_transitions`): target on the left → action 0, on the right → 5."""
+
+
+def two_target_transitions(n_episodes: int = 12, steps: int = 20, image_shape: tuple[int, int] = (140, 140),
+                           seed: int = 0, p_correct: float = 0.7) -> Transitions:
+    """A toy task that only the target channel can solve: each episode goes to one of two targets (a disc
+    at the left or the right of the image, ``Transitions.targets``); the guidewire frames are those of
+    :func:`toy_transitions` and say nothing about the target; the right action is
+    ``TARGET_RULE[side]``; a_{t−1} is always the start token (the behaviour's previous action would tell
+    the target). A policy that ignores the target is right at most half of the time."""
+    from casog.sim.observation import target_mask
+
+    t = toy_transitions(n_episodes, steps, image_shape, seed, p_correct=0.0)
+    rng = np.random.default_rng(seed + 1)
+    h, w = image_shape
+    t.targets = np.stack([np.packbits(target_mask(image_shape, (x, h / 2), radius=max(2.0, h / 10)).reshape(-1))
+                          for x in (w / 6, 5 * w / 6)])
+    side = rng.permutation(np.arange(n_episodes) % 2)  # as many episodes to each target
+    t.episode_success = np.ones(n_episodes, dtype=bool)  # every episode reaches its target (BC keeps all)
+    t.goal = side[t.episode].astype(np.int64)
+    right = np.asarray(TARGET_RULE)[t.goal]
+    t.action = np.where(rng.random(len(t)) < p_correct, right, rng.integers(0, 10, len(t))).astype(np.int64)
+    # a_{t−1} would tell the target (the behaviour repeats the right action): every step sees the start token
+    t.prev_action = np.full(len(t), START_ACTION, dtype=np.int64)
+    t.reward = np.where(t.action == right, 1.0, -1.0).astype(np.float32)
+    return t
+
+
+def target_right_actions(t: Transitions) -> np.ndarray:
+    """The two-target rule's action for every transition of :func:`two_target_transitions` (N,)."""
+    return np.asarray(TARGET_RULE)[t.goal]
