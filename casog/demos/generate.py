@@ -3,10 +3,9 @@ that span generated phantoms and targets (:func:`generate_phantoms_dataset`)."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
-
-import json
 
 import numpy as np
 
