@@ -11,6 +11,10 @@
  * delivery at step T of stored episode E instead of the seed's start — every request carries
  * start {episode_id, t} and the server replays E's first T actions from its seed first; the saved
  * demonstration holds the operator's actions from there and keeps where it started.
+ *
+ * Targets: the Target list holds the phantom's own target and the vessel ends two or more bifurcations in
+ * (GET /phantoms/{id}/targets); every request carries the chosen one as target [x, y] (null: the phantom's
+ * own, or a start's episode's), teleop.html?target=x,y picks one, and the camera view rings it.
  */
 import {
   api, clear, clearError, el, fmtNum, getToken, hasScope, param, renderNav, requireSignIn, setParams, showError,
@@ -22,7 +26,8 @@ const $ = (id) => document.getElementById(id);
 let controls = null; // GET /teleop/controls: control period, deadzone, action table, keys
 let who = null; // whoami
 const delivery = { phantomId: null, seed: null, actions: [], devices: [], undos: 0, state: null, savedFor: null,
-  start: null };
+  start: null, target: null };
+const phantomSizes = new Map(); // phantom id -> {width, height}
 let chosenStart = null; // {episode_id, t} from the address (Demonstrate here) until "Use the usual start"
 let started = false;
 let chain = Promise.resolve(); // requests run one at a time, in the order the operator acted
@@ -50,7 +55,7 @@ function sendStep(extra, device) {
     const state = await api("/teleop/step", {
       method: "POST",
       json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions: delivery.actions, start: delivery.start,
-        ...extra },
+        target: delivery.target, ...extra },
     });
     if (state.actions.length === before + 1) delivery.devices.push(device);
     delivery.actions = state.actions;
@@ -65,15 +70,15 @@ function sendStep(extra, device) {
 const STORE_KEY = "casog.teleop.delivery";
 
 function remember() {
-  const { phantomId, seed, actions, devices, undos, savedFor, start } = delivery;
-  sessionStorage.setItem(STORE_KEY, JSON.stringify({ phantomId, seed, actions, devices, undos, savedFor, start }));
+  const { phantomId, seed, actions, devices, undos, savedFor, start, target } = delivery;
+  sessionStorage.setItem(STORE_KEY, JSON.stringify({ phantomId, seed, actions, devices, undos, savedFor, start, target }));
 }
 
 function recalled() {
   try {
     const d = JSON.parse(sessionStorage.getItem(STORE_KEY) || "null");
     if (!(d && typeof d.phantomId === "string" && Number.isInteger(d.seed) && Array.isArray(d.actions))) return null;
-    return { ...d, start: validStart(d.start) };
+    return { ...d, start: validStart(d.start), target: validTarget(d.target) };
   } catch {
     return null;
   }
@@ -84,7 +89,8 @@ function undo() {
   enqueue(async () => {
     const actions = delivery.actions.slice(0, -1);
     const state = await api("/teleop/step", {
-      method: "POST", json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions, start: delivery.start },
+      method: "POST", json: { phantom_id: delivery.phantomId, seed: delivery.seed, actions, start: delivery.start,
+        target: delivery.target },
     });
     delivery.actions = state.actions;
     delivery.devices = delivery.devices.slice(0, actions.length);
@@ -116,7 +122,7 @@ async function start() {
   armedRestart = false;
   $("start").textContent = "Start";
   Object.assign(delivery, { phantomId, seed, actions: [], devices: [], undos: 0, state: null, savedFor: null,
-    start: chosenStart });
+    start: chosenStart, target: chosenStart ? null : selectedTarget() });
   started = true;
   $("saved").classList.add("hidden");
   setActiveDevice(null);
@@ -130,7 +136,7 @@ async function save(ev) {
   if (!started || !delivery.actions.length) return;
   const body = {
     phantom_id: delivery.phantomId, seed: delivery.seed, actions: delivery.actions, devices: delivery.devices,
-    undos: delivery.undos, notes: $("notes").value.trim() || null, start: delivery.start,
+    undos: delivery.undos, notes: $("notes").value.trim() || null, start: delivery.start, target: delivery.target,
   };
   if (!getToken()) {
     const op = $("operator-id").value.trim();
@@ -164,7 +170,50 @@ async function save(ev) {
 }
 
 // ----------------------------------------------------------------------------- rendering
-const key = () => `${delivery.phantomId}|${delivery.seed}|${startKey(delivery.start)}|${delivery.actions.join(",")}`;
+const key = () => `${delivery.phantomId}|${delivery.seed}|${startKey(delivery.start)}|${delivery.target || ""}|${delivery.actions.join(",")}`;
+
+/** [x, y] when both are finite numbers, else null (the phantom's own target). */
+function validTarget(t) {
+  return Array.isArray(t) && t.length === 2 && t.every((v) => typeof v === "number" && Number.isFinite(v)) ? [t[0], t[1]] : null;
+}
+
+/** The Target list's choice: null for the phantom's own, else [x, y]. */
+function selectedTarget() {
+  const v = $("target").value;
+  return v ? validTarget(v.split(",").map(Number)) : null;
+}
+
+/** Fill the Target list with the phantom's targets, choosing `wanted` ("x,y") when it names one of them. */
+async function loadTargets(phantomId, wanted) {
+  const box = $("target");
+  clear(box);
+  if (!phantomId) return;
+  const ts = await api(`/phantoms/${encodeURIComponent(phantomId)}/targets`);
+  const value = (t) => (t.own ? "" : `${t.x},${t.y}`);
+  const near = wanted ? validTarget(wanted.split(",").map(Number)) : null;
+  let chosen = "";
+  if (near) {
+    const best = ts.reduce((b, t) => (Math.hypot(t.x - near[0], t.y - near[1]) < Math.hypot(b.x - near[0], b.y - near[1]) ? t : b));
+    chosen = value(best);
+  }
+  clear(box, ts.map((t) => el("option", { value: value(t), selected: value(t) === chosen },
+    `${t.own ? "the phantom's own" : "vessel end"} (${fmtNum(t.x, 0)}, ${fmtNum(t.y, 0)}) · ${t.bifurcations} bifurcations`)));
+}
+
+/** Ring the delivery's target on the camera view. */
+function markTarget(state) {
+  const size = phantomSizes.get(delivery.phantomId);
+  const mark = $("target-mark");
+  mark.classList.toggle("hidden", !size);
+  if (!size) return;
+  const side = Math.max(size.width, size.height); // the frame is drawn contained in a square box
+  mark.style.left = `${((state.target[0] + 0.5 + (side - size.width) / 2) / side) * 100}%`;
+  mark.style.top = `${((state.target[1] + 0.5 + (side - size.height) / 2) / side) * 100}%`;
+  mark.dataset.x = String(state.target[0]);
+  mark.dataset.y = String(state.target[1]);
+  mark.dataset.own = String(state.own_target);
+  mark.title = state.own_target ? "the phantom's own target" : `target (${fmtNum(state.target[0], 0)}, ${fmtNum(state.target[1], 0)})`;
+}
 const startKey = (s) => (s ? `${s.episode_id}@${s.t}` : "");
 
 /** {episode_id, t} when both are whole numbers in range (an id ≥ 1, a step ≥ 0), else null. */
@@ -187,12 +236,12 @@ function startFromAddress() {
 function showStart() {
   const s = chosenStart;
   $("start-box").classList.toggle("hidden", !s);
-  for (const id of ["seed", "new-seed", "phantom"]) $(id).disabled = !!s;
+  for (const id of ["seed", "new-seed", "phantom", "target"]) $(id).disabled = !!s;
   if (!s) return;
   clear($("start-text"), "Starts at step ", el("strong", {}, String(s.t)), " of ",
     el("a", { href: `episode.html?id=${s.episode_id}&t=${s.t}`, id: "start-episode-link" }, `episode ${s.episode_id}`),
     " — a state where a model's TD error is large (Demonstrate here). The simulator replays that episode to it; ",
-    "the seed and the phantom are the episode's, and the saved demonstration keeps where it started.");
+    "the seed, the phantom and the target are the episode's, and the saved demonstration keeps where it started.");
 }
 const actionName = (i) => (controls ? controls.actions[i].name.replaceAll("_", " ") : String(i));
 
@@ -202,6 +251,7 @@ function render(state) {
   img.alt = `camera view at step ${state.step}`;
   img.classList.remove("hidden");
   $("frame-placeholder").classList.add("hidden");
+  markTarget(state);
   $("step").textContent = String(state.step);
   $("max-steps").textContent = String(state.max_steps);
   $("reward").textContent = state.reward === null ? "—" : fmtNum(state.reward, 2);
@@ -320,7 +370,9 @@ async function init() {
     const wanted = param("phantom");
     clear($("phantom"), phantoms.map((p) => el("option", { value: p.id, selected: p.id === (wanted || "default") },
       `${p.id} (${p.width}×${p.height})`)));
-    if (!phantoms.length) showError("No phantom is registered on this server: register one (POST /phantoms) first.");
+    for (const p of phantoms) phantomSizes.set(p.id, { width: p.width, height: p.height });
+    if (!phantoms.length) showError("No phantom is registered on this server: register one on the Phantoms page first.");
+    await loadTargets($("phantom").value, param("target"));
   } catch (err) {
     showError(err, { retry: init });
     return;
@@ -336,6 +388,7 @@ async function init() {
   $("setup").addEventListener("submit", (ev) => { ev.preventDefault(); start(); });
   $("new-seed").addEventListener("click", () => { $("seed").value = String(Math.floor(Math.random() * 100000)); });
   $("undo").addEventListener("click", undo);
+  $("phantom").addEventListener("change", () => loadTargets($("phantom").value).catch((err) => showError(err)));
   $("clear-start").addEventListener("click", () => {
     chosenStart = null;
     showStart();
@@ -358,6 +411,7 @@ async function init() {
   } else if (previous && previous.actions.length && [...$("phantom").options].some((o) => o.value === previous.phantomId)) {
     $("phantom").value = previous.phantomId;
     $("seed").value = String(previous.seed);
+    await loadTargets(previous.phantomId, previous.target ? previous.target.join(",") : null);
     Object.assign(delivery, { devices: [], undos: 0, savedFor: null }, previous, { state: null });
     chosenStart = delivery.start; // a delivery begun at a stored state goes on from it
     showStart();

@@ -64,3 +64,40 @@ def test_register_a_phantom_from_a_mask_by_clicking(signed_in_page, live_server,
     page.get_by_role("button", name="Register").click()
     expect(page.get_by_role("alert")).to_contain_text("registered already")
     expect(page.locator("article.phantom-card")).to_have_count(len(live_server.api("GET", "/phantoms").json()))
+
+
+def test_teleoperate_to_a_chosen_target_and_save_it(signed_in_page, live_server, shot) -> None:
+    page = signed_in_page
+    del page.casog_errors[:]
+    page.goto("/ui/teleop.html?phantom=default&seed=4&target=92,72")  # the dead end right of B2, from the address
+    page.locator("body[data-ready='true']").wait_for()
+    expect(page.locator("#target option:checked")).to_contain_text("vessel end (93, 72)")
+    page.get_by_role("button", name="Start").click()
+    expect(page.locator("#step")).to_have_text("0")
+    mark = page.locator("#target-mark")
+    expect(mark).to_be_visible()
+    expect(mark).to_have_attribute("data-own", "false")
+    assert abs(float(mark.get_attribute("data-x")) - 92.5) < 1 and abs(float(mark.get_attribute("data-y")) - 71.6) < 1
+    for _ in range(18):  # straight on from seed 4: right at B2, into that branch
+        page.keyboard.press("ArrowUp")
+    page.locator("body[data-pending='0']").wait_for()
+    expect(page.locator("#outcome")).to_have_text("success")
+    shot(page, "teleop-target")
+    page.get_by_role("button", name="Save").click()
+    saved = page.locator("#saved")
+    expect(saved).to_contain_text("Saved")
+    ep = live_server.api("GET", f"/episodes/{saved.get_attribute('data-episode-id')}").json()
+    assert ep["meta"]["target"] == [float(mark.get_attribute("data-x")), float(mark.get_attribute("data-y"))]
+    assert ep["outcome"] == "success"
+
+    # the phantom's own target: the same keys do not deliver
+    page.locator("#target").select_option("")
+    page.get_by_role("button", name="Start").click()
+    expect(page.locator("#step")).to_have_text("0")
+    expect(mark).to_have_attribute("data-own", "true")
+    for _ in range(18):
+        page.keyboard.press("ArrowUp")
+    page.locator("body[data-pending='0']").wait_for()
+    expect(page.locator("#step")).to_have_text("18")
+    expect(page.locator("#outcome")).not_to_have_text("success")
+    assert page.casog_errors == []
