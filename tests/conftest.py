@@ -1,9 +1,51 @@
 """Session-wide setup for every test folder."""
 
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Under pytest-xdist (`-n 2 --dist loadgroup`, the README's test command) the costliest groups are handed
+# out first, so that no worker is left alone with a long one at the end; the rest keep their order.
+# The names are files (or the browser folder) in the order of their cost on our 2-core machine
+# (bench/test_durations.py over a run's JUnit XML).
+COSTLY_FIRST = (
+    "tests/browser",
+    "tests/test_trainer.py",
+    "tests/backend/test_real_trainer.py",
+    "tests/test_reproduce.py",
+    "tests/test_e2e_http.py",
+    "tests/backend/test_viewer.py",
+    "tests/backend/test_instances.py",
+    "tests/backend/test_cli.py",
+)
+
 
 def pytest_sessionstart(session):
     # A-LIX's C++ kernel (casog/kernels) takes about a minute to build on a cold cache: build it once here,
     # before any test waits on a training job with a timeout, rather than inside the first such job.
+    # (Each xdist worker is a session of its own; torch's extension build holds a lock, so one builds.)
     from casog.kernels import alix_shift_kernel
 
     alix_shift_kernel()
+
+
+def _group(item: pytest.Item) -> str:
+    """The xdist group of a test: its file, or the whole of tests/browser/ (one live server, one browser:
+    package-scoped fixtures)."""
+    rel = Path(str(item.path)).resolve().relative_to(ROOT).as_posix()
+    return "tests/browser" if rel.startswith("tests/browser/") else rel
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """With ``--dist loadgroup``: each file's tests run on one worker (its module fixtures are built once),
+    all of tests/browser/ on one, and the costliest groups are handed out first. Without it: nothing."""
+    if getattr(config.option, "dist", "no") != "loadgroup":
+        return
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    rank = {g: i for i, g in enumerate(COSTLY_FIRST)}
+    items.sort(key=lambda it: rank.get(_group(it), len(rank)))  # stable: the order within a group is kept

@@ -21,6 +21,8 @@ import pytest
 
 httpx = pytest.importorskip("httpx")
 
+from tests.waiting import HANG_BOUND_S, wait_until  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "casog.cli"]
 N_DELIVERIES = 3
@@ -33,15 +35,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(what: str, check, timeout: float, every: float = 0.3):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = check()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(every)
 
 
 @pytest.fixture
@@ -67,7 +60,7 @@ def server(tmp_path: Path) -> Iterator[tuple[str, str, dict]]:
             return False
 
     try:
-        wait_for("casog serve to answer /healthz", up, timeout=60)
+        wait_until("casog serve to answer /healthz", up, every=0.3)
         yield url, admin, env
     finally:
         if proc.poll() is None:
@@ -80,8 +73,9 @@ def server(tmp_path: Path) -> Iterator[tuple[str, str, dict]]:
         log.close()
 
 
-def run_cli(args: list[str], env: dict, timeout: float) -> subprocess.CompletedProcess:
-    r = subprocess.run([*CLI, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+def run_cli(args: list[str], env: dict) -> subprocess.CompletedProcess:
+    """``casog ARGS``, bounded only against a hang (tests/waiting.py)."""
+    r = subprocess.run([*CLI, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=HANG_BOUND_S)
     assert r.returncode == 0, f"casog {' '.join(args)} exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
     return r
 
@@ -92,8 +86,8 @@ def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:
     api = httpx.Client(base_url=f"{url}/api/v1", headers={"Authorization": f"Bearer {admin}"}, timeout=30)
 
     data = tmp_path / "demos"
-    run_cli(["dataset", "generate", "--out", str(data), "--seed", "0"], env, timeout=120)
-    run_cli(["upload", str(data), "--url", url, "--token", admin], env, timeout=120)
+    run_cli(["dataset", "generate", "--out", str(data), "--seed", "0"], env)
+    run_cli(["upload", str(data), "--url", url, "--token", admin], env)
     assert api.get("/episodes", params={"limit": 1}).json()["total"] == 42
 
     ds = api.post("/datasets", json={"name": "volunteers", "filter": {}})
@@ -101,8 +95,8 @@ def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:
     job = api.post("/jobs", json={"algorithm": "casog", "dataset_id": ds.json()["id"], "preset": "smoke"})
     assert job.status_code == 202, job.text
     job_id = job.json()["id"]
-    job = wait_for("the smoke job", lambda: (j := api.get(f"/jobs/{job_id}").json())["status"]
-                   not in ("queued", "running") and j, timeout=240, every=0.5)
+    job = wait_until("the smoke job", lambda: (j := api.get(f"/jobs/{job_id}").json())["status"]
+                     not in ("queued", "running") and j, every=0.5)
     assert job["status"] == "succeeded" and job["error"] is None, job
     model_id = job["model_id"]
     # a smoke model's evaluation is too small for the deployment gate: deployed by override (recorded)
@@ -112,7 +106,7 @@ def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:
 
     robot_token = api.post("/tokens", json={"name": "bridge", "scopes": ["robot"]}).json()["token"]
     bridge = run_cli(["bridge", "--url", url, "--token", robot_token, "--n", str(N_DELIVERIES), "--seed", "0",
-                      "--max-steps", str(MAX_STEPS), "--quiet"], env, timeout=180)
+                      "--max-steps", str(MAX_STEPS), "--quiet"], env)
     assert f"{N_DELIVERIES} deliveries:" in bridge.stdout, bridge.stdout
 
     listed = api.get("/episodes", params={"kind": "autonomous"}).json()
@@ -124,7 +118,7 @@ def test_upload_train_deploy_bridge_review(server, tmp_path: Path) -> None:
             steps = api.get(f"/episodes/{eid}", params={"td_model_id": model_id}).json()["steps"]
             return steps if all(s["td_error"] is not None for s in steps[:-1]) else None
 
-        steps = wait_for(f"the TD errors of episode {item['id']}", td_stored, timeout=120, every=0.5)
+        steps = wait_until(f"the TD errors of episode {item['id']}", td_stored, every=0.5)
         assert 2 <= len(steps) <= MAX_STEPS + 1 and steps[-1]["td_error"] is None
         assert all(s["td_error"] >= 0 for s in steps[:-1])
         ep = api.get(f"/episodes/{item['id']}").json()

@@ -9,7 +9,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import pytest
 
 from tests.backend.conftest import FAKE_POLICY_LOADER, FAKE_TRAINER
 from tests.backend.fakes import make_episode, spec_steps
+from tests.waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -56,16 +56,14 @@ def test_serve_then_upload_a_folder(tmp_path: Path) -> None:
                                "--log-level", "warning"], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
+        def ready() -> bool:
             assert server.poll() is None, server.stdout.read().decode()
-            assert time.monotonic() < deadline, "casog serve did not become ready"
-            time.sleep(0.3)
+            try:
+                return httpx.get(f"{url}/readyz", timeout=2).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_until("casog serve to become ready", ready, every=0.3)
         cmd = [sys.executable, "-m", "casog.cli", "upload", str(folder), "--url", url]
         first = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
         assert first.returncode == 0, first.stderr
@@ -108,23 +106,23 @@ def test_killed_worker_job_is_requeued_and_resumed(db_url: str, tmp_path: Path, 
             env["FAKE_TRAINER_SLEEP"] = "0.1"
             worker = subprocess.Popen([sys.executable, "-m", "casog.cli", "worker"], env=env, cwd=tmp_path,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-            deadline = time.monotonic() + 60
-            while (j := client.get(f"/api/v1/jobs/{job['id']}").json())["current_step"] < 3:
-                assert time.monotonic() < deadline and worker.poll() is None, (j, worker.poll())
-                time.sleep(0.1)
+            def three_steps() -> dict | None:
+                j = client.get(f"/api/v1/jobs/{job['id']}").json()
+                assert worker.poll() is None, (j, worker.poll(), worker.stdout.read().decode())
+                return j if j["current_step"] >= 3 else None
+
+            j = wait_until("the worker's trainer to run 3 steps", three_steps, every=0.1)
             assert j["worker"].split(":")[1] == str(worker.pid)
             worker.send_signal(signal.SIGKILL)  # no clean-up of any kind
             worker.wait(10)
             run = settings.resolved_work_dir / f"job-{job['id']}" / "run"
             first_pid = json.loads((run / "invocations.jsonl").read_text().splitlines()[0])["pid"]
-            time.sleep(0.5)
-            assert not alive(first_pid)  # the trainer died with its worker (PR_SET_PDEATHSIG)
+            # the trainer dies with its worker (PR_SET_PDEATHSIG): the kernel's signal, awaited, not a nap
+            wait_until("the trainer to die with its worker", lambda: not alive(first_pid), every=0.05)
 
             rt.queue.start_consumer()  # another worker: its maintenance notices the stale heartbeat
-            deadline = time.monotonic() + 60
-            while (j := client.get(f"/api/v1/jobs/{job['id']}").json())["status"] in ("queued", "running"):
-                assert time.monotonic() < deadline, j
-                time.sleep(0.2)
+            j = wait_until("the re-queued job to finish", lambda: (j := client.get(f"/api/v1/jobs/{job['id']}").json())[
+                "status"] not in ("queued", "running") and j)
             assert j["status"] == "succeeded" and j["attempts"] == 2, (j["error"], j["attempts"], j["log_tail"] if "log_tail" in j else "")
             runs = [json.loads(ln) for ln in (run / "invocations.jsonl").read_text().splitlines()]
             assert [r["resume"] for r in runs] == [False, True]
@@ -294,10 +292,11 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
     url = f"http://127.0.0.1:{port}"
     try:
         # seeding, the viewer's start and the demo training job (run first) on a busy 2-core machine
-        deadline = time.monotonic() + 240
-        while "auth:" not in log.read_text():
-            assert server.poll() is None and time.monotonic() < deadline, log.read_text()
-            time.sleep(0.2)
+        def printed() -> bool:
+            assert server.poll() is None, log.read_text()
+            return "auth:" in log.read_text()
+
+        wait_until("casog serve to print its addresses", printed)
         text = log.read_text()
         assert f"open {url}/ui/signin.html#token=" in text and f"{url}/docs" in text, text
         assert "embedded consumer" in text and "auth:     on" in text, text
@@ -305,25 +304,22 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
         assert (tmp_path / "data" / "casog.db").is_file()  # the default: ./data/ of the working folder
         token = re.search(rf"open {url}/ui/signin\.html#token=(casog_\S+)", text).group(1)
         auth = {"Authorization": f"Bearer {token}"}
-        while True:
+        def ready() -> bool:
+            assert server.poll() is None, log.read_text()
             try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
+                return httpx.get(f"{url}/readyz", timeout=2).status_code == 200
             except httpx.HTTPError:
-                pass
-            assert server.poll() is None and time.monotonic() < deadline, log.read_text()
-            time.sleep(0.2)
+                return False
+
+        wait_until("casog serve to become ready", ready)
         assert httpx.get(f"{url}/api/v1/episodes").status_code == 401
         # the pages and the replay viewer come with it; the viewer only behind a ticket
         assert "Sign in" in httpx.get(f"{url}/ui/signin.html").text
         assert httpx.get(f"{url}/viewer/").status_code == 401
         link = httpx.get(f"{url}/api/v1/viewer/link", params={"episode_id": 1}, headers=auth).json()["url"]
-        while True:  # the viewer process may still be starting: 502 until it listens
-            viewer = httpx.get(f"{url}{link}", follow_redirects=True)
-            if viewer.status_code != 502:
-                break
-            assert time.monotonic() < deadline, viewer.text
-            time.sleep(0.3)
+        # the viewer process may still be starting: 502 until it listens
+        viewer = wait_until("the replay viewer to answer", lambda: (
+            v := httpx.get(f"{url}{link}", follow_redirects=True)).status_code != 502 and v, every=0.3)
         assert viewer.status_code == 200 and "<html" in viewer.text.lower(), viewer.text[:300]
         page = httpx.get(f"{url}/api/v1/episodes", headers=auth).json()
         assert page["total"] == 42
@@ -331,10 +327,8 @@ def test_serve_seed_demo_on_a_fresh_checkout(tmp_path: Path) -> None:
         ds = httpx.post(f"{url}/api/v1/datasets", json={"name": "demo"}, headers=auth).json()["id"]
         job = httpx.post(f"{url}/api/v1/jobs", json={"dataset_id": ds, "overrides": spec_steps(2)},
                          headers=auth).json()
-        while (job := httpx.get(f"{url}/api/v1/jobs/{job['id']}", headers=auth).json())["status"] in ("queued",
-                                                                                                       "running"):
-            assert time.monotonic() < deadline, job
-            time.sleep(0.2)
+        job = wait_until("the job to finish", lambda: (j := httpx.get(f"{url}/api/v1/jobs/{job['id']}", headers=auth)
+                                                        .json())["status"] not in ("queued", "running") and j)
         assert job["status"] == "succeeded", job  # the embedded consumer ran it
         demo = httpx.get(f"{url}/api/v1/jobs", params={"status": "succeeded"}, headers=auth).json()["items"]
         assert [(j["dataset_id"], j["preset"]) for j in demo if j["id"] != job["id"]] == [(1, "smoke")], demo

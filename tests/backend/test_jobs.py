@@ -6,7 +6,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
-import time
 import uuid
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from backend.runtime import Runtime
 from backend.services import jobs
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import make_episode, spec_steps, upload
+from tests.waiting import wait_until
 
 
 @pytest.fixture
@@ -36,14 +36,18 @@ def queue_job(client, dataset_id: int, **overrides) -> dict:
     return r.json()
 
 
-def wait(client, job_id: int, until, timeout: float = 30.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        job = client.get(f"/api/v1/jobs/{job_id}").json()
-        if until(job):
-            return job
-        assert time.monotonic() < deadline, f"timed out; job is {job}"
-        time.sleep(0.1)
+def wait(client, job_id: int, until) -> dict:
+    """The job once ``until(job)`` holds (polled; bounded only against a hang: tests/waiting.py)."""
+    last: list[dict] = []
+
+    def check() -> dict | None:
+        last[:] = [client.get(f"/api/v1/jobs/{job_id}").json()]
+        return last[0] if until(last[0]) else None
+
+    try:
+        return wait_until(f"job {job_id}", check, every=0.1)
+    except AssertionError as e:
+        raise AssertionError(f"{e}; job is {last[0]}") from None
 
 
 def invocations(rt: Runtime, job_id: int) -> list[dict]:
@@ -129,7 +133,7 @@ def test_cancel_running_job_kills_the_trainer(client, runtime: Runtime, dataset_
     runtime.queue.start_consumer()
     wait(client, job["id"], lambda j: j["status"] == "running" and j["current_step"] >= 2)
     assert client.post(f"/api/v1/jobs/{job['id']}/cancel").status_code == 200
-    job = wait(client, job["id"], done, timeout=15)
+    job = wait(client, job["id"], done)  # canceled, or (a failure) succeeded after its 1000 steps
     assert job["status"] == "canceled" and job["current_step"] < 1000
     pid = invocations(runtime, job["id"])[0]["pid"]
     with pytest.raises(ProcessLookupError):

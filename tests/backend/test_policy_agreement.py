@@ -5,7 +5,6 @@ disagreement (item 3). Storage through the worker on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
-import time
 import uuid
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from backend.services import registry
 from tests.backend.fakes import add_model, make_episode, spec_steps, upload
 from tests.backend.test_policy import add_model as add_served_model
 from tests.backend.test_policy import masks, packed
+from tests.waiting import wait_until
 
 ONE_HOT = [[0.91 if a == k else 0.01 for a in range(10)] for k in range(10)]
 
@@ -95,12 +95,10 @@ def test_output_that_does_not_fit_is_refused_whole(client, runtime: Runtime, ent
         assert db.get(models.EpisodePolicySummary, (m, e2)) is None  # nothing half-written
 
 
-def wait_job(client, job_id: int, timeout: float = 30.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while (job := client.get(f"/api/v1/jobs/{job_id}").json())["status"] in ("queued", "running"):
-        assert time.monotonic() < deadline, job
-        time.sleep(0.1)
-    return job
+def wait_job(client, job_id: int) -> dict:
+    """The job once it has left queued/running (polled; bounded only against a hang: tests/waiting.py)."""
+    return wait_until(f"job {job_id} to finish", lambda: (job := client.get(f"/api/v1/jobs/{job_id}").json())[
+        "status"] not in ("queued", "running") and job, every=0.1)
 
 
 def test_the_worker_stores_pi_with_the_td_errors(client, runtime: Runtime, monkeypatch) -> None:

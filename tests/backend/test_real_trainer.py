@@ -6,7 +6,6 @@ is registered, evaluated in the simulator (``casog eval --json``: an ``EvalRepor
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from casog.train import TrainConfig, make_config
 from casog.train.policy import controls_mode
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import upload
+from tests.waiting import wait_until
 
 
 def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
@@ -43,13 +43,17 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             job = client.post("/api/v1/jobs", json={"algorithm": "casog", "dataset_id": ds, "preset": "smoke"}).json()
             statuses = [job["status"]]
             rt.queue.start_consumer()
-            deadline = time.monotonic() + 240
-            while (job := client.get(f"/api/v1/jobs/{job['id']}").json())["status"] in ("queued", "running"):
-                assert time.monotonic() < deadline, job
+
+            def finished(job_id: int = job["id"]) -> dict | None:
+                """The job once it has left queued/running; every status it was seen in, in order."""
+                job = client.get(f"/api/v1/jobs/{job_id}").json()
                 if job["status"] != statuses[-1]:
                     statuses.append(job["status"])
-                time.sleep(0.2)
-            statuses.append(job["status"])
+                return job if job["status"] not in ("queued", "running") else None
+
+            # five torch processes (train, three evaluations, TD errors): seconds on an idle machine,
+            # minutes on a busy one — the bound only tells a hung job from a slow one
+            job = wait_until("the smoke job to finish", finished)
             assert statuses == ["queued", "running", "succeeded"] and job["error"] is None, (statuses, job)
             assert job["stage"] == "done" and job["attempts"] == 1 and job["heartbeat_at"] is not None
             assert job["total_steps"] == 12 and job["current_step"] == 12 and job["progress"] == 1.0

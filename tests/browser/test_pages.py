@@ -18,7 +18,11 @@ from collections.abc import Iterator
 import pytest
 from playwright.sync_api import Page, expect
 
-JOB_TIMEOUT_MS = 240_000  # the real smoke preset trains, evaluates and scores TD errors in well under a minute
+from tests.waiting import HANG_BOUND_MS, HANG_BOUND_S
+
+# The real smoke preset trains, evaluates and scores TD errors in under a minute on an idle machine; the
+# bound (tests/waiting.py) only tells a hung job from one on a busy machine.
+JOB_TIMEOUT_MS = HANG_BOUND_MS
 
 
 @pytest.fixture(autouse=True)
@@ -188,8 +192,8 @@ def test_replay_viewer_button_opens_the_link_or_shows_why_not(signed_in_page: Pa
     page.get_by_role("button", name=re.compile("Open in replay viewer")).click()
     expect(banner(page)).to_contain_text("the replay viewer is not running")
     assert f"episode_id={ep['id']}" in asked[0]
-    deadline = time.monotonic() + 10
-    while len(page.context.pages) > 1 and time.monotonic() < deadline:  # the tab opened for it is closed again
+    start = time.monotonic()  # the tab opened for it is closed again (Playwright's events pump while it waits)
+    while len(page.context.pages) > 1 and time.monotonic() - start < HANG_BOUND_S:
         page.wait_for_timeout(100)
     assert len(page.context.pages) == 1
 
@@ -369,7 +373,7 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     row.get_by_label(f"Reason for overriding the gate ({model['name']}:v{model['version']})", exact=True).fill(
         "browser smoke test of the pipeline")
     row.get_by_role("button", name="Deploy with override").click()
-    expect(row).to_have_attribute("data-deployed", "true", timeout=60_000)
+    expect(row).to_have_attribute("data-deployed", "true", timeout=HANG_BOUND_MS)  # loads the real model
     expect(row.locator(".pill.deployed")).to_have_text("deployed")
     expect(row.locator("td.gate")).to_have_attribute("data-gate", "overridden")
     expect(row.locator(".gate-override")).to_contain_text("Overridden by admin")
@@ -453,6 +457,6 @@ def test_cancel_a_running_job(signed_in_page: Page, live_server) -> None:
     [job] = [j for j in api_json(live_server, "GET", "/jobs")["items"] if j["dataset_id"] == ds["id"]]
     row = page.locator(f'#jobs tr[data-job-id="{job["id"]}"]')
     row.get_by_role("button", name=f"Cancel job {job['id']}").click()
-    expect(row).to_have_attribute("data-status", "canceled", timeout=60_000)
+    expect(row).to_have_attribute("data-status", "canceled", timeout=HANG_BOUND_MS)
     expect(row.get_by_role("button", name=f"Cancel job {job['id']}")).to_have_count(0)
     assert api_json(live_server, "GET", f"/jobs/{job['id']}")["status"] == "canceled"
