@@ -48,21 +48,12 @@ def find(files: dict[str, bytes], suffix: str) -> str:
     return found[0]
 
 
-def zeros_member(zf: zipfile.ZipFile, name: str, size: int) -> None:
-    """A deflated member of ``size`` zero bytes, written 16 MiB at a time."""
-    piece = bytes(16 * MIB)
-    with zf.open(zipfile.ZipInfo(name), "w", force_zip64=size > (1 << 31)) as m:
-        for start in range(0, size, len(piece)):
-            m.write(piece[:min(len(piece), size - start)])
-
-
 # --------------------------------------------------------------------------------- /sessions cases
 def session_zip_bomb(n: int = 8, member_bytes: int = 60 * MIB) -> bytes:
     """Issue 31 point 3: a small zip of ``n`` ``.npz`` members of ``member_bytes`` zeros each (each under
     the episode limit, all under the upload limit)."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=9) as zf:
-        zf.compression = zipfile.ZIP_DEFLATED
         for i in range(n):
             info = zipfile.ZipInfo(f"ep{i}.npz")
             info.compress_type = zipfile.ZIP_DEFLATED
