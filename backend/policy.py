@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session
 from backend.errors import InvalidInput, Unavailable
 from backend.services import registry
 from casog.sim.actions import N_ACTIONS, START_ACTION
+from casog.sim.observation import check_observation, obs_channels
 from casog.train.config import TrainConfig
 
 if TYPE_CHECKING:
@@ -50,6 +51,12 @@ def input_shape(policy: Any, config: dict) -> tuple[int, int]:
     return int(shape[0]), int(shape[1])
 
 
+def input_observation(policy: Any) -> str:
+    """What the policy sees (``casog.sim.observation``): its own ``observation`` ("paper": vessel and wire
+    masks; "target": and the target marked), "paper" for a loader's policy that does not say."""
+    return check_observation(getattr(policy, "observation", None) or "paper")
+
+
 def _limit_torch_threads(n: int) -> None:
     """``CASOG_POLICY_THREADS`` for the loaded policy, if it runs on torch (this process only infers)."""
     torch = sys.modules.get("torch")
@@ -66,6 +73,9 @@ class Loaded:
     shape: tuple[int, int]
     selection: str = "greedy"
     """How ``policy`` picks its action from π (``casog.evaluate.SELECTIONS``; the deployment's)."""
+    observation: str = "paper"
+    """What ``policy`` sees (:func:`input_observation`): with "target", the recorder adds the session's target
+    channel (``casog.sim.observation.target_mask``) to every observation it is given."""
 
 
 def check_answer(action: Any, probs: Any) -> tuple[int, list[float]]:
@@ -106,12 +116,13 @@ class PolicyServer:
                       else loader(folder, selection=selection, seed=secrets.randbits(63)))
             _limit_torch_threads(self.rt.settings.policy_threads)
             shape = input_shape(policy, row.config)
-            obs = np.zeros((2, *shape), dtype=np.uint8)
+            observation = input_observation(policy)
+            obs = np.zeros((obs_channels(observation), *shape), dtype=np.uint8)
             check_answer(*policy.act(obs, obs, START_ACTION))
         except Exception as e:
             raise InvalidInput(f"model {registry.label(row)} failed to load or to answer a test inference: "
                                f"{type(e).__name__}: {e}", field="model_id") from None
-        return Loaded(row.id, registry.label(row), deployment_id, policy, shape, selection)
+        return Loaded(row.id, registry.label(row), deployment_id, policy, shape, selection, observation)
 
     def deploy(self, db: Session, model_id: int, decision: registry.GateDecision) -> models.Deployment:
         """Load and test, record the deployment with how it passed the gate (``registry.decide``), then
