@@ -96,13 +96,18 @@ class SimulatedRobot:
 
     ``phantom``: a :class:`~casog.sim.phantom.Phantom`, or ``"default"``, or a phantom ``.json`` path
     (its ``.png`` mask beside it). Delivery ``k`` is reset with ``seed + k``, so a run is reproducible.
+    ``target``: an (x, y) point the deliveries go to (its nearest centreline node; ``None``: the phantom's
+    own), as the session is told (:func:`run_delivery`'s ``target``), so that the simulator ends a
+    delivery on the success the server scores.
     ``sim_params``: any :class:`~casog.sim.physics.SimParams` field (e.g. ``branch_noise_deg=0``).
     """
 
-    def __init__(self, phantom: Phantom | str = "default", seed: int = 0, **sim_params: Any):
+    def __init__(self, phantom: Phantom | str = "default", seed: int = 0,
+                 target: tuple[float, float] | None = None, **sim_params: Any):
         from casog.sim.env import GuidewireDeliveryEnv
 
         self.env = GuidewireDeliveryEnv(load_phantom(phantom), **sim_params)
+        self.target = None if target is None else (float(target[0]), float(target[1]))
         self.seed = seed
         self.deliveries = 0
         self.stops = 0
@@ -114,7 +119,8 @@ class SimulatedRobot:
         return self.env.phantom.id
 
     def reset(self) -> Reading:
-        _, info = self.env.reset(seed=self.seed + self.deliveries)
+        options = None if self.target is None else {"target": self.target}
+        _, info = self.env.reset(seed=self.seed + self.deliveries, options=options)
         self.deliveries += 1
         self.rewards = []
         return self._read(info, None)
@@ -252,16 +258,22 @@ class BridgeDelivery:
 
 
 def run_delivery(client: httpx.Client, driver: RobotDriver, phantom_id: str | None = "default",
-                 max_steps: int = 200, robot: str | None = None, notes: str | None = None) -> BridgeDelivery:
+                 max_steps: int = 200, robot: str | None = None, notes: str | None = None,
+                 target: tuple[float, float] | None = None) -> BridgeDelivery:
     """One delivery through the policy endpoint; the robot is always stopped when this returns or raises.
+
+    ``target``: where the delivery goes, an (x, y) point on the phantom (``None``: its own target); the
+    session's answer names the centreline node used, and a model that sees targets is shown it.
 
     Raises :class:`BridgeError` (after stopping the robot and closing the session as ``aborted``)
     when the server answers with an error or cannot be reached; ``KeyboardInterrupt`` the same way.
     """
     if max_steps < 1:
         raise ValueError("max_steps must be at least 1")
-    opened = _call(client, "POST", "/policy/sessions", "open a delivery",
-                   json={"phantom_id": phantom_id, "robot": robot, "notes": notes})
+    body = {"phantom_id": phantom_id, "robot": robot, "notes": notes}
+    if target is not None:
+        body["target"] = [float(target[0]), float(target[1])]
+    opened = _call(client, "POST", "/policy/sessions", "open a delivery", json=body)
     sid = opened["id"]
     steps = 0
     safety = False
@@ -344,7 +356,7 @@ class Summary:
 
 def drive_deliveries(client: httpx.Client, driver: RobotDriver, n: int, phantom_id: str | None = "default",
                    max_steps: int = 200, robot: str | None = None, progress: bool = True,
-                   done: list[BridgeDelivery] | None = None) -> Summary:
+                   done: list[BridgeDelivery] | None = None, target: tuple[float, float] | None = None) -> Summary:
     """``n`` deliveries one after another, with a progress bar; stops at the first error (raised).
 
     Finished deliveries are appended to ``done`` as they end, so a caller still has them after an error.
@@ -354,7 +366,7 @@ def drive_deliveries(client: httpx.Client, driver: RobotDriver, n: int, phantom_
     done = [] if done is None else done
     with tqdm(total=n, desc="deliveries", unit="delivery", disable=not progress) as bar:
         for _ in range(n):
-            d = run_delivery(client, driver, phantom_id, max_steps, robot)
+            d = run_delivery(client, driver, phantom_id, max_steps, robot, target=target)
             done.append(d)
             bar.set_postfix(last=f"{d.outcome}/{d.steps}", ok=sum(x.success for x in done))
             bar.update()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import typer
 
 
@@ -21,6 +23,8 @@ def bridge(
     driver: str | None = typer.Option(None, "--driver", help="module:Class of a real robot's RobotDriver (see "
                                       "docs/bridge-contract.md); default: the simulator"),
     robot: str | None = typer.Option(None, "--robot", help="robot name recorded with each delivery"),
+    target: str | None = typer.Option(None, "--target", help="X,Y: where the deliveries go, a point on the phantom "
+                                      "(px; default: its own target)"),
     timeout: float = typer.Option(10.0, "--timeout", help="seconds to wait for each HTTP answer"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
@@ -42,8 +46,9 @@ def bridge(
     )
 
     try:
+        goal = None if target is None else _point(target)
         if driver is None:
-            robot_driver = SimulatedRobot(phantom, seed=seed)
+            robot_driver = SimulatedRobot(phantom, seed=seed, target=goal)
             phantom_id = robot_driver.phantom_id
             robot = robot or "casog simulator"
         else:
@@ -55,7 +60,8 @@ def bridge(
     done: list[BridgeDelivery] = []
     try:
         with connect(url, token, timeout) as client:
-            drive_deliveries(client, robot_driver, n, phantom_id, max_steps, robot, progress=not quiet, done=done)
+            drive_deliveries(client, robot_driver, n, phantom_id, max_steps, robot, progress=not quiet, done=done,
+                             target=goal)
     except BridgeError as e:
         typer.echo(f"error: {e}", err=True)
         _partial(done)
@@ -74,3 +80,14 @@ def _partial(done: list) -> None:
 
     if done:
         typer.echo(f"before that: {Summary(done).text()}", err=True)
+
+
+def _point(text: str) -> tuple[float, float]:
+    """``"X,Y"`` -> (x, y); a ``ValueError`` naming the option otherwise."""
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        x = y = math.nan
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"--target must be X,Y (two finite numbers, pixels), not {text!r}")
+    return x, y
