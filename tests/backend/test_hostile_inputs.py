@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -246,3 +247,69 @@ def test_an_unexpected_reader_error_shows_no_server_path(client, runtime: Runtim
     message = r.json()["error"]["message"]
     assert "'data/main_data.hdf5'" in message and str(runtime.settings.data_dir) not in message, message
     assert "/tmp" not in message and r.json()["error"]["field"] == "archive"
+
+
+KILLED_CHILD = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    sys.path.insert(0, sys.argv[1])
+    from backend import migrate
+    from backend.runtime import Runtime
+    from backend.schemas.sessions import SessionCreate
+    from backend.services import interchange, uploads
+    from casog.data import interchange as library
+    from tests.backend.conftest import make_settings
+
+    work, archive = Path(sys.argv[2]), Path(sys.argv[3])
+
+    def stuck(src, *a, **k):  # the import is reading when the kill comes
+        (work / "reading").write_text(str(src))
+        time.sleep(3600)
+
+    library.read_dataset = stuck
+    rt = Runtime(make_settings(f"sqlite:///{work / 'casog.db'}", work))
+    migrate.upgrade(rt.engine)
+    limits = uploads.Limits(rt.settings.max_episode_bytes, rt.settings.max_files_per_upload,
+                            rt.settings.max_upload_bytes)
+    with rt.sessions() as db, open(archive, "rb") as f:
+        interchange.import_session(db, rt.blobs, rt.journal_dir, SessionCreate(), "lerobot", f, limits,
+                                   rt.settings.data_dir)
+""")
+
+
+@pytest.mark.parametrize("engine_kind", ["sqlite"], indirect=True)
+def test_a_kill_during_an_import_leaves_its_files_in_the_data_folder_until_the_next_start(client, tmp_path) -> None:
+    """kill -9 while an import is being read: its unpacked files are under ``<data>/tmp`` (the system temp
+    folder, here the child's ``TMPDIR``, gets nothing), and a start of the service on that data folder
+    removes them."""
+    from fastapi.testclient import TestClient
+
+    from backend.app import create_app
+    from tests.waiting import wait_until
+
+    work, system_tmp = tmp_path / "killed", tmp_path / "system-tmp"
+    work.mkdir()
+    system_tmp.mkdir()
+    (work / "archive.zip").write_bytes(exports(client)["lerobot"])
+    env = {**os.environ, "TMPDIR": str(system_tmp)}
+    child = subprocess.Popen([sys.executable, "-c", KILLED_CHILD, str(ROOT), str(work), str(work / "archive.zip")],
+                             cwd=ROOT, env=env, stderr=subprocess.PIPE)
+    try:
+        wait_until("the child to be reading its import", lambda: (work / "reading").exists() or child.poll() is not None)
+        assert child.poll() is None, child.stderr.read().decode()[-3000:]
+        child.kill()  # SIGKILL: no finally runs
+        child.wait()
+    finally:
+        if child.poll() is None:
+            child.kill()
+    reading = Path((work / "reading").read_text())
+    tmp = work / "data" / "tmp"
+    assert tmp.resolve() in reading.resolve().parents and (reading / "meta" / "info.json").is_file()
+    assert list(system_tmp.iterdir()) == []
+    rt = Runtime(make_settings(f"sqlite:///{work / 'casog.db'}", work))
+    try:
+        with TestClient(create_app(runtime=rt)) as c:
+            assert c.get("/healthz").status_code == 200
+    finally:
+        rt.close()
+    assert list(tmp.iterdir()) == []
