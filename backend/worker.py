@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import socket
@@ -31,6 +32,7 @@ from backend import models
 from backend.db import session_scope
 from backend.services import datasets, jobs, phantoms, registry
 from casog.evaluate import selection_suffix
+from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
 
 if TYPE_CHECKING:
     from backend.runtime import Runtime
@@ -84,11 +86,23 @@ def train_command(trainer: list[str], spec: Path, data_dir: Path, out_dir: Path,
 
 
 def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], out: Path,
-                 selection: str = "greedy") -> list[str]:
-    """``casog eval --json [--selection S]``: writes a ``casog.evaluate.EvalReport`` (a GPU worker evaluates
-    on its GPU); ``selection``: how each action is picked from π (``casog.evaluate.SELECTIONS``)."""
+                 selection: str = "greedy", phantoms: str | None = None) -> list[str]:
+    """``casog eval --json [--selection S] [--phantoms P]``: writes a ``casog.evaluate.EvalReport`` (a GPU
+    worker evaluates on its GPU); ``selection``: how each action is picked from π
+    (``casog.evaluate.SELECTIONS``); ``phantoms``: generated phantoms by seed (``held-out`` or ``3,7``)
+    instead of the default phantom."""
     return [*trainer, "eval", str(model_dir), "--n", str(episodes), "--seeds", ",".join(str(s) for s in seeds),
-            "--device", "auto", "--json", str(out), *(["--selection", selection] if selection != "greedy" else [])]
+            "--device", "auto", "--json", str(out), *(["--selection", selection] if selection != "greedy" else []),
+            *(["--phantoms", phantoms] if phantoms is not None else [])]
+
+
+GENERATED_ID = re.compile(r"^generated-(\d+)$")
+
+
+def seen_phantom_seeds(data_dir: Path) -> list[int]:
+    """The seeds of the generated phantoms (``generated-<seed>``, ``Phantom.generate``) of the exported
+    dataset at ``data_dir``: what ``casog eval --phantoms`` can rebuild of the phantoms it was trained on."""
+    return sorted(int(m[1]) for p in (data_dir / "phantoms").glob("*.json") if (m := GENERATED_ID.match(p.stem)))
 
 
 def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -> list[str]:
@@ -281,11 +295,19 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
     s = rt.settings
     trainer = s.resolved_trainer_command
     warnings = []
-    for selection in s.eval_selections:
-        name = "eval" + selection_suffix(selection)
+    # The default phantom with every selection; then, greedy, the dataset's generated phantoms (seen) and
+    # the held-out list no training set holds (unseen), side by side on the models page. Each set gets
+    # about as many deliveries as the default phantom's (at least one per phantom and seed).
+    seen = seen_phantom_seeds(data_dir)
+    runs = [(sel, None, s.eval_episodes, "default") for sel in s.eval_selections]
+    if seen:
+        runs.append(("greedy", ",".join(map(str, seen)), -(-s.eval_episodes // len(seen)), "seen"))
+    runs.append(("greedy", "held-out", -(-s.eval_episodes // len(HELD_OUT_PHANTOM_SEEDS)), "held-out"))
+    for selection, on, n, where in runs:
+        name = "eval" + selection_suffix(selection) + ("" if where == "default" else f"-{where}")
         eval_json = work / f"{name}.json"
-        rc = _watch(rt, job_id, worker, eval_command(trainer, model_dir, s.eval_episodes, s.eval_seeds, eval_json,
-                                                     selection), work / f"{name}.log", stop, "evaluating")
+        rc = _watch(rt, job_id, worker, eval_command(trainer, model_dir, n, s.eval_seeds, eval_json, selection, on),
+                    work / f"{name}.log", stop, "evaluating")
         if rc == 0 and eval_json.is_file():
             result = json.loads(eval_json.read_text())
             result.setdefault("training_hours", hours)
@@ -293,6 +315,7 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
                 registry.add_evaluation(db, model_id, result)
         else:
             what = "evaluation" if selection == "greedy" else f"{selection} evaluation"
+            what += "" if where == "default" else f" on the {where} phantoms"
             warnings.append(f"{what} failed (exit {rc}): {_tail(work / f'{name}.log')[-500:]}")
     td_json = work / "td.json"
     rc = _watch(rt, job_id, worker, td_command(trainer, model_dir, data_dir, td_json), work / "td.log", stop, "td")

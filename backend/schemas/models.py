@@ -32,6 +32,10 @@ class EvaluationPublic(Public):
     selection: Selection = Field("greedy", description="greedy: each delivery took π's argmax (the paper's "
                                  "evaluation); sampled: it drew each action from π; controls: it took the "
                                  "per-control mode (each gamepad control by its own marginal)")
+    phantom_set: Literal["default", "seen", "held-out"] = Field(
+        "default", description="where the deliveries ran: the default phantom; the generated phantoms of the "
+        "model's dataset (seen in training); the fixed held-out list no training set holds (unseen)")
+    phantoms: list[str] = Field([], description="the phantoms' ids of an evaluation on many phantoms")
     created_at: dt.datetime
 
 

@@ -26,6 +26,7 @@ from backend.blobs import BlobStore, blob_batch
 from backend.errors import Conflict, InvalidInput, NotFound
 from casog.evaluate import SELECTIONS
 from casog.sim.actions import N_ACTIONS
+from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
 
 if TYPE_CHECKING:
     from backend.settings import Settings
@@ -302,15 +303,39 @@ def _with(selection: str) -> str:
     return {"greedy": "", "controls": " with per-control-mode actions"}.get(selection, f" with {selection} actions")
 
 
-def latest_evaluation(row: models.Model, selection: str = "greedy") -> models.Evaluation | None:
-    """The model's latest evaluation whose actions were chosen by ``selection``."""
-    return max((e for e in row.evaluations if e.selection == selection), key=lambda e: e.id, default=None)
+PHANTOM_SETS = ("default", "seen", "held-out")
+"""Where an evaluation's deliveries ran, read off the phantoms its report names (``details.phantoms``): the
+default phantom (none named: every evaluation from before phantom sets), the fixed held-out list no
+training set holds (``casog.sim.phantom_sets.HELD_OUT_PHANTOM_SEEDS``), or the generated phantoms of the
+model's dataset (``seen``: any other list)."""
+
+HELD_OUT_IDS = [f"generated-{s}" for s in HELD_OUT_PHANTOM_SEEDS]
+
+
+def phantom_set(ev: models.Evaluation) -> str:
+    named = evaluated_phantoms(ev)
+    return "default" if not named else "held-out" if named == HELD_OUT_IDS else "seen"
+
+
+def evaluated_phantoms(ev: models.Evaluation) -> list[str]:
+    """The phantoms' ids of an evaluation on many phantoms (the report's ``phantoms``); [] for one."""
+    return list((ev.details or {}).get("phantoms") or [])
+
+
+def latest_evaluation(row: models.Model, selection: str = "greedy",
+                      phantoms: str = "default") -> models.Evaluation | None:
+    """The model's latest evaluation whose actions were chosen by ``selection``, on the phantom set
+    ``phantoms`` (:data:`PHANTOM_SETS`)."""
+    return max((e for e in row.evaluations if e.selection == selection and phantom_set(e) == phantoms),
+               key=lambda e: e.id, default=None)
 
 
 def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy") -> GateVerdict:
     """The gate's verdict on a model's latest evaluation with ``selection``'s actions (each training job
     stores one per ``CASOG_EVAL_SELECTIONS``): a deployment that samples is judged on sampled deliveries,
-    one that takes the argmax on greedy ones."""
+    one that takes the argmax on greedy ones. Judged on the default phantom's evaluations, the phantom
+    deployments serve by default: evaluations on the seen and held-out phantom sets are shown beside it
+    and never stand in for it."""
     ev = latest_evaluation(row, selection)
     if ev is None:
         return GateVerdict("not_evaluated", [f"the model has no evaluation in the simulator{_with(selection)}"], limits,

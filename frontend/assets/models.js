@@ -4,7 +4,8 @@
 // anyway…" asks for the reason the server records with the token's name. The "Sampled from π" and
 // "Per-control mode" columns do the same for a deployment that draws each action from π (selection
 // "sampled") or takes each gamepad control's own mode (selection "controls"), each judged on the model's
-// evaluations with that selection.
+// evaluations with that selection. Under the success rate: the model's greedy success on the generated
+// phantoms of its dataset (seen in training) and on the held-out ones no training set holds (unseen).
 import {
   api, clear, clearError, el, fmtDateTime, fmtHours, fmtNum, fmtPct, hasScope, renderNav, requireSignIn, showError,
   showNotice,
@@ -106,22 +107,38 @@ function deployControls(m, selection) {
 
 /** A column of another selection: success over its evaluations, their gate, and its deploy controls. */
 function selectionCell(m, selection, deployedHow) {
-  const ev = m.evaluations.filter((e) => e.selection === selection);
+  const ev = m.evaluations.filter((e) => e.selection === selection && e.phantom_set === "default");
   return el("td", { class: `selection-cell ${selection}-cell` },
     el("div", { class: "num" }, ev.length ? over(ev, "success_rate", (x) => fmtPct(x, 2)) : "not evaluated"),
     gateVerdict(m[OTHER[selection].gate], `gate-${selection}`),
     deployedHow === selection ? el("span", { class: "pill deployed" }, `deployed, ${selection}`) : deployControls(m, selection));
 }
 
+/** Greedy success on the seen and the unseen (held-out) phantoms, each set's latest evaluation; null when
+ * the model has neither. */
+function phantomSets(m) {
+  const latest = (set) => m.evaluations.filter((e) => e.phantom_set === set && e.selection === "greedy")
+    .reduce((a, e) => (!a || e.id > a.id ? e : a), null);
+  const parts = [["seen", "seen"], ["held-out", "unseen"]].map(([set, label]) => {
+    const e = latest(set);
+    return e && el("span", { class: "phantom-set", dataset: { phantomSet: set },
+      title: `${e.n_episodes} greedy deliveries on ${e.phantoms.length} ${label} phantoms: ${e.phantoms.join(", ")}` },
+    `${label} ${fmtPct(e.success_rate, 0)}`);
+  }).filter(Boolean);
+  if (!parts.length) return null;
+  return el("div", { class: "small muted nowrap" }, parts.flatMap((p, i) => (i ? [" · ", p] : [p])));
+}
+
 function modelRow(m, datasets, current) {
-  const ev = m.evaluations.filter((e) => !OTHER[e.selection]);  // the paper's table: greedy deliveries
+  // the paper's table: greedy deliveries on the default phantom
+  const ev = m.evaluations.filter((e) => !OTHER[e.selection] && e.phantom_set === "default");
   const deployedHow = m.deployed ? (current?.selection ?? "greedy") : null;
   const hours = m.training_hours ?? (ev.find((e) => e.training_hours != null)?.training_hours ?? null);
   return el("tr", { id: `model-${m.id}`, class: m.deployed ? "selected" : null, dataset: { modelId: m.id, deployed: String(m.deployed) } },
     el("th", { scope: "row" }, `${m.name}:v${m.version}`,
       el("div", { class: "small muted" }, `${m.algorithm} · ${m.job_id ? "job " + m.job_id : "no job"} · ${fmtDateTime(m.created_at)}`)),
     el("td", {}, m.dataset_id ? (datasets.get(m.dataset_id)?.name ?? `#${m.dataset_id}`) : "—"),
-    el("td", { class: "num" }, over(ev, "success_rate", (x) => fmtPct(x, 2))),
+    el("td", { class: "num" }, over(ev, "success_rate", (x) => fmtPct(x, 2)), phantomSets(m)),
     el("td", { class: "num" }, over(ev, "backward_steps_mean", (x) => fmtNum(x, 2))),
     el("td", { class: "num" }, over(ev, "backward_steps_std", (x) => fmtNum(x, 2))),
     el("td", { class: "num" }, over(ev, "episode_reward_mean", (x) => fmtNum(x, 2))),

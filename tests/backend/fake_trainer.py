@@ -9,8 +9,9 @@ It follows the same contract as the real CLI the worker runs (see ``backend/work
   with ``step`` and, like the real trainer's lines, no total: the worker takes it from the spec), a
   checkpoint it can ``--resume`` from, and at the end ``model.safetensors`` + ``config.json`` (the config
   it ran, with the model format marker, and ``fake.action`` for the fake policy).
-- ``eval MODEL --n N --seeds S,... --device D --json FILE [--selection S]`` writes a fixed
-  ``casog.evaluate.EvalReport``: 90 % success greedy, 96 % sampled, 93 % with the per-control mode.
+- ``eval MODEL --n N --seeds S,... --device D --json FILE [--selection S] [--phantoms P]`` writes a fixed
+  ``casog.evaluate.EvalReport``: 90 % success greedy, 96 % sampled, 93 % with the per-control mode; on
+  the held-out phantoms (``--phantoms held-out``) 40 %, naming them ``generated-<seed>``.
 
 What no config field says comes from the environment, which the worker's trainer inherits:
 ``FAKE_TRAINER_SLEEP`` (seconds per step, default 0.05), ``FAKE_TRAINER_FAIL`` (non-empty: exit 3 at
@@ -28,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from casog.evaluate import EvalReport
+from casog.sim.phantom_sets import parse_phantom_seeds
 from casog.train.config import MODEL_FORMAT_KEY, TrainConfig
 
 SLEEP, FAIL, ACTION = "FAKE_TRAINER_SLEEP", "FAKE_TRAINER_FAIL", "FAKE_TRAINER_ACTION"
@@ -72,16 +74,19 @@ def train(args: argparse.Namespace) -> int:
 
 SUCCESS = {"greedy": 0.9, "sampled": 0.96, "controls": 0.93}
 """The fixed success rate of each selection's evaluation."""
+HELD_OUT_SUCCESS = 0.4
+"""... and of the greedy one on the held-out phantoms (``--phantoms held-out``)."""
 
 
 def evaluate(args: argparse.Namespace) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
-    n = args.n * len(seeds)
-    success = SUCCESS[args.selection]
+    phantoms = [] if args.phantoms is None else [f"generated-{s}" for s in parse_phantom_seeds(args.phantoms)]
+    n = args.n * len(seeds) * max(1, len(phantoms))
+    success = HELD_OUT_SUCCESS if args.phantoms == "held-out" else SUCCESS[args.selection]
     report = EvalReport(n_episodes=n, seeds=seeds, success_rate=success, success_rate_std=0.0,
                         backward_steps_mean=14.0, backward_steps_std=2.0, episode_reward_mean=120.0,
                         episode_reward_std=10.0, torque_stop_rate=0.0, outcomes={"success": n}, per_seed=[],
-                        selection=args.selection)
+                        selection=args.selection, phantoms=phantoms)
     Path(args.json).write_text(report.to_json())
     return 0
 
@@ -117,6 +122,7 @@ def main() -> int:
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", required=True)
     e.add_argument("--selection", choices=sorted(SUCCESS), default="greedy")
+    e.add_argument("--phantoms", default=None)
     d = sub.add_parser("td")
     d.add_argument("--model", required=True)
     d.add_argument("--data", required=True)

@@ -15,6 +15,7 @@ from sqlalchemy import func, select, update
 from backend import models
 from backend.runtime import Runtime
 from backend.services import jobs
+from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import make_episode, spec_steps, upload
 from tests.waiting import wait_until
@@ -95,11 +96,15 @@ def test_job_runs_and_registers_a_model(client, runtime: Runtime, dataset_id: in
     assert [m["step"] for m in job["metrics"]] == [1, 2, 3, 4] and job["attempts"] == 1
     model = client.get(f"/api/v1/models/{job['model_id']}").json()
     assert (model["name"], model["version"], model["algorithm"], model["job_id"]) == ("casog", 1, "casog", job["id"])
-    # the worker evaluates with the argmax, with draws from π and with the per-control mode
-    greedy, sampled, controls = model["evaluations"]
-    assert [e["selection"] for e in model["evaluations"]] == ["greedy", "sampled", "controls"]
-    assert [e["success_rate"] for e in model["evaluations"]] == [0.9, 0.96, 0.93]  # the fake trainer's figures
+    # the worker evaluates with the argmax, with draws from π and with the per-control mode, and then (greedy)
+    # on the held-out phantoms no training set holds; the gate judges the default phantom's rows only
+    greedy, sampled, controls, unseen = model["evaluations"]
+    assert [e["selection"] for e in model["evaluations"]] == ["greedy", "sampled", "controls", "greedy"]
+    assert [e["phantom_set"] for e in model["evaluations"]] == ["default", "default", "default", "held-out"]
+    assert [e["success_rate"] for e in model["evaluations"]] == [0.9, 0.96, 0.93, 0.4]  # the fake trainer's figures
     assert greedy["n_episodes"] == sampled["n_episodes"] == controls["n_episodes"] == 3 and greedy["training_hours"] > 0
+    assert unseen["phantoms"] == [f"generated-{s}" for s in HELD_OUT_PHANTOM_SEEDS] and greedy["phantoms"] == []
+    assert unseen["n_episodes"] == len(HELD_OUT_PHANTOM_SEEDS)  # one delivery per phantom: about the default's 3
     assert model["gate"]["evaluation_id"] == greedy["id"] and model["gate_sampled"]["evaluation_id"] == sampled["id"]
     assert model["gate_controls"]["evaluation_id"] == controls["id"]
     ckpt = client.get(f"/api/v1/models/{model['id']}/checkpoint.safetensors")

@@ -62,8 +62,13 @@ def test_smoke_job_with_the_real_trainer(db_url: str, tmp_path: Path) -> None:
             ran, spec = TrainConfig.from_dict(model["config"]), TrainConfig.from_dict(job["config"])
             assert spec == make_config("casog", "smoke", seed=0) and ran.total_steps == job["total_steps"]
             assert dataclasses.replace(ran, net=dataclasses.replace(ran.net, bf16=False, channels_last=False)) == spec
-            evs = model["evaluations"]  # greedy, with actions drawn from π, with the per-control mode
-            assert [e["selection"] for e in evs] == ["greedy", "sampled", "controls"]
+            # on the default phantom: greedy, with actions drawn from π, with the per-control mode; then greedy
+            # on the held-out phantoms (one delivery each), an EvalReport too
+            evs = model["evaluations"]
+            assert [(e["selection"], e["phantom_set"]) for e in evs] == [
+                ("greedy", "default"), ("sampled", "default"), ("controls", "default"), ("greedy", "held-out")]
+            unseen = evs.pop()
+            assert unseen["n_episodes"] == len(unseen["phantoms"]) == 10 and 0 <= unseen["success_rate"] <= 1
             for ev in evs:
                 assert ev["n_episodes"] == 2 and 0 <= ev["success_rate"] <= 1
                 with rt.sessions() as db:  # one eval schema: the row holds the EvalReport `casog eval --json` wrote

@@ -350,9 +350,14 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     row = page.locator(f"#model-{job['model_id']}")
     expect(row).to_contain_text(ds["name"])
     model = api_json(live_server, "GET", f"/models/{job['model_id']}")
-    ev, *others = model["evaluations"]  # greedy (the table's columns), sampled and per-control (a column each)
-    expect(row.locator("td").nth(1)).to_have_text(f"{100 * ev['success_rate']:.2f} %")
-    assert [e["selection"] for e in others] == ["sampled", "controls"]
+    # greedy (the table's columns), sampled and per-control (a column each) on the default phantom, then greedy
+    # on the held-out phantoms (under the success rate)
+    ev, *others, unseen = model["evaluations"]
+    success = row.locator("td").nth(1)
+    expect(success).to_have_text(f"{100 * ev['success_rate']:.2f} %unseen {100 * unseen['success_rate']:.0f} %")
+    expect(success.locator("[data-phantom-set=held-out]")).to_have_attribute(
+        "title", re.compile(f"^{unseen['n_episodes']} greedy deliveries on 10 unseen phantoms: generated-"))
+    assert [e["selection"] for e in others] == ["sampled", "controls"] and unseen["phantom_set"] == "held-out"
     for other in others:
         s = other["selection"]
         expect(row.locator(f"td.{s}-cell > .num")).to_have_text(f"{100 * other['success_rate']:.2f} %")

@@ -41,9 +41,13 @@ def public(row: models.Model, deployed_id: int | None, limits: registry.GateThre
            overrides: dict[str, models.Deployment]) -> ModelPublic:
     """``overrides``: the model's latest overriding deployment per selection."""
     gates = {s: gate_public(registry.judge(row, limits, s), overrides.get(s)) for s in SELECTIONS}
-    return ModelPublic.model_validate(row, from_attributes=True).model_copy(
+    out = ModelPublic.model_validate(row, from_attributes=True)
+    where = {e.id: (registry.phantom_set(e), registry.evaluated_phantoms(e)) for e in row.evaluations}
+    evaluations = [e.model_copy(update={"phantom_set": where[e.id][0], "phantoms": where[e.id][1]})
+                   for e in out.evaluations]
+    return out.model_copy(
         update={"deployed": row.id == deployed_id, "gate": gates["greedy"], "gate_sampled": gates["sampled"],
-                "gate_controls": gates["controls"]})
+                "gate_controls": gates["controls"], "evaluations": evaluations})
 
 
 def _deployed_id(db: Session) -> int | None:
