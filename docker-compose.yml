@@ -80,15 +80,16 @@ services:
       retries: 3
 
   viewer:
-    # The viser replay viewer. No published port: it has no authentication of its own and is reached
-    # only through the API's /viewer/ proxy, which checks the caller's ticket.
+    # The viser replay viewer. No published port: it is reached only through the API's /viewer/ proxy,
+    # which checks the caller's ticket; the viewer refuses any request without the proxy's proof.
     <<: *casog
     command: ["casog", "viewer", "--host", "0.0.0.0", "--port", "8081"]
     depends_on:
       api:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8081/', timeout=3)"]
+      # It refuses whatever does not come from the proxy, so ask it to prove itself as the proxy does.
+      test: ["CMD", "python", "-c", "import sys; from backend.settings import get_settings; from backend.viewer import identity as i; sys.exit(i.probe('http://127.0.0.1:8081', i.instance_key(get_settings())) != 'ours')"]
       interval: 10s
       timeout: 5s
       start_period: 20s

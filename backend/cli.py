@@ -71,6 +71,9 @@ def serve(
             typer.echo(f"error: casog serve: {e}", err=True)
             rt.close()
             raise typer.Exit(1) from None
+        # uvicorn re-raises SIGTERM/SIGINT after its shutdown: the handlers installed here stop the viewer
+        # then, where the `finally` below may never run (backend/viewer/process.py)
+        process.stop_with_this_process(viewer_proc)
     typer.echo(_banner(rt, host, port, new_token, viewer_proc is not None))
     try:
         uvicorn.run(create_app(runtime=rt, started_up=True), host=host, port=port, log_level=log_level)
@@ -138,11 +141,14 @@ def _banner(rt: Runtime, host: str, port: int, sign_in_token: str | None, viewer
 def viewer(
     host: str | None = typer.Option(None, "--host", help="interface to bind (default CASOG_VIEWER_HOST, 127.0.0.1)"),
     port: int | None = typer.Option(None, "--port", help="TCP port (default CASOG_VIEWER_PORT, 8081)"),
+    parent_pid: int | None = typer.Option(None, "--parent-pid", hidden=True,
+                                          help="stop when this process is no longer the parent (casog serve)"),
 ) -> None:
     """Run the replay viewer (viser) — one per deployment; `casog serve` starts one unless --no-viewer.
 
-    It has no authentication: keep it on localhost and open it through the service's /viewer/ (the episode
-    page's link), which lets in only callers with the `read` scope. Same CASOG_* settings as the service.
+    It lets in only requests that carry the proof of this deployment's /viewer/ proxy (a straight request,
+    or one naming another Host, gets 403); open it through the service's /viewer/ (the episode page's
+    link), which lets in only callers with the `read` scope. Same CASOG_* settings as the service.
     """
     import logging
 
@@ -152,11 +158,18 @@ def viewer(
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)  # one line per browser connection otherwise
-    settings = get_settings()
+    from pydantic import ValidationError
+
+    try:
+        settings = get_settings()
+    except ValidationError as e:
+        reasons = "; ".join(str(err["msg"]).removeprefix("Value error, ") for err in e.errors())
+        typer.echo(f"error: casog viewer refuses to start: {reasons}", err=True)
+        raise typer.Exit(2) from None
     host, port = host or settings.viewer_host, settings.viewer_port if port is None else port
     rt = Runtime(settings)
     try:
-        viewer_app.run(rt, host, port)
+        viewer_app.run(rt, host, port, parent_pid)
     except OSError as e:
         typer.echo(f"error: casog viewer: {e}", err=True)
         raise typer.Exit(1) from None

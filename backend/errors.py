@@ -6,6 +6,8 @@ name the uploaded file and the field at fault where there is one.
 
 from __future__ import annotations
 
+import errno
+
 
 class ServiceError(Exception):
     status = 400
@@ -77,6 +79,40 @@ class OutOfMemory(Unavailable):
     code = "out_of_memory"
 
 
+class InsufficientStorage(ServiceError):
+    """The server's disk (or its quota) is full: 507. Nothing of the request was kept — blobs are written
+    to a temporary name and moved into place only when whole, and the database transaction rolls back —
+    so the client can send the same request again once space has been freed."""
+
+    status = 507
+    code = "insufficient_storage"
+
+
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)})
+DISK_FULL_MESSAGE = ("the server's disk is full: nothing of this request was stored. Free space where the "
+                     "service keeps its data (CASOG_DATA_DIR, the database) and send it again")
+
+
+def disk_full(exc: BaseException | None) -> bool:
+    """Whether ``exc`` (or what it was raised from) says the disk is full: an ``OSError`` with ENOSPC or
+    EDQUOT, SQLite's "database or disk is full", PostgreSQL's disk_full (SQLSTATE 53100)."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
+            return True
+        orig = getattr(exc, "orig", None)  # SQLAlchemy's DBAPIError wraps the driver's error
+        for e in (exc, orig):
+            if e is None:
+                continue
+            if getattr(e, "sqlstate", None) == "53100" or getattr(e, "pgcode", None) == "53100":
+                return True
+            if type(e).__name__ == "OperationalError" and "database or disk is full" in str(e):
+                return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
 # ----------------------------------------------------------------------------- the OpenAPI side
 ERROR_DESCRIPTIONS = {
     400: "the Host header names a site this service does not answer to (DNS-rebinding guard)",
@@ -88,10 +124,12 @@ ERROR_DESCRIPTIONS = {
     422: "invalid input: the body names the field (and the file) at fault",
     501: "this server lacks the optional packages the request needs (the message says which extra)",
     503: "unavailable now (nothing deployed, or not the memory for this request): retry later",
+    507: "the server's disk is full: nothing was stored; retry once space is freed",
 }
 
-EVERY_ROUTE = (400, 413, 503)
-"""What any route can answer, from the middleware (Host check, body limit) and the MemoryError handler."""
+EVERY_ROUTE = (400, 413, 503, 507)
+"""What any route can answer, from the middleware (Host check, body limit) and the MemoryError and
+full-disk handlers."""
 API_ROUTE = (*EVERY_ROUTE, 401, 403, 422)
 """What any route under ``/api/v1`` can answer besides: authentication, scopes, validation."""
 

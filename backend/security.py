@@ -8,7 +8,7 @@ headers of every answer, and ``/docs`` from local assets (no CDN).
   the service's own origin nor one of ``Settings.allowed_origins`` is refused (403). Requests without
   ``Origin`` — robot bridges, ``casog upload``, curl — pass: no browser sends them for another site.
 - **Headers**: a Content-Security-Policy (scripts only from this origin, nothing inline: the pages have
-  none), ``X-Frame-Options: DENY``, ``X-Content-Type-Options: nosniff``, ``Referrer-Policy: no-referrer``.
+  none; the replay viewer's page: viser's own bundle by hash, ``backend.viewer.csp``), ``X-Frame-Options: DENY``, ``X-Content-Type-Options: nosniff``, ``Referrer-Policy: no-referrer``.
 
 docs/api.md ("Security") describes these for operators.
 """
@@ -25,6 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from backend.errors import Forbidden, ServiceError
 from backend.settings import Settings
+from backend.viewer import csp as viewer_csp
 
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
@@ -36,8 +37,9 @@ are allowed (the pages lay out with a few); camera frames and charts are ``blob:
 DOCS_CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
             "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
 """Swagger UI (``/docs``) sets inline styles of its own."""
-VIEWER_CSP = "frame-ancestors 'none'"
-"""The proxied replay viewer (viser) brings its own page; only framing is refused."""
+VIEWER_CSP = viewer_csp.OTHER
+"""Under ``/viewer/``: what the proxy answers itself (errors, redirects) runs nothing; viser's page comes
+with the policy the proxy sets for it (``backend.viewer.csp``: its own bundle only, by hash)."""
 
 
 def host_name(host: str) -> str:

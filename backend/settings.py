@@ -112,8 +112,9 @@ class Settings(BaseSettings):
     """The browser pages' folder; default the ``frontend/`` beside ``backend/``."""
 
     viewer_host: str = "127.0.0.1"
-    """Interface the replay viewer (``casog viewer``, viser) binds. It has no authentication of its own:
-    keep it on localhost and let people in through the service's ``/viewer/`` proxy."""
+    """Interface the replay viewer (``casog viewer``, viser) binds. It lets in only requests that carry the
+    proof of this deployment's ``/viewer/`` proxy (docs/viewer.md); people come in through that proxy.
+    Another interface (the compose file's own container) needs authentication on."""
     viewer_port: int = 8081
     """TCP port of the replay viewer process (one per deployment, not one per API worker)."""
     viewer_upstream: str | None = None
@@ -181,6 +182,13 @@ class Settings(BaseSettings):
         if not self.require_auth and not is_loopback(self.host):
             problems.append(f"CASOG_REQUIRE_AUTH=false is allowed only on a loopback address, not on "
                             f"{self.host!r}: anyone who reaches the port would steer the robot")
+        if not self.require_auth and "*" in (h.strip() for h in self.allowed_hosts):
+            problems.append("CASOG_REQUIRE_AUTH=false cannot go with CASOG_ALLOWED_HOSTS='*': any web page "
+                            "could then reach the service under its own name (DNS rebinding) and act as an "
+                            "anonymous admin; name the hosts, or turn authentication on")
+        if not self.require_auth and not is_loopback(self.viewer_host):
+            problems.append(f"CASOG_REQUIRE_AUTH=false is allowed only with the replay viewer on a loopback "
+                            f"address, not CASOG_VIEWER_HOST={self.viewer_host!r}: it shows every episode")
         if self.environment == "development":
             if problems:
                 raise ValueError("unsafe settings: " + "; ".join(problems))

@@ -6,8 +6,10 @@ reloads, composing what it loaded into the tab's ``scene.Scene`` (phantom, heatm
 its ``charts.Charts`` (time series, step table) and its ``playback.Playback`` (step slider, play/pause,
 speed, loop), which drives both episodes.
 
-Everything shown is computed by ``backend.viewer.data``; these modules only put it on screen. viser has no
-authentication: bind it to localhost; people reach it through the service's ``/viewer/`` proxy.
+Everything shown is computed by ``backend.viewer.data``; these modules only put it on screen (what a user
+named, through ``data.plain`` where it is markdown). viser has no authentication: the server lets in only
+requests that carry the service proxy's proof (``identity.answering_challenges``); people reach it through
+the service's ``/viewer/`` proxy.
 """
 
 from __future__ import annotations
@@ -22,9 +24,11 @@ import viser
 
 from backend.errors import NotFound
 from backend.runtime import Runtime
+from backend.security import host_name
+from backend.settings import WILDCARD_HOSTS
 from backend.viewer import data
 from backend.viewer.charts import Charts, step_table
-from backend.viewer.identity import answering_challenges, instance_key
+from backend.viewer.identity import answering_challenges, instance_key, viewer_host_names
 from backend.viewer.paths import query_preselect
 from backend.viewer.playback import TICK_S, Playback
 from backend.viewer.scene import Scene
@@ -87,10 +91,11 @@ class Session:
         model = query.get("model", default_model)
         self._add_episode(want_a)
         self._add_episode(want_b)
-        opts = [self.episode_label[i] for i in sorted(self.episode_label)] or [NONE]
+        labels = [self.episode_label[i] for i in sorted(self.episode_label)]
+        opts = labels or [NONE]
         with gui.add_folder("Episodes"):
             self.gui_a = gui.add_dropdown("Episode A", opts, initial_value=self.episode_label.get(want_a, opts[-1]))
-            self.gui_b = gui.add_dropdown("Episode B (beside A)", [NONE, *opts],
+            self.gui_b = gui.add_dropdown("Episode B (beside A)", [NONE, *labels],
                                           initial_value=self.episode_label.get(want_b, NONE))
             model_opts = [NONE, *(self.model_label[i] for i in sorted(self.model_label))]
             self.gui_model = gui.add_dropdown("TD model", model_opts,
@@ -120,9 +125,9 @@ class Session:
         with self.lock:
             self.episode_label.update(episodes)
             self.model_label.update(models_)
-            opts = [self.episode_label[i] for i in sorted(self.episode_label)] or [NONE]
-            self.gui_a.options = opts
-            self.gui_b.options = [NONE, *opts]
+            labels = [self.episode_label[i] for i in sorted(self.episode_label)]
+            self.gui_a.options = labels or [NONE]
+            self.gui_b.options = [NONE, *labels]  # once: Mantine refuses a list that names an option twice
             self.gui_model.options = [NONE, *(self.model_label[i] for i in sorted(self.model_label))]
 
     def _chosen(self, handle) -> int | None:
@@ -187,13 +192,16 @@ class Session:
 
 
 class ReplayViewer:
-    """The viser server and its tabs; a player thread advances the tabs that play. It proves itself to
-    the service's proxy with ``key`` (default: ``identity.instance_key`` of the runtime's settings)."""
+    """The viser server and its tabs; a player thread advances the tabs that play. It lets in only the
+    requests of the service's proxy and proves itself to it with ``key`` (default:
+    ``identity.instance_key`` of the runtime's settings): ``identity.answering_challenges``."""
 
     def __init__(self, rt: Runtime, host: str = "127.0.0.1", port: int = 8081, verbose: bool = False,
                  key: bytes | None = None):
         self.rt = rt
-        with answering_challenges(instance_key(rt.settings) if key is None else key):
+        key = instance_key(rt.settings) if key is None else key
+        hosts = viewer_host_names(rt.settings) | ({host_name(host)} if host.strip("[]") not in WILDCARD_HOSTS else set())
+        with answering_challenges(key, hosts):
             self.server = viser.ViserServer(host=host, port=port, label="casog replay", verbose=verbose)
         if port != 0 and self.server.get_port() != port:  # viser moves to the next free port by itself
             self.server.stop()
@@ -235,17 +243,48 @@ class ReplayViewer:
         self.server.stop()
 
 
-def run(rt: Runtime, host: str, port: int) -> None:
-    """Serve until SIGINT/SIGTERM."""
+STOP_GRACE_S = 5.0
+"""After its stop signal the viewer process exits within this, whether viser's shutdown finishes or not
+(a tab's websocket can hold it); ``backend.viewer.process.stop`` kills it a few seconds later still."""
+
+
+def _exit_hard_after(seconds: float, code: int) -> None:
+    """From now on the process ends within ``seconds``, however its shutdown goes (a daemon thread still
+    runs while the interpreter waits for other threads at exit)."""
+    import os
+
+    def watchdog() -> None:
+        time.sleep(seconds)
+        log.error("the replay viewer did not stop within %.0f s of its stop signal: exiting now", seconds)
+        logging.shutdown()
+        os._exit(code)
+
+    threading.Thread(target=watchdog, name="viewer-exit-watchdog", daemon=True).start()
+
+
+def run(rt: Runtime, host: str, port: int, parent_pid: int | None = None) -> None:
+    """Serve until SIGTERM, SIGINT or SIGHUP — or until ``parent_pid`` is no longer this process's parent
+    (``casog serve`` that started it is gone). A second signal ends the process at once; either way it
+    is gone within ``STOP_GRACE_S`` (``backend.viewer.process`` says why this matters)."""
+    import os
     import signal
 
-    viewer = ReplayViewer(rt, host, port, verbose=False)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+
+    def on_signal(signum, _frame) -> None:
+        if stop.is_set():  # asked twice: no more waiting
+            os._exit(128 + signum)
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, on_signal)  # before viser starts: a signal during its start is kept too
+    viewer = ReplayViewer(rt, host, port, verbose=False)
     log.info("replay viewer on http://%s:%d", host, viewer.port)
     try:
         while not stop.wait(0.5):
-            pass
+            if parent_pid is not None and os.getppid() != parent_pid:
+                log.warning("the process that started the replay viewer (pid %d) is gone: stopping", parent_pid)
+                break
     finally:
+        _exit_hard_after(STOP_GRACE_S, 1)
         viewer.stop()

@@ -13,6 +13,8 @@ units, ``PX`` per pixel, ``y`` up, so the phantom looks as on the camera image f
 from __future__ import annotations
 
 import math
+import string
+import unicodedata
 from dataclasses import dataclass
 
 import numpy as np
@@ -197,7 +199,28 @@ def step_of(position: float, last: int) -> int:
 
 
 def episode_label(episode_id: int, operator: str, outcome: str, length: int) -> str:
+    """A dropdown option (viser shows those as plain text, never as markdown)."""
     return f"#{episode_id} {operator} · {outcome} · {length} steps"
+
+
+_MARKDOWN_ESCAPES = {ord(c): "\\" + c for c in string.punctuation}
+
+
+def plain(value: object, limit: int = 200) -> str:
+    """``value`` as literal text inside viser's markdown: what a user named (a dataset, a model, an
+    operator, a note) can never become markup.
+
+    viser renders markdown with raw HTML on (``<iframe srcdoc=…>``, ``<img onerror=…>`` would run in the
+    viewer's page) and GFM on top, and its server reads local images for ``![…](…)``. CommonMark lets
+    any ASCII punctuation be backslash-escaped into itself, so every one is: no ``<``, ``&``, ``[``, ``*``,
+    ``|``, backtick or ``!`` keeps a meaning. Line breaks and other control or format characters become
+    spaces (a new line could start a block: a heading, a table row, an indented code block), and the
+    text is cut at ``limit`` characters."""
+    text = "".join(" " if unicodedata.category(ch)[0] in ("C", "Z") and ch != " " else ch for ch in str(value))
+    text = " ".join(text.split())
+    if len(text) > limit:
+        text = text[: limit - 1] + "…"
+    return text.translate(_MARKDOWN_ESCAPES)
 
 
 # ---- reading the database ------------------------------------------------------------------------------
@@ -229,7 +252,7 @@ def no_td_errors_note(db: Session, episode_id: int) -> str:
     """What to do about an episode without TD errors (the episode page says the same): train a model on a
     dataset holding it — or wait for the queued or running job that does (``casog serve --seed-demo`` queues
     one on the demonstrations), named with its state."""
-    scored = [registry.label(m) for m, _ in episodes.td_models(db, episode_id)]
+    scored = [plain(registry.label(m)) for m, _ in episodes.td_models(db, episode_id)]
     if scored:
         return f"Episode {episode_id} has TD errors under {', '.join(scored)}: choose one under TD model."
     active = jobs.active_for_episode(db, episode_id)
@@ -239,9 +262,9 @@ def no_td_errors_note(db: Session, episode_id: int) -> str:
     j = active[0]
     ds = db.get(models.Dataset, j.dataset_id)
     more = f" (and {len(active) - 1} more)" if len(active) > 1 else ""
-    return (f"**No TD errors yet** for episode {episode_id}: training job {j.id} ({j.algorithm}, preset {j.preset}, "
-            f"dataset “{ds.name if ds else j.dataset_id}”) is {jobs.describe_state(j)}{more}. When it has "
-            "finished, press Refresh lists and choose its model under TD model.")
+    return (f"**No TD errors yet** for episode {episode_id}: training job {j.id} ({plain(j.algorithm)}, preset "
+            f"{plain(j.preset)}, dataset “{plain(ds.name if ds else j.dataset_id)}”) is {plain(jobs.describe_state(j))}"
+            f"{more}. When it has finished, press Refresh lists and choose its model under TD model.")
 
 
 def model_greedy(db: Session, episode_id: int, model_id: int | None, n: int) -> tuple[np.ndarray | None, float | None]:

@@ -1,27 +1,50 @@
-"""Starting the viewer process beside ``casog serve`` (no viser import here: the service process never
-loads it)."""
+"""Starting the viewer process beside ``casog serve``, and making sure it ends with it (no viser import
+here: the service process never loads it).
+
+The viewer must not outlive ``casog serve`` however that ends — an orphan keeps serving every episode
+and holds the port the next start needs. uvicorn handles SIGTERM and SIGINT itself and, once shut
+down, raises the signal again with the handlers that were there before it started: with the default
+one, SIGTERM ends the process at once and a ``finally`` around ``uvicorn.run`` never runs. So, four
+layers, each enough for some ending:
+
+1. :func:`stop_with_this_process`: handlers for SIGTERM, SIGINT and SIGHUP, installed before uvicorn
+   starts (so uvicorn hands the re-raised signal to them), stop the child first and then do what the
+   signal did before (end the process, or raise ``KeyboardInterrupt``); ``atexit`` stops it on a normal
+   exit. :func:`stop` asks with SIGTERM and kills after ``grace_s``: a child that ignores SIGTERM, or
+   hangs in its shutdown, is killed all the same.
+2. ``PR_SET_PDEATHSIG`` (Linux): the kernel sends the child SIGTERM when ``casog serve`` dies, even by
+   SIGKILL.
+3. ``casog viewer --parent-pid``: the child checks twice a second that its parent is still the one
+   that started it (covering a parent that died before the child could ask for 2., and other systems).
+4. The child's own shutdown is bounded: ``backend.viewer.app.run`` exits hard ``STOP_GRACE_S`` after
+   its stop signal if viser's shutdown hangs, and at once on a second signal.
+"""
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from backend.settings import Settings
 
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGINT", "SIGHUP") if hasattr(signal, n))
+
 
 def _die_with_parent() -> None:
-    """In the child: be killed when ``casog serve`` dies, so no orphan keeps the viewer's port."""
+    """In the child: be sent SIGTERM when ``casog serve`` dies, so no orphan keeps the viewer's port."""
     try:
         import ctypes
 
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
-        pass  # not Linux: stopped by stop() only
+        pass  # not Linux: --parent-pid and stop() only
 
 
 class ViewerStartError(RuntimeError):
@@ -39,7 +62,8 @@ def start(settings: Settings, timeout_s: float = 120.0, env: dict[str, str] | No
     from backend.viewer import identity
 
     host, port = settings.viewer_host, settings.viewer_port
-    proc = subprocess.Popen([sys.executable, "-m", "casog.cli", "viewer", "--host", host, "--port", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "casog.cli", "viewer", "--host", host, "--port", str(port),
+                             "--parent-pid", str(os.getpid())],
                             env=os.environ.copy() if env is None else env, preexec_fn=_die_with_parent)
     key, upstream = identity.instance_key(settings), settings.resolved_viewer_upstream
     deadline = time.monotonic() + timeout_s
@@ -63,6 +87,7 @@ def start(settings: Settings, timeout_s: float = 120.0, env: dict[str, str] | No
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL after ``grace_s``; returns once the child is gone (reaped)."""
     if proc.poll() is not None:
         return
     proc.terminate()
@@ -71,3 +96,39 @@ def stop(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+
+
+def stop_with_this_process(proc: subprocess.Popen, grace_s: float = 10.0,
+                           signals: tuple[int, ...] = STOP_SIGNALS) -> None:
+    """Stop ``proc`` (:func:`stop`) when this process ends: at exit, and on each of ``signals`` before
+    what the signal did before this call (the default action, or Python's ``KeyboardInterrupt``).
+
+    Call it from the main thread before ``uvicorn.run``: uvicorn saves these handlers, installs its own
+    while it serves, and on shutdown restores these and raises the signal again."""
+    busy = threading.Lock()  # stop() is not reentrant: a signal inside a stop under way leaves it to that one
+
+    def stop_once() -> None:
+        if busy.acquire(blocking=False):
+            try:
+                stop(proc, grace_s)
+            finally:
+                busy.release()
+
+    atexit.register(stop_once)
+    for sig in signals:
+        previous = signal.getsignal(sig)
+
+        def handler(signum, frame, previous=previous):
+            stop_once()
+            if callable(previous):
+                return previous(signum, frame)
+            if previous == signal.SIG_IGN:
+                return None
+            signal.signal(signum, signal.SIG_DFL)  # the default action: end this process by the signal
+            signal.raise_signal(signum)
+            return None
+
+        try:
+            signal.signal(sig, handler)
+        except ValueError:  # not the main thread: atexit and PR_SET_PDEATHSIG remain
+            break

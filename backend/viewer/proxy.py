@@ -8,8 +8,10 @@ page request and the websocket need that cookie — 401 without. With ``CASOG_RE
 refuses nobody, and so neither does the proxy — but a ticket or cookie that is sent is always checked (as
 a sent API token is).
 
-Every request upstream carries a fresh challenge, and nothing is passed on from an answer without the
-viewer's proof (``backend.viewer.identity``): 502 ``viewer_mismatch``.
+Every request upstream carries a fresh challenge and this proxy's proof (the viewer refuses anything
+else), and nothing is passed on from an answer without the viewer's proof (``backend.viewer.identity``):
+502 ``viewer_mismatch``. viser's page goes out with a Content-Security-Policy that lets only its own
+bundle run (``backend.viewer.csp``); everything else under ``/viewer/`` with one that lets nothing run.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from fastapi.responses import JSONResponse, RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from backend.runtime import Runtime
-from backend.viewer import identity, tickets
+from backend.viewer import csp, identity, tickets
 from backend.viewer.paths import PREFIX, parse_preselect_path, preselect_path, query_preselect, upstream_query
 
 log = logging.getLogger("casog.viewer.proxy")
@@ -94,9 +96,8 @@ async def viewer_page(request: Request, path: str) -> Response:
 async def _forward_http(url: str, request: Request, key: bytes) -> Response:
     import httpx
 
-    challenge = identity.new_challenge()
-    headers = {"Accept-Encoding": request.headers.get("accept-encoding", "identity"),
-               identity.CHALLENGE_HEADER: challenge}
+    challenge, proof = identity.upstream_headers(key)
+    headers = {"Accept-Encoding": request.headers.get("accept-encoding", "identity"), **proof}
     try:
         async with httpx.AsyncClient(timeout=30.0) as http:
             async with http.stream("GET", url, headers=headers) as r:
@@ -114,6 +115,10 @@ async def _forward_http(url: str, request: Request, key: bytes) -> Response:
                             status_code=502)
     out = {k: v for k, v in r.headers.items() if k.lower() in _HOP_HEADERS}
     out.setdefault("cache-control", "no-store")
+    html = r.status_code == 200 and r.headers.get("content-type", "").lower().startswith("text/html")
+    out["content-security-policy"] = (await run_in_threadpool(csp.policy_for_body, body,
+                                                              r.headers.get("content-encoding"))
+                                      if html else csp.OTHER)
     return Response(body, status_code=r.status_code, headers=out)
 
 
@@ -151,10 +156,10 @@ async def viewer_socket(websocket: WebSocket, path: str = "") -> None:
     base = rt.settings.resolved_viewer_upstream.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
     url = f"{base}/{upstream_query(pre)}"
     offered = websocket.scope.get("subprotocols") or []
-    challenge = identity.new_challenge()
+    challenge, proof = identity.upstream_headers(identity.instance_key(rt.settings))
     try:
         upstream = await connect(url, subprotocols=offered or None, max_size=None, compression=None,
-                                 open_timeout=10, additional_headers={identity.CHALLENGE_HEADER: challenge})
+                                 open_timeout=10, additional_headers=proof)
     except (TimeoutError, OSError, websockets.exceptions.WebSocketException) as e:
         log.warning("viewer upstream %s: %s", url, e)
         return await _deny(websocket, 502, "the replay viewer is not running")

@@ -420,7 +420,8 @@ def test_viser_protocol_directly_and_through_the_proxy(client, runtime: Runtime,
     with runtime.sessions() as db:
         labels = dict(data.episode_choices(db))
 
-    # directly: the viewer's own port, preselection in the websocket's query
+    # directly: the viewer's own port (with the proof the proxy sends; without it the viewer refuses,
+    # tests/backend/test_viewer_hardening.py), preselection in the websocket's query
     seen: dict[str, set[str]] = {}
 
     async def direct_tab(tab: Tab) -> list[dict]:
@@ -434,7 +435,11 @@ def test_viser_protocol_directly_and_through_the_proxy(client, runtime: Runtime,
         await tab.set("Episode B (beside A)", "(none)")  # B goes, A is drawn again
         return await tab.until(lambda ms: {"/episode/b/phantom", "/episode/b/step_3/wire"} <= removed(ms))
 
-    direct = asyncio.run(open_tab(f"ws://127.0.0.1:{viewer.port}/?episode={a}&model={m}&compare={b}", direct_tab))
+    from backend.viewer import identity
+
+    proof = identity.upstream_headers(identity.instance_key(runtime.settings))[1]
+    direct = asyncio.run(open_tab(f"ws://127.0.0.1:{viewer.port}/?episode={a}&model={m}&compare={b}", direct_tab,
+                                  headers=proof))
     assert WANT_NODES <= scene_nodes(direct), sorted(scene_nodes(direct))
     g = gui(direct)
     assert WANT_GUI <= set(g), sorted(g)

@@ -61,6 +61,14 @@ def is_blank(png: bytes) -> bool:
     return stat.stddev[0] < 1.0
 
 
+def splat_sorter_eval(e) -> bool:
+    """The one error viser's page shows under the service's policy, and no fault: its bundle builds the
+    Gaussian-splat sorter at load, splats or not (an Emscripten module whose embind glue calls
+    ``Function(...)``), and the page's policy allows no eval (``backend/viewer/csp.py``). The viewer draws
+    no splats; ``tests/backend/test_viewer_hardening.py`` checks that nothing else is refused."""
+    return str(e.message).startswith("Evaluating a string as JavaScript violates") and "wasm-function" in (e.stack or "")
+
+
 def wait_for(tab: Page, check: Callable[[], T], what: str, timeout_s: float = SCENE_TIMEOUT_MS / 1000) -> T:
     """Poll ``check`` until it gives something true; fail naming ``what`` if it never does."""
     deadline = time.monotonic() + timeout_s
@@ -88,7 +96,7 @@ def test_open_the_real_replay_viewer_from_the_episode_page(signed_in_page: Page,
         page.get_by_role("button", name=re.compile("Open in replay viewer")).click()
     tab = new_tab.value
     errors: list[str] = []
-    tab.on("pageerror", lambda e: errors.append(str(e)))
+    tab.on("pageerror", lambda e: None if splat_sorter_eval(e) else errors.append(str(e)))
 
     # The ticket was swapped for the cookie: the address holds the preselection as a path, no ticket.
     want = f"/viewer/episode/{episode_id}/" + (f"model/{model_id}/" if model_id is not None else "")
@@ -166,6 +174,8 @@ def test_the_viewer_refuses_a_browser_without_its_cookie(browser, live_server) -
         assert forged is not None and forged.status == 401
         assert not [c for c in context.cookies() if c["name"] == "casog_viewer"]
         ws = live_server.url.replace("http://", "ws://", 1) + "/viewer/"
+        # from a page of the service (the 401 above runs nothing and may connect nowhere: default-src 'none')
+        anon.goto("/ui/signin.html")
         got = anon.evaluate("""url => new Promise(done => {
             const ws = new WebSocket(url);
             ws.onopen = () => { ws.close(); done("open"); };
