@@ -242,3 +242,34 @@ def test_evaluations_name_their_phantom_set_and_the_gate_judges_the_default_only
     m = client.get(f"/api/v1/models/{mid}").json()
     assert m["evaluations"][-1]["phantom_set"] == "default" and m["evaluations"][-1]["phantoms"] == []
     assert m["gate"]["status"] == "fail" and m["gate"]["evaluation_id"] == m["evaluations"][-1]["id"]
+
+
+def test_a_dataset_spans_phantoms_and_targets_and_the_library_reads_them_back(client, tmp_path) -> None:
+    """Demonstrations on two phantoms, one to another target, in one dataset: its export holds both
+    phantoms and the target, and the library's loader resolves each episode's phantom and target."""
+    import io
+    import zipfile
+
+    from casog.data.dataset import load_dataset
+    from casog.data.transitions import episode_phantom
+
+    assert client.post(PHANTOMS, json={"definition": Phantom.generate(3).to_json()}).status_code == 201
+    ids = []
+    for body in ({"phantom_id": "default", "seed": 4, "actions": ACTIONS, "target": list(SIDE_END)},
+                 {"phantom_id": "generated-3", "seed": 1, "actions": [0, 0, 0]}):
+        r = client.post("/api/v1/teleop/save", json={**body, "operator_id": "op-d"})
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["episode_id"])
+    ds = client.post("/api/v1/datasets", json={"name": "two phantoms", "episode_ids": ids})
+    assert ds.status_code == 201, ds.text
+    r = client.get(f"/api/v1/datasets/{ds.json()['id']}/export.zip")
+    assert r.status_code == 200
+    zipfile.ZipFile(io.BytesIO(r.content)).extractall(tmp_path / "export")
+    [folder] = [p.parent.parent for p in (tmp_path / "export").rglob("phantoms/*.json")][:1]
+    loaded = load_dataset(folder)
+    assert set(loaded.phantoms) == {"default", "generated-3"}
+    goes = sorted((ep.meta["phantom_id"], tuple(round(v, 1) for v in episode_phantom(ep, loaded.phantoms).target))
+                  for ep in loaded.episodes)
+    own3 = tuple(round(v, 1) for v in Phantom.generate(3).target)
+    side = tuple(round(v, 1) for v in Phantom.default().with_target(SIDE_END).target)
+    assert goes == sorted([("default", side), ("generated-3", own3)]), goes
