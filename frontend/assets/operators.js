@@ -1,5 +1,6 @@
 // operators.html: the per-operator statistics (GET /operators/stats) laid out like the paper's Table 3:
-// one column per operator plus the mean, one row per measure.
+// one column per operator plus the mean, one row per measure; below, the same episodes phantom by phantom
+// (GET /operators/stats with each phantom, the other filters kept).
 import { api, clear, clearError, el, fmtNum, formValues, param, renderNav, requireSignIn, setParams, showError, enterSubmits, pageReady } from "./common.js";
 
 renderNav("operators");
@@ -39,6 +40,26 @@ async function load() {
     ? `${table.overall.episodes} episodes of ${table.operators.length} operator${table.operators.length === 1 ? "" : "s"}; `
       + "“Mean” is over all of them (not the mean of the columns). A dash: no successful delivery to average."
     : "";
+  await byPhantom(f);
+}
+
+async function byPhantom(f) {
+  const ids = f.phantom ? [f.phantom] : [...form.elements.phantom.options].map((o) => o.value).filter(Boolean);
+  let rows;
+  try {
+    rows = await Promise.all(ids.map(async (id) => [id, await api("/operators/stats", { query: { ...f, phantom: id } })]));
+  } catch (err) {
+    showError(err, { retry: load });
+    return;
+  }
+  const shown = rows.filter(([, t]) => t.overall);
+  clear(document.querySelector("#by-phantom tbody"), shown.length ? shown.map(([id, t]) => el("tr", { dataset: { phantom: id } },
+    el("th", { scope: "row" }, el("a", { href: `episodes.html?phantom=${encodeURIComponent(id)}` }, id)),
+    el("td", { class: "num" }, String(t.operators.length)),
+    el("td", { class: "num" }, `${t.overall.successes}/${t.overall.episodes}`),
+    el("td", { class: "num" }, fmtNum(t.overall.mean_backward_steps, 2)),
+    el("td", { class: "num" }, fmtNum(t.overall.mean_episode_reward, 2))))
+    : el("tr", {}, el("td", { colspan: 5, class: "empty-state" }, "No episodes match.")));
 }
 
 try {

@@ -101,3 +101,32 @@ def test_teleoperate_to_a_chosen_target_and_save_it(signed_in_page, live_server,
     expect(page.locator("#step")).to_have_text("18")
     expect(page.locator("#outcome")).not_to_have_text("success")
     assert page.casog_errors == []
+
+
+def test_operators_page_gives_per_phantom_figures(signed_in_page, live_server) -> None:
+    page = signed_in_page
+    # a demonstration on another phantom than the seeded ones: the table has a row for each
+    ph = Phantom.generate(5)
+    r = live_server.api("POST", "/phantoms", json={"definition": ph.to_json()})
+    assert r.status_code in (200, 201), r.text
+    r = live_server.api("POST", "/teleop/save", json={"phantom_id": ph.id, "seed": 1, "actions": [0, 0, 0]})
+    assert r.status_code in (200, 201), r.text
+    del page.casog_errors[:]
+    page.goto("/ui/operators.html")
+    page.locator("html[data-ready=true]").wait_for(state="attached")
+    rows = page.locator("#by-phantom tbody tr")
+    expected = {}
+    for p in live_server.api("GET", "/phantoms").json():
+        st = live_server.api("GET", "/operators/stats", params={"phantom": p["id"], "kind": "demonstration"}).json()
+        if st["overall"]:
+            expected[p["id"]] = f"{st['overall']['successes']}/{st['overall']['episodes']}"
+    assert {"default", ph.id} <= set(expected)
+    expect(rows).to_have_count(len(expected))
+    for pid, success in expected.items():
+        expect(page.locator(f'#by-phantom tr[data-phantom="{pid}"] td').nth(1)).to_have_text(success)
+    # the phantom filter narrows it to one row
+    page.locator("#f-phantom").select_option(ph.id)
+    page.get_by_role("button", name="Update").click()
+    expect(rows).to_have_count(1)
+    expect(page.locator(f'#by-phantom tr[data-phantom="{ph.id}"]')).to_be_visible()
+    assert page.casog_errors == []
