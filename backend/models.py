@@ -365,6 +365,9 @@ class PolicySession(Base):
 
     __tablename__ = "policy_sessions"
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    token_id: Mapped[int | None] = mapped_column(Integer)
+    """The API token that opened it (``api_tokens.id``): only that token (or an admin) may read, act on or
+    close it. None: opened without a token (authentication off), or before revision 0010."""
     phantom_id: Mapped[str | None] = mapped_column(ForeignKey("phantoms.id"))
     robot: Mapped[str | None] = mapped_column(String(200))
     notes: Mapped[str | None] = mapped_column(Text)

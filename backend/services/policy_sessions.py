@@ -23,7 +23,7 @@ from backend.schemas.operators import OperatorCreate
 from backend.schemas.policy import PolicySessionCreate
 from backend.schemas.sessions import SessionCreate
 from backend.services import phantoms as phantoms_service
-from backend.services import uploads
+from backend.services import tokens, uploads
 from backend.services.frames import MAX_TORQUE, Observation, unpack_mask
 from backend.services.step_recorder import StepRecorder
 from casog.data.episode import Episode
@@ -33,27 +33,47 @@ from casog.sim.physics import track_rewards
 log = logging.getLogger("casog.policy")
 
 
-def open_session(db: Session, body: PolicySessionCreate) -> models.PolicySession:
+ANYONE = object()
+"""``caller`` of the functions below that checks nothing (the service's own calls)."""
+
+
+def may_use(caller: models.ApiToken | None, owner: int | None) -> bool:
+    """Whether ``caller`` may read, act on or close a session opened by token ``owner``: the token that
+    opened it, or an admin token. Without a token (authentication off: ``require_token`` refuses that
+    otherwise) anyone may, as everything else is open then."""
+    if caller is None:
+        return True
+    return tokens.allows(caller, tokens.ADMIN) or (owner is not None and owner == caller.id)
+
+
+def open_session(db: Session, body: PolicySessionCreate,
+                 caller: models.ApiToken | None = None) -> models.PolicySession:
+    """Open a delivery, owned by ``caller`` (the token that opened it)."""
     if body.phantom_id is not None and db.get(models.Phantom, body.phantom_id) is None:
         raise InvalidInput(f"phantom {body.phantom_id!r} is not registered", field="phantom_id")
     row = models.PolicySession(id=str(uuid.uuid4()), phantom_id=body.phantom_id, robot=body.robot,
-                               notes=body.notes, status="open", n_steps=0)
+                               notes=body.notes, status="open", n_steps=0,
+                               token_id=None if caller is None else caller.id)
     db.add(row)
     db.commit()
     return row
 
 
-def get(db: Session, session_id: str) -> models.PolicySession:
+def get(db: Session, session_id: str, caller: models.ApiToken | None | object = ANYONE) -> models.PolicySession:
+    """The session; another token's is not found, exactly as an unknown id (:func:`may_use`)."""
     row = db.get(models.PolicySession, session_id)
-    if row is None:
+    if row is None or (caller is not ANYONE and not may_use(caller, row.token_id)):
         raise NotFound(f"policy session {session_id} not found")
     return row
 
 
 def act(db: Session, loaded: Loaded, session_id: str, obs: Observation, torque_threshold: float,
-        retract_action: int, started: float, recorder: StepRecorder) -> dict:
-    """One control step through this process's :class:`StepRecorder` (see there for what is kept when)."""
-    return recorder.act(db, loaded, session_id, obs, torque_threshold, retract_action, started)
+        retract_action: int, started: float, recorder: StepRecorder,
+        caller: models.ApiToken | None | object = ANYONE) -> dict:
+    """One control step through this process's :class:`StepRecorder` (see there for what is kept when),
+    for ``caller``'s own sessions only."""
+    may = None if caller is ANYONE else (lambda owner: may_use(caller, owner))
+    return recorder.act(db, loaded, session_id, obs, torque_threshold, retract_action, started, may)
 
 
 def steps(db: Session, session_id: str) -> list[models.PolicyStep]:
@@ -62,7 +82,8 @@ def steps(db: Session, session_id: str) -> list[models.PolicyStep]:
 
 
 def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, outcome: str,
-          limits: uploads.Limits, recorder: StepRecorder | None = None) -> models.PolicySession:
+          limits: uploads.Limits, recorder: StepRecorder | None = None,
+          caller: models.ApiToken | None | object = ANYONE) -> models.PolicySession:
     """Close the delivery; with a phantom and at least two steps it is stored as an autonomous episode.
 
     The episode holds the observations o_0..o_{T-1} that were sent and the actions a_0..a_{T-2}: the
@@ -70,7 +91,10 @@ def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, out
     last executed action makes the episode complete). Rewards and ``on_path`` are recomputed with the
     simulator's reward rule when every step carried a tip position
     (:func:`casog.sim.physics.track_rewards`); otherwise they are unknown and stored as 0 / false.
+    Only ``caller``'s own session (:func:`may_use`) is closed; another's is not found, before anything
+    of it is touched.
     """
+    get(db, session_id, caller)
     if recorder is not None:  # every step served is in the database before the episode is built
         recorder.seal(session_id)
         try:

@@ -8,6 +8,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +28,8 @@ log = logging.getLogger("casog.policy")
 # the SQL itself at 2 Hz per robot).
 _SESSIONS = models.PolicySession.__table__
 _STEPS = models.PolicyStep.__table__
-_READ_SESSION = select(_SESSIONS.c.n_steps, _SESSIONS.c.status).where(_SESSIONS.c.id == bindparam("sid"))
+_READ_SESSION = select(_SESSIONS.c.n_steps, _SESSIONS.c.status, _SESSIONS.c.token_id).where(
+    _SESSIONS.c.id == bindparam("sid"))
 _READ_STEP = select(_STEPS.c.action, _STEPS.c.height, _STEPS.c.width, _STEPS.c.vessel_packed,
                     _STEPS.c.wire_packed).where(_STEPS.c.session_id == bindparam("sid"), _STEPS.c.t == bindparam("t"))
 _CLAIM = (update(_SESSIONS).where(_SESSIONS.c.id == bindparam("sid"), _SESSIONS.c.n_steps == bindparam("t"),
@@ -99,12 +101,14 @@ class StepRecorder:
     # ------------------------------------------------------------------------------ the request path
 
     def act(self, db: Session, loaded: Loaded, session_id: str, obs: Observation, torque_threshold: float,
-            retract_action: int, started: float) -> dict:
-        """One control step: the policy's action (or a retract on a torque alarm), recorded (pending)."""
+            retract_action: int, started: float, may: Callable[[int | None], bool] | None = None) -> dict:
+        """One control step: the policy's action (or a retract on a torque alarm), recorded (pending).
+        ``may(owner)``: whether the caller may act on a session opened by token ``owner`` (no: 404, as for
+        an unknown id); None: anyone may."""
         row = db.connection().execute(_READ_SESSION, {"sid": session_id}).first()
-        if row is None:
+        if row is None or (may is not None and not may(row[2])):
             raise NotFound(f"policy session {session_id} not found")
-        n_steps, status = row
+        n_steps, status, _ = row
         if status != "open":
             self.forget(session_id)
             raise Conflict(f"policy session {session_id} is {status}")

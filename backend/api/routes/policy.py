@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from backend import models
-from backend.api.deps import ROBOT, LimitsDep, RuntimeDep, SessionDep
+from backend.api.deps import ROBOT, LimitsDep, RuntimeDep, SessionDep, TokenDep
 from backend.api.params import KeyPath
 from backend.errors import InvalidInput, TooLarge, responses
 from backend.schemas.common import ErrorBody
@@ -68,25 +68,27 @@ def _public(s: models.PolicySession, model_id: int | None, n_steps: int | None =
 
 @router.post("/sessions", dependencies=[ROBOT], response_model=PolicySessionPublic, status_code=201,
              responses={503: {"model": ErrorBody, "description": "no model deployed"}})
-def open_session(db: SessionDep, rt: RuntimeDep, body: PolicySessionCreate) -> PolicySessionPublic:
-    """Open a delivery; the server keeps o_{t-1} and a_{t-1} for it."""
+def open_session(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: PolicySessionCreate) -> PolicySessionPublic:
+    """Open a delivery; the server keeps o_{t-1} and a_{t-1} for it. It is the calling token's: only that
+    token (or an admin token) may read, drive and close it — to any other its id is unknown (404)."""
     loaded = rt.policy.require(db)
-    return _public(policy_sessions.open_session(db, body), loaded.model_id)
+    return _public(policy_sessions.open_session(db, body, token), loaded.model_id)
 
 
 @router.get("/sessions/{session_id}", dependencies=[ROBOT], response_model=PolicySessionPublic,
-            responses=responses(404))
-def get_session(db: SessionDep, rt: RuntimeDep, session_id: KeyPath) -> PolicySessionPublic:
+            responses=responses(404, descriptions={404: "no such session, or another token's"}))
+def get_session(db: SessionDep, rt: RuntimeDep, token: TokenDep, session_id: KeyPath) -> PolicySessionPublic:
     """A delivery's state."""
     cur = rt.policy.current
-    return _public(policy_sessions.get(db, session_id), cur.model_id if cur else None,
+    return _public(policy_sessions.get(db, session_id, token), cur.model_id if cur else None,
                    rt.recorder.n_steps(session_id))
 
 
 @router.post("/sessions/{session_id}/act", dependencies=[ROBOT], response_model=ActPublic, openapi_extra=ACT_BODY,
              responses=responses(404, 409, 503, descriptions={409: "the session is closed, or a step of it is "
-                                                             "being answered", 503: "no model deployed"}))
-async def act(request: Request, rt: RuntimeDep, session_id: KeyPath) -> Response:
+                                                             "being answered", 503: "no model deployed",
+                                                             404: "no such session, or another token's"}))
+async def act(request: Request, rt: RuntimeDep, token: TokenDep, session_id: KeyPath) -> Response:
     """The action for the current observation (camera frame or packed masks) and measured torque."""
     started = time.perf_counter()
     s = rt.settings
@@ -119,7 +121,7 @@ async def act(request: Request, rt: RuntimeDep, session_id: KeyPath) -> Response
                 raise InvalidInput(f"unsupported content type {ctype!r}: send image/png, image/jpeg or "
                                    "application/json (packed masks)", field="content-type")
             out = ActPublic(**policy_sessions.act(db, loaded, session_id, obs, s.torque_threshold,
-                                                  s.retract_action, started, rt.recorder))
+                                                  s.retract_action, started, rt.recorder, token))
             # serialised here, in the same trip to the threadpool, instead of validated again on the loop
             return Response(out.model_dump_json(), media_type="application/json")
 
@@ -127,12 +129,13 @@ async def act(request: Request, rt: RuntimeDep, session_id: KeyPath) -> Response
 
 
 @router.post("/sessions/{session_id}/close", dependencies=[ROBOT], response_model=PolicySessionPublic,
-             responses=responses(404, 409, descriptions={409: "the session is closed"}))
-def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, session_id: KeyPath,
+             responses=responses(404, 409, descriptions={409: "the session is closed",
+                                                         404: "no such session, or another token's"}))
+def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, token: TokenDep, session_id: KeyPath,
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""
     sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits,
-                                 rt.recorder)
+                                 rt.recorder, token)
     if sess.episode_id is not None:
         rt.queue.enqueue_episode_td(sess.episode_id)  # the serving models' TD errors, for review
     cur = rt.policy.current
