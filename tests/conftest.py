@@ -8,10 +8,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Under pytest-xdist (`-n 2 --dist loadgroup`, the README's test command) the costliest groups are handed
-# out first, so that no worker is left alone with a long one at the end; the rest keep their order.
-# The names are files (or the browser folder) in the order of their cost on our 2-core machine
-# (bench/test_durations.py over a run's JUnit XML).
+# Under pytest-xdist (`-n 2 --dist loadfile`: a file's tests on one worker, so its module fixtures are
+# built once) the costliest files are handed out first, so that no worker is left alone with a long one at
+# the end; the rest keep their order. In the order of their cost on our 2-core machine (bench/test_durations.py
+# over a run's JUnit XML). `--dist loadgroup` does not group here: xdist 3.8 renames the items through
+# `Item._nodeid`, which pytest 9 no longer reads.
 COSTLY_FIRST = (
     "tests/browser",
     "tests/test_trainer.py",
@@ -34,18 +35,15 @@ def pytest_sessionstart(session):
 
 
 def _group(item: pytest.Item) -> str:
-    """The xdist group of a test: its file, or the whole of tests/browser/ (one live server, one browser:
-    package-scoped fixtures)."""
+    """The file of a test, or the whole of tests/browser/ (ranked together in COSTLY_FIRST)."""
     rel = Path(str(item.path)).resolve().relative_to(ROOT).as_posix()
     return "tests/browser" if rel.startswith("tests/browser/") else rel
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """With ``--dist loadgroup``: each file's tests run on one worker (its module fixtures are built once),
-    all of tests/browser/ on one, and the costliest groups are handed out first. Without it: nothing."""
-    if getattr(config.option, "dist", "no") != "loadgroup":
+    """On an xdist worker (where the tests are collected for distribution): the costliest files first.
+    In a plain run: nothing, the order is pytest's."""
+    if not hasattr(config, "workerinput"):
         return
-    for item in items:
-        item.add_marker(pytest.mark.xdist_group(_group(item)))
     rank = {g: i for i, g in enumerate(COSTLY_FIRST)}
-    items.sort(key=lambda it: rank.get(_group(it), len(rank)))  # stable: the order within a group is kept
+    items.sort(key=lambda it: rank.get(_group(it), len(rank)))  # stable: the order within a file is kept
