@@ -369,6 +369,10 @@ class PolicySession(Base):
     """The API token that opened it (``api_tokens.id``): only that token (or an admin) may read, act on or
     close it. None: opened without a token (authentication off), or before revision 0010."""
     phantom_id: Mapped[str | None] = mapped_column(ForeignKey("phantoms.id"))
+    target_x: Mapped[float | None] = mapped_column(Float)
+    target_y: Mapped[float | None] = mapped_column(Float)
+    """Where the delivery goes, px: a centreline node of its phantom (the session's ``target``, else the
+    phantom's own), what an ``observation="target"`` model sees marked. None: no phantom (or before 0011)."""
     robot: Mapped[str | None] = mapped_column(String(200))
     notes: Mapped[str | None] = mapped_column(Text)
     status: Mapped[str] = mapped_column(String(20), default="open")  # open closed

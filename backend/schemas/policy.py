@@ -12,10 +12,16 @@ from pydantic import (
 
 from backend.schemas.common import NO_CONTROL_CHARS, Key, Note
 from backend.schemas.models import Selection
+from backend.schemas.phantoms import Coordinate
 
 
 class PolicySessionCreate(BaseModel):
     phantom_id: Key | None = Field(None, examples=["default"])
+    target: tuple[Coordinate, Coordinate] | None = Field(
+        None, examples=[[33.5, 30.8]],
+        description="where the delivery goes, [x, y] px on the phantom (it snaps to the nearest centreline node; "
+                    "GET /phantoms/{id}/targets lists the candidates); omitted: the phantom's own target. A model "
+                    "with observation 'target' sees it marked on every step; a 'paper' model ignores it")
     robot: str | None = Field(None, max_length=200, pattern=NO_CONTROL_CHARS, examples=["bench robot"])
     notes: Note | None = None
 
@@ -26,6 +32,9 @@ class PolicySessionPublic(BaseModel):
     n_steps: int
     model_id: int | None = Field(description="the model serving at the time of the answer")
     created_at: dt.datetime
+    phantom_id: str | None = None
+    target: tuple[float, float] | None = Field(None, description="the target used, [x, y] px (a centreline node "
+                                               "of the phantom); null: no phantom was given")
     episode_id: int | None = None
     outcome: str | None = None
 

@@ -27,7 +27,7 @@ from backend.services import tokens, uploads
 from backend.services.frames import MAX_TORQUE, Observation, unpack_mask
 from backend.services.step_recorder import StepRecorder
 from casog.data.episode import Episode
-from casog.sim.phantom import Phantom
+from casog.sim.phantom import Phantom, PhantomError
 from casog.sim.physics import track_rewards
 
 log = logging.getLogger("casog.policy")
@@ -47,16 +47,37 @@ def may_use(caller: models.ApiToken | None, owner: int | None) -> bool:
 
 
 def open_session(db: Session, body: PolicySessionCreate,
-                 caller: models.ApiToken | None = None) -> models.PolicySession:
-    """Open a delivery, owned by ``caller`` (the token that opened it)."""
-    if body.phantom_id is not None and db.get(models.Phantom, body.phantom_id) is None:
-        raise InvalidInput(f"phantom {body.phantom_id!r} is not registered", field="phantom_id")
+                 caller: models.ApiToken | None = None, blobs: BlobStore | None = None) -> models.PolicySession:
+    """Open a delivery, owned by ``caller`` (the token that opened it), to ``body.target`` (snapped to its
+    phantom's nearest centreline node; ``blobs`` holds the phantom's mask) or the phantom's own target."""
+    target = None
+    if body.phantom_id is not None:
+        ph = db.get(models.Phantom, body.phantom_id)
+        if ph is None:
+            raise InvalidInput(f"phantom {body.phantom_id!r} is not registered", field="phantom_id")
+        target = (ph.target_x, ph.target_y)
+        if body.target is not None:
+            phantom = phantoms_service.load(db, blobs, body.phantom_id)
+            try:
+                target = phantom.with_target(body.target).target
+            except PhantomError as e:
+                raise InvalidInput(f"phantom {body.phantom_id!r} cannot take the target {list(body.target)}: {e}",
+                                   field="target") from None
+    elif body.target is not None:
+        raise InvalidInput("a target is a point on a phantom: give its phantom_id too", field="target")
     row = models.PolicySession(id=str(uuid.uuid4()), phantom_id=body.phantom_id, robot=body.robot,
                                notes=body.notes, status="open", n_steps=0,
-                               token_id=None if caller is None else caller.id)
+                               token_id=None if caller is None else caller.id,
+                               target_x=None if target is None else float(target[0]),
+                               target_y=None if target is None else float(target[1]))
     db.add(row)
     db.commit()
     return row
+
+
+def target_of(sess: models.PolicySession) -> tuple[float, float] | None:
+    """The (x, y) the delivery goes to; None without a phantom."""
+    return None if sess.target_x is None or sess.target_y is None else (sess.target_x, sess.target_y)
 
 
 def get(db: Session, session_id: str, caller: models.ApiToken | None | object = ANYONE) -> models.PolicySession:
@@ -109,7 +130,15 @@ def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, out
     rows = steps(db, session_id)
     episode_id = None
     if sess.phantom_id is not None and len(rows) >= 2:
-        ep = _episode(rows, sess, outcome, phantoms_service.load(db, blobs, sess.phantom_id))
+        phantom = phantoms_service.load(db, blobs, sess.phantom_id)
+        own = phantom.target_node
+        if target_of(sess) is not None:
+            try:  # the reward's Dijkstra map and the success test follow the session's target
+                phantom = phantom.with_target(target_of(sess))
+            except PhantomError as e:  # the phantom cannot take it (checked at open: not expected)
+                log.error("policy session %s: target %s not usable on %s (%s); rewards towards its own",
+                          session_id, target_of(sess), sess.phantom_id, e)
+        ep = _episode(rows, sess, outcome, phantom, None if phantom.target_node == own else phantom.target)
         meta = SessionCreate(operator=OperatorCreate(anon_id=ep.meta["operator_id"], experience="policy"),
                              phantom_id=sess.phantom_id, date=sess.created_at.date(), robot=sess.robot,
                              notes=f"autonomous delivery, policy session {session_id}")
@@ -131,7 +160,8 @@ def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, out
 
 
 def _episode(rows: list[models.PolicyStep], sess: models.PolicySession, outcome: str,
-             phantom: Phantom | None) -> Episode:
+             phantom: Phantom | None, target: tuple[float, float] | None = None) -> Episode:
+    """``target``: where the delivery went when not the phantom's own (the episode's ``meta.target``)."""
     h, w = rows[0].height, rows[0].width
     wire = np.stack([unpack_mask(r.wire_packed, r.height, r.width) for r in rows])
 
@@ -153,6 +183,8 @@ def _episode(rows: list[models.PolicyStep], sess: models.PolicySession, outcome:
             "phantom_id": sess.phantom_id, "outcome": outcome, "policy_session": sess.id,
             "model_ids": models_used, "safety_steps": [r.t for r in rows if r.safety], "image": [h, w],
             "rewards": "tip track" if tracked else "unknown"}
+    if target is not None:
+        meta["target"] = [float(v) for v in target]
     return Episode(wire=wire, actions=np.array([r.action for r in rows[:-1]], dtype=np.int64),
                    rewards=rewards, tip=tip, torque=torque, on_path=on_path,
                    terminated=outcome in ("success", "torque", "exit"), truncated=outcome == "truncated", meta=meta)

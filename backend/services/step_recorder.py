@@ -20,6 +20,7 @@ from backend.errors import Conflict, InvalidInput, NotFound
 from backend.policy import Loaded, check_answer
 from backend.services.frames import Observation, pack_mask, unpack_mask
 from casog.sim.actions import ACTION_NAMES, START_ACTION
+from casog.sim.observation import target_mask
 
 log = logging.getLogger("casog.policy")
 
@@ -28,8 +29,8 @@ log = logging.getLogger("casog.policy")
 # the SQL itself at 2 Hz per robot).
 _SESSIONS = models.PolicySession.__table__
 _STEPS = models.PolicyStep.__table__
-_READ_SESSION = select(_SESSIONS.c.n_steps, _SESSIONS.c.status, _SESSIONS.c.token_id).where(
-    _SESSIONS.c.id == bindparam("sid"))
+_READ_SESSION = select(_SESSIONS.c.n_steps, _SESSIONS.c.status, _SESSIONS.c.token_id, _SESSIONS.c.target_x,
+                       _SESSIONS.c.target_y).where(_SESSIONS.c.id == bindparam("sid"))
 _READ_STEP = select(_STEPS.c.action, _STEPS.c.height, _STEPS.c.width, _STEPS.c.vessel_packed,
                     _STEPS.c.wire_packed).where(_STEPS.c.session_id == bindparam("sid"), _STEPS.c.t == bindparam("t"))
 _CLAIM = (update(_SESSIONS).where(_SESSIONS.c.id == bindparam("sid"), _SESSIONS.c.n_steps == bindparam("t"),
@@ -44,6 +45,14 @@ def _previous(db: Session, session_id: str, t: int) -> tuple[np.ndarray, int] | 
         return None
     action, h, w, vessel, wire = row
     return np.stack([unpack_mask(vessel, h, w), unpack_mask(wire, h, w)]).astype(np.uint8), action
+
+
+def _goal(shape: tuple[int, int], x: float | None, y: float | None) -> np.ndarray:
+    """(1, H, W) uint8: the target channel of a session going to (x, y) (``casog.sim.observation``)."""
+    if x is None or y is None:
+        raise InvalidInput("the serving model sees the target marked on the roadmap, and this session has none: "
+                           "open it with a phantom_id (and a target, or the phantom's own is used)", field="target")
+    return target_mask(shape, (x, y)).astype(np.uint8)[None]
 
 
 @dataclass
@@ -108,7 +117,7 @@ class StepRecorder:
         row = db.connection().execute(_READ_SESSION, {"sid": session_id}).first()
         if row is None or (may is not None and not may(row[2])):
             raise NotFound(f"policy session {session_id} not found")
-        n_steps, status, _ = row
+        n_steps, status, _, target_x, target_y = row
         if status != "open":
             self.forget(session_id)
             raise Conflict(f"policy session {session_id} is {status}")
@@ -120,8 +129,12 @@ class StepRecorder:
             t = d.t
             x = obs.stacked()
             prev_obs, prev_action = d.prev if d.prev is not None else (x, START_ACTION)  # o_{-1} = o_0
+            seen, prev_seen = x, prev_obs
+            if loaded.observation == "target":  # the target marked on the roadmap: the session's, never the camera's
+                goal = _goal(x.shape[1:], target_x, target_y)
+                seen, prev_seen = np.concatenate([x, goal]), np.concatenate([prev_obs, goal])
             t_inf = time.perf_counter()
-            action, probs = check_answer(*loaded.policy.act(x, prev_obs, prev_action))
+            action, probs = check_answer(*loaded.policy.act(seen, prev_seen, prev_action))
             inference_ms = (time.perf_counter() - t_inf) * 1000
         except BaseException:
             with self._lock:

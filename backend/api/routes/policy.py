@@ -63,7 +63,8 @@ async def read_body(request: Request, limit: int) -> bytes:
 def _public(s: models.PolicySession, model_id: int | None, n_steps: int | None = None) -> PolicySessionPublic:
     """``n_steps``: this process's count, pending steps included, when it serves the delivery."""
     return PolicySessionPublic(id=s.id, status=s.status, n_steps=max(s.n_steps, n_steps or 0), model_id=model_id,
-                               created_at=s.created_at, episode_id=s.episode_id, outcome=s.outcome)
+                               created_at=s.created_at, episode_id=s.episode_id, outcome=s.outcome,
+                               phantom_id=s.phantom_id, target=policy_sessions.target_of(s))
 
 
 @router.post("/sessions", dependencies=[ROBOT], response_model=PolicySessionPublic, status_code=201,
@@ -72,7 +73,7 @@ def open_session(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: PolicySe
     """Open a delivery; the server keeps o_{t-1} and a_{t-1} for it. It is the calling token's: only that
     token (or an admin token) may read, drive and close it — to any other its id is unknown (404)."""
     loaded = rt.policy.require(db)
-    return _public(policy_sessions.open_session(db, body, token), loaded.model_id)
+    return _public(policy_sessions.open_session(db, body, token, rt.blobs), loaded.model_id)
 
 
 @router.get("/sessions/{session_id}", dependencies=[ROBOT], response_model=PolicySessionPublic,
