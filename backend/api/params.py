@@ -60,9 +60,12 @@ def _ascii(text: str) -> str:
 
 def allowed_methods(openapi_paths: dict, path: str) -> str:
     """The ``Allow`` header of a 405: the methods of every route of this path (several routes share one),
-    read from the app's OpenAPI paths (templates such as ``/api/v1/datasets/{dataset_id}``)."""
+    read from the app's OpenAPI paths (templates such as ``/api/v1/datasets/{dataset_id}``). A literal path
+    (``/api/v1/phantoms/from-mask``) is its own routes' alone: a templated path beside it
+    (``/api/v1/phantoms/{phantom_id}``) lends it none of its methods."""
     methods: set[str] = set()
-    for template, ops in openapi_paths.items():
+    literal = openapi_paths.get(path)
+    for template, ops in ({path: literal} if literal else openapi_paths).items():
         if re.fullmatch(re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template)), path):
             methods |= {m.upper() for m in ops if m in ("get", "put", "post", "delete", "patch", "head", "options")}
     return ", ".join(sorted(methods))
