@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -235,6 +236,18 @@ def mount_pages(app: FastAPI, settings: Settings) -> None:
 
 
 def jsonable(obj):
+    """``obj`` as JSON can hold it: a non-finite float (a NaN a client sent, echoed in a validation error's
+    ``input``) as its name, so that the 422 it earns is not turned into a 500 by the encoder."""
     from fastapi.encoders import jsonable_encoder
 
-    return jsonable_encoder(obj, custom_encoder={Exception: str})
+    return _finite(jsonable_encoder(obj, custom_encoder={Exception: str}))
+
+
+def _finite(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    return obj

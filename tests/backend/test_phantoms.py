@@ -273,3 +273,15 @@ def test_a_dataset_spans_phantoms_and_targets_and_the_library_reads_them_back(cl
     own3 = tuple(round(v, 1) for v in Phantom.generate(3).target)
     side = tuple(round(v, 1) for v in Phantom.default().with_target(SIDE_END).target)
     assert goes == sorted([("default", side), ("generated-3", own3)]), goes
+
+
+@pytest.mark.parametrize(("path", "body"), [
+    ("/api/v1/teleop/step", {"phantom_id": "default", "seed": 1, "actions": [], "target": [70.0, float("nan")]}),
+    ("/api/v1/policy/sessions", {"phantom_id": "default", "target": [float("inf"), 30.0]}),
+])
+def test_a_non_finite_target_is_422_not_500(client, path: str, body: dict) -> None:
+    import json
+
+    r = client.post(path, content=json.dumps(body), headers={"Content-Type": "application/json"})  # NaN, Infinity
+    assert r.status_code == 422, r.text  # the body is checked before anything else (no model is deployed here)
+    assert r.json()["error"]["field"].startswith("body.target"), r.json()
