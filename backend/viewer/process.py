@@ -103,6 +103,9 @@ def stop_with_this_process(proc: subprocess.Popen, grace_s: float = 10.0,
     """Stop ``proc`` (:func:`stop`) when this process ends: at exit, and on each of ``signals`` before
     what the signal did before this call (the default action, or Python's ``KeyboardInterrupt``).
 
+    A signal this process ignores (``nohup`` ignores SIGHUP; a shell's background job, SIGINT) keeps being
+    ignored, and the child keeps running with it: the service goes on, so its viewer must too.
+
     Call it from the main thread before ``uvicorn.run``: uvicorn saves these handlers, installs its own
     while it serves, and on shutdown restores these and raises the signal again."""
     busy = threading.Lock()  # stop() is not reentrant: a signal inside a stop under way leaves it to that one
@@ -117,13 +120,13 @@ def stop_with_this_process(proc: subprocess.Popen, grace_s: float = 10.0,
     atexit.register(stop_once)
     for sig in signals:
         previous = signal.getsignal(sig)
+        if previous == signal.SIG_IGN:
+            continue
 
         def handler(signum, frame, previous=previous):
             stop_once()
             if callable(previous):
                 return previous(signum, frame)
-            if previous == signal.SIG_IGN:
-                return None
             signal.signal(signum, signal.SIG_DFL)  # the default action: end this process by the signal
             signal.raise_signal(signum)
             return None

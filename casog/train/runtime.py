@@ -55,6 +55,23 @@ def resolve_precision(cfg, device: torch.device):
     return dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, bf16=bf16, channels_last=bf16))
 
 
+def rng_state(device: torch.device) -> dict[str, torch.Tensor]:
+    """The RNG states a step draws from: torch's CPU generator and, on CUDA, the device's."""
+    out = {"rng.cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        out["rng.cuda"] = torch.cuda.get_rng_state(device)
+    return out
+
+
+def load_rng_state(tensors: dict[str, torch.Tensor], device: torch.device) -> None:
+    """Restore :func:`rng_state` (a checkpoint written before it was kept has none: the re-seeding at
+    every ``checkpoint_every`` boundary covers those)."""
+    if "rng.cpu" in tensors:
+        torch.set_rng_state(tensors["rng.cpu"].cpu().to(torch.uint8))
+    if "rng.cuda" in tensors and device.type == "cuda":
+        torch.cuda.set_rng_state(tensors["rng.cuda"].cpu().to(torch.uint8), device)
+
+
 def keep_freed_memory() -> bool:
     """Make glibc keep freed memory in the heap (no mmap, no trimming) for this process; idempotent.
     Returns whether it applied (False off glibc)."""

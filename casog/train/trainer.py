@@ -43,7 +43,13 @@ from casog.train.config import TrainConfig
 from casog.train.curve import curve_due, curve_points
 from casog.train.data import DeviceData, FeatureTable
 from casog.train.per import TransitionSampler
-from casog.train.runtime import keep_freed_memory, resolve_device, resolve_precision
+from casog.train.runtime import (
+    keep_freed_memory,
+    load_rng_state,
+    resolve_device,
+    resolve_precision,
+    rng_state,
+)
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +214,7 @@ def train(cfg: TrainConfig, data: Any, out: str | os.PathLike, resume: bool = Fa
             ck.load_optimizer(name, opt, optim, meta["optimizers"][name])
         start = int(meta["step"])
         best = float(meta["best_valid"]) if meta.get("best_valid") is not None else float("inf")
-        _load_rng(tensors, device)
+        load_rng_state(tensors, device)
         running.load(tensors, int(meta.get("running_count", 0)))
         curve = list(meta.get("curve", []))
     out.mkdir(parents=True, exist_ok=True)
@@ -322,28 +328,11 @@ _TRAINER_STATE = ("sampler.", "rng.", "running.")
 """Checkpoint tensors that are the trainer's, not the algorithm's."""
 
 
-def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
-    """The RNG states a step draws from: torch's CPU generator and, on CUDA, the device's."""
-    out = {"rng.cpu": torch.get_rng_state()}
-    if device.type == "cuda":
-        out["rng.cuda"] = torch.cuda.get_rng_state(device)
-    return out
-
-
-def _load_rng(tensors: dict[str, torch.Tensor], device: torch.device) -> None:
-    """Restore :func:`_rng_state` (a checkpoint written before it was kept has none: the re-seeding at
-    every ``checkpoint_every`` boundary covers those)."""
-    if "rng.cpu" in tensors:
-        torch.set_rng_state(tensors["rng.cpu"].cpu().to(torch.uint8))
-    if "rng.cuda" in tensors and device.type == "cuda":
-        torch.cuda.set_rng_state(tensors["rng.cuda"].cpu().to(torch.uint8), device)
-
-
 def _save(out: Path, cfg: TrainConfig, algo: Algorithm, sampler: TransitionSampler, step: int, best: float,
           running: _Running, curve: list[dict]) -> None:
     state = algo.state_tensors()
     state["sampler.weights"] = sampler.weights
-    state.update(_rng_state(sampler.weights.device))
+    state.update(rng_state(sampler.weights.device))
     sums, count = running.state()
     state.update(sums)
     ck.save_checkpoint(out, step, state, algo.optimizers, {"best_valid": best if best < float("inf") else None,

@@ -247,7 +247,7 @@ def test_serve_seed_demo_queues_one_demo_job_and_it_stores_td_errors(db_url: str
             demo = datasets.episode_ids(db, ds.id)
             assert viewer_data.no_td_errors_note(db, demo[0]).startswith(
                 f"**No TD errors yet** for episode {demo[0]}: training job {job.id} (casog, preset smoke, "
-                f"dataset “{bootstrap.DEMO_DATASET}”) is queued.")
+                f"dataset “{viewer_data.plain(bootstrap.DEMO_DATASET)}”) is queued.")
 
         again = CliRunner().invoke(app, ["serve", "--no-viewer", "--seed-demo"], env=env)
         assert again.exit_code == 0, (again.output, again.exception)

@@ -341,8 +341,12 @@ def test_the_viewer_child_stops_with_casog_serve(tmp_path: Path, sig: int) -> No
 
 
 STUBBORN_PARENT = """
-import subprocess, sys, time
+import signal, subprocess, sys, time
 from backend.viewer import process
+# the dispositions of a `casog serve` started from a terminal (a test runner's worker may ignore SIGINT or,
+# under nohup, SIGHUP, and ignored signals are inherited)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.signal(signal.SIGHUP, signal.SIG_DFL)
 child = subprocess.Popen([sys.executable, "-c",
     "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('ready', flush=True); time.sleep(600)"],
     stdout=subprocess.PIPE)
@@ -369,6 +373,28 @@ def test_a_child_that_ignores_sigterm_is_killed_with_its_parent(sig: int) -> Non
         for pid in (parent.pid, child):
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+IGNORING_PARENT = """
+import signal, subprocess, sys
+from backend.viewer import process
+signal.signal(signal.SIGHUP, signal.SIG_IGN)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+process.stop_with_this_process(child, grace_s=1.0)
+print(signal.getsignal(signal.SIGHUP) == signal.SIG_IGN, signal.getsignal(signal.SIGINT) == signal.default_int_handler)
+child.kill()
+child.wait()
+"""
+
+
+def test_a_signal_the_service_ignores_stays_ignored() -> None:
+    """Under ``nohup`` SIGHUP is ignored: `casog serve` goes on after it, so its viewer must not be stopped
+    by it either (no handler goes in); a signal with its default action gets the stopping handler."""
+    out = subprocess.run([sys.executable, "-c", IGNORING_PARENT], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "False"]
 
 
 # ---- settings refused at load -----------------------------------------------------------------------------
