@@ -270,7 +270,7 @@ def test_serve_seed_demo_queues_one_demo_job_and_it_stores_td_errors(db_url: str
                 [(scored, n)] = episodes.td_models(db, eid)
                 assert scored.id == model.id and n == episodes.get(db, eid).length
             assert viewer_data.no_td_errors_note(db, demo[0]) == (
-                f"Episode {demo[0]} has TD errors under casog:v1: choose one under TD model.")
+                f"Episode {demo[0]} has TD errors under {viewer_data.plain('casog:v1')}: choose one under TD model.")
     finally:
         rt.close()
 
