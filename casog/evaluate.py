@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -137,6 +139,55 @@ def evaluate_model(model_dir: str, n: int = 50, seeds: Sequence[int] = (0, 1, 2)
 def generated_phantoms(seeds: Sequence[int]) -> list[Phantom]:
     """``Phantom.generate(s)`` for each seed (e.g. ``casog.sim.phantom_sets.HELD_OUT_PHANTOM_SEEDS``)."""
     return [Phantom.generate(int(s)) for s in seeds]
+
+
+def dataset_phantoms(root: str | os.PathLike) -> list[Phantom]:
+    """The phantoms a dataset folder (``casog.data.dataset``: ``phantoms/<id>.json`` + ``.png``, ``*.npz``)
+    was recorded in, each sent to every target its episodes went to (``meta.target``, else the phantom's
+    own: ``casog.data.transitions.episode_phantom``), in id then target-node order: what a policy trained on
+    the folder has seen, whatever the phantoms are (generated, registered from a mask image, the default).
+    A folder without episodes gives each of its phantoms with its own target. Reads only the episodes'
+    ``meta``. Raises ``FileNotFoundError`` when the folder holds no phantom, and
+    ``casog.data.episode.EpisodeFormatError`` for an episode whose phantom or target the folder cannot give."""
+    from casog.data.episode import EpisodeFormatError, load_meta
+    from casog.data.transitions import meta_phantom
+    from casog.sim.errors import PhantomError
+
+    root = Path(root)
+    files = sorted((root / "phantoms").glob("*.json"))
+    if not files:
+        raise FileNotFoundError(f"{root}: no phantoms/<id>.json here (not a dataset folder?)")
+    phantoms = {ph.id: ph for ph in map(Phantom.load, files)}
+    episodes = sorted(root.glob("*.npz"))
+    goals = {} if episodes else {(ph.id, ph.target_node): ph for ph in phantoms.values()}
+    for path in episodes:
+        meta = load_meta(path)
+        try:
+            ph = meta_phantom(meta, phantoms)
+        except KeyError:
+            raise EpisodeFormatError(path, "meta.phantom_id",
+                                     f"phantom {meta['phantom_id']!r} not found in {root / 'phantoms'}") from None
+        except PhantomError as e:
+            raise EpisodeFormatError(path, "meta.target", str(e)) from None
+        goals.setdefault((ph.id, ph.target_node), ph)
+    return [goals[k] for k in sorted(goals)]
+
+
+def phantoms_from(paths: Sequence[str | os.PathLike]) -> list[Phantom]:
+    """``casog eval --phantoms-from``: each path a dataset folder (:func:`dataset_phantoms`) or a phantom
+    file (``<id>.json`` beside its ``.png``: :meth:`Phantom.load`, to its own target); a (phantom, target)
+    pair named twice is evaluated once. Raises ``FileNotFoundError`` or ``ValueError`` saying which path."""
+    out: dict[tuple[str, int], Phantom] = {}
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = dataset_phantoms(p)
+        elif p.is_file() and p.suffix == ".json":
+            found = [Phantom.load(p).check()]
+        else:
+            raise FileNotFoundError(f"{p}: neither a dataset folder nor a phantom file (<id>.json)")
+        for ph in found:
+            out.setdefault((ph.id, ph.target_node), ph)
+    return list(out.values())
 
 
 @dataclass(frozen=True)

@@ -238,3 +238,47 @@ def test_a_failed_delivery_says_at_which_bifurcation():
     # always backward: the wire never gets past the first bifurcation and the delivery runs out of steps
     back = evaluate(lambda o, po, pa: np.full(len(o), 5, dtype=np.int64), n=2, seeds=[0])[0]
     assert all(d.failed_at == 0 and d.failed_kind == "two-way" for d in back.deliveries)
+
+
+def test_casog_eval_on_a_dataset_folder_evaluates_exactly_its_phantoms_and_targets(tmp_path):
+    """`casog eval --phantoms-from DATA_DIR` (what the service's worker runs as "seen"): each phantom of the
+    folder, whatever it is (here one registered from a mask image, no generator seed), to each target its
+    episodes went to; a phantom file on its own goes to its own target; --phantoms with it is refused."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from casog.cli import app
+    from casog.data.dataset import write_dataset
+    from casog.demos.generate import record_episode
+    from casog.evaluate import dataset_phantoms
+
+    cv2.imwrite(str(tmp_path / "lab.png"), Phantom.default().vessel_mask.astype(np.uint8) * 255)
+    lab = Phantom.from_mask(tmp_path / "lab.png", (70, 139), (33, 31), pid="lab-bench")
+    other = lab.with_target(lab.target_candidates()[0])
+    assert other.target_node != lab.target_node
+    eps = [record_episode(GuidewireDeliveryEnv(lab), lambda o: 0, seed=s, meta={"operator_id": "op"},
+                          options=None if s == 0 else {"target": other.target_node}) for s in (0, 1, 2)]
+    data = tmp_path / "data"
+    write_dataset(data, eps, [lab])
+    Phantom.generate(7).save(tmp_path / "loose")  # a phantom file of its own, not in the dataset
+
+    goals = dataset_phantoms(data)
+    assert [(g.id, g.target_node) for g in goals] == sorted([("lab-bench", lab.target_node),
+                                                              ("lab-bench", other.target_node)])
+    model = tmp_path / "model"
+    t = two_target_transitions(n_episodes=2, steps=4, seed=1)
+    train(make_config("bc", "smoke", pretrain_steps=2, eval_every=2, log_every=2, checkpoint_every=2,
+                      **{"net.observation": "target"}), t, model, progress=False)
+    runner = CliRunner(env={"COLUMNS": "300"})  # the error box in one line
+    res = runner.invoke(app, ["eval", str(model), "--n", "1", "--seeds", "0", "--phantoms-from", str(data),
+                              "--phantoms-from", str(tmp_path / "loose" / "generated-7.json"),
+                              "--json", str(tmp_path / "e.json")])
+    assert res.exit_code == 0, res.output
+    report = EvalReport.from_dict(json.loads((tmp_path / "e.json").read_text()))
+    assert report.phantoms == ["lab-bench", "generated-7"]
+    assert [r.phantom for r in report.per_seed] == ["lab-bench", "lab-bench", "generated-7"]
+    assert report.n_episodes == 3
+    res = runner.invoke(app, ["eval", str(model), "--phantoms-from", str(data), "--phantoms", "held-out"])
+    assert res.exit_code != 0 and "not both" in res.output
+    res = runner.invoke(app, ["eval", str(model), "--phantoms-from", str(tmp_path / "nowhere")])
+    assert res.exit_code != 0 and "neither a dataset folder" in res.output

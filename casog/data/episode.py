@@ -257,6 +257,24 @@ def check_episode(episode: Episode, path: str | os.PathLike = "<memory>") -> Epi
     return Episode(wire, actions, rewards, tip, torque, on_path, terminated, truncated, _meta(path, meta))
 
 
+def load_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """An episode file's ``meta`` alone, checked as :func:`load_episode` checks it, without reading its
+    masks (what a reader of a dataset's phantoms and targets needs)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            raw = _get(z, path, "meta", "u", 1)
+    except EpisodeFormatError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise EpisodeFormatError(path, "<file>", f"not a readable .npz archive ({e})") from None
+    try:
+        meta = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise EpisodeFormatError(path, "meta", f"not valid JSON ({e})") from None
+    return _meta(path, meta)
+
+
 def load_episode(path: str | os.PathLike) -> Episode:
     """Load and validate one episode file."""
     path = Path(path)

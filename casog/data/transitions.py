@@ -135,6 +135,11 @@ def episode_phantom(episode: Episode, phantoms: dict[str, Phantom]) -> Phantom:
     the roadmap marks it) when present, else the phantom's own target (every episode written before
     targets existed). Raises ``KeyError`` for an unknown phantom, ``PhantomError`` for a target the phantom
     cannot take (:meth:`Phantom.with_target`)."""
-    phantom = phantoms[episode.meta["phantom_id"]]
-    target = episode.meta.get("target")
+    return meta_phantom(episode.meta, phantoms)
+
+
+def meta_phantom(meta: dict, phantoms: dict[str, Phantom]) -> Phantom:
+    """:func:`episode_phantom` from an episode's ``meta`` alone (``casog.data.episode.load_meta``)."""
+    phantom = phantoms[meta["phantom_id"]]
+    target = meta.get("target")
     return phantom if target is None else phantom.with_target(tuple(target))
