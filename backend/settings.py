@@ -86,6 +86,14 @@ class Settings(BaseSettings):
     ``cpu`` preset sampling delivered more than the argmax for every CASOG variant (docs/results).
     ``CASOG_EVAL_SELECTIONS=greedy,sampled`` (or JSON)."""
 
+    eval_held_out: bool = True
+    """Whether the worker also evaluates each trained model, greedy, on the fixed held-out phantoms no
+    training set holds (``casog.sim.phantom_sets.HELD_OUT_PHANTOM_SEEDS``): the "unseen" figure on the models
+    page. It never decides a deployment (docs/api.md, "Deployment gate"); ``false`` saves its deliveries."""
+    eval_held_out_episodes: int | None = Field(None, ge=1, le=1000)
+    """Deliveries per held-out phantom and seed; unset: about ``CASOG_EVAL_EPISODES`` over the whole list
+    (at least one per phantom)."""
+
     deploy_min_success: float = Field(0.9, ge=0.0, le=1.0)
     """The deployment gate: the success rate a model's latest evaluation in the simulator must reach for
     ``POST /deployments`` to serve it without an override (the paper's CASOG reached 0.94, its
@@ -167,6 +175,12 @@ class Settings(BaseSettings):
     @property
     def resolved_work_dir(self) -> Path:
         return self.work_dir or self.data_dir / "jobs"
+
+    @property
+    def resolved_eval_held_out_episodes(self) -> int:
+        from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
+
+        return self.eval_held_out_episodes or -(-self.eval_episodes // len(HELD_OUT_PHANTOM_SEEDS))
 
     @property
     def resolved_trainer_command(self) -> list[str]:

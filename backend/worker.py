@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 import shutil
 import signal
 import socket
@@ -31,8 +30,8 @@ from typing import TYPE_CHECKING
 from backend import models
 from backend.db import session_scope
 from backend.services import datasets, jobs, phantoms, registry
-from casog.evaluate import selection_suffix
-from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
+from casog.evaluate import dataset_phantoms, selection_suffix
+from casog.sim.phantom import Phantom
 
 if TYPE_CHECKING:
     from backend.runtime import Runtime
@@ -86,23 +85,17 @@ def train_command(trainer: list[str], spec: Path, data_dir: Path, out_dir: Path,
 
 
 def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], out: Path,
-                 selection: str = "greedy", phantoms: str | None = None) -> list[str]:
-    """``casog eval --json [--selection S] [--phantoms P]``: writes a ``casog.evaluate.EvalReport`` (a GPU
-    worker evaluates on its GPU); ``selection``: how each action is picked from π
-    (``casog.evaluate.SELECTIONS``); ``phantoms``: generated phantoms by seed (``held-out`` or ``3,7``)
-    instead of the default phantom."""
+                 selection: str = "greedy", phantoms: str | None = None,
+                 phantoms_from: Path | None = None) -> list[str]:
+    """``casog eval --json [--selection S] [--phantoms P | --phantoms-from DIR]``: writes a
+    ``casog.evaluate.EvalReport`` (a GPU worker evaluates on its GPU); ``selection``: how each action is
+    picked from π (``casog.evaluate.SELECTIONS``); ``phantoms``: generated phantoms by seed (``held-out`` or
+    ``3,7``), ``phantoms_from``: the phantoms of a dataset folder (each to each target its episodes went
+    to), instead of the default phantom."""
     return [*trainer, "eval", str(model_dir), "--n", str(episodes), "--seeds", ",".join(str(s) for s in seeds),
             "--device", "auto", "--json", str(out), *(["--selection", selection] if selection != "greedy" else []),
-            *(["--phantoms", phantoms] if phantoms is not None else [])]
-
-
-GENERATED_ID = re.compile(r"^generated-(\d+)$")
-
-
-def seen_phantom_seeds(data_dir: Path) -> list[int]:
-    """The seeds of the generated phantoms (``generated-<seed>``, ``Phantom.generate``) of the exported
-    dataset at ``data_dir``: what ``casog eval --phantoms`` can rebuild of the phantoms it was trained on."""
-    return sorted(int(m[1]) for p in (data_dir / "phantoms").glob("*.json") if (m := GENERATED_ID.match(p.stem)))
+            *(["--phantoms", phantoms] if phantoms is not None else []),
+            *(["--phantoms-from", str(phantoms_from)] if phantoms_from is not None else [])]
 
 
 def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -> list[str]:
@@ -295,19 +288,28 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
     s = rt.settings
     trainer = s.resolved_trainer_command
     warnings = []
-    # The default phantom with every selection; then, greedy, the dataset's generated phantoms (seen) and
-    # the held-out list no training set holds (unseen), side by side on the models page. Each set gets
-    # about as many deliveries as the default phantom's (at least one per phantom and seed).
-    seen = seen_phantom_seeds(data_dir)
-    runs = [(sel, None, s.eval_episodes, "default") for sel in s.eval_selections]
-    if seen:
-        runs.append(("greedy", ",".join(map(str, seen)), -(-s.eval_episodes // len(seen)), "seen"))
-    runs.append(("greedy", "held-out", -(-s.eval_episodes // len(HELD_OUT_PHANTOM_SEEDS)), "held-out"))
-    for selection, on, n, where in runs:
+    # The default phantom and the dataset's own phantoms (seen: whatever they are, each to each target
+    # its episodes went to; what a deployment is judged on by default), each with every selection; then,
+    # greedy and if CASOG_EVAL_HELD_OUT, the held-out list no training set holds (unseen), side by side on
+    # the models page. The seen set gets about as many deliveries as the default phantom's (at least one
+    # per phantom, target and seed); a dataset of the default phantom to its own target alone has it
+    # evaluated once (the same deliveries twice would say nothing new).
+    runs = [(sel, None, None, s.eval_episodes, "default") for sel in s.eval_selections]
+    try:
+        goals = [(g.id, g.target_node) for g in dataset_phantoms(data_dir)]
+    except (OSError, ValueError) as e:
+        warnings.append(f"no evaluation on the dataset's phantoms: {e}")
+    else:
+        default = Phantom.default()
+        if goals != [(default.id, default.target_node)]:
+            runs += [(sel, None, data_dir, -(-s.eval_episodes // len(goals)), "seen") for sel in s.eval_selections]
+    if s.eval_held_out:
+        runs.append(("greedy", "held-out", None, s.resolved_eval_held_out_episodes, "held-out"))
+    for selection, on, on_data, n, where in runs:
         name = "eval" + selection_suffix(selection) + ("" if where == "default" else f"-{where}")
         eval_json = work / f"{name}.json"
-        rc = _watch(rt, job_id, worker, eval_command(trainer, model_dir, n, s.eval_seeds, eval_json, selection, on),
-                    work / f"{name}.log", stop, "evaluating")
+        cmd = eval_command(trainer, model_dir, n, s.eval_seeds, eval_json, selection, on, on_data)
+        rc = _watch(rt, job_id, worker, cmd, work / f"{name}.log", stop, "evaluating")
         if rc == 0 and eval_json.is_file():
             result = json.loads(eval_json.read_text())
             result.setdefault("training_hours", hours)

@@ -10,11 +10,25 @@ from pydantic import (
     Field,
 )
 
-from backend.schemas.common import Public, RowId
+from backend.schemas.common import Key, Public, RowId
 from casog.evaluate import SELECTIONS
 
 Selection = Literal[SELECTIONS]
 """How the policy picks its action from π: one of ``casog.evaluate.SELECTIONS``."""
+
+
+MAX_DEPLOYMENT_PHANTOMS = 100
+"""The most phantoms one deployment may name."""
+
+
+class PhantomFiguresPublic(BaseModel):
+    """A model's figures on one phantom, from one evaluation."""
+
+    phantom: str
+    evaluation_id: int
+    n_episodes: int
+    success_rate: float
+    torque_stop_rate: float | None
 
 
 class EvaluationPublic(Public):
@@ -36,6 +50,8 @@ class EvaluationPublic(Public):
         "default", description="where the deliveries ran: the default phantom; the generated phantoms of the "
         "model's dataset (seen in training); the fixed held-out list no training set holds (unseen)")
     phantoms: list[str] = Field([], description="the phantoms' ids of an evaluation on many phantoms")
+    per_phantom: list[PhantomFiguresPublic] = Field([], description="the figures on each phantom it ran on "
+                                                    "(the default phantom's for one that names none)")
     created_at: dt.datetime
 
 
@@ -65,6 +81,10 @@ class GatePublic(BaseModel):
     max_torque_stop_rate: float
     min_episodes: int
     selection: Selection = Field("greedy", description="the evaluations judged: those with this selection")
+    phantoms: list[str] = Field(["default"], description="the phantoms judged: the deployment's (by default "
+                                "those of the model's dataset; the default phantom for a model without one)")
+    per_phantom: list[PhantomFiguresPublic] = Field([], description="each judged phantom's figures, from the "
+                                                    "model's latest evaluation there (absent: never evaluated there)")
     override: GateOverridePublic | None = None
 
 
@@ -94,6 +114,11 @@ class DeploymentCreate(BaseModel):
                                  "model's π: its argmax (greedy, the paper's evaluation), a draw (sampled) or "
                                  "the per-control mode (controls); "
                                  "the gate judges the latest evaluation with the same selection")
+    phantoms: list[Key] | None = Field(
+        None, min_length=1, max_length=MAX_DEPLOYMENT_PHANTOMS, examples=[["default"]],
+        description="the registered phantoms this deployment is for; the gate judges the model's success on "
+                    "each of them. Default: the phantoms of the model's dataset (those it was trained on; the "
+                    "default phantom for a model without a dataset)")
     override_reason: str | None = Field(
         None, max_length=1000, pattern=r"^[^\x00]*$", examples=["bench test on the phantom, operator at the stop button"],
         description="deploy a model that does not pass the deployment gate: why (required then; recorded with "
@@ -108,5 +133,7 @@ class DeploymentPublic(BaseModel):
     created_at: dt.datetime
     gate: str = Field("passed", description="passed, overridden, or unchecked (deployed before the gate existed)")
     selection: Selection = "greedy"
+    phantoms: list[str] = Field([], description="the phantoms the deployment is for, as the gate judged them "
+                                "([]: deployed before deployments named phantoms)")
     override_by: str | None = None
     override_reason: str | None = None

@@ -69,6 +69,20 @@ def count(db: Session, dataset_id: int) -> int:
     return db.scalar(select(func.count()).where(DE.dataset_id == dataset_id)) or 0
 
 
+def phantom_ids(db: Session, dataset_ids: list[int]) -> dict[int, list[str]]:
+    """The phantoms each dataset's episodes were recorded in (sorted ids), by dataset id; a dataset
+    without episodes is absent."""
+    E, DE = models.Episode, models.DatasetEpisode
+    out: dict[int, list[str]] = {}
+    ids = sorted(set(dataset_ids))
+    for i in range(0, len(ids), IN_CHUNK):
+        q = (select(DE.dataset_id, E.phantom_id).join(E, E.id == DE.episode_id)
+             .where(DE.dataset_id.in_(ids[i:i + IN_CHUNK])).distinct())
+        for dataset_id, phantom_id in db.execute(q):
+            out.setdefault(dataset_id, []).append(phantom_id)
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def list_all(db: Session) -> list[models.Dataset]:
     return list(db.scalars(select(models.Dataset).order_by(models.Dataset.id)))
 

@@ -1,10 +1,11 @@
 """The model registry: versions, checkpoints (safetensors + JSON config in the blob store), evaluations,
 per-step TD errors and π (model vs human), deployments — and the deployment gate in front of them.
 
-The gate (docs/api.md, "Deployment gate"): a model is deployed only if its latest evaluation in the
-simulator shows at least ``min_success`` success over at least ``min_episodes`` deliveries, with at
-most ``max_torque_stop_rate`` of them ending in a torque stop — or with an override that says why,
-recorded with the name and id of the token that gave it.
+The gate (docs/api.md, "Deployment gate"): a deployment names the phantoms it is for (by default those
+of the model's dataset); the model is deployed only if, on each of them, its latest evaluation in the
+simulator there shows at least ``min_success`` success with at most ``max_torque_stop_rate`` of the
+deliveries ending in a torque stop, over at least ``min_episodes`` deliveries on those phantoms together —
+or with an override that says why, recorded with the name and id of the token that gave it.
 """
 
 from __future__ import annotations
@@ -238,19 +239,38 @@ class GateThresholds:
 
 
 @dataclass(frozen=True)
+class PhantomFigures:
+    """A model's figures on one phantom, from one evaluation (:func:`phantom_figures`)."""
+
+    phantom: str
+    evaluation_id: int
+    n_episodes: int
+    success_rate: float
+    torque_stop_rate: float | None
+    """None: the evaluation recorded none (evaluated before it was recorded)."""
+
+
+@dataclass(frozen=True)
 class GateVerdict:
-    """What the gate says of a model's latest evaluation: ``pass``, ``fail`` (``reasons`` say which
-    threshold, with the numbers) or ``not_evaluated``."""
+    """What the gate says of a model on the phantoms of a deployment: ``pass``, ``fail`` (``reasons`` say
+    which threshold on which phantom, with the numbers) or ``not_evaluated`` (on none of them).
+
+    ``n_episodes``, ``success_rate`` and ``torque_stop_rate`` are over the deliveries on all the phantoms
+    together; ``per_phantom`` holds each evaluated phantom's own figures, the ones judged."""
 
     status: str
     reasons: list[str]
     thresholds: GateThresholds
     evaluation_id: int | None = None
+    """The latest of the evaluations judged (each phantom's own is in ``per_phantom``)."""
     n_episodes: int | None = None
     success_rate: float | None = None
     torque_stop_rate: float | None = None
     selection: str = "greedy"
     """Which evaluations it judged: those whose actions were chosen as the deployment would choose them."""
+    phantoms: list[str] = field(default_factory=lambda: [DEFAULT_PHANTOM])
+    """The phantoms the deployment is for: the ones judged."""
+    per_phantom: list[PhantomFigures] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
@@ -322,6 +342,52 @@ def evaluated_phantoms(ev: models.Evaluation) -> list[str]:
     return list((ev.details or {}).get("phantoms") or [])
 
 
+DEFAULT_PHANTOM = "default"
+"""The id of the shipped phantom (``Phantom.default()``): where an evaluation that names no phantoms ran."""
+
+
+def _deliveries(entry: dict) -> list[dict]:
+    d = entry.get("deliveries")
+    return [x for x in d if isinstance(x, dict)] if isinstance(d, list) else []
+
+
+def phantom_figures(ev: models.Evaluation) -> dict[str, PhantomFigures]:
+    """The model's figures on each phantom an evaluation ran on, by phantom id: the report's own for one
+    that names no phantoms (the default phantom), else each phantom's from its ``per_seed`` results
+    (success over its deliveries; torque stops counted from their outcomes). A phantom named without
+    per-seed results is left out (its figures are unknown), unless it is the only one named."""
+    named = evaluated_phantoms(ev)
+    if not named or (len(named) == 1 and not (ev.details or {}).get("per_seed")):
+        pid = named[0] if named else DEFAULT_PHANTOM
+        return {pid: PhantomFigures(pid, ev.id, ev.n_episodes, ev.success_rate, ev.torque_stop_rate)}
+    per_seed = [r for r in (ev.details or {}).get("per_seed") or [] if isinstance(r, dict)]
+    out: dict[str, PhantomFigures] = {}
+    for pid in named:
+        rows = [r for r in per_seed if r.get("phantom") == pid]
+        if not rows:
+            continue
+        sizes = [len(_deliveries(r)) or max(1, ev.n_episodes // max(1, len(per_seed))) for r in rows]
+        n = sum(sizes)
+        success = sum(float(r.get("success_rate") or 0.0) * k for r, k in zip(rows, sizes, strict=True)) / n
+        ends = [d.get("outcome") for r in rows for d in _deliveries(r)]
+        if ends and len(ends) == n:
+            torque: float | None = ends.count("torque") / n
+        else:  # no outcomes to count: none anywhere is none here; otherwise unknown
+            torque = 0.0 if ev.torque_stop_rate == 0.0 else None
+        out[pid] = PhantomFigures(pid, ev.id, n, success, torque)
+    return out
+
+
+def latest_on_phantom(row: models.Model, phantom: str, selection: str = "greedy") -> PhantomFigures | None:
+    """The model's figures on ``phantom`` from its latest evaluation with ``selection``'s actions that ran
+    there (on any phantom set: the default one, its dataset's, the held-out list)."""
+    for ev in sorted((e for e in row.evaluations if e.selection == selection), key=lambda e: e.id, reverse=True):
+        fig = phantom_figures(ev).get(phantom)
+        if fig is not None:
+            return fig
+    return None
+
+
 def latest_evaluation(row: models.Model, selection: str = "greedy",
                       phantoms: str = "default") -> models.Evaluation | None:
     """The model's latest evaluation whose actions were chosen by ``selection``, on the phantom set
@@ -330,40 +396,74 @@ def latest_evaluation(row: models.Model, selection: str = "greedy",
                key=lambda e: e.id, default=None)
 
 
-def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy") -> GateVerdict:
-    """The gate's verdict on a model's latest evaluation with ``selection``'s actions (each training job
-    stores one per ``CASOG_EVAL_SELECTIONS``): a deployment that samples is judged on sampled deliveries,
-    one that takes the argmax on greedy ones. Judged on the default phantom's evaluations, the phantom
-    deployments serve by default: evaluations on the seen and held-out phantom sets are shown beside it
-    and never stand in for it."""
-    ev = latest_evaluation(row, selection)
-    if ev is None:
-        return GateVerdict("not_evaluated", [f"the model has no evaluation in the simulator{_with(selection)}"], limits,
-                           selection=selection)
-    reasons = []
-    if ev.n_episodes < limits.min_episodes:
-        reasons.append(f"{ev.n_episodes} evaluated deliveries < {limits.min_episodes} (CASOG_DEPLOY_MIN_EPISODES)")
-    if not ev.success_rate >= limits.min_success:  # NaN fails too
-        reasons.append(f"success rate {_pct(ev.success_rate)} < {_pct(limits.min_success)} (CASOG_DEPLOY_MIN_SUCCESS)")
-    torque = ev.torque_stop_rate
-    if torque is None or not math.isfinite(torque):
-        reasons.append("the evaluation recorded no torque-stop rate (evaluated before it was recorded)")
-    elif torque > limits.max_torque_stop_rate:
-        reasons.append(f"torque stops in {_pct(torque)} of deliveries > {_pct(limits.max_torque_stop_rate)} "
-                       "(CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)")
-    return GateVerdict("fail" if reasons else "pass", reasons, limits, ev.id, ev.n_episodes, ev.success_rate, torque,
-                       selection)
+def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy",
+          phantoms: list[str] | None = None) -> GateVerdict:
+    """The gate's verdict on a model for a deployment to ``phantoms`` (default: the default phantom) with
+    ``selection``'s actions (each training job evaluates each ``CASOG_EVAL_SELECTIONS``): a deployment
+    that samples is judged on sampled deliveries, one that takes the argmax on greedy ones, and on each
+    phantom on the model's latest evaluation there (:func:`latest_on_phantom`): success and torque stops
+    phantom by phantom, the number of deliveries over all of them together. A phantom the model was never
+    evaluated on fails it. The callers pass the phantoms: :func:`deployment_phantoms`."""
+    where = list(dict.fromkeys(phantoms or [DEFAULT_PHANTOM]))
+    figs = {p: latest_on_phantom(row, p, selection) for p in where}
+    seen = [f for f in figs.values() if f is not None]
+    reasons = [f"the model has no evaluation in the simulator{_with(selection)} on phantom {p!r}"
+               for p, f in figs.items() if f is None]
+    if not seen:
+        return GateVerdict("not_evaluated", reasons, limits, selection=selection, phantoms=where)
+    n = sum(f.n_episodes for f in seen)
+    if n < limits.min_episodes:
+        on = f"phantom {seen[0].phantom!r}" if len(seen) == 1 else f"the {len(seen)} phantoms"
+        reasons.append(f"{n} evaluated deliveries on {on} < {limits.min_episodes} (CASOG_DEPLOY_MIN_EPISODES)")
+    for f in seen:
+        if not f.success_rate >= limits.min_success:  # NaN fails too
+            reasons.append(f"on phantom {f.phantom!r}: success rate {_pct(f.success_rate)} < "
+                           f"{_pct(limits.min_success)} (CASOG_DEPLOY_MIN_SUCCESS)")
+        if f.torque_stop_rate is None or not math.isfinite(f.torque_stop_rate):
+            reasons.append(f"on phantom {f.phantom!r}: the evaluation recorded no torque-stop rate (evaluated "
+                           "before it was recorded)")
+        elif f.torque_stop_rate > limits.max_torque_stop_rate:
+            reasons.append(f"on phantom {f.phantom!r}: torque stops in {_pct(f.torque_stop_rate)} of deliveries > "
+                           f"{_pct(limits.max_torque_stop_rate)} (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)")
+    success = sum(f.success_rate * f.n_episodes for f in seen) / max(1, n)
+    torques = [f.torque_stop_rate for f in seen]
+    torque = None if any(t is None for t in torques) else sum(t * f.n_episodes for t, f in zip(torques, seen, strict=True)) / max(1, n)
+    return GateVerdict("fail" if reasons else "pass", reasons, limits, max(f.evaluation_id for f in seen), n, success,
+                       torque, selection, where, seen)
+
+
+def deployment_phantoms(db: Session, row: models.Model) -> list[str]:
+    """Where a deployment of ``row`` that names no phantoms is for: the phantoms of the model's dataset
+    (the ones it was trained on: "seen"); the default phantom for a model without a dataset."""
+    from backend.services import datasets
+
+    return (datasets.phantom_ids(db, [row.dataset_id]).get(row.dataset_id) if row.dataset_id is not None
+            else None) or [DEFAULT_PHANTOM]
+
+
+def deployment_phantoms_of(db: Session, rows: list[models.Model]) -> dict[int, list[str]]:
+    """:func:`deployment_phantoms` of many models at once, by model id."""
+    from backend.services import datasets
+
+    by_dataset = datasets.phantom_ids(db, [r.dataset_id for r in rows if r.dataset_id is not None])
+    return {r.id: by_dataset.get(r.dataset_id) or [DEFAULT_PHANTOM] for r in rows}
 
 
 def decide(db: Session, model_id: int, limits: GateThresholds, token: models.ApiToken | None,
-           override_reason: str | None, selection: str = "greedy") -> GateDecision:
-    """Let a deployment with ``selection``'s actions through the gate, or raise :class:`GateRefused`
-    (409) with the verdict.
+           override_reason: str | None, selection: str = "greedy",
+           phantoms: list[str] | None = None) -> GateDecision:
+    """Let a deployment to ``phantoms`` (default: :func:`deployment_phantoms`) with ``selection``'s actions
+    through the gate, or raise :class:`GateRefused` (409) with the verdict; a phantom that is not registered
+    is :class:`NotFound` (404).
 
     A model that fails (or has no evaluation) goes through only with ``override_reason``; the decision
     then names who gave it: the token's name and id (``no token`` when authentication is off)."""
     row = get(db, model_id)
-    verdict = judge(row, limits, selection)
+    if phantoms:
+        missing = sorted(set(phantoms) - set(db.scalars(select(models.Phantom.id).where(models.Phantom.id.in_(phantoms)))))
+        if missing:
+            raise NotFound(f"phantom {missing[0]!r} is not registered", field="phantoms")
+    verdict = judge(row, limits, selection, phantoms or deployment_phantoms(db, row))
     if verdict.passed:
         return GateDecision("passed", verdict)
     reason = (override_reason or "").strip()

@@ -11,7 +11,9 @@ It follows the same contract as the real CLI the worker runs (see ``backend/work
   it ran, with the model format marker, and ``fake.action`` for the fake policy).
 - ``eval MODEL --n N --seeds S,... --device D --json FILE [--selection S] [--phantoms P]`` writes a fixed
   ``casog.evaluate.EvalReport``: 90 % success greedy, 96 % sampled, 93 % with the per-control mode; on
-  the held-out phantoms (``--phantoms held-out``) 40 %, naming them ``generated-<seed>``.
+  the held-out phantoms (``--phantoms held-out``) 40 %, naming them ``generated-<seed>``. With
+  ``--phantoms-from DIR`` (repeatable) it reads the phantoms and targets from the folder as the real one
+  does (``casog.evaluate.phantoms_from``) and reports each one's deliveries at the selection's rate.
 
 What no config field says comes from the environment, which the worker's trainer inherits:
 ``FAKE_TRAINER_SLEEP`` (seconds per step, default 0.05), ``FAKE_TRAINER_FAIL`` (non-empty: exit 3 at
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from casog.evaluate import EvalReport
+from casog.evaluate import EvalReport, SimDelivery, phantoms_from, summarise_seed
 from casog.sim.phantom_sets import parse_phantom_seeds
 from casog.train.config import MODEL_FORMAT_KEY, TrainConfig
 
@@ -80,6 +82,8 @@ HELD_OUT_SUCCESS = 0.4
 
 def evaluate(args: argparse.Namespace) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.phantoms_from:
+        return evaluate_on(args, seeds, phantoms_from(args.phantoms_from))
     phantoms = [] if args.phantoms is None else [f"generated-{s}" for s in parse_phantom_seeds(args.phantoms)]
     n = args.n * len(seeds) * max(1, len(phantoms))
     success = HELD_OUT_SUCCESS if args.phantoms == "held-out" else SUCCESS[args.selection]
@@ -88,6 +92,21 @@ def evaluate(args: argparse.Namespace) -> int:
                         episode_reward_std=10.0, torque_stop_rate=0.0, outcomes={"success": n}, per_seed=[],
                         selection=args.selection, phantoms=phantoms)
     Path(args.json).write_text(report.to_json())
+    return 0
+
+
+def evaluate_on(args: argparse.Namespace, seeds: list[int], goals: list) -> int:
+    """``--phantoms-from``: the phantoms (and targets) the library reads from the folders or files given
+    (``casog.evaluate.phantoms_from``, as the real ``casog eval`` does), each (phantom, target, seed) with
+    ``--n`` deliveries of which the selection's share succeed and the rest are truncated."""
+    results = []
+    for ph in goals:
+        for seed in seeds:
+            ok = round(SUCCESS[args.selection] * args.n)
+            ds = [SimDelivery(seed, i < ok, "success" if i < ok else "truncated", 40, 3, 100.0 if i < ok else -20.0)
+                  for i in range(args.n)]
+            results.append(summarise_seed(seed, ds, ph.id))
+    Path(args.json).write_text(EvalReport.of(results, selection=args.selection).to_json())
     return 0
 
 
@@ -123,6 +142,7 @@ def main() -> int:
     e.add_argument("--json", required=True)
     e.add_argument("--selection", choices=sorted(SUCCESS), default="greedy")
     e.add_argument("--phantoms", default=None)
+    e.add_argument("--phantoms-from", action="append", default=[])
     d = sub.add_parser("td")
     d.add_argument("--model", required=True)
     d.add_argument("--data", required=True)

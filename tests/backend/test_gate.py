@@ -76,7 +76,8 @@ def test_a_model_below_the_threshold_is_refused_with_the_numbers(gated, tmp_path
     assert err["gate"]["thresholds"] == {"min_success": 0.9, "max_torque_stop_rate": 0.02, "min_episodes": 20}
     assert deployments(rt) == [] and c.get("/api/v1/deployments/current").json() is None  # nothing served
     g = c.get(f"/api/v1/models/{weak}").json()["gate"]
-    assert g["status"] == "fail" and g["reasons"] == ["success rate 14.0 % < 90.0 % (CASOG_DEPLOY_MIN_SUCCESS)"]
+    assert g["status"] == "fail" and g["reasons"] == ["on phantom 'default': success rate 14.0 % < 90.0 % "
+                                                     "(CASOG_DEPLOY_MIN_SUCCESS)"]
     assert (g["min_success"], g["n_episodes"], g["override"]) == (0.9, 50, None)
 
 
@@ -85,7 +86,7 @@ def test_each_threshold_and_a_missing_evaluation_refuse(gated, tmp_path: Path) -
     cases = {
         "torque stops in 8.0 % of deliveries > 2.0 % (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)":
             {"n_episodes": 50, "success_rate": 0.92, "torque_stop_rate": 0.08},
-        "3 evaluated deliveries < 20 (CASOG_DEPLOY_MIN_EPISODES)":
+        "3 evaluated deliveries on phantom 'default' < 20 (CASOG_DEPLOY_MIN_EPISODES)":
             {"n_episodes": 3, "success_rate": 1.0, "torque_stop_rate": 0.0},
         "the evaluation recorded no torque-stop rate":
             {"n_episodes": 50, "success_rate": 0.95},

@@ -218,16 +218,12 @@ def test_a_target_the_phantom_cannot_take_is_422(client, target) -> None:
 
 
 # ----------------------------------------------------------------------------- seen and unseen phantoms
-def test_evaluations_name_their_phantom_set_and_the_gate_judges_the_default_only(client, runtime, tmp_path) -> None:
+def test_evaluations_name_their_phantom_set_and_the_gate_judges_the_deployments_phantoms(client, runtime) -> None:
+    """A model without a dataset is deployed to the default phantom by default: evaluations elsewhere are
+    shown beside it and never stand in for it (test_phantom_evaluation.py: a model with a dataset)."""
     from backend.services import registry
-    from backend.worker import seen_phantom_seeds
     from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
     from tests.backend.fakes import add_model
-
-    (tmp_path / "ds" / "phantoms").mkdir(parents=True)
-    for name in ("default", "generated-12", "generated-3", "lab-1", "generated-x"):
-        (tmp_path / "ds" / "phantoms" / f"{name}.json").write_text("{}")
-    assert seen_phantom_seeds(tmp_path / "ds") == [3, 12]  # what casog eval --phantoms can rebuild
 
     mid = add_model(runtime)
     good = {"n_episodes": 50, "seeds": [0], "success_rate": 0.96, "torque_stop_rate": 0.0, "episode_reward_mean": 1.0}
@@ -236,7 +232,7 @@ def test_evaluations_name_their_phantom_set_and_the_gate_judges_the_default_only
         registry.add_evaluation(db, mid, {**good, "success_rate": 0.7, "phantoms": ["generated-3", "generated-12"]})
     m = client.get(f"/api/v1/models/{mid}").json()
     assert [(e["phantom_set"], len(e["phantoms"])) for e in m["evaluations"]] == [("held-out", 10), ("seen", 2)]
-    assert m["gate"]["status"] == "not_evaluated"  # neither set stands in for the phantom deployments serve
+    assert m["gate"]["status"] == "not_evaluated" and m["gate"]["phantoms"] == ["default"]  # neither stands in
     with runtime.sessions() as db:
         registry.add_evaluation(db, mid, {**good, "success_rate": 0.5})
     m = client.get(f"/api/v1/models/{mid}").json()

@@ -16,12 +16,18 @@ from backend.schemas.models import (
     GateOverridePublic,
     GatePublic,
     ModelPublic,
+    PhantomFiguresPublic,
 )
 from backend.services import registry
 from casog.evaluate import SELECTIONS
 
 router = APIRouter(prefix="/models", tags=["models"])
 deployments_router = APIRouter(prefix="/deployments", tags=["deployments"])
+
+
+def figures_public(f: registry.PhantomFigures) -> PhantomFiguresPublic:
+    return PhantomFiguresPublic(phantom=f.phantom, evaluation_id=f.evaluation_id, n_episodes=f.n_episodes,
+                                success_rate=f.success_rate, torque_stop_rate=f.torque_stop_rate)
 
 
 def gate_public(verdict: registry.GateVerdict, override: models.Deployment | None) -> GatePublic:
@@ -34,17 +40,20 @@ def gate_public(verdict: registry.GateVerdict, override: models.Deployment | Non
                       n_episodes=verdict.n_episodes, success_rate=verdict.success_rate,
                       torque_stop_rate=verdict.torque_stop_rate, min_success=t.min_success,
                       max_torque_stop_rate=t.max_torque_stop_rate, min_episodes=t.min_episodes,
-                      selection=verdict.selection, override=over)
+                      selection=verdict.selection, phantoms=verdict.phantoms,
+                      per_phantom=[figures_public(f) for f in verdict.per_phantom], override=over)
 
 
 def public(row: models.Model, deployed_id: int | None, limits: registry.GateThresholds,
-           overrides: dict[str, models.Deployment]) -> ModelPublic:
-    """``overrides``: the model's latest overriding deployment per selection."""
-    gates = {s: gate_public(registry.judge(row, limits, s), overrides.get(s)) for s in SELECTIONS}
+           overrides: dict[str, models.Deployment], phantoms: list[str]) -> ModelPublic:
+    """``overrides``: the model's latest overriding deployment per selection; ``phantoms``: where a
+    deployment that names none is for (``registry.deployment_phantoms``), what the gates shown judge."""
+    gates = {s: gate_public(registry.judge(row, limits, s, phantoms), overrides.get(s)) for s in SELECTIONS}
     out = ModelPublic.model_validate(row, from_attributes=True)
-    where = {e.id: (registry.phantom_set(e), registry.evaluated_phantoms(e)) for e in row.evaluations}
-    evaluations = [e.model_copy(update={"phantom_set": where[e.id][0], "phantoms": where[e.id][1]})
-                   for e in out.evaluations]
+    where = {e.id: (registry.phantom_set(e), registry.evaluated_phantoms(e),
+                    [figures_public(f) for f in registry.phantom_figures(e).values()]) for e in row.evaluations}
+    evaluations = [e.model_copy(update={"phantom_set": where[e.id][0], "phantoms": where[e.id][1],
+                                        "per_phantom": where[e.id][2]}) for e in out.evaluations]
     return out.model_copy(
         update={"deployed": row.id == deployed_id, "gate": gates["greedy"], "gate_sampled": gates["sampled"],
                 "gate_controls": gates["controls"], "evaluations": evaluations})
@@ -59,7 +68,9 @@ def _deployed_id(db: Session) -> int | None:
 def list_models(db: SessionDep, rt: RuntimeDep) -> list[ModelPublic]:
     """Model versions with their evaluations (rows of the paper's results table) and the gate's verdict."""
     dep, limits, over = _deployed_id(db), registry.GateThresholds.from_settings(rt.settings), registry.overrides(db)
-    return [public(m, dep, limits, over.get(m.id, {})) for m in registry.list_all(db)]
+    rows = registry.list_all(db)
+    where = registry.deployment_phantoms_of(db, rows)
+    return [public(m, dep, limits, over.get(m.id, {}), where[m.id]) for m in rows]
 
 
 @router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic, responses=responses(404))
@@ -67,7 +78,7 @@ def get_model(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> ModelPublic:
     """One model version, with the deployment gate's verdict."""
     row = registry.get(db, model_id)
     return public(row, _deployed_id(db), registry.GateThresholds.from_settings(rt.settings),
-                  registry.overrides(db, [row.id]).get(row.id, {}))
+                  registry.overrides(db, [row.id]).get(row.id, {}), registry.deployment_phantoms(db, row))
 
 
 @router.get("/{model_id}/checkpoint.safetensors", dependencies=[READ], response_class=Response,
@@ -81,18 +92,19 @@ def get_checkpoint(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> Response
 def deployment_public(dep: models.Deployment, row: models.Model) -> DeploymentPublic:
     return DeploymentPublic(id=dep.id, model_id=row.id, model_name=row.name, model_version=row.version,
                             created_at=dep.created_at, gate=dep.gate, override_by=dep.override_by,
-                            override_reason=dep.override_reason, selection=dep.selection)
+                            override_reason=dep.override_reason, selection=dep.selection,
+                            phantoms=list((dep.gate_report or {}).get("phantoms") or []))
 
 
 @deployments_router.post("", dependencies=[DEPLOY], response_model=DeploymentPublic, status_code=201,
                          responses={404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 def deploy(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: DeploymentCreate) -> DeploymentPublic:
-    """Serve this model, taking π's argmax or drawing from π (``selection``), if it passes the
-    deployment gate on its latest evaluation with that selection (409 with the numbers if not), or with an
-    ``override_reason`` (recorded with the token's name). It is loaded and test-run first; on failure
-    the serving model stays (422)."""
+    """Serve this model, taking π's argmax or drawing from π (``selection``), on the phantoms it names
+    (default: its dataset's), if it passes the deployment gate on each of them with that selection (409
+    with the phantom and the numbers if not), or with an ``override_reason`` (recorded with the token's
+    name). It is loaded and test-run first; on failure the serving model stays (422)."""
     decision = registry.decide(db, body.model_id, registry.GateThresholds.from_settings(rt.settings), token,
-                               body.override_reason, body.selection)
+                               body.override_reason, body.selection, body.phantoms)
     dep = rt.policy.deploy(db, body.model_id, decision)
     return deployment_public(dep, registry.get(db, dep.model_id))
 
