@@ -34,8 +34,17 @@ class OperatorStats(BaseModel):
     mean_episode_reward: float
     mean_high_speed_rotations: float
     mean_low_speed_rotations: float
+    mean_steps: float | None = Field(None, description="mean episode length (steps), over all its episodes")
+
+
+class OperatorPhantomStats(OperatorStats):
+    """One operator's episodes on one phantom."""
+
+    phantom: str
 
 
 class OperatorStatsTable(BaseModel):
     operators: list[OperatorStats]
     overall: OperatorStats | None
+    by_phantom: list[OperatorPhantomStats] = Field([], description="each operator on each phantom (operator, "
+                                                   "then phantom order), the same episodes")

@@ -14,7 +14,7 @@ from backend import models
 from backend.blobs import BlobStore
 from backend.errors import InvalidInput, NotFound
 from backend.schemas.episodes import EpisodeFilter, EpisodeSort
-from backend.schemas.operators import OperatorStats, OperatorStatsTable
+from backend.schemas.operators import OperatorPhantomStats, OperatorStats, OperatorStatsTable
 from backend.services import phantoms
 from casog.data.episode import Episode, episode_from_npz
 
@@ -233,19 +233,25 @@ def operator_stats(db: Session, f: EpisodeFilter) -> OperatorStatsTable:
         func.avg(base.c.episode_reward).label("mean_episode_reward"),
         func.avg(base.c.high_speed_rotations).label("mean_high_speed_rotations"),
         func.avg(base.c.low_speed_rotations).label("mean_low_speed_rotations"),
+        func.avg(base.c.length).label("mean_steps"),
     )
     per = db.execute(select(O.anon_id, *cols).join(base, base.c.operator_id == O.id)
                      .group_by(O.anon_id).order_by(O.anon_id)).all()
     overall = db.execute(select(*cols).select_from(base)).one()
+    # each operator on each phantom: where one operator's demonstrations fail, not only whose
+    pairs = db.execute(select(O.anon_id, base.c.phantom_id, *cols).join(base, base.c.operator_id == O.id)
+                       .group_by(O.anon_id, base.c.phantom_id).order_by(O.anon_id, base.c.phantom_id)).all()
 
-    def row(name: str, r) -> OperatorStats:
+    def row(name: str, r) -> dict:
         n, s = int(r.episodes), int(r.successes or 0)
-        return OperatorStats(
+        return dict(
             operator=name, episodes=n, successes=s, success_rate=s / n if n else 0.0,
             mean_backward_steps=None if r.mean_backward_steps is None else float(r.mean_backward_steps),
             mean_episode_reward=float(r.mean_episode_reward or 0.0),
             mean_high_speed_rotations=float(r.mean_high_speed_rotations or 0.0),
-            mean_low_speed_rotations=float(r.mean_low_speed_rotations or 0.0))
+            mean_low_speed_rotations=float(r.mean_low_speed_rotations or 0.0),
+            mean_steps=None if r.mean_steps is None else float(r.mean_steps))
 
-    return OperatorStatsTable(operators=[row(r.anon_id, r) for r in per],
-                              overall=row("all", overall) if overall.episodes else None)
+    return OperatorStatsTable(operators=[OperatorStats(**row(r.anon_id, r)) for r in per],
+                              overall=OperatorStats(**row("all", overall)) if overall.episodes else None,
+                              by_phantom=[OperatorPhantomStats(phantom=r.phantom_id, **row(r.anon_id, r)) for r in pairs])

@@ -4,8 +4,9 @@
 // anyway…" asks for the reason the server records with the token's name. The "Sampled from π" and
 // "Per-control mode" columns do the same for a deployment that draws each action from π (selection
 // "sampled") or takes each gamepad control's own mode (selection "controls"), each judged on the model's
-// evaluations with that selection. Under the success rate: the model's greedy success on the generated
-// phantoms of its dataset (seen in training) and on the held-out ones no training set holds (unseen).
+// evaluations with that selection. Under the success rate: the model's greedy success on the phantoms of
+// its dataset (seen in training, whatever they are; each phantom's own below) and on the held-out ones no
+// training set holds (unseen). The gate judges the phantoms a default deployment is for: its dataset's.
 import {
   api, clear, clearError, el, fmtDateTime, fmtHours, fmtNum, fmtPct, hasScope, renderNav, requireSignIn, showError,
   showNotice,
@@ -60,8 +61,10 @@ const GATE_PILL = { pass: "ok", fail: "bad", not_evaluated: "warn", overridden: 
 /** The gate's verdict: a pill, the numbers it judged against the thresholds, why it fails, who overrode it and why. */
 function gateVerdict(g, cls) {
   if (!g) return el(cls === "gate" ? "td" : "div", {}, "—");
+  const where = g.phantoms && !(g.phantoms.length === 1 && g.phantoms[0] === "default")
+    ? ` on ${g.phantoms.length > 3 ? `${g.phantoms.length} phantoms` : g.phantoms.join(", ")}` : "";
   const numbers = g.evaluation_id == null || cls !== "gate" ? null  // the other columns show their success above
-    : `${fmtPct(g.success_rate, 1)} success (≥ ${fmtPct(g.min_success, 1)}), ` +
+    : `${fmtPct(g.success_rate, 1)} success${where} (≥ ${fmtPct(g.min_success, 1)}), ` +
       `${g.torque_stop_rate == null ? "torque stops not recorded" : fmtPct(g.torque_stop_rate, 1) + " torque stops"} ` +
       `(≤ ${fmtPct(g.max_torque_stop_rate, 1)}), ${g.n_episodes} deliveries (≥ ${g.min_episodes})`;
   return el(cls === "gate" ? "td" : "div", { class: cls, dataset: { gate: g.status } },
@@ -126,7 +129,24 @@ function phantomSets(m) {
     `${label} ${fmtPct(e.success_rate, 0)}`);
   }).filter(Boolean);
   if (!parts.length) return null;
-  return el("div", { class: "small muted nowrap" }, parts.flatMap((p, i) => (i ? [" · ", p] : [p])));
+  const seen = latest("seen");
+  return el("div", { class: "small muted" },
+    el("div", { class: "nowrap" }, parts.flatMap((p, i) => (i ? [" · ", p] : [p]))),
+    seen?.per_phantom?.length ? perPhantom(seen) : null);
+}
+
+const PER_PHANTOM_SHOWN = 4;
+
+/** The seen evaluation phantom by phantom (each trained-on phantom's own greedy success); the first few
+ * shown, all of them in the title. */
+function perPhantom(e) {
+  const figs = e.per_phantom;
+  const item = (f) => el("span", { class: "phantom-figure nowrap", dataset: { phantom: f.phantom },
+    title: `${f.n_episodes} greedy deliveries on ${f.phantom}` }, `${f.phantom} ${fmtPct(f.success_rate, 0)}`);
+  const shown = figs.slice(0, PER_PHANTOM_SHOWN).map(item);
+  const rest = figs.length - shown.length;
+  return el("div", { class: "per-phantom", title: figs.map((f) => `${f.phantom}: ${fmtPct(f.success_rate, 0)}`).join("\n") },
+    shown.flatMap((p, i) => (i ? [", ", p] : [p])), rest > 0 ? ` and ${rest} more` : null);
 }
 
 function modelRow(m, datasets, current) {

@@ -1,7 +1,8 @@
 // operators.html: the per-operator statistics (GET /operators/stats) laid out like the paper's Table 3:
 // one column per operator plus the mean, one row per measure; below, the same episodes phantom by phantom
-// (GET /operators/stats with each phantom, the other filters kept).
-import { api, clear, clearError, el, fmtNum, formValues, param, renderNav, requireSignIn, setParams, showError, enterSubmits, pageReady } from "./common.js";
+// (GET /operators/stats with each phantom, the other filters kept), and each operator on each phantom
+// (the first response's by_phantom: episodes, success and mean steps).
+import { api, clear, clearError, el, fmtNum, fmtPct, formValues, param, renderNav, requireSignIn, setParams, showError, enterSubmits, pageReady } from "./common.js";
 
 renderNav("operators");
 await requireSignIn();
@@ -40,7 +41,21 @@ async function load() {
     ? `${table.overall.episodes} episodes of ${table.operators.length} operator${table.operators.length === 1 ? "" : "s"}; `
       + "“Mean” is over all of them (not the mean of the columns). A dash: no successful delivery to average."
     : "";
+  byOperatorAndPhantom(table.by_phantom);
   await byPhantom(f);
+}
+
+/** One row per operator and phantom (the same response's ``by_phantom``). */
+function byOperatorAndPhantom(rows) {
+  clear(document.querySelector("#by-operator-phantom tbody"), rows.length ? rows.map((r) =>
+    el("tr", { dataset: { operator: r.operator, phantom: r.phantom } },
+      el("th", { scope: "row" }, el("a", { href: `episodes.html?operator=${encodeURIComponent(r.operator)}&phantom=${encodeURIComponent(r.phantom)}` }, r.operator)),
+      el("td", {}, r.phantom),
+      el("td", { class: "num" }, String(r.episodes)),
+      el("td", { class: "num", title: `${r.successes} of ${r.episodes}` }, `${r.successes}/${r.episodes} (${fmtPct(r.success_rate, 0)})`),
+      el("td", { class: "num" }, fmtNum(r.mean_steps, 1)),
+      el("td", { class: "num" }, fmtNum(r.mean_backward_steps, 2))))
+    : el("tr", {}, el("td", { colspan: 6, class: "empty-state" }, "No episodes match.")));
 }
 
 async function byPhantom(f) {

@@ -430,8 +430,8 @@ def test_models_page_shows_the_gates_verdict(signed_in_page: Page, live_server, 
     expect(page.locator(f"#model-{ids['pass']} td.gate")).to_contain_text("96.0 % success (≥ 90.0 %)")
     expect(page.locator(f"#model-{ids['pass']}").get_by_role("button", name=f"Deploy gate-pass-{tag}:v1", exact=True)).to_be_visible()
     expect(page.locator(f"#model-{ids['fail']} td.gate .gate-reasons li")).to_have_text(
-        ["success rate 14.0 % < 90.0 % (CASOG_DEPLOY_MIN_SUCCESS)",
-         "torque stops in 6.0 % of deliveries > 2.0 % (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)"])
+        ["on phantom 'default': success rate 14.0 % < 90.0 % (CASOG_DEPLOY_MIN_SUCCESS)",
+         "on phantom 'default': torque stops in 6.0 % of deliveries > 2.0 % (CASOG_DEPLOY_MAX_TORQUE_STOP_RATE)"])
     fail_row = page.locator(f"#model-{ids['fail']}")
     expect(fail_row.get_by_role("button", name="Deploy with override")).to_be_hidden()  # only after "anyway"
     fail_row.get_by_role("button", name=f"Deploy gate-fail-{tag}:v1 anyway").click()
