@@ -41,6 +41,22 @@ def test_operator_stats_match_hand_computed(client, seeded) -> None:
     assert [r["operator"] for r in only_b["operators"]] == ["B"]
 
 
+def test_operator_stats_per_operator_and_phantom(client, seeded) -> None:
+    """``by_phantom``: each operator's episodes, success and mean steps on each phantom, from SQL."""
+    from casog.sim.phantom import Phantom
+
+    assert client.post("/api/v1/phantoms", json={"definition": Phantom.generate(3).to_json()}).status_code == 201
+    upload(client, [make_episode([0] * 6, operator="A", phantom="generated-3", outcome="truncated", seed=5,
+                                 name="a4")], operator={"anon_id": "A"}, date="2024-01-11")
+    table = client.get("/api/v1/operators/stats").json()
+    got = [(r["operator"], r["phantom"], r["episodes"], r["successes"], r["mean_steps"]) for r in table["by_phantom"]]
+    assert got == [("A", "default", 3, 2, pytest.approx(4.0)),  # (5 + 4 + 3) / 3 steps
+                   ("A", "generated-3", 1, 0, pytest.approx(6.0)), ("B", "default", 1, 1, pytest.approx(2.0))]
+    assert table["overall"]["mean_steps"] == pytest.approx((5 + 4 + 3 + 6 + 2) / 5)
+    only = client.get("/api/v1/operators/stats", params={"phantom": "generated-3"}).json()["by_phantom"]
+    assert [(r["operator"], r["phantom"]) for r in only] == [("A", "generated-3")]
+
+
 def test_filters_and_paging(client, seeded) -> None:
     a_ids, b_ids = seeded
 
