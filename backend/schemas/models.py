@@ -47,7 +47,7 @@ class EvaluationPublic(Public):
                                  "evaluation); sampled: it drew each action from π; controls: it took the "
                                  "per-control mode (each gamepad control by its own marginal)")
     phantom_set: Literal["default", "seen", "held-out"] = Field(
-        "default", description="where the deliveries ran: the default phantom; the generated phantoms of the "
+        "default", description="where the deliveries ran: the default phantom; the phantoms of the "
         "model's dataset (seen in training); the fixed held-out list no training set holds (unseen)")
     phantoms: list[str] = Field([], description="the phantoms' ids of an evaluation on many phantoms")
     per_phantom: list[PhantomFiguresPublic] = Field([], description="the figures on each phantom it ran on "

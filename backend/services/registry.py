@@ -326,8 +326,8 @@ def _with(selection: str) -> str:
 PHANTOM_SETS = ("default", "seen", "held-out")
 """Where an evaluation's deliveries ran, read off the phantoms its report names (``details.phantoms``): the
 default phantom (none named: every evaluation from before phantom sets), the fixed held-out list no
-training set holds (``casog.sim.phantom_sets.HELD_OUT_PHANTOM_SEEDS``), or the generated phantoms of the
-model's dataset (``seen``: any other list)."""
+training set holds (``casog.sim.phantom_sets.HELD_OUT_PHANTOM_SEEDS``), or the phantoms of the
+model's dataset, whatever they are (``seen``: any other list)."""
 
 HELD_OUT_IDS = [f"generated-{s}" for s in HELD_OUT_PHANTOM_SEEDS]
 
@@ -386,14 +386,6 @@ def latest_on_phantom(row: models.Model, phantom: str, selection: str = "greedy"
         if fig is not None:
             return fig
     return None
-
-
-def latest_evaluation(row: models.Model, selection: str = "greedy",
-                      phantoms: str = "default") -> models.Evaluation | None:
-    """The model's latest evaluation whose actions were chosen by ``selection``, on the phantom set
-    ``phantoms`` (:data:`PHANTOM_SETS`)."""
-    return max((e for e in row.evaluations if e.selection == selection and phantom_set(e) == phantoms),
-               key=lambda e: e.id, default=None)
 
 
 def judge(row: models.Model, limits: GateThresholds, selection: str = "greedy",
