@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session
 from backend import models
 from backend.blobs import BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, NotInstalled, TooLarge
+from backend.schemas.phantoms import MAX_PHANTOM_NODES
 from backend.schemas.sessions import SessionCreate
 from backend.services import archives, uploads
 from backend.services import datasets as datasets_service
@@ -124,7 +125,7 @@ def _refusal(e: Exception, tmp: Path, root: Path, fmt: str) -> InvalidInput | To
 
     prefix = root.relative_to(tmp).as_posix()
     if isinstance(e, InterchangeError):
-        member = e.member if prefix == "." else f"{prefix}/{e.member}"
+        member = e.member if prefix == "." or e.member == "mapping" else f"{prefix}/{e.member}"
         cls = TooLarge if isinstance(e, DatasetTooLarge) else InvalidInput
         return cls(f"{member}: {_scrubbed(e.problem, tmp)}", file=member, field=e.field or "archive")
     return InvalidInput(f"not a readable {fmt} dataset ({type(e).__name__}: {_scrubbed(str(e), tmp)})"[:500],
@@ -138,17 +139,47 @@ def _scrubbed(message: str, tmp: Path) -> str:
     return message
 
 
+MAX_MAPPING_BYTES = 64 * 1024
+
+
+def parse_mapping(text: str | bytes | None):
+    """The ``mapping`` field (JSON, at most :data:`MAX_MAPPING_BYTES`) as the library's ``Mapping``, or
+    ``None``; a malformed one is a 422 naming the mapping key."""
+    if text is None or text == "":
+        return None
+    data = text.encode() if isinstance(text, str) else text
+    if len(data) > MAX_MAPPING_BYTES:
+        raise TooLarge(f"the mapping is {len(data)} bytes, more than {MAX_MAPPING_BYTES}", field="mapping")
+    from casog.data.interchange.outside import MappingError, load_mapping
+
+    try:
+        return load_mapping(data)
+    except MappingError as e:
+        raise InvalidInput(f"mapping: {e.problem}", field=e.field) from None
+
+
+def _registered(db: Session, blobs: BlobStore):
+    """The library's phantom lookup for a mapping's ``phantom.id``: the phantoms registered here."""
+    def lookup(pid: str):
+        return phantoms_service.load(db, blobs, pid) if db.get(models.Phantom, pid) is not None else None
+    return lookup
+
+
 def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, fmt: str,
-                   archive: BinaryIO | bytes, limits: uploads.Limits, data_dir: Path) -> uploads.Stored:
+                   archive: BinaryIO | bytes, limits: uploads.Limits, data_dir: Path,
+                   mapping: str | bytes | None = None) -> uploads.Stored:
     """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing).
 
     The archive (a file, e.g. the upload's spooled part) is unpacked into ``<data>/tmp`` with every size
     bounded (:func:`backend.services.archives.unpack`), then read by the library with the upload limits
     (episode count first, then the declared sizes, all before decoding) and stored through the upload
-    path. Runs in a worker thread."""
+    path. ``mapping`` (JSON, docs/interchange.md) reads a dataset that casog did not write; its phantom
+    is a registered one by id, or one skeletonised from a mask image in the archive (registered here
+    when its id is new). Runs in a worker thread."""
     if fmt not in IMPORT_FORMATS:
         raise InvalidInput(f"format must be one of {', '.join(IMPORT_FORMATS)}", field="format")
     library = _library(fmt)
+    parsed = parse_mapping(mapping)
     f = io.BytesIO(archive) if isinstance(archive, bytes) else archive
     f.seek(0, io.SEEK_END)
     if f.tell() > limits.max_total_bytes:
@@ -161,7 +192,11 @@ def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
         root = _dataset_root(tmp, fmt)
         read_limits = library.ReadLimits(max_episodes=limits.max_files, max_bytes=limits.max_total_bytes)
         try:
-            dataset = library.read_dataset(root, fmt, limits=read_limits)
+            if parsed is None:
+                dataset = library.read_dataset(root, fmt, limits=read_limits)
+            else:
+                dataset = library.read_dataset(root, fmt, mapping=parsed, phantoms=_registered(db, blobs),
+                                               limits=read_limits)
         except MemoryError:
             raise
         except (ValueError, KeyError, TypeError, AttributeError, IndexError, OSError, AssertionError) as e:
@@ -170,6 +205,11 @@ def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
             raise InvalidInput(f"the dataset holds episodes of {len(dataset.phantoms)} phantoms; a session is "
                                "recorded on one", field="archive")
         for pid, ph in dataset.phantoms.items():
+            if parsed is not None and parsed.phantom.mask and db.get(models.Phantom, pid) is None:
+                if len(ph.nodes) > MAX_PHANTOM_NODES:
+                    raise InvalidInput(f"the mask's centreline has {len(ph.nodes)} nodes, more than "
+                                       f"{MAX_PHANTOM_NODES}", field="mapping.phantom.mask")
+                phantoms_service.register(db, blobs, phantoms_service.checked(ph, field="mapping.phantom"))
             _check_phantom(db, blobs, pid, ph)
         return uploads.ingest_episodes(db, blobs, journal_dir, meta, dataset.episodes,
                                        [p.name for p in dataset.paths], limits)

@@ -109,12 +109,19 @@ def import_command(
     fmt: str = typer.Option(..., "--format", help=FORMAT_HELP),
     dataset_id: str | None = typer.Option(None, "--dataset-id",
                                           help="minari: which dataset under the root SRC (default: the only one)."),
+    mapping: Path | None = typer.Option(None, "--mapping", exists=True, dir_okay=False,
+                                        help="JSON file naming the columns of a dataset casog did not write (wire "
+                                        "mask or camera image, action and its table, reward, tip, phantom); see "
+                                        "docs/interchange.md."),
 ) -> None:
-    """Read a LeRobot or Minari dataset written by `casog export` back into our episode format."""
+    """Read a LeRobot or Minari dataset into our episode format: one `casog export` wrote, or, with
+    --mapping, any whose observations are masks or camera frames and whose actions are discrete."""
     from casog.data.interchange import import_dataset
 
     _check_format(fmt)
     options = {"dataset_id": dataset_id} if fmt == "minari" else {}
+    if mapping is not None:
+        options["mapping"] = mapping
     try:
         ds = import_dataset(src, out, fmt, **options)
     except ImportError as e:

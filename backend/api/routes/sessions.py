@@ -110,6 +110,8 @@ IMPORT_BODY = {
             "metadata": {"type": "string", "description": "SessionCreate as JSON (optional: operator and "
                                                           "phantom default to the episodes')"},
             "format": {"type": "string", "enum": list(interchange.IMPORT_FORMATS)},
+            "mapping": {"type": "string", "description": "optional JSON: what is what in a dataset casog did not "
+                                                         "write (docs/interchange.md), at most 64 KiB"},
             "archive": {"type": "string", "format": "binary",
                         "description": "one .zip of the LeRobotDataset v3 or Minari dataset folder"},
         }}}}}}
@@ -132,12 +134,17 @@ async def import_session(request: Request, response: Response, rt: RuntimeDep, l
                                field="archive")
         if item.size is not None and item.size > limits.max_total_bytes:
             raise TooLarge(f"{item.size} bytes, more than {limits.max_total_bytes}", field="archive")
+        mapping = form.get("mapping")
+        if mapping is not None and not isinstance(mapping, str):
+            raise InvalidInput("'mapping' must be a text field (the mapping's JSON)", field="mapping")
+        if mapping is not None and len(mapping) > interchange.MAX_MAPPING_BYTES:
+            raise TooLarge(f"the mapping is more than {interchange.MAX_MAPPING_BYTES} bytes", field="mapping")
 
         def ingest() -> SessionPublic:
             # unpacked to <data>/tmp, read and stored in a worker thread, one import or upload at a time
             with rt.ingest_slots, rt.sessions() as db:
                 session, created = interchange.import_session(db, rt.blobs, rt.journal_dir, meta, fmt, item.file,
-                                                              limits, rt.settings.data_dir)
+                                                              limits, rt.settings.data_dir, mapping)
                 return _public(session, created)
 
         out = await run_in_threadpool(ingest)

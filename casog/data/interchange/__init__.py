@@ -209,9 +209,31 @@ def export_dataset(data: str | os.PathLike | Dataset, out: str | os.PathLike, fm
     raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")
 
 
-def read_dataset(src: str | os.PathLike, fmt: str, **options) -> Dataset:
+MAPPING_HINT = ("a dataset from elsewhere needs a mapping (casog import --mapping FILE, or the 'mapping' field of "
+                "POST /imports) naming its wire mask or camera image, its action and its phantom: see "
+                "docs/interchange.md")
+
+
+def read_dataset(src: str | os.PathLike, fmt: str, mapping=None, phantoms=None, **options) -> Dataset:
     """Read a dataset in format ``fmt``; ``Dataset.paths`` are the episodes' file names (no folder).
-    Options: ``limits`` (:class:`ReadLimits`) for files from elsewhere; minari — ``dataset_id``."""
+    Options: ``limits`` (:class:`ReadLimits`) for files from elsewhere; minari — ``dataset_id``.
+
+    Without ``mapping`` the dataset must be one ``casog export`` wrote. With one (a
+    :class:`~casog.data.interchange.outside.Mapping`, a dict, or a JSON file's path), any LeRobot v3 or
+    Minari dataset whose spaces fit is read through it (:mod:`casog.data.interchange.outside`);
+    ``phantoms`` looks a phantom id up (default: :func:`~casog.data.interchange.outside.default_phantoms`)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")
+    if mapping is not None:
+        from casog.data.interchange import outside
+
+        if not isinstance(mapping, outside.Mapping):
+            mapping = outside.load_mapping(mapping)
+        phantoms = phantoms or outside.default_phantoms
+        if fmt == "lerobot":
+            return outside.read_lerobot_outside(src, mapping, phantoms, limits=options.get("limits"))
+        return outside.read_minari_outside(src, mapping, phantoms, dataset_id=options.get("dataset_id"),
+                                           limits=options.get("limits"))
     if fmt == "lerobot":
         from casog.data.interchange.lerobot import read_lerobot
 

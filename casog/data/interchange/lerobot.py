@@ -35,6 +35,7 @@ import numpy as np
 from casog.data.dataset import Dataset
 from casog.data.episode import Episode
 from casog.data.interchange import (
+    MAPPING_HINT,
     MAX_PHANTOMS,
     DatasetFormatError,
     DatasetTooLarge,
@@ -458,7 +459,8 @@ def read_lerobot(src: str | os.PathLike, limits: ReadLimits | None = None) -> Da
     missing = [k for k in ("observation.images.wire", "observation.state", "action", "next.reward",
                            "next.done", "next.truncated") if k not in feats]
     if missing:
-        raise DatasetFormatError(info_name, f"features {missing} missing (not a casog export)", "features")
+        raise DatasetFormatError(info_name, f"features {missing} missing: not a casog export; {MAPPING_HINT}",
+                                 "mapping")
     wire_ft = feats["observation.images.wire"]
     h, w = image_shape(info_name, wire_ft.get("shape") if isinstance(wire_ft, dict) else None,
                        "features.observation.images.wire.shape")

@@ -39,6 +39,7 @@ import casog
 from casog.data.dataset import Dataset
 from casog.data.episode import Episode
 from casog.data.interchange import (
+    MAPPING_HINT,
     MAX_PHANTOMS,
     DatasetFormatError,
     DatasetTooLarge,
@@ -197,8 +198,8 @@ def _check_metadata(path: Path, root: Path, limits: ReadLimits) -> None:
     except (ValueError, AttributeError):
         shape = None
     if not isinstance(shape, list) or len(shape) != 3 or shape[0] != 2:
-        raise DatasetFormatError(member, f"observation_space shape {str(shape)[:60]}, expected [2, H, W]",
-                                 "observation_space")
+        raise DatasetFormatError(member, f"observation_space shape {str(shape)[:60]}, expected [2, H, W] (a casog "
+                                 f"export); {MAPPING_HINT}", "mapping")
     image_shape(member, shape[1:], "observation_space.shape")
 
 
@@ -274,7 +275,8 @@ def read_minari(src: str | os.PathLike, dataset_id: str | None = None, limits: R
     ds = minari.MinariDataset(path)
     info = ds.storage.metadata.get("casog")
     if not isinstance(info, dict) or not isinstance(info.get("phantoms"), list):
-        raise DatasetFormatError(meta_member, "no 'casog' metadata (phantoms); not a casog export", "casog")
+        raise DatasetFormatError(meta_member, f"no 'casog' metadata (phantoms): not a casog export; {MAPPING_HINT}",
+                                 "mapping")
     if len(info["phantoms"]) > MAX_PHANTOMS:
         raise DatasetTooLarge(meta_member, f"{len(info['phantoms'])} phantoms, more than {MAX_PHANTOMS}", "casog")
     phantoms = {}
