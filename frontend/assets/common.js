@@ -12,6 +12,10 @@
  *                                    message is the server's readable `error.message` (+ field/file), or a
  *                                    "cannot reach the server" message on a network failure.
  *   ApiError                         Error with .status (0 = network), .code, .field, .file, .path
+ *   uploadForm(path, formData, {onProgress, method="POST"})
+ *                                    send a multipart form with the token by XMLHttpRequest (fetch reports no
+ *                                    upload progress): onProgress(sentBytes, totalBytes) as it goes; resolves to
+ *                                    the parsed JSON answer, rejects with an ApiError as api() does
  *   linkToken                        the token of a sign-in link (any page#token=casog_…, as `casog serve` prints
  *                                    it), or null. On load the token is kept for this tab (as setToken(t)) and
  *                                    taken out of the address bar and the history; the fragment never reaches
@@ -92,6 +96,10 @@ function apiUrl(path, query) {
 async function errorFrom(resp, method, url) {
   let body = null;
   try { body = await resp.json(); } catch { /* not JSON: a proxy page or an empty body */ }
+  return errorOf(body, resp, method, url);
+}
+
+function errorOf(body, resp, method, url) {
   const e = body && body.error;
   if (e && e.message) {
     const field = e.field ? String(e.field).replace(/^(body|query|path)\./, "") : null; // "body.name" → "name"
@@ -130,6 +138,28 @@ export async function api(path, { method = "GET", json, body, headers = {}, quer
   } catch (err) {
     throw new ApiError(`${method} ${url}: unreadable answer (${err.message})`, { status: resp.status, path: url });
   }
+}
+
+export function uploadForm(path, formData, { onProgress, method = "POST" } = {}) {
+  const url = apiUrl(path);
+  return new Promise((resolve, reject) => {
+    const xhr = new XMLHttpRequest();
+    xhr.open(method, url);
+    const t = getToken();
+    if (t) xhr.setRequestHeader("Authorization", `Bearer ${t}`);
+    xhr.responseType = "text";
+    if (onProgress) xhr.upload.addEventListener("progress", (ev) => onProgress(ev.loaded, ev.lengthComputable ? ev.total : 0));
+    xhr.addEventListener("error", () => reject(new ApiError(`Cannot reach the server (${method} ${url}): the upload `
+      + "was interrupted. Check that casog serve is running and the network is up.", { status: 0, code: "network", path: url })));
+    xhr.addEventListener("abort", () => reject(new ApiError("The upload was cancelled.", { status: 0, code: "abort", path: url })));
+    xhr.addEventListener("load", () => {
+      let body = null;
+      try { body = JSON.parse(xhr.responseText); } catch { /* not JSON */ }
+      if (xhr.status >= 200 && xhr.status < 300) resolve(body);
+      else reject(errorOf(body, { status: xhr.status, statusText: xhr.statusText }, method, url));
+    });
+    xhr.send(formData);
+  });
 }
 
 // ----------------------------------------------------------------------------- token and sign-in

@@ -1,9 +1,9 @@
 // datasets.html: compose a dataset from an episode filter (with the number of matching episodes shown
 // before creating it), list datasets with their frozen state, export (npz, LeRobot, Minari), delete the ones
-// not frozen.
+// not frozen; import a LeRobot or Minari dataset (zipped, with an optional mapping file) as a session.
 import {
   api, clear, clearError, download, el, fmtDateTime, formValues, renderNav, requireSignIn, showError, showNotice,
-  enterSubmits,
+  enterSubmits, uploadForm,
   pageReady,
 } from "./common.js";
 
@@ -178,4 +178,64 @@ try {
 } catch (err) {
   showError(err, { retry: () => location.reload() });
 }
+// ----------------------------------------------------------------------------- import
+const MAX_MAPPING_BYTES = 64 * 1024; // the server's bound (backend/services/interchange.py)
+const importForm = document.getElementById("import");
+const importBar = document.getElementById("import-progress");
+const importStatus = document.getElementById("import-status");
+const importButton = document.getElementById("import-submit");
+
+function importFailed(message) {
+  importStatus.className = "small import-failed";
+  importStatus.dataset.state = "error";
+  importStatus.textContent = message;
+}
+
+importForm.addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  clearError();
+  const archive = importForm.elements.archive.files[0];
+  const mappingFile = importForm.elements.mapping.files[0];
+  if (!archive) { importFailed("Choose the dataset's .zip file first."); return; }
+  const body = new FormData();
+  body.append("format", importForm.elements.format.value);
+  const notes = importForm.elements.notes.value.trim();
+  if (notes) body.append("metadata", JSON.stringify({ notes }));
+  if (mappingFile) {
+    if (mappingFile.size > MAX_MAPPING_BYTES) {
+      importFailed(`The mapping file is ${mappingFile.size} bytes; at most ${MAX_MAPPING_BYTES}.`);
+      return;
+    }
+    body.append("mapping", await mappingFile.text());
+  }
+  body.append("archive", archive, archive.name);
+  importButton.disabled = true;
+  importBar.classList.remove("hidden");
+  importBar.max = archive.size || 1;
+  importBar.value = 0;
+  importStatus.className = "small";
+  importStatus.dataset.state = "sending";
+  importStatus.textContent = `Sending ${archive.name}…`;
+  try {
+    const session = await uploadForm("/imports", body, { onProgress: (done, total) => {
+      importBar.max = total || archive.size || 1;
+      importBar.value = done;
+      if (total && done >= total) importStatus.textContent = "Sent; the server is reading the dataset and storing its episodes…";
+    } });
+    const n = session.episode_ids.length;
+    importStatus.dataset.state = "done";
+    importStatus.dataset.session = String(session.id);
+    clear(importStatus, `${session.created ? "Imported" : "Already stored:"} session ${session.id}, ${n} episode`
+      + `${n === 1 ? "" : "s"} (operator ${session.operator.anon_id}, phantom ${session.phantom_id}). `,
+    el("a", { href: `episode.html?id=${session.episode_ids[0]}` }, "Review its first episode"));
+    importForm.reset();
+    updateCount();
+  } catch (err) {
+    importFailed(`Not imported: ${err.message}`);
+  } finally {
+    importButton.disabled = false;
+    importBar.classList.add("hidden");
+  }
+});
+
 pageReady();
