@@ -135,6 +135,36 @@ def test_minari_continuous_actions_are_refused(tmp_path):
         read_dataset(tmp_path, "minari", mapping={"phantom": "default", "wire": {"key": "observations", "channel": 1}})
 
 
+def test_a_dict_observation_space_with_0_255_masks(tmp_path, truth):
+    """Minari's Dict spaces are HDF5 groups: "observations/<key>" addresses one; a 0/255 uint8 mask (an
+    image space, which minari JPEG-encodes unless told not to) is stored raw here, as a lab should."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    space = gym.spaces.Dict({"wire": gym.spaces.Box(0, 255, (140, 140), np.uint8),
+                             "camera_id": gym.spaces.Discrete(3)})
+    bufs = [EpisodeBuffer(id=i, observations={"wire": ep["obs"][:, 1] * 255,
+                                              "camera_id": np.zeros(len(ep["obs"]), np.int64)},
+                          actions=ep["actions"], rewards=ep["rewards"],
+                          terminations=np.arange(len(ep["actions"])) == -1,
+                          truncations=np.arange(len(ep["actions"])) == len(ep["actions"]) - 1)
+            for i, ep in enumerate(truth)]
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path)
+    try:
+        minari.create_dataset_from_buffers("lab/guidewire/dict-v0", bufs, observation_space=space,
+                                           action_space=gym.spaces.Discrete(10), jpeg_encoding=False)
+    finally:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    ds = read_dataset(tmp_path, "minari", mapping={"phantom": "default", "wire": "observations/wire"})
+    for ep, want in zip(ds.episodes, truth, strict=True):
+        np.testing.assert_array_equal(ep.wire, want["obs"][:, 1].astype(bool))
+        np.testing.assert_array_equal(ep.actions, want["actions"])
+        assert ep.truncated and ep.meta["outcome"] == "truncated"
+    with pytest.raises(MappingError, match="'observations/cam' is not a Box observation.*observations/wire"):
+        read_dataset(tmp_path, "minari", mapping={"phantom": "default", "wire": "observations/cam"})
+
+
 # ---------------------------------------------------------------------------------------- LeRobot
 @pytest.fixture(scope="module")
 def lerobot_dir(truth, tmp_path_factory):
@@ -185,7 +215,7 @@ def test_lerobot_refusals_name_the_key_and_the_fix(truth, tmp_path, lerobot_dir)
         read_dataset(lerobot_dir, "lerobot", mapping={**LR_MASKS, "actions": {"0": "forward"}})
     with pytest.raises(DatasetTooLarge, match="3 episodes, more than the limit of 1"):
         read_dataset(lerobot_dir, "lerobot", mapping=LR_MASKS, limits=ReadLimits(max_episodes=1))
-    with pytest.raises(DatasetTooLarge, match="unpack to more.*more than the limit of 500000"):
+    with pytest.raises(DatasetTooLarge, match="36 frames of 140x140x3 decoded.*more than the limit of 500000"):
         read_dataset(lerobot_dir, "lerobot", mapping=LR_MASKS, limits=ReadLimits(max_bytes=500_000))
 
 

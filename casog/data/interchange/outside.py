@@ -648,6 +648,12 @@ def read_minari_outside(src: str | os.PathLike, mapping: Mapping, phantoms: Call
 
 
 # ------------------------------------------------------------------------------------- LeRobot
+def _read(path_in_schema: str, columns: list[str]) -> bool:
+    """Whether a parquet leaf column (``observation.images.top.bytes``, ``action``,
+    ``observation.state.list.element``) belongs to one of the columns read."""
+    return any(path_in_schema == c or path_in_schema.startswith(c + ".") for c in columns)
+
+
 def read_lerobot_outside(src: str | os.PathLike, mapping: Mapping, phantoms: Callable[[str], Phantom | None],
                          limits: ReadLimits | None = None) -> Dataset:
     """A LeRobotDataset v3 folder read through ``mapping``: ``info.json`` first, the parquet footers,
@@ -729,7 +735,7 @@ def read_lerobot_outside(src: str | os.PathLike, mapping: Mapping, phantoms: Cal
         for g in range(md.num_row_groups):
             rg = md.row_group(g)
             declared += sum(max(0, rg.column(j).total_uncompressed_size) for j in range(rg.num_columns)
-                            if rg.column(j).path_in_schema.split(".", 1)[0] in {c.split(".")[0] for c in columns})
+                            if _read(rg.column(j).path_in_schema, columns))
         limits.bytes(member, declared, "the mapped columns unpack to more (row groups' uncompressed sizes)")
     declared += sum(_declared_bytes(f) for _, f in episode_files)
     images = sum(decoded_bytes((n_frames, *s)) for s in shapes.values())
