@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from casog.data.dataset import Dataset
-from casog.data.episode import MAX_STEPS, OUTCOMES, Episode
+from casog.data.episode import MAX_STEPS, OUTCOMES, Episode, check_episode
 from casog.data.interchange import (
     MAX_JSON_BYTES,
     DatasetFormatError,
@@ -457,8 +457,10 @@ class Builder:
             rewards, reward_source = tracked, "tip track"
         meta = {"operator_id": m.operator_id or f"outside-{self.fmt}", "phantom_id": ph.id, "outcome": outcome,
                 "source": {"format": self.fmt, "episode": raw.index}, "rewards": reward_source, "tip": tip_source}
-        return Episode(wire=wire, actions=actions, rewards=rewards, tip=tip, torque=torque, on_path=on_path,
-                       terminated=raw.terminated, truncated=raw.truncated and not raw.terminated, meta=meta)
+        # the episode file's rules (tips inside the image, finite rewards, ...), before anything is written
+        return check_episode(Episode(wire=wire, actions=actions, rewards=rewards, tip=tip, torque=torque,
+                                     on_path=on_path, terminated=raw.terminated,
+                                     truncated=raw.truncated and not raw.terminated, meta=meta), where)
 
     def _outcome(self, raw: Raw, tip: np.ndarray, torque: np.ndarray) -> str:
         """What the flags and the last tip say: success at the target, torque over the limit, else exit."""
