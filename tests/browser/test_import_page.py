@@ -22,7 +22,8 @@ def no_script_errors(page: Page) -> Iterator[None]:
     assert not thrown, thrown
 
 
-def test_import_an_outside_lerobot_dataset_from_the_datasets_page(signed_in_page: Page, live_server, tmp_path) -> None:
+def test_import_an_outside_lerobot_dataset_from_the_datasets_page(signed_in_page: Page, live_server, tmp_path,
+                                                                  shot) -> None:
     pytest.importorskip("pyarrow", reason="the interchange extra")
     page = signed_in_page
     eps = rollouts(2, seed=9, steps=6)
@@ -59,6 +60,7 @@ def test_import_an_outside_lerobot_dataset_from_the_datasets_page(signed_in_page
     expect(status).to_have_attribute("data-state", "done")
     expect(status).to_contain_text(f"Imported session {status.get_attribute('data-session')}, 2 episodes")
     expect(status).to_contain_text(f"operator {operator}")
+    shot(page, "datasets-import")
     bar = page.locator("#import-progress")
     assert bar.evaluate("b => b.value === b.max && b.max > 0")  # the upload's progress reached its end
     session_id = int(status.get_attribute("data-session"))
