@@ -219,6 +219,25 @@ def test_lerobot_refusals_name_the_key_and_the_fix(truth, tmp_path, lerobot_dir)
         read_dataset(lerobot_dir, "lerobot", mapping=LR_MASKS, limits=ReadLimits(max_bytes=500_000))
 
 
+def test_an_image_larger_than_declared_is_refused_from_its_header(truth, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from tests.outside_data import png
+
+    folder = write_lerobot_v3(tmp_path / "lab", truth[:1])
+    path = folder / "data" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(path)
+    images = table.column("observation.images.wire").to_pylist()
+    images[3] = {"bytes": png(np.zeros((3000, 3000), np.uint8)), "path": None}  # 9 MB if decoded
+    col = table.schema.get_field_index("observation.images.wire")
+    pq.write_table(table.set_column(col, table.schema.field(col), pa.array(images, table.schema.field(col).type)), path)
+    with pytest.raises(DatasetFormatError, match="episode 0: observation.images.wire 3: image is 3000x3000, declared "
+                       "140x140") as e:
+        read_dataset(folder, "lerobot", mapping=LR_MASKS)
+    assert e.value.field == "mapping.wire"
+
+
 def test_the_phantom_from_a_mask_image_in_the_dataset(truth, tmp_path):
     from casog.sim.phantom import Phantom
     from tests.outside_data import png
