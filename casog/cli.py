@@ -32,7 +32,7 @@ COMMAND_MODULES = (
 
 def _entry_point_commands() -> dict[str, click.Command]:
     """The commands that the ``casog.commands`` entry points register, by name."""
-    extra = typer.Typer()
+    extra = typer.Typer(rich_markup_mode=None)
     for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
         try:
             register = ep.load()
@@ -72,6 +72,7 @@ app = typer.Typer(
     help="CASOG: learn autonomous guidewire delivery from demonstrations (simulator, data, training).",
     no_args_is_help=True,
     add_completion=False,
+    rich_markup_mode=None,  # click's plain help: rendering it with rich imports rich (~0.2 s of `casog --help`)
 )
 
 for _name in COMMAND_MODULES:

@@ -10,6 +10,7 @@ import typer
 dataset_app = typer.Typer(
     help="Demonstration datasets: generate the synthetic volunteers' dataset, print statistics.",
     no_args_is_help=True,
+    rich_markup_mode=None,  # plain help, as casog's own (casog/cli.py)
 )
 
 

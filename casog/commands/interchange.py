@@ -71,7 +71,7 @@ def export_command(
     token: str | None = typer.Option(None, "--token", envvar="CASOG_TOKEN", help="API token (with --url)."),
 ) -> None:
     """Write a dataset folder — or, with --url, a platform dataset — as a LeRobot or Minari dataset (masks
-    lossless; rewards\\[t] is a_t's)."""
+    lossless; rewards[t] is a_t's)."""
     from casog.data.interchange import export_dataset
 
     _check_format(fmt)

@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
-from casog.train.config import ALGOS, PRESETS, TrainConfig
+from casog.train.names import ALGOS, CPU_PRESET, GPU_PRESET, PRESET_NAMES
+
+if TYPE_CHECKING:
+    from casog.train.config import TrainConfig
 
 
 def train_command(
     algo: str | None = typer.Option(None, "--algo", help=f"One of: {', '.join(ALGOS)} (default casog)."),
     data: Path = typer.Option(..., "--data", help="Dataset folder (phantoms/ and *.npz episodes)."),
-    preset: str | None = typer.Option(None, "--preset", help=f"Hyperparameter preset: {', '.join(PRESETS)} "
-                                      "(default paper)."),
+    preset: str | None = typer.Option(None, "--preset", help=f"Hyperparameter preset: {', '.join(PRESET_NAMES)} "
+                                      f"(default {GPU_PRESET} on a CUDA device, {CPU_PRESET} without one)."),
     spec: Path | None = typer.Option(None, "--spec", help="The whole config as JSON (a run spec, or a run's "
                                      "config.json) instead of --algo/--preset; --seed/--device/--set apply on top."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of initialisation, sampling and A-LIX shifts "
@@ -39,7 +43,9 @@ def train_command(
     """Train one model. Presets: paper (the paper's table: 40k imitation + 50k offline RL steps, 140x140,
     batch 128), paper70 (the paper's method and steps at 70x70, batch 64, A-LIX's shift halved), cpu
     ("CASOG + BC term (cpu)": 10k imitation + 2k offline RL steps with TD3+BC's behaviour term, a frozen
-    encoder and no A-LIX; about 15 minutes on 2 CPU cores), smoke (seconds)."""
+    encoder and no A-LIX; how long it takes: docs/algorithms.md, "How long a cpu run takes"), smoke
+    (seconds). Without --preset or --spec: paper on a CUDA device, cpu without one (the device is
+    --device's, auto by default)."""
     from casog.train import train
 
     curve = {k: v for k, v in (("curve_every", eval_every), ("curve_n", eval_n), ("curve_seed", eval_seed))
@@ -73,15 +79,31 @@ def resolve_config(algo: str | None, preset: str | None, spec: Path | None, seed
         except (OSError, ValueError, TypeError) as e:
             raise typer.BadParameter(str(e), param_hint="--spec") from e
         return cfg
-    algo, preset = algo or "casog", preset or "paper"
+    algo = algo or "casog"
+    if preset is None:
+        preset = default_preset(str(overrides.get("device", "auto")))
+        typer.echo(f"preset {preset} ({'a CUDA device' if preset == GPU_PRESET else 'no CUDA device'}; "
+                   "--preset chooses another)", err=True)
     if algo not in ALGOS:
         raise typer.BadParameter(f"must be one of {', '.join(ALGOS)}", param_hint="--algo")
-    if preset not in PRESETS:
-        raise typer.BadParameter(f"must be one of {', '.join(PRESETS)}", param_hint="--preset")
+    if preset not in PRESET_NAMES:
+        raise typer.BadParameter(f"must be one of {', '.join(PRESET_NAMES)}", param_hint="--preset")
     try:
         return make_config(algo, preset, {"seed": 0, "device": "auto", **overrides})
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--set") from e
+
+
+def default_preset(device: str) -> str:
+    """The preset ``casog train`` takes without ``--preset``: the paper's 40k + 50k steps where ``device``
+    (``auto``, ``cpu``, ``cuda:N``) is a CUDA device, the ``cpu`` preset's budget everywhere else."""
+    from casog.train.runtime import resolve_device
+
+    try:
+        kind = resolve_device(device).type
+    except RuntimeError:  # a device string torch does not know: the config's validation says so later
+        kind = "cpu"
+    return GPU_PRESET if kind == "cuda" else CPU_PRESET
 
 
 def register(app: typer.Typer) -> None:

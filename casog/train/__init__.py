@@ -1,7 +1,8 @@
 """Training: the one trainer, configs and presets, checkpoints, the policy object, TD errors.
 
-The config and presets import without torch (the service validates job requests with them); the
-trainer, the policy and the TD errors load torch, so they are imported on first use.
+Everything is imported on first use: the names of the algorithms and presets (``casog.train.names``)
+without numpy, the config and presets without torch (the service validates job requests with them),
+the trainer, the policy and the TD errors with torch.
 """
 
 from __future__ import annotations
@@ -9,15 +10,15 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from casog.train.config import ALGOS, PRESETS, TrainConfig, make_config
-
 if TYPE_CHECKING:
+    from casog.train.config import ALGOS, PRESETS, TrainConfig, make_config
     from casog.train.policy import Policy, load_policy
     from casog.train.td import td_errors
     from casog.train.trainer import TrainResult, train
 
-_LAZY = {"Policy": "casog.train.policy", "load_policy": "casog.train.policy", "td_errors": "casog.train.td",
-         "TrainResult": "casog.train.trainer", "train": "casog.train.trainer"}
+_LAZY = {"ALGOS": "casog.train.names", "PRESETS": "casog.train.config", "TrainConfig": "casog.train.config",
+         "make_config": "casog.train.config", "Policy": "casog.train.policy", "load_policy": "casog.train.policy",
+         "td_errors": "casog.train.td", "TrainResult": "casog.train.trainer", "train": "casog.train.trainer"}
 
 __all__ = ["ALGOS", "PRESETS", "Policy", "TrainConfig", "TrainResult", "load_policy", "make_config",
            "td_errors", "train"]

@@ -19,12 +19,10 @@ from typing import Any
 
 from casog.files import atomic_write_text
 from casog.netconfig import NetConfig
+from casog.train.names import ALGOS
 
 MODEL_FORMAT_KEY = "format"
 """The key a run's ``config.json`` adds to the config (``casog-model-v1``); not a config field."""
-
-ALGOS = ("casog", "bc", "bcq", "cql", "casog-no-per", "casog-no-alix", "casog-no-pretrain")
-
 
 @dataclass
 class TrainConfig:
@@ -279,7 +277,8 @@ class TrainConfig:
             raise ValueError("need a positive number of steps and batch size")
 
 
-# Presets: overrides of the defaults. "net.x" keys go to NetConfig.
+# Presets: overrides of the defaults. "net.x" keys go to NetConfig. Their names are also in
+# casog.train.names.PRESET_NAMES (the command line's help lists them without importing this module).
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's table exactly: 40k + 50k steps, batch 128, full 140×140 input.
     "paper": {},
