@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 from backend import models
 from backend.db import session_scope
-from backend.services import datasets, jobs, phantoms, registry
+from backend.services import datasets, episodes, jobs, phantoms, registry
 from casog.evaluate import dataset_phantoms, selection_suffix
 from casog.sim.phantom import Phantom
 
@@ -372,8 +372,13 @@ def run_episode_td(rt: Runtime, episode_id: int, stop: threading.Event) -> None:
             if rc != 0 or not out.is_file():
                 log.warning("episode %s, model %s: TD errors failed (exit %s): %s", episode_id, model_id, rc,
                             _tail(log_path)[-500:])
+                why = ("timed out" if rc is None else f"the trainer's td command exited with status {rc}")
+                with session_scope(rt.sessions) as db:  # the page says so; the log above has the details
+                    episodes.record_td_outcome(db, episode_id, model_id, f"{why} (the worker's log has its output)")
                 continue
             _store_td_output(rt, model_id, json.loads(out.read_text()))
+            with session_scope(rt.sessions) as db:
+                episodes.record_td_outcome(db, episode_id, model_id, None)
             log.info("episode %s: TD errors and π of model %s stored", episode_id, model_id)
     finally:
         shutil.rmtree(work, ignore_errors=True)

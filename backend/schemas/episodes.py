@@ -105,6 +105,9 @@ class EpisodeListItem(EpisodePublic):
 class EpisodeDetail(EpisodePublic):
     steps: list[StepPublic]
     meta: dict[str, Any]
+    td_computing: list[int] = Field([], description="an autonomous delivery: the models that served it whose "
+                                    "TD errors are being computed (queued when the delivery closed)")
+    td_failed: dict[int, str] = Field({}, description="... and those whose TD errors could not be computed: why")
 
 
 class TDModelPublic(Public):

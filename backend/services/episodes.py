@@ -128,6 +128,45 @@ def policy_models(db: Session, episode_id: int) -> list[tuple[models.Model, mode
                                           .where(PSUM.episode_id == episode_id).order_by(M.id))]
 
 
+TD_FAILED_KEY = "td_failed"
+"""``Episode.meta`` key of an autonomous delivery: {model id: why its TD errors could not be computed}."""
+
+
+class TDProgress(NamedTuple):
+    """Where the TD errors of a delivery stand for the models that served it (``meta["model_ids"]``):
+    the ones still being computed (the queue task runs after the delivery closed) and the failed ones."""
+
+    computing: list[int]
+    failed: dict[int, str]
+
+
+def td_progress(db: Session, row: models.Episode) -> TDProgress:
+    """What the queue task after a policy session closed has done for ``row``: a serving model is done
+    once its TD errors or its π (a model without Q) are stored, failed once the task said so."""
+    meta = row.meta or {}
+    served = [int(m) for m in meta.get("model_ids", [])]
+    failed = {int(m): str(why) for m, why in (meta.get(TD_FAILED_KEY) or {}).items()}
+    if not served:
+        return TDProgress([], {})
+    done = set(db.scalars(select(models.TDError.model_id).where(models.TDError.episode_id == row.id).distinct()))
+    done |= set(db.scalars(select(models.EpisodePolicySummary.model_id)
+                           .where(models.EpisodePolicySummary.episode_id == row.id)))
+    return TDProgress([m for m in served if m not in done and m not in failed],
+                      {m: why for m, why in failed.items() if m not in done})
+
+
+def record_td_outcome(db: Session, episode_id: int, model_id: int, failure: str | None) -> None:
+    """Keep (``failure``: why) or clear (None: stored after all) a model's TD-error failure on an episode."""
+    row = db.get(models.Episode, episode_id)
+    if row is None:
+        return
+    failed = {k: v for k, v in ((row.meta or {}).get(TD_FAILED_KEY) or {}).items() if k != str(model_id)}
+    if failure is not None:
+        failed[str(model_id)] = failure[:300]
+    meta = {k: v for k, v in (row.meta or {}).items() if k != TD_FAILED_KEY}
+    row.meta = {**meta, TD_FAILED_KEY: failed} if failed else meta  # a new dict: the JSON column sees the change
+
+
 class StoredPolicy(NamedTuple):
     """A model's stored π on an episode: the model, its agreement summary, and per step the stored row
     with the recorded action (None at o_T)."""

@@ -38,7 +38,7 @@ from backend.services import phantoms as phantoms_service
 EXPORT_FORMATS = ("npz", "lerobot", "minari")
 IMPORT_FORMATS = ("lerobot", "minari")
 ANNOTATIONS_FILE = "annotations.json"
-INSTALL_HINT = "pip install -c constraints.txt -e '.[interchange]'"
+INSTALL_HINT = "pip install -c constraints.txt -e '.[server]' (the platform's install has it)"
 MAX_ARCHIVE_MEMBERS = 10_000
 
 

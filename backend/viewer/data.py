@@ -255,6 +255,15 @@ def no_td_errors_note(db: Session, episode_id: int) -> str:
     scored = [plain(registry.label(m)) for m, _ in episodes.td_models(db, episode_id)]
     if scored:
         return f"Episode {episode_id} has TD errors under {', '.join(scored)}: choose one under TD model."
+    row = db.get(models.Episode, episode_id)
+    progress = episodes.td_progress(db, row) if row is not None else episodes.TDProgress([], {})
+    if progress.computing:  # an autonomous delivery, scored by the models that served it after it closed
+        return (f"**TD errors being computed** for episode {episode_id} under the model(s) that served it "
+                f"({', '.join(f'model {m}' for m in progress.computing)}): press Refresh lists when they are stored.")
+    if progress.failed:
+        return (f"**TD errors failed** for episode {episode_id}: "
+                + "; ".join(f"model {m}: {plain(why)}" for m, why in progress.failed.items())
+                + ". Train a model on a dataset holding it (the service's Jobs page) for TD errors of another one.")
     active = jobs.active_for_episode(db, episode_id)
     if not active:
         return (f"**No TD errors yet** for episode {episode_id}: train a model on a dataset holding it (the "

@@ -402,9 +402,30 @@ async function renderTdHint() {
   clearTimeout(hintTimer);
   const box = $("#td-hint");
   if (tdModelCount) { box.classList.add("hidden"); delete box.dataset.state; return; }
+  // an autonomous delivery: the queue task after its policy session closed scores it with the models that
+  // served it (GET /episodes/{id}: td_computing, td_failed)
+  const computing = episode?.td_computing ?? [], failed = Object.entries(episode?.td_failed ?? {});
+  const modelsText = (ids) => ids.map((m) => `model ${m}`).join(", ");
+  const jobsPage = el("a", { href: "jobs.html" }, "Jobs page");
+  if (computing.length) {
+    box.dataset.state = "computing";
+    clear(box, el("strong", {}, "TD errors being computed: "), `this delivery's per-step TD errors under the `
+      + `model${computing.length > 1 ? "s" : ""} that served it (${modelsText(computing)}) are being computed; `
+      + "they show here when they are stored.");
+    hintTimer = setTimeout(followJobs, HINT_POLL_MS);
+    box.classList.remove("hidden");
+    return;
+  }
+  if (failed.length) {
+    box.dataset.state = "failed";
+    clear(box, el("strong", {}, "TD errors failed: "), "computing this delivery's TD errors failed ("
+      + failed.map(([m, why]) => `model ${m}: ${why}`).join("; ") + "). Train a model on a dataset holding it (",
+      jobsPage, ") for TD errors of another model.");
+    box.classList.remove("hidden");
+    return;
+  }
   const jobs = await activeJobs();
   const lead = el("strong", {}, "No TD errors yet: ");
-  const jobsPage = el("a", { href: "jobs.html" }, "Jobs page");
   if (!jobs.length) {
     box.dataset.state = "untrained";
     clear(box, lead, "train a model on a dataset holding this episode (", jobsPage,
@@ -428,6 +449,11 @@ async function renderTdHint() {
 
 async function followJobs() {
   try {
+    if (episode?.td_computing?.length) { // the delivery's own scoring: has it finished or failed?
+      const now = await api(`/episodes/${id}`);
+      episode.td_computing = now.td_computing;
+      episode.td_failed = now.td_failed;
+    }
     await loadTdModels();
     if (tdModelCount) { // a job has stored them (and π with them): draw them
       await loadPolicyModels();

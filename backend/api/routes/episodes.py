@@ -94,7 +94,9 @@ def get_episode(db: SessionDep, episode_id: IdPath, td_model_id: OptionalIdQuery
     steps = [StepPublic(t=s.t, action=s.action, action_name=None if s.action is None else ACTION_NAMES[s.action],
                         reward=s.reward, tip_x=s.tip_x, tip_y=s.tip_y, torque=s.torque, on_path=s.on_path,
                         td_error=td) for s, td in episodes.steps(db, episode_id, td_model_id)]
-    return EpisodeDetail(**public(row).model_dump(), steps=steps, meta=row.meta)
+    progress = episodes.td_progress(db, row)
+    return EpisodeDetail(**public(row).model_dump(), steps=steps, meta=row.meta, td_computing=progress.computing,
+                         td_failed=progress.failed)
 
 
 @router.get("/{episode_id}/td-models", dependencies=[READ], response_model=list[TDModelPublic],
