@@ -109,6 +109,9 @@ def test_sign_in_link_token_is_kept_owner_only_and_renewed_once_revoked(db_url: 
         assert first and path.read_text().strip() == first
         assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
         assert sign_in_token(rt) == first  # the next start prints the same link
+        page = re.sub(r"\s+", " ", (REPO / "frontend" / "signin.html").read_text())  # and the sign-in page says so
+        assert ("<code>casog serve</code> prints a sign-in link with an admin token each time it starts (the same "
+                "token until it is revoked") in page and " once" not in page
         text = _banner(rt, "0.0.0.0", 8000, first)
         assert f"open http://127.0.0.1:8000/ui/signin.html#token={first}\n" in text
         assert "every interface" in text and "any Host name" in text
