@@ -296,10 +296,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "batch_size": 64, "net.downsample": 2, "net.shift_init": 0.625, "net.shift_max": 1.25,
         "checkpoint_every": 2000,
     },
-    # About 15 minutes for one CASOG run on this 2-core CPU (docs/algorithms.md has the measurements):
+    # Minutes for one CASOG run on a 2-core CPU (docs/algorithms.md, "How long a cpu run takes"):
     # 70×70 input (max-pooled once, on the device), batch 64, precision auto (bf16 + channels_last on
     # AMX), the update compiled (1.2× here, ~40 s of compiling per loop). 10k imitation steps: the
-    # smallest budget at which BC read the tip; what is left of the 15 minutes goes to offline RL.
+    # smallest budget at which BC read the tip; what is left of the budget goes to offline RL.
     # Imitation is faster (2e-4), and α's rate is raised so that α can reach its range within the budget.
     # CASOG's own departures at this budget, chosen on seed 100 (docs/results/pilots.md, "Pilot on
     # seed 100 (2)"; docs/algorithms.md): its encoder learns from imitation alone and is kept in offline
