@@ -260,6 +260,13 @@ def test_cli_export_then_import(fmt, dataset_dir, tmp_path):
     runner = CliRunner()
     r = runner.invoke(app, ["export", "--format", fmt, str(dataset_dir), str(tmp_path / "x")])
     assert r.exit_code == 0, r.output
+    # it says what it wrote and where: the episodes, the steps, the folder (absolute) and its files
+    n_steps = load_dataset(dataset_dir).n_steps
+    where = tmp_path / "x" / ("casog/guidewire/demos-v0" if fmt == "minari" else "")
+    files = [p for p in where.rglob("*") if p.is_file()]
+    assert (f"wrote 2 episodes ({n_steps} steps) of {dataset_dir} as "
+            f"{'a LeRobotDataset v3.0' if fmt == 'lerobot' else 'a Minari dataset'} to {where.resolve()} "
+            f"({len(files)} files, ") in " ".join(r.output.split()), r.output
     r = runner.invoke(app, ["import", "--format", fmt, str(tmp_path / "x"), str(tmp_path / "back")])
     assert r.exit_code == 0, r.output
     assert "wrote 2 episodes" in r.output

@@ -10,6 +10,15 @@ FORMAT_HELP = "lerobot (LeRobotDataset v3.0: parquet + meta/) or minari (a Minar
 EXTRA_HINT = "install the optional packages: pip install -c constraints.txt -e '.[interchange]'"
 
 
+FORMAT_NAMES = {"lerobot": "a LeRobotDataset v3.0", "minari": "a Minari dataset"}
+
+
+def _files(folder: Path) -> str:
+    """``"12 files, 3.4 MB"``: what an export wrote under ``folder``."""
+    sizes = [p.stat().st_size for p in folder.rglob("*") if p.is_file()]
+    return f"{len(sizes)} file{'s' if len(sizes) != 1 else ''}, {sum(sizes) / 1e6:.1f} MB"
+
+
 def _check_format(fmt: str) -> None:
     from casog.data.interchange import FORMATS
 
@@ -87,19 +96,24 @@ def export_command(
         except (httpx.HTTPError, FileExistsError, ValueError) as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(1) from e
-        typer.echo(f"wrote {fmt} dataset of platform dataset {data} to {path} (with annotations.json)")
+        typer.echo(f"wrote platform dataset {data} as {FORMAT_NAMES[fmt]} to {path.resolve()} "
+                   f"({_files(path)}, annotations.json among them)")
         return
+    from casog.data.dataset import load_dataset
+
     options = {"dataset_id": dataset_id} if fmt == "minari" else {"overwrite": overwrite}
     try:
-        path = export_dataset(Path(data), out, fmt, **options)
+        dataset = load_dataset(Path(data))
+        path = export_dataset(dataset, out, fmt, **options)
     except ImportError as e:
         raise typer.BadParameter(f"{e}; {EXTRA_HINT}", param_hint="--format") from e
     except (FileExistsError, FileNotFoundError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1) from e
-    typer.echo(f"wrote {fmt} dataset {path}")
+    typer.echo(f"wrote {len(dataset)} episodes ({dataset.n_steps} steps) of {data} as {FORMAT_NAMES[fmt]} to "
+               f"{path.resolve()} ({_files(path)})")
     if fmt == "minari":
-        typer.echo(f"load it with MINARI_DATASETS_PATH={out} and minari.load_dataset({dataset_id!r})")
+        typer.echo(f"load it with MINARI_DATASETS_PATH={out.resolve()} and minari.load_dataset({dataset_id!r})")
 
 
 def import_command(
