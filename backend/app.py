@@ -43,6 +43,8 @@ from backend.errors import (
     TooLarge,
     disk_full,
     responses,
+    scrub_paths,
+    server_roots,
 )
 from backend.runtime import Runtime
 from backend.security import HostOriginGuard, SecurityHeaders, mount_docs
@@ -161,15 +163,21 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
                                                        "models", "deployments", "policy", "phantoms", "tokens", "auth", "viewer", "hotspots",
                                                        "health")])
 
+    roots = server_roots(settings.data_dir)
+
+    def error_response(body: dict, status_code: int, headers: dict | None = None) -> JSONResponse:
+        """Every error body leaves through here: without a path of the server (``scrub_paths``)."""
+        return JSONResponse(scrub_paths(body, roots), status_code=status_code, headers=headers)
+
     @app.exception_handler(ServiceError)
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(exc.body(), status_code=exc.status)
+        return error_response(exc.body(), exc.status)
 
     @app.exception_handler(MemoryError)
     async def memory_error(request: Request, _: MemoryError) -> JSONResponse:
         log.error("out of memory answering %s %s", request.method, request.url.path)
         err = OutOfMemory("the server has not the memory for this request now; retry later or send less")
-        return JSONResponse(err.body(), status_code=err.status)
+        return error_response(err.body(), err.status)
 
     async def disk_full_error(request: Request, exc: Exception) -> JSONResponse:
         """A full disk (uploads, imports, registrations, a closed delivery: wherever blobs or rows are
@@ -178,7 +186,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
             raise exc
         log.error("disk full answering %s %s: %s", request.method, request.url.path, exc)
         err = InsufficientStorage(DISK_FULL_MESSAGE)
-        return JSONResponse(err.body(), status_code=err.status)
+        return error_response(err.body(), err.status)
 
     from sqlalchemy.exc import DBAPIError
 
@@ -189,16 +197,16 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         first = exc.errors()[0] if exc.errors() else {"msg": "invalid request", "loc": []}
         field = ".".join(str(p) for p in first.get("loc", []))
-        return JSONResponse({"error": {"code": "invalid", "message": first["msg"], "field": field,
-                                       "details": jsonable(exc.errors())}}, status_code=422)
+        return error_response({"error": {"code": "invalid", "message": first["msg"], "field": field,
+                                         "details": jsonable(exc.errors())}}, 422)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         headers = getattr(exc, "headers", None)
         if exc.status_code == 405:  # Starlette names only the first route of the path's methods
             headers = {**(headers or {}), "Allow": allowed_methods(app.openapi()["paths"], request.url.path)}
-        return JSONResponse({"error": {"code": "http_error", "message": str(exc.detail)}},
-                            status_code=exc.status_code, headers=headers)
+        return error_response({"error": {"code": "http_error", "message": str(exc.detail)}}, exc.status_code,
+                              headers)
 
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
     for module in (auth, sessions, episodes, operators, datasets, jobs, algorithms, models, policy, phantoms, tokens,

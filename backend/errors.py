@@ -7,6 +7,9 @@ name the uploaded file and the field at fault where there is one.
 from __future__ import annotations
 
 import errno
+import re
+from pathlib import Path
+from typing import Any
 
 
 class ServiceError(Exception):
@@ -111,6 +114,43 @@ def disk_full(exc: BaseException | None) -> bool:
         exc = exc.__cause__ or exc.__context__
         seen += 1
     return False
+
+
+# ----------------------------------------------------------------------------- no server path in a body
+SERVER_PATH = "<server path>"
+_PATH_END = r"""[\s'"`)\]},;:]"""
+
+
+def server_roots(data_dir: Path) -> tuple[str, ...]:
+    """The folders whose paths an error body must not show: the data folder (as configured, absolute and
+    resolved), the system's temporary folder (uploads spool there) and the working directory; longest
+    first, absolute forms only (``/`` itself is never one)."""
+    import os
+    import tempfile
+
+    roots = set()
+    for d in (data_dir, Path(tempfile.gettempdir()), Path.cwd()):
+        for form in (str(d), os.path.abspath(d), str(Path(d).resolve())):
+            form = form.rstrip("/")
+            if form.startswith("/") and len(form) > 1:  # absolute only: "data" is also a word
+                roots.add(form)
+    return tuple(sorted(roots, key=len, reverse=True))
+
+
+def scrub_paths(value: Any, roots: tuple[str, ...]) -> Any:
+    """``value`` (an error body: dicts, lists, strings) with every path under one of ``roots`` replaced by
+    :data:`SERVER_PATH` — what a library put in an exception's text (h5py, pyarrow, numpy and the OS name
+    the file they failed on) never tells the client where the server keeps its files."""
+    if isinstance(value, str):
+        if not roots or not any(r in value for r in roots):
+            return value
+        pattern = "|".join(re.escape(r) for r in roots)
+        return re.sub(rf"(?:{pattern})(?:/(?:(?!{_PATH_END}).)*)?(?={_PATH_END}|$)", SERVER_PATH, value)
+    if isinstance(value, dict):
+        return {k: scrub_paths(v, roots) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [scrub_paths(v, roots) for v in value]
+    return value
 
 
 # ----------------------------------------------------------------------------- the OpenAPI side
