@@ -97,7 +97,7 @@ function renderList(page) {
   el("td", {}, el("button", { type: "button", class: "link", "aria-pressed": job.id === state.selected ? "true" : "false",
     "aria-label": `Show job ${job.id}`, on: { click: () => select(job.id) } }, `#${job.id}`)),
   el("td", {}, job.algorithm, el("div", { class: "small muted" }, `${job.preset} · seed ${job.seed}`)),
-  el("td", { class: "nowrap" }, state.datasets.get(job.dataset_id)?.name ?? `#${job.dataset_id}`),
+  el("td", { class: "wrap-anywhere" }, state.datasets.get(job.dataset_id)?.name ?? `#${job.dataset_id}`),
   el("td", {}, statusPill(job)),
   progressCell(job),
   el("td", { class: "nowrap" }, job.model_id ? el("a", { href: `models.html#model-${job.model_id}` }, `model ${job.model_id}`) : "—"),

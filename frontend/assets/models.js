@@ -58,6 +58,14 @@ async function deploy(model, selection, btn, overrideReason) {
 const GATE_LABEL = { pass: "pass", fail: "fail", not_evaluated: "not evaluated", overridden: "overridden" };
 const GATE_PILL = { pass: "ok", fail: "bad", not_evaluated: "warn", overridden: "warn" };
 
+/** A gate reason whose setting's name (CASOG_DEPLOY_MIN_SUCCESS) may break at its underscores only,
+ * never inside one of its words: the reason's own words wrap at spaces. */
+function reasonText(r) {
+  return r.split(/(CASOG_[A-Z0-9_]+)/).map((part, i) => (i % 2
+    ? el("span", { class: "setting" }, part.split("_").flatMap((w, j, all) => (j < all.length - 1 ? [w + "_", el("wbr")] : [w])))
+    : part));
+}
+
 /** The gate's verdict: a pill, the numbers it judged against the thresholds, why it fails, who overrode it and why. */
 function gateVerdict(g, cls) {
   if (!g) return el(cls === "gate" ? "td" : "div", {}, "—");
@@ -71,7 +79,7 @@ function gateVerdict(g, cls) {
     el("span", { class: `pill ${GATE_PILL[g.status] || ""}` }, GATE_LABEL[g.status] || g.status),
     numbers && el("div", { class: "small muted gate-numbers" }, numbers),
     g.status !== "pass" && g.reasons.length
-      ? el("ul", { class: "small gate-reasons" }, g.reasons.map((r) => el("li", {}, r))) : null,
+      ? el("ul", { class: "small gate-reasons" }, g.reasons.map((r) => el("li", {}, reasonText(r)))) : null,
     g.override && el("div", { class: "small gate-override" }, "Overridden by ", el("strong", {}, g.override.by),
       ` (${fmtDateTime(g.override.at)}): `, el("q", {}, g.override.reason)));
 }

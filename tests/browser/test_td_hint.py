@@ -101,3 +101,43 @@ def test_episode_without_td_errors_says_what_to_do_and_follows_the_job(signed_in
                 db.execute(delete(models.Model).where(models.Model.id == model_id))
             db.execute(delete(models.TrainingJob).where(models.TrainingJob.id == job_id))
             db.commit()
+
+
+def test_an_autonomous_delivery_says_its_td_errors_are_being_computed_then_that_they_failed(
+        signed_in_page: Page, live_server) -> None:
+    """Issue 32: while the queue task after a policy session scores the delivery with the models that served
+    it, the page says so (not "train a model"); when the task fails, it says that and why."""
+    from backend.services import episodes
+
+    page, rt = signed_in_page, live_server.runtime
+    tag = uuid.uuid4().hex[:8]
+    with rt.sessions() as db:
+        model = models.Model(name=f"served-{tag}", version=1, algorithm="casog", checkpoint_blob="0" * 64,
+                             config_blob="0" * 64, config={}, metrics={})
+        db.add(model)
+        db.commit()
+        model_id = model.id
+    ep = make_episode([0, 0, 5, 0], operator=f"policy-model-{model_id}", seed=int(tag, 16) % 2**31,
+                      name=f"served-{tag}", model_ids=[model_id])
+    r = live_server.api("POST", "/sessions", data={"metadata": json.dumps({})},
+                        files=[("files", (f"served-{tag}.npz", npz_bytes(ep), "application/octet-stream"))])
+    assert r.status_code == 201, r.text
+    [episode_id] = r.json()["episode_ids"]
+    try:
+        page.goto(f"/ui/episode.html?id={episode_id}")
+        page.locator("html[data-ready=true]").wait_for(state="attached")
+        hint = page.locator("#td-hint")
+        expect(hint).to_have_attribute("data-state", "computing")
+        expect(hint).to_have_text(f"TD errors being computed: this delivery's per-step TD errors under the model that "
+                                  f"served it (model {model_id}) are being computed; they show here when they are stored.")
+        with rt.sessions() as db:  # the task fails: the page, following it, says so
+            episodes.record_td_outcome(db, episode_id, model_id, "the trainer's td command exited with status 1")
+            db.commit()
+        expect(hint).to_have_attribute("data-state", "failed")
+        expect(hint).to_contain_text(f"TD errors failed: computing this delivery's TD errors failed (model {model_id}: "
+                                     "the trainer's td command exited with status 1)")
+        expect(hint).not_to_contain_text("No TD errors yet")
+    finally:
+        with rt.sessions() as db:
+            db.execute(delete(models.Model).where(models.Model.id == model_id))
+            db.commit()
