@@ -284,3 +284,32 @@ def test_cli_refuses_an_unknown_format(dataset_dir, tmp_path):
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__]))
+
+
+def test_lerobot_columns_are_what_their_declared_shapes_say(dataset_dir, tmp_path):
+    """Read back, each frame column has the type its declaration in info.json means under LeRobot v3.0's
+    rule (``lerobot.datasets.utils.get_hf_features_from_features``, which its loader casts the parquet
+    to): shape (1,) is LeRobot's scalar — ``action``, ``next.reward``, ``frame_index``, … one number a
+    row, a 0-d tensor from ``LeRobotDataset`` — and shape (k,) a list of k (``observation.state``). A
+    length-1 list for ``action`` would fail that cast, so the declaration stays (1,) and its column a
+    scalar (docs/interchange.md, "Shapes")."""
+    pq = pytest.importorskip("pyarrow.parquet", reason=PYARROW)
+    import pyarrow as pa
+
+    out = export_dataset(load_dataset(dataset_dir), tmp_path / "lr", "lerobot")
+    feats = json.loads((out / "meta" / "info.json").read_text())["features"]
+    table = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet")
+    arrow = {"int64": pa.int64(), "float32": pa.float32(), "bool": pa.bool_()}
+    for key, ft in feats.items():
+        col = table.schema.field(key).type
+        if ft["dtype"] == "image":
+            assert pa.types.is_struct(col), key
+        elif ft["shape"] == [1]:
+            assert col == arrow[ft["dtype"]], (key, col)
+            assert all(not isinstance(v, list) for v in table.column(key).to_pylist()), key
+        else:
+            assert (pa.types.is_list(col) or pa.types.is_fixed_size_list(col)) and col.value_type == arrow[ft["dtype"]]
+            assert {len(v) for v in table.column(key).to_pylist()} == {ft["shape"][0]}, key
+    assert feats["action"] == {"dtype": "int64", "shape": [1], "names": ["action_index"]}
+    back = import_dataset(out, tmp_path / "back", "lerobot")  # ours reads it back as the episode's (T,) actions
+    assert [e.actions.shape for e in back.episodes] == [(e.length,) for e in back.episodes]
