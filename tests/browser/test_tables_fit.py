@@ -176,6 +176,7 @@ def test_the_models_table_fits_with_the_override_form_open(signed_in_page: Page,
     row.get_by_role("button", name=f"Deploy {name} anyway").click()
     expect(row.get_by_label(f"Reason for overriding the gate ({name})", exact=True)).to_be_visible()
     shot(page, "tables-models")
+    expect(row.get_by_role("button", name=f"Deploy {name} anyway", include_hidden=True)).to_be_hidden()  # the form replaces it
     deploy = row.get_by_role("button", name="Deploy with override")
     expect(deploy).to_be_visible()
     box = deploy.bounding_box()
