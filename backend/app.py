@@ -26,6 +26,7 @@ from backend.api.routes import (
     jobs,
     models,
     operators,
+    people,
     phantoms,
     policy,
     sessions,
@@ -210,11 +211,12 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
 
     api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
     for module in (auth, sessions, episodes, operators, datasets, jobs, algorithms, models, policy, phantoms, tokens,
-                   teleop, viewer, hotspots):
+                   people, teleop, viewer, hotspots):
         api.include_router(module.router)
     api.include_router(models.deployments_router)
     api.include_router(sessions.imports_router)
     app.include_router(api)
+    app.include_router(auth.public_router, prefix=API_PREFIX, responses=responses(*API_ROUTE))  # no token: a link
     app.include_router(health.router)
     app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)
     viewer_tickets.keep_tickets_out_of_access_logs()

@@ -61,8 +61,20 @@ class Base(DeclarativeBase):
     type_annotation_map = {dt.datetime: UTCDateTime, dict[str, Any]: JSON, list[Any]: JSON}
 
 
+class Person(Base):
+    """Someone who signs in: a name that every record they make carries, and a role (a group of scopes,
+    ``backend.services.people.ROLES``). There is no password: an admin hands out sign-in links."""
+
+    __tablename__ = "people"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    role: Mapped[str] = mapped_column(String(20))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 class ApiToken(Base):
-    """An API token; only its sha256 is stored, the secret is shown once at creation."""
+    """An API token, a person's sign-in link or a browser session made from one; only its sha256 is
+    stored, the secret is shown once at creation."""
 
     __tablename__ = "api_tokens"
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -74,6 +86,15 @@ class ApiToken(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     last_used_at: Mapped[dt.datetime | None]
     revoked: Mapped[bool] = mapped_column(Boolean, default=False)
+    kind: Mapped[str] = mapped_column(String(10), default="token", server_default="token")
+    """``token`` (sent as a bearer token: scripts, robots), ``link`` (a sign-in link: only redeemed, once, at
+    ``POST /auth/redeem``) or ``session`` (the browser sign-in a link was redeemed for)."""
+    person_id: Mapped[int | None] = mapped_column(ForeignKey("people.id"), index=True)
+    """Whose it is (None: a token of no person, such as the one ``casog serve`` prints)."""
+    expires_at: Mapped[dt.datetime | None]
+    """Refused from then on (None: never expires)."""
+
+    person: Mapped[Person | None] = relationship(lazy="joined")
 
 
 class Operator(Base):
@@ -117,6 +138,11 @@ class DemoSession(Base):
     device: Mapped[str | None] = mapped_column(String(200))
     notes: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    uploaded_by: Mapped[str | None] = mapped_column(String(100))
+    """Who stored it (``backend.services.people.Who``): the person's name, else the token's; None before
+    revision 0012 or for what the service stored itself (the demo seed, served deliveries)."""
+    uploaded_by_person_id: Mapped[int | None] = mapped_column(Integer)
+    """That person's id (a plain number, as every ``*_person_id``: the record outlives the person's tokens)."""
 
     operator: Mapped[Operator] = relationship()
     episodes: Mapped[list[Episode]] = relationship(back_populates="session", order_by="Episode.index")
@@ -153,6 +179,9 @@ class Episode(Base):
     started (null: the simulator's usual start). A plain number, no foreign key: the record outlives that
     episode, and adding a foreign key would rebuild ``episodes`` on SQLite (cascading away its steps)."""
     start_t: Mapped[int | None] = mapped_column(Integer)
+    notes_by: Mapped[str | None] = mapped_column(String(100))
+    """Who last wrote ``notes`` (see ``DemoSession.uploaded_by``)."""
+    notes_by_person_id: Mapped[int | None] = mapped_column(Integer)
 
     session: Mapped[DemoSession] = relationship(back_populates="episodes")
     operator: Mapped[Operator] = relationship()
@@ -179,7 +208,8 @@ class EpisodeSpan(Base):
     label: Mapped[str] = mapped_column(String(50), index=True)
     note: Mapped[str | None] = mapped_column(Text)
     author: Mapped[str] = mapped_column(String(100))
-    """The name of the API token that made it (``no token (authentication off)`` without one)."""
+    """Who made it: the person's name, else the API token's (``no token (authentication off)`` without one)."""
+    author_person_id: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
@@ -339,9 +369,13 @@ class Deployment(Base):
     gate_report: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     """The gate's verdict at deployment time, with the numbers and thresholds (``registry.GateVerdict``)."""
     override_by: Mapped[str | None] = mapped_column(String(100))
-    """Who overrode: the name of the API token (``no token (authentication off)`` without one)."""
+    """Who overrode: the person's name, else the API token's (``no token (authentication off)`` without one)."""
     override_token_id: Mapped[int | None] = mapped_column(Integer)
     """The id of that token (kept as a plain number: the record outlives the token)."""
+    override_person_id: Mapped[int | None] = mapped_column(Integer)
+    deployed_by: Mapped[str | None] = mapped_column(String(100))
+    """Who deployed (as ``override_by``; None before revision 0012)."""
+    deployed_by_person_id: Mapped[int | None] = mapped_column(Integer)
     override_reason: Mapped[str | None] = mapped_column(Text)
     """Why: required for an override."""
     selection: Mapped[str] = mapped_column(String(10), default="greedy", server_default="greedy")

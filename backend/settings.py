@@ -131,6 +131,11 @@ class Settings(BaseSettings):
     viewer_secret: SecretStr | None = None
     """Key that signs viewer tickets and cookies; every API process must share it. Unset: a random key
     kept in ``data_dir/viewer.key`` (shared storage, so API processes agree)."""
+    signin_link_ttl_s: float = Field(7 * 86400.0, gt=0, le=90 * 86400.0)
+    """How long a person's sign-in link (``POST /people``) may be opened, once (default a week)."""
+    person_session_ttl_s: float = Field(30 * 86400.0, gt=0, le=365 * 86400.0)
+    """How long the browser sign-in that a link is redeemed for lasts (default 30 days; sign out everywhere
+    ends it sooner)."""
     viewer_ticket_ttl_s: float = 120.0
     """How long the link from ``GET /api/v1/viewer/link`` may be opened."""
     viewer_cookie_ttl_s: float = 8 * 3600.0

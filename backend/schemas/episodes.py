@@ -48,7 +48,7 @@ class SpanPublic(Public):
     t_end: int
     label: str
     note: str | None
-    author: str = Field(description="the name of the API token that made it")
+    author: str = Field(description="who made it: the person's name, else the API token's")
     created_at: dt.datetime
 
 
@@ -72,6 +72,7 @@ class EpisodePublic(Public):
     truncated: bool
     flags: list[str] = []
     notes: str | None
+    notes_by: str | None = Field(None, description="who last wrote the notes (the person, else the token's name)")
     spans: list[SpanPublic] = Field([], description="the reviewers' labelled time ranges, by t_start")
     start_episode_id: int | None = Field(None, description="a demonstration begun at a stored state (Demonstrate "
                                          "here): the episode it started from (null: the simulator's usual start)")
@@ -145,6 +146,7 @@ class EpisodeFilter(BaseModel):
     min_length: Count | None = None
     max_length: Count | None = None
     session_id: RowId | None = None
+    robot: FilterText | None = Field(None, description="the session's robot (as uploaded, e.g. casog-sim)")
     kind: FilterText | None = Field("demonstration", description="demonstration, autonomous, or null for both")
 
 

@@ -137,3 +137,5 @@ class DeploymentPublic(BaseModel):
                                 "([]: deployed before deployments named phantoms)")
     override_by: str | None = None
     override_reason: str | None = None
+    deployed_by: str | None = Field(None, description="who deployed: the person's name, else the token's "
+                                                      "(null: deployed before revision 0012)")

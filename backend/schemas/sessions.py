@@ -40,3 +40,5 @@ class SessionPublic(Public):
     notes: str | None
     episode_ids: list[int]
     created: bool = Field(description="false when this exact upload was already stored (idempotent)")
+    uploaded_by: str | None = Field(None, description="who stored it: the person, else the token's name (null: "
+                                                      "the service itself, or before revision 0012)")

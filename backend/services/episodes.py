@@ -16,6 +16,7 @@ from backend.errors import InvalidInput, NotFound
 from backend.schemas.episodes import EpisodeFilter, EpisodeSort
 from backend.schemas.operators import OperatorPhantomStats, OperatorStats, OperatorStatsTable
 from backend.services import phantoms
+from backend.services.people import Who
 from casog.data.episode import Episode, episode_from_npz
 
 ANNOTATIONS = [selectinload(models.Episode.flags), selectinload(models.Episode.spans)]
@@ -28,8 +29,12 @@ def filtered(f: EpisodeFilter) -> Select:
     q = select(E)
     if f.operator is not None:
         q = q.join(models.Operator, models.Operator.id == E.operator_id).where(models.Operator.anon_id == f.operator)
+    if f.kind is not None or f.robot is not None:
+        q = q.join(models.DemoSession, models.DemoSession.id == E.session_id)
     if f.kind is not None:
-        q = q.join(models.DemoSession, models.DemoSession.id == E.session_id).where(models.DemoSession.kind == f.kind)
+        q = q.where(models.DemoSession.kind == f.kind)
+    if f.robot is not None:
+        q = q.where(models.DemoSession.robot == f.robot)
     if f.phantom is not None:
         q = q.where(E.phantom_id == f.phantom)
     if f.outcome is not None:
@@ -211,7 +216,9 @@ def served(db: Session, episode_id: int) -> Served:
     return Served(sess.id, list(db.scalars(select(P).where(P.session_id == sess.id, P.t <= ep.length).order_by(P.t))))
 
 
-def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str | None) -> models.Episode:
+def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str | None,
+             by: Who | None = None) -> models.Episode:
+    """Replace the flags and/or the notes; ``by`` (who writes the notes) is kept with them."""
     row = get(db, episode_id)
     if flags is not None:
         clean = sorted({f.strip() for f in flags if f.strip()})
@@ -220,6 +227,7 @@ def annotate(db: Session, episode_id: int, flags: list[str] | None, notes: str |
         row.flags = [models.EpisodeFlag(episode_id=row.id, flag=f) for f in clean]
     if notes is not None:
         row.notes = notes
+        row.notes_by, row.notes_by_person_id = (None, None) if by is None else (by.name, by.person_id)
     db.commit()
     db.refresh(row)
     return row

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session, selectinload
 from backend import models
 from backend.blobs import BlobStore, blob_batch
 from backend.errors import Conflict, InvalidInput, NotFound
+from backend.services.people import Who, who
 from casog.evaluate import SELECTIONS
 from casog.sim.actions import N_ACTIONS
 from casog.sim.phantom_sets import HELD_OUT_PHANTOM_SEEDS
@@ -289,13 +290,19 @@ class GateDecision:
     override_by: str | None = None
     override_token_id: int | None = None
     override_reason: str | None = None
+    deployed_by: Who | None = None
+    """Who deploys (:func:`backend.services.people.who`); an override is theirs too."""
     record: dict[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "record", {
             "gate": self.gate, "evaluation_id": self.verdict.evaluation_id, "gate_report": self.verdict.as_dict(),
             "override_by": self.override_by, "override_token_id": self.override_token_id,
-            "override_reason": self.override_reason, "selection": self.verdict.selection})
+            "override_reason": self.override_reason, "selection": self.verdict.selection,
+            "deployed_by": None if self.deployed_by is None else self.deployed_by.name,
+            "deployed_by_person_id": None if self.deployed_by is None else self.deployed_by.person_id,
+            "override_person_id": (self.deployed_by.person_id if self.gate == "overridden" and self.deployed_by
+                                   else None)})
 
 
 class GateRefused(Conflict):
@@ -449,23 +456,24 @@ def decide(db: Session, model_id: int, limits: GateThresholds, token: models.Api
     is :class:`NotFound` (404).
 
     A model that fails (or has no evaluation) goes through only with ``override_reason``; the decision
-    then names who gave it: the token's name and id (``no token`` when authentication is off)."""
+    then names who gave it (``people.who``: the person, else the token's name; and the token's id). Every
+    decision names who deploys."""
     row = get(db, model_id)
     if phantoms:
         missing = sorted(set(phantoms) - set(db.scalars(select(models.Phantom.id).where(models.Phantom.id.in_(phantoms)))))
         if missing:
             raise NotFound(f"phantom {missing[0]!r} is not registered", field="phantoms")
     verdict = judge(row, limits, selection, phantoms or deployment_phantoms(db, row))
+    by = who(token)
     if verdict.passed:
-        return GateDecision("passed", verdict)
+        return GateDecision("passed", verdict, deployed_by=by)
     reason = (override_reason or "").strip()
     if not reason:
         why = "; ".join(verdict.reasons)
         raise GateRefused(f"{label(row)}{_with(selection)} does not pass the deployment gate: {why}. To deploy it anyway, send "
                           "an override_reason (who overrides and why is recorded and shown).", verdict)
-    by = token.name if token is not None else "no token (authentication off)"
-    return GateDecision("overridden", verdict, override_by=by, override_token_id=None if token is None else token.id,
-                        override_reason=reason)
+    return GateDecision("overridden", verdict, override_by=by.name, override_token_id=by.token_id,
+                        override_reason=reason, deployed_by=by)
 
 
 def overrides(db: Session, model_ids: list[int] | None = None) -> dict[int, dict[str, models.Deployment]]:

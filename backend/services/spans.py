@@ -9,16 +9,10 @@ from backend import models
 from backend.errors import InvalidInput, NotFound
 from backend.schemas.episodes import SpanCreate
 from backend.services import episodes
-
-NO_TOKEN_AUTHOR = "no token (authentication off)"
-"""Who made a span when no token was sent (development with authentication off), as for a deployment."""
+from backend.services.people import Who
 
 
-def author_of(token: models.ApiToken | None) -> str:
-    return token.name if token is not None else NO_TOKEN_AUTHOR
-
-
-def create(db: Session, episode_id: int, body: SpanCreate, author: str) -> models.EpisodeSpan:
+def create(db: Session, episode_id: int, body: SpanCreate, author: Who) -> models.EpisodeSpan:
     """Store a span after checking it lies within the episode: ``t_end < length`` (steps with an action)."""
     ep = episodes.get(db, episode_id)
     for name, t in (("t_start", body.t_start), ("t_end", body.t_end)):
@@ -26,7 +20,7 @@ def create(db: Session, episode_id: int, body: SpanCreate, author: str) -> model
             raise InvalidInput(f"{name} = {t} is outside episode {ep.id}: its steps are 0..{ep.length - 1}",
                                field=name)
     span = models.EpisodeSpan(episode_id=ep.id, t_start=body.t_start, t_end=body.t_end, label=body.label,
-                              note=body.note, author=author)
+                              note=body.note, author=author.name, author_person_id=author.person_id)
     db.add(span)
     db.commit()
     db.refresh(span)

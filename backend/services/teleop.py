@@ -59,7 +59,7 @@ from backend.schemas.teleop import (
     TeleopState,
     TeleopStep,
 )
-from backend.services import hotspots, phantoms, uploads
+from backend.services import hotspots, people, phantoms, uploads
 from casog.data.episode import Episode
 from casog.demos.generate import record_episode
 from casog.sim.actions import ACTION_NAMES, ACTIONS, action_index
@@ -265,13 +265,14 @@ def step(db: Session, blobs: BlobStore, body: TeleopStep) -> TeleopState:
 
 # ----------------------------------------------------------------------------- save
 def operator_for(token: models.ApiToken | None, operator_id: str | None) -> str:
-    """Whose demonstration this is: the signed-in token's name; without a token (authentication off)
-    the ``operator_id`` of the body, which is then required."""
+    """Whose demonstration this is: the signed-in person (else the token's name, ``people.who``); without a
+    token (authentication off) the ``operator_id`` of the body, which is then required."""
     if token is not None:
-        if operator_id is not None and operator_id != token.name:
-            raise InvalidInput(f"signed in as {token.name!r}: leave operator_id out or give {token.name!r}",
+        name = people.who(token).name
+        if operator_id is not None and operator_id != name:
+            raise InvalidInput(f"signed in as {name!r}: leave operator_id out or give {name!r}",
                                field="operator_id")
-        return token.name
+        return name
     if operator_id is None:
         raise InvalidInput("authentication is off and no token was sent: give operator_id (who operated)",
                            field="operator_id")
@@ -284,7 +285,7 @@ def _input_device(devices: list[str] | None) -> str:
 
 
 def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limits, body: TeleopSave,
-         operator: str) -> uploads.Stored:
+         operator: str, by: people.Who | None = None) -> uploads.Stored:
     """Replay the delivery and store it as a demonstration session of ``operator`` (one episode, with
     the env's rewards, tip, torque and on-path flags); nothing is stored unless all of it is."""
     if body.devices is not None and len(body.devices) != len(body.actions):
@@ -309,4 +310,5 @@ def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limit
     session_meta = SessionCreate(operator=OperatorCreate(anon_id=operator), phantom_id=body.phantom_id,
                                  date=now.date(), robot=ROBOT, notes=body.notes)
     return uploads.ingest_episodes(db, blobs, journal_dir, session_meta, [ep], [f"{name}.npz"], limits,
-                                   kind="demonstration", start=None if start is None else (start.episode_id, start.t))
+                                   kind="demonstration", start=None if start is None else (start.episode_id, start.t),
+                                   by=by)

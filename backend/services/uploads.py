@@ -43,6 +43,7 @@ from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas.operators import OperatorCreate
 from backend.schemas.sessions import SessionCreate
 from backend.services import archives
+from backend.services.people import Who
 from casog.data.episode import Episode, EpisodeFormatError, check_episode, episode_bytes, episode_from_npz
 from casog.data.stats import episode_stats
 
@@ -350,29 +351,31 @@ def check_episodes(episodes: Sequence[Episode], names: Sequence[str], limits: Li
 
 def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
                    files: Iterable[UploadedFile], limits: Limits, kind: str = "demonstration",
-                   ) -> Stored:
+                   by: Who | None = None) -> Stored:
     """An upload: :func:`parse_upload`, then :func:`ingest`."""
-    return ingest(db, blobs, journal_dir, meta, parse_upload(files, limits), kind)
+    return ingest(db, blobs, journal_dir, meta, parse_upload(files, limits), kind, by=by)
 
 
 def ingest_episodes(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
                     episodes: Sequence[Episode], names: Sequence[str], limits: Limits,
                     kind: str = "demonstration", start: tuple[int, int] | None = None,
-                    ) -> Stored:
+                    by: Who | None = None) -> Stored:
     """Episodes built in this process (teleoperation, a served delivery, the demo seed, an import), each
     with its file name: :func:`check_episodes`, then :func:`ingest` — no bytes parsed back. ``start``: see
     :func:`ingest`."""
-    return ingest(db, blobs, journal_dir, meta, check_episodes(episodes, names, limits), kind, start=start)
+    return ingest(db, blobs, journal_dir, meta, check_episodes(episodes, names, limits), kind, start=start, by=by)
 
 
 def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, checked: list[CheckedEpisode],
-           kind: str = "demonstration", start: tuple[int, int] | None = None) -> Stored:
+           kind: str = "demonstration", start: tuple[int, int] | None = None, by: Who | None = None) -> Stored:
     """Store a session of checked episodes; returns (session, created). Nothing is stored unless all of it is.
 
     The session's rules are checked here, for every door: one operator and one phantom (the metadata's,
     which every episode must name, or the episodes'), a registered phantom of the episodes' image shape.
     ``start``: (episode id, step) of the stored state a demonstration began at (teleoperation's
-    "Demonstrate here", checked by ``teleop.start_of``), kept on its episode rows."""
+    "Demonstrate here", checked by ``teleop.start_of``), kept on its episode rows. ``by``: who stores it
+    (``people.who``; kept on the session, not part of its content: the same files from someone else are
+    the same session)."""
     if not checked:  # parse_upload and check_episodes refuse an empty session (422) before this
         raise ValueError("ingest needs at least one checked episode")
     operator = meta.operator or OperatorCreate(anon_id=_resolve(None, checked, "operator_id"))
@@ -402,7 +405,9 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
             op_row = _get_or_create_operator(db, operator)
             session = models.DemoSession(content_hash=content_hash, kind=kind, operator_id=op_row.id,
                                          phantom_id=phantom_id, date=date, robot=meta.robot,
-                                         device=meta.device, notes=meta.notes)
+                                         device=meta.device, notes=meta.notes,
+                                         uploaded_by=None if by is None else by.name,
+                                         uploaded_by_person_id=None if by is None else by.person_id)
             db.add(session)
             db.flush()
             for i, c in enumerate(checked):

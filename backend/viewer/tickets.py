@@ -131,7 +131,7 @@ def authorize(rt: Runtime, value: str, kind: str) -> Grant | None:
     else:
         with rt.sessions() as db:
             row = db.get(models.ApiToken, grant.token_id)
-            if row is None or row.revoked or not tokens.allows(row, "read"):
+            if row is None or row.kind == "link" or not tokens.live(row) or not tokens.allows(row, "read"):
                 return None
     if kind == TICKET and not redeem(rt, grant):
         return None

@@ -40,7 +40,7 @@ from backend.schemas.episodes import (
     StepPublic,
     TDModelPublic,
 )
-from backend.services import episodes, spans
+from backend.services import episodes, people, spans
 from casog.sim.actions import ACTION_NAMES, N_ACTIONS
 
 router = APIRouter(prefix="/episodes", tags=["episodes"])
@@ -52,12 +52,12 @@ def episode_filter(operator: TextQuery = None, phantom: TextQuery = None, outcom
                    max_length: OptionalCountQuery = None, session_id: OptionalIdQuery = None,
                    kind: Annotated[Literal["demonstration", "autonomous", "all"], Query(
                        description="demonstration | autonomous | all")] = "demonstration",
-                   label: TextQuery = None, flagged: bool | None = None,
+                   label: TextQuery = None, flagged: bool | None = None, robot: TextQuery = None,
                    ) -> EpisodeFilter:
     return EpisodeFilter(operator=operator, phantom=phantom, outcome=outcome, success=success, date_from=date_from,
                          date_to=date_to, flag=flag, unflagged=unflagged, min_length=min_length,
                          max_length=max_length, session_id=session_id, kind=None if kind == "all" else kind,
-                         label=label, flagged=flagged)
+                         label=label, flagged=flagged, robot=robot)
 
 
 FilterDep = Annotated[EpisodeFilter, Depends(episode_filter)]
@@ -143,16 +143,17 @@ def episode_served(db: SessionDep, episode_id: IdPath) -> EpisodeServed:
 
 
 @router.patch("/{episode_id}", dependencies=[UPLOAD], response_model=EpisodePublic, responses=responses(404))
-def annotate_episode(db: SessionDep, episode_id: IdPath, body: EpisodeAnnotate) -> EpisodePublic:
+def annotate_episode(db: SessionDep, token: TokenDep, episode_id: IdPath, body: EpisodeAnnotate) -> EpisodePublic:
     """Set an episode's flags and/or notes."""
-    return public(episodes.annotate(db, episode_id, body.flags, body.notes))
+    return public(episodes.annotate(db, episode_id, body.flags, body.notes, people.who(token)))
 
 
 @router.post("/{episode_id}/spans", dependencies=[UPLOAD], response_model=SpanPublic, status_code=201,
              responses=responses(404))
 def create_span(db: SessionDep, token: TokenDep, episode_id: IdPath, body: SpanCreate) -> SpanPublic:
-    """Label the steps ``t_start..t_end`` of an episode (the token's name is recorded as the author)."""
-    return SpanPublic.model_validate(spans.create(db, episode_id, body, spans.author_of(token)))
+    """Label the steps ``t_start..t_end`` of an episode (who made it is recorded as the author: the person,
+    else the token's name)."""
+    return SpanPublic.model_validate(spans.create(db, episode_id, body, people.who(token)))
 
 
 @router.get("/{episode_id}/spans", dependencies=[READ], response_model=list[SpanPublic], responses=responses(404))

@@ -93,7 +93,8 @@ def deployment_public(dep: models.Deployment, row: models.Model) -> DeploymentPu
     return DeploymentPublic(id=dep.id, model_id=row.id, model_name=row.name, model_version=row.version,
                             created_at=dep.created_at, gate=dep.gate, override_by=dep.override_by,
                             override_reason=dep.override_reason, selection=dep.selection,
-                            phantoms=list((dep.gate_report or {}).get("phantoms") or []))
+                            phantoms=list((dep.gate_report or {}).get("phantoms") or []),
+                            deployed_by=dep.deployed_by)
 
 
 @deployments_router.post("", dependencies=[DEPLOY], response_model=DeploymentPublic, status_code=201,
@@ -101,8 +102,8 @@ def deployment_public(dep: models.Deployment, row: models.Model) -> DeploymentPu
 def deploy(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: DeploymentCreate) -> DeploymentPublic:
     """Serve this model, taking π's argmax or drawing from π (``selection``), on the phantoms it names
     (default: its dataset's), if it passes the deployment gate on each of them with that selection (409
-    with the phantom and the numbers if not), or with an ``override_reason`` (recorded with the token's
-    name). It is loaded and test-run first; on failure the serving model stays (422)."""
+    with the phantom and the numbers if not), or with an ``override_reason`` (both recorded with who deploys:
+    the person, else the token's name). It is loaded and test-run first; on failure the serving model stays (422)."""
     decision = registry.decide(db, body.model_id, registry.GateThresholds.from_settings(rt.settings), token,
                                body.override_reason, body.selection, body.phantoms)
     dep = rt.policy.deploy(db, body.model_id, decision)

@@ -12,12 +12,12 @@ from starlette.datastructures import FormData, UploadFile
 from starlette.formparsers import MultiPartException
 
 from backend import models
-from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep
+from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep, TokenDep
 from backend.api.params import IdPath, Limit, Offset
 from backend.errors import InvalidInput, TooLarge, responses
 from backend.schemas.common import ErrorBody
 from backend.schemas.sessions import SessionCreate, SessionPublic
-from backend.services import archives, interchange, uploads
+from backend.services import archives, interchange, people, uploads
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 imports_router = APIRouter(prefix="/imports", tags=["sessions"])
@@ -39,7 +39,7 @@ UPLOAD_BODY = {
 def _public(s: models.DemoSession, created: bool) -> SessionPublic:
     return SessionPublic(id=s.id, kind=s.kind, content_hash=s.content_hash, operator=s.operator,
                          phantom_id=s.phantom_id, date=s.date, robot=s.robot, device=s.device, notes=s.notes,
-                         episode_ids=[e.id for e in s.episodes], created=created)
+                         episode_ids=[e.id for e in s.episodes], created=created, uploaded_by=s.uploaded_by)
 
 
 def _metadata(raw: object, required: bool) -> SessionCreate:
@@ -80,8 +80,11 @@ def _file_parts(form: FormData, limits: uploads.Limits) -> list[tuple[str, str, 
 @router.post("", dependencies=[UPLOAD], response_model=SessionPublic, status_code=201, openapi_extra=UPLOAD_BODY,
              responses={200: {"model": SessionPublic, "description": "already stored (same content)"},
                         409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
-async def upload_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
-    """Upload a session: metadata plus its episode files; all of it is stored, or nothing."""
+async def upload_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep,
+                         token: TokenDep) -> SessionPublic:
+    """Upload a session: metadata plus its episode files; all of it is stored, or nothing (who uploads is
+    recorded: the person, else the token's name)."""
+    by = people.who(token)
     form = await _form(request, limits.max_files + 1)
     try:
         meta = _metadata(form.get("metadata"), required=True)
@@ -92,7 +95,7 @@ async def upload_session(request: Request, response: Response, rt: RuntimeDep, l
             # in a worker thread, the episode files spooled to <data>/tmp one by one
             with rt.ingest_slots, archives.workdir(rt.settings.data_dir, "upload") as tmp, rt.sessions() as db:
                 files = uploads.spool(parts, tmp, limits)
-                session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits)
+                session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits, by=by)
                 return _public(session, created)
 
         out = await run_in_threadpool(ingest)

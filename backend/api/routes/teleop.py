@@ -7,7 +7,7 @@ from fastapi import APIRouter, Response
 from backend.api.deps import READ, UPLOAD, LimitsDep, RuntimeDep, SessionDep, TokenDep
 from backend.schemas.common import ErrorBody
 from backend.schemas.teleop import TeleopControls, TeleopSave, TeleopSaved, TeleopState, TeleopStep
-from backend.services import teleop
+from backend.services import people, teleop
 
 router = APIRouter(prefix="/teleop", tags=["teleop"])
 
@@ -34,7 +34,7 @@ def save(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, token: TokenDep, bod
          response: Response) -> TeleopSaved:
     """Store the delivery as a demonstration session of the signed-in operator (one episode)."""
     operator = teleop.operator_for(token, body.operator_id)
-    session, created = teleop.save(db, rt.blobs, rt.journal_dir, limits, body, operator)
+    session, created = teleop.save(db, rt.blobs, rt.journal_dir, limits, body, operator, people.who(token))
     if not created:
         response.status_code = 200
     ep = session.episodes[0]
