@@ -1,4 +1,5 @@
-"""The service's commands: ``casog serve``, ``casog worker``, ``casog viewer`` and ``casog upload``.
+"""The service's commands: ``casog serve``, ``casog worker``, ``casog viewer``, ``casog upload`` and
+``casog token`` (``backend.token_cli``).
 
 The ``casog`` command finds them through the ``casog.commands`` entry-point group (``register``), so
 the library never imports the service. What ``serve`` does before serving is ``backend.bootstrap``.
@@ -23,6 +24,13 @@ def register(app: typer.Typer) -> None:
     app.command("worker")(worker)
     app.command("upload")(upload)
     app.command("viewer")(viewer)
+    app.add_typer(token_app(), name="token")
+
+
+def token_app() -> typer.Typer:
+    from backend.token_cli import app
+
+    return app
 
 
 def serve(

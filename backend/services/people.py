@@ -95,8 +95,8 @@ class Invited(NamedTuple):
     link: tokens.Minted
 
 
-def invite(db: Session, name: str, role: str, link_ttl_s: float) -> Invited:
-    """A new person and their first sign-in link (409 when the name is taken: names are who records say)."""
+def add(db: Session, name: str, role: str) -> models.Person:
+    """A new person, not yet committed (409 when the name is taken: names are what records show)."""
     check_role(role)
     name = name.strip()
     if not name:
@@ -106,6 +106,12 @@ def invite(db: Session, name: str, role: str, link_ttl_s: float) -> Invited:
     person = models.Person(name=name, role=role)
     db.add(person)
     db.flush()
+    return person
+
+
+def invite(db: Session, name: str, role: str, link_ttl_s: float) -> Invited:
+    """A new person and their first sign-in link."""
+    person = add(db, name, role)
     link = _link(db, person, link_ttl_s)
     db.commit()
     return Invited(person, link)
@@ -127,6 +133,9 @@ def new_link(db: Session, person_id: int, ttl_s: float) -> tokens.Minted:
 def new_token(db: Session, person_id: int, name: str, ttl_s: float | None = None) -> tokens.Minted:
     """An API token of a person's role, for a script or a robot bridge (sent as a bearer token)."""
     person = get(db, person_id)
+    name = name.strip()
+    if not name:
+        raise InvalidInput("a token needs a name", field="name")
     return tokens.create(db, name, ROLES[person.role], person_id=person.id,
                          expires_at=None if ttl_s is None else _in(ttl_s))
 

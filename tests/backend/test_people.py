@@ -210,3 +210,47 @@ def test_a_robot_token_is_bound_to_its_own_policy_sessions(svc, tmp_path: Path) 
     assert c.get(f"/api/v1/policy/sessions/{sid}", headers=bearer(t1["token"])).status_code == 200
     assert c.get(f"/api/v1/policy/sessions/{sid}", headers=bearer(t2["token"])).status_code in (403, 404)
     assert c.get("/api/v1/episodes", headers=bearer(t1["token"])).status_code == 403  # a robot reads nothing else
+
+
+def test_casog_token_create_list_revoke(db_url: str, tmp_path: Path, monkeypatch) -> None:
+    """The CLI on the service's database: create prints a link that signs in, list shows it, revoke ends it."""
+    import re
+
+    from fastapi.testclient import TestClient
+    from typer.testing import CliRunner
+
+    from backend.app import create_app
+    from casog.cli import app as casog_app
+
+    monkeypatch.setenv("CASOG_DATABASE_URL", db_url)
+    monkeypatch.setenv("CASOG_DATA_DIR", str(tmp_path / "data"))
+    cli = CliRunner()
+    out = cli.invoke(casog_app, ["token", "create", "Iris", "--role", "reviewer", "--url", "http://lab:8000/"])
+    assert out.exit_code == 0, out.output
+    secret = re.search(r"^http://lab:8000/ui/signin\.html#invite=(casog_\S+)$", out.output, re.M).group(1)
+    out = cli.invoke(casog_app, ["token", "create", "Iris", "--role", "admin"])
+    assert out.exit_code == 1 and "exists with the role 'reviewer'" in out.output
+    assert cli.invoke(casog_app, ["token", "create", "Nobody"]).exit_code == 1
+    out = cli.invoke(casog_app, ["token", "create", "bench", "--role", "robot", "--api-token", "bridge-1"])
+    assert out.exit_code == 0, out.output
+    robot = out.output.strip().splitlines()[-1]
+    listed = cli.invoke(casog_app, ["token", "list"]).output
+    assert re.search(r"link\s+Iris\s+reviewer\s+live", listed) and re.search(r"token\s+bench\s+robot\s+live", listed)
+    assert secret not in listed and robot not in listed
+
+    rt = Runtime(make_settings(db_url, tmp_path, environment="test", require_auth=True, admin_token=ADMIN))
+    try:
+        with TestClient(create_app(runtime=rt)) as c:
+            token = c.post("/api/v1/auth/redeem", json={"link": secret}).json()["token"]
+            assert c.get("/api/v1/auth/whoami", headers=bearer(token)).json()["name"] == "Iris"
+            out = cli.invoke(casog_app, ["token", "revoke", "--person", "Iris"])
+            assert out.exit_code == 0 and "2 revoked" not in out.output and "1 revoked" in out.output, out.output
+            assert c.get("/api/v1/auth/whoami", headers=bearer(token)).status_code == 401
+            rid = next(int(ln.split()[0]) for ln in cli.invoke(casog_app, ["token", "list"]).output.splitlines()
+                       if " bench " in ln)
+            assert cli.invoke(casog_app, ["token", "revoke", str(rid)]).exit_code == 0
+            assert c.get("/api/v1/auth/whoami", headers=bearer(robot)).status_code == 401
+    finally:
+        rt.close()
+    assert cli.invoke(casog_app, ["token", "revoke", "9999"]).exit_code == 1
+    assert "revoked" in cli.invoke(casog_app, ["token", "list", "--all"]).output
