@@ -20,12 +20,18 @@
  *                                    it), or null. On load the token is kept for this tab (as setToken(t)) and
  *                                    taken out of the address bar and the history; the fragment never reaches
  *                                    the server, so it is in no access log. A wrong one fails like any token.
+ *   linkInvite                       the secret of a person's sign-in link (signin.html#invite=casog_…, from the
+ *                                    People page or `casog token create`), taken out of the address bar and the
+ *                                    history on load like linkToken; signin.js redeems it (POST /auth/redeem, once)
+ *                                    for a browser session token. null without one.
+ *   signOutEverywhere()              POST /auth/sign-out-everywhere (every session, link and token of the signed-in
+ *                                    person), then signOut()
  *   getToken() / setToken(t, {remember}) / signOut()
  *                                    The token lives in sessionStorage (this tab only, gone when it closes —
  *                                    the default on shared clinical workstations); setToken(t, {remember:true})
  *                                    keeps it in localStorage instead (every tab, until sign-out).
  *                                    signOut() forgets it everywhere and goes to the sign-in page.
- *   whoami({force})                  GET /auth/whoami, cached per page: {name, scopes, auth_required}
+ *   whoami({force})                  GET /auth/whoami, cached per page: {name, scopes, auth_required, person_id, role, kind}
  *   requireSignIn()                  resolves to whoami; when a token is needed and there is no valid one it
  *                                    redirects to signin.html?next=<this page> (and never resolves)
  *   hasScope(who, scope)             true when `who` carries the scope or admin
@@ -66,6 +72,7 @@ export const PAGES = [
   { key: "teleop", href: "teleop.html", label: "Teleoperation" },
   { key: "demonstrate", href: "demonstrate.html", label: "Demonstrate" },
   { key: "phantoms", href: "phantoms.html", label: "Phantoms" },
+  { key: "people", href: "people.html", label: "People" },
 ];
 
 // ----------------------------------------------------------------------------- errors and requests
@@ -186,9 +193,25 @@ function takeLinkToken() {
   return token.trim();
 }
 
+/** Take a person's sign-in link (#invite=…) out of the URL and the history; signin.js redeems it. */
+function takeLinkInvite() {
+  const fragment = new URLSearchParams(location.hash.slice(1));
+  const secret = fragment.get("invite");
+  if (!secret) return null;
+  fragment.delete("invite");
+  const rest = fragment.toString();
+  history.replaceState(history.state, "", location.pathname + location.search + (rest ? "#" + rest : ""));
+  return secret.trim();
+}
+
 export function signOut() {
   setToken(null);
   location.href = "signin.html";
+}
+
+export async function signOutEverywhere() {
+  await api("/auth/sign-out-everywhere", { method: "POST" });
+  signOut();
 }
 
 let whoamiCache = null;
@@ -429,3 +452,4 @@ export function fmtAgo(iso) {
 
 // Last, so that everything it uses is defined: a page's own module runs after this one.
 export const linkToken = takeLinkToken();
+export const linkInvite = takeLinkInvite();

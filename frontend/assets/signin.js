@@ -1,11 +1,14 @@
 /**
  * signin.js — the sign-in page: paste a token, or open the link `casog serve` prints
- * (signin.html#token=casog_…), which signs in and goes on to the page at once. The token travels in the
+ * (signin.html#token=casog_…), which signs in and goes on to the page at once, or a person's sign-in link
+ * (signin.html#invite=casog_…, from the People page or `casog token create`), which is redeemed once for a
+ * browser session of that person (POST /auth/redeem) and goes on too. The token travels in the
  * URL's fragment, which the browser never sends: it stays out of access logs and Referer headers, and
  * common.js takes it out of the address bar and the history before anything else runs.
  */
 import {
-  api, clear, clearError, el, getToken, linkToken, pageReady, param, renderNav, setToken, showError, signOut, whoami,
+  api, clear, clearError, el, getToken, linkInvite, linkToken, pageReady, param, renderNav, setToken, showError, signOut,
+  signOutEverywhere, whoami,
 } from "./common.js";
 
 renderNav("signin");
@@ -18,12 +21,13 @@ document.getElementById("continue").href = target;
 
 function show(who, fresh) {
   const result = document.getElementById("result");
-  document.getElementById("who-name").textContent = who.name;
+  document.getElementById("who-name").textContent = who.role ? `${who.name} (${who.role})` : who.name;
   clear(document.getElementById("who-scopes"), who.scopes.map((s) => el("span", { class: "pill info" }, s)), " ");
   document.getElementById("who-auth").textContent = who.auth_required ? "tokens required" : "authentication is off (development)";
   result.querySelector("h2").textContent = fresh ? "Signed in" : "Already signed in";
   result.classList.remove("hidden");
   document.getElementById("signout").classList.toggle("hidden", !getToken());
+  document.getElementById("signout-everywhere").classList.toggle("hidden", !getToken() || who.person_id == null);
   if (fresh) document.getElementById("continue").focus();
 }
 
@@ -57,8 +61,24 @@ form.addEventListener("submit", async (ev) => {
   }
 });
 document.getElementById("signout").addEventListener("click", signOut);
+document.getElementById("signout-everywhere").addEventListener("click", async () => {
+  if (!confirm("Sign out everywhere: end your sign-in in every browser, and revoke your unused links and tokens?")) return;
+  try { await signOutEverywhere(); } catch (err) { showError(err); }
+});
 
-if (linkToken) {
+if (linkInvite) {
+  // a person's sign-in link: traded once for a session of this tab
+  api("/auth/redeem", { method: "POST", json: { link: linkInvite }, token: null }).then((out) => {
+    setToken(out.token);
+    location.replace(target);
+  }).catch((err) => {
+    setToken(null);
+    renderNav("signin");
+    showError(err);
+    input.focus();
+    pageReady();
+  });
+} else if (linkToken) {
   // the sign-in link: one click from the terminal to the pages
   whoami({ force: true }).then(() => location.replace(target)).catch((err) => {
     setToken(null);
