@@ -12,7 +12,8 @@ await requireSignIn();
 
 const form = document.getElementById("compose");
 enterSubmits(form);
-const FILTER_KEYS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag", "kind", "unflagged"];
+const FILTER_KEYS = ["operator", "outcome", "phantom", "session_id", "robot", "date_from", "date_to", "flag", "kind",
+  "unflagged"];
 const count = document.getElementById("match-count");
 
 function filterOf() {
@@ -27,6 +28,7 @@ function filterBody(f) {
   const body = { ...f };
   if (body.kind === "all") body.kind = null;
   if (body.unflagged) body.unflagged = true;
+  if (body.session_id) body.session_id = Number(body.session_id);
   return body;
 }
 
@@ -171,9 +173,18 @@ form.addEventListener("submit", async (ev) => {
 });
 
 try {
-  const [ops, phantoms] = await Promise.all([api("/operators"), api("/phantoms")]);
+  const [ops, phantoms, sessions] = await Promise.all([api("/operators"), api("/phantoms"),
+    api("/sessions", { query: { limit: 1000 } })]);
   for (const o of ops) form.elements.operator.append(el("option", { value: o.anon_id }, o.anon_id));
   for (const p of phantoms) form.elements.phantom.append(el("option", { value: p.id }, p.id));
+  // newest first: "just my upload" is usually the last one
+  for (const s of [...sessions].reverse()) {
+    const by = s.uploaded_by ? `, by ${s.uploaded_by}` : "";
+    form.elements.session_id.append(el("option", { value: s.id },
+      `#${s.id} ${s.operator.anon_id} @ ${s.phantom_id}, ${s.date}${by} (${s.episode_ids.length})`));
+  }
+  const robots = [...new Set(sessions.map((s) => s.robot).filter(Boolean))].sort();
+  for (const r of robots) form.elements.robot.append(el("option", { value: r }, r));
   await Promise.all([loadList(), updateCount()]);
 } catch (err) {
   showError(err, { retry: () => location.reload() });

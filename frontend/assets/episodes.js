@@ -3,12 +3,12 @@
 // a model's greedy actions with the recorded ones) and pages.
 import {
   api, clear, el, fmtDate, fmtInt, fmtNum, fmtPct, formValues, param, renderNav, requireSignIn, setParams, showError, clearError,
-  enterSubmits,
+  enterSubmits, hasScope, showNotice, uploadForm,
   pageReady,
 } from "./common.js";
 
 renderNav("episodes");
-await requireSignIn();
+const who = await requireSignIn();
 
 const FILTERS = ["operator", "outcome", "phantom", "date_from", "date_to", "flag", "label", "flagged", "kind",
   "session_id", "sort", "order", "td_model_id"];
@@ -242,6 +242,75 @@ form.addEventListener("reset", () => {
 });
 document.getElementById("prev").addEventListener("click", () => { state.offset = Math.max(0, state.offset - state.limit); refresh(); });
 document.getElementById("next").addEventListener("click", () => { state.offset += state.limit; refresh(); });
+
+// ----------------------------------------------------------------------------- upload a session (POST /sessions)
+const upload = document.getElementById("upload");
+const MB = 1024 * 1024;
+if (!hasScope(who, "upload")) upload.classList.add("hidden");
+
+/** The form POST /sessions takes: the .npz files as `files`, or one .zip as `archive`; refused here when it
+ * cannot be right (the server checks everything again: sizes, contents, one operator and phantom). */
+function uploadBody() {
+  const files = [...upload.elements.files.files];
+  if (!files.length) throw new Error("Choose the session's .npz files, or one .zip of them.");
+  const zips = files.filter((f) => /\.zip$/i.test(f.name));
+  const other = files.filter((f) => !/\.(zip|npz)$/i.test(f.name));
+  if (other.length) throw new Error(`${other.map((f) => f.name).join(", ")}: not an .npz episode or a .zip of them.`);
+  if (zips.length && files.length > 1) throw new Error("Upload one .zip on its own, or .npz files without a .zip.");
+  const meta = {};
+  for (const k of ["robot", "device", "notes"]) {
+    const v = upload.elements[k].value.trim();
+    if (v) meta[k] = v;
+  }
+  const body = new FormData();
+  body.append("metadata", JSON.stringify(meta));
+  for (const f of files) body.append(zips.length ? "archive" : "files", f, f.name);
+  return { body, files, bytes: files.reduce((n, f) => n + f.size, 0) };
+}
+
+upload.addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  clearError();
+  const bar = document.getElementById("upload-progress");
+  const status = document.getElementById("upload-status");
+  const button = document.getElementById("upload-submit");
+  let sent;
+  try {
+    sent = uploadBody();
+  } catch (err) {
+    status.textContent = "";
+    showError(err);
+    upload.elements.files.focus();
+    return;
+  }
+  button.disabled = true;
+  bar.classList.remove("hidden");
+  bar.max = 1;
+  bar.value = 0;
+  status.textContent = `Uploading ${sent.files.length} file${sent.files.length === 1 ? "" : "s"} (${(sent.bytes / MB).toFixed(1)} MB)…`;
+  try {
+    const out = await uploadForm("/sessions", sent.body, { onProgress: (done, total) => {
+      bar.max = total || sent.bytes || 1;
+      bar.value = done;
+      if (total && done >= total) status.textContent = "Uploaded; the server is checking and storing the episodes…";
+    } });
+    bar.value = bar.max;
+    const what = `session ${out.id}: ${out.episode_ids.length} episode${out.episode_ids.length === 1 ? "" : "s"} `
+      + `of ${out.operator.anon_id} at ${out.phantom_id}`;
+    status.textContent = out.created ? `Stored ${what}.` : `Already stored: ${what} (nothing new).`;
+    status.dataset.session = out.id;
+    showNotice(status.textContent);
+    upload.reset();
+    sessions = await api("/sessions", { query: { limit: 1000 } });
+    await refresh();
+  } catch (err) {
+    bar.classList.add("hidden");
+    status.textContent = "Nothing was stored.";
+    showError(err);
+  } finally {
+    button.disabled = false;
+  }
+});
 
 try {
   await loadChoices();
