@@ -4,6 +4,8 @@ Reuse them from any module under ``tests/browser/`` (they are package-scoped —
 suite fast; a test must not assume a pristine server beyond the seeded demonstrations — name what it creates
 uniquely and look it up by that name).
 
+``running_server(settings, seed=False, viewer=True)`` (a context manager)
+    The same server on other settings (a test's own trainer, loader or thresholds), for a module fixture.
 ``live_server`` (package)
     A real uvicorn server in a background thread on a free ``127.0.0.1`` port, built by
     ``backend.app.create_app``: SQLite database and data folder in a temporary directory,
@@ -41,6 +43,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,25 +89,33 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="package")
 def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    root = tmp_path_factory.mktemp("live")
+    token = "casog_test_" + secrets.token_hex(24)
+    settings = Settings(database_url=f"sqlite:///{root / 'casog.db'}", data_dir=root / "data",
+                        environment="development", require_auth=True, admin_token=token,
+                        embedded_worker=True, eval_episodes=3, heartbeat_interval_s=0.5,
+                        maintenance_every_s=5.0, viewer_port=_free_port(), _env_file=None)
+    # startup, then the seed; the lifespan does not repeat startup. Without the demo training job that
+    # `casog serve --seed-demo` queues: on the real trainer it would hold the consumer (and the cores) for
+    # minutes while tests wait for jobs of their own, then give every demo episode TD errors.
+    with running_server(settings, seed=True) as server:
+        yield server
+
+
+@contextmanager
+def running_server(settings: Settings, seed: bool = False, viewer: bool = True) -> Iterator[LiveServer]:
+    """A uvicorn server on a free port in a thread, on a runtime of ``settings`` (its ``admin_token`` is the
+    server's ``.token``), started up (and seeded with the synthetic volunteers when ``seed``), with the
+    replay viewer on ``settings.viewer_port`` when ``viewer``; everything stopped afterwards."""
     import uvicorn
 
     from backend import bootstrap
     from backend.app import create_app
 
-    root = tmp_path_factory.mktemp("live")
-    token = "casog_test_" + secrets.token_hex(24)
-    viewer_port = _free_port()
-    settings = Settings(database_url=f"sqlite:///{root / 'casog.db'}", data_dir=root / "data",
-                        environment="development", require_auth=True, admin_token=token,
-                        embedded_worker=True, eval_episodes=3, heartbeat_interval_s=0.5,
-                        maintenance_every_s=5.0, viewer_port=viewer_port, _env_file=None)
     rt = Runtime(settings)
-    # startup, then the seed; the lifespan does not repeat startup. Without the demo training job that
-    # `casog serve --seed-demo` queues: on the real trainer it would hold the consumer (and the cores) for
-    # minutes while tests wait for jobs of their own, then give every demo episode TD errors.
-    bootstrap.prepare(rt, seed=True, demo_job=False)
+    bootstrap.prepare(rt, seed=seed, demo_job=False)
     port = _free_port()
-    while port == viewer_port:
+    while port == settings.viewer_port:
         port = _free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(runtime=rt, started_up=True), host="127.0.0.1", port=port,
                                            log_level="warning", lifespan="on"))
@@ -115,15 +126,19 @@ def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         if not thread.is_alive() or time.monotonic() > deadline:
             pytest.fail("the live server did not start", pytrace=False)
         time.sleep(0.05)
-    from backend.viewer.app import ReplayViewer
-
-    viewer = ReplayViewer(rt, "127.0.0.1", viewer_port)  # refuses a port taken meanwhile rather than moving
+    replay = None
     try:
-        yield LiveServer(url=f"http://127.0.0.1:{port}", token=token, runtime=rt, settings=settings)
+        if viewer:
+            from backend.viewer.app import ReplayViewer
+
+            replay = ReplayViewer(rt, "127.0.0.1", settings.viewer_port)  # refuses a port taken meanwhile
+        yield LiveServer(url=f"http://127.0.0.1:{port}", token=settings.admin_token.get_secret_value(), runtime=rt,
+                         settings=settings)
     finally:
         server.should_exit = True
         thread.join(timeout=30)
-        viewer.stop()
+        if replay is not None:
+            replay.stop()
         rt.close()
 
 
