@@ -45,7 +45,7 @@ function tokenLine(t, person) {
     el("span", {}, `${t.kind} #${t.id} ${t.kind === "token" ? `“${t.name}” ` : ""}`), state,
     el("span", { class: "muted small" }, ` ${t.prefix}…${live ? when : ""}`), " ",
     live ? el("button", { type: "button", class: "link", on: { click: () => act(
-      () => api(`/tokens/${t.id}/expire`, { method: "POST" }), () => showNotice(`Expired ${t.kind} #${t.id} of ${person}.`)) } }, "Expire") : null,
+      () => api(`/tokens/${t.id}/expire`, { method: "POST" }), () => showNotice(`Expired ${t.kind} #${t.id} of ${person}.`)) } }, "Expire") : null, " ",
     live ? el("button", { type: "button", class: "link", on: { click: () => act(
       () => api(`/tokens/${t.id}`, { method: "DELETE" }), () => showNotice(`Revoked ${t.kind} #${t.id} of ${person}.`)) } }, "Revoke") : null);
 }
