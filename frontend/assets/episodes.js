@@ -128,7 +128,8 @@ async function renderSessions() {
   clear(body, shown.length ? shown.map((s) => {
     const on = String(s.id) === f.session_id;
     const n = s.episode_ids.length;
-    return el("tr", { class: on ? "selected" : null, dataset: { sessionId: s.id } },
+    return el("tr", { class: on ? "selected" : null, dataset: { sessionId: s.id },
+      title: s.uploaded_by ? `uploaded by ${s.uploaded_by}` : null },
       el("td", {}, el("button", { type: "button", class: "link", "aria-pressed": on ? "true" : "false",
         title: on ? "Show all sessions again" : `Show only the episodes of session ${s.id}`,
         on: { click: () => pickSession(on ? "" : String(s.id)) } }, `#${s.id}`)),
@@ -301,7 +302,14 @@ upload.addEventListener("submit", async (ev) => {
     status.dataset.session = out.id;
     showNotice(status.textContent);
     upload.reset();
-    sessions = await api("/sessions", { query: { limit: 1000 } });
+    // the new session, and its operator if it is a new one (their name in the lists and the filter)
+    const [all, ops] = await Promise.all([api("/sessions", { query: { limit: 1000 } }), api("/operators")]);
+    sessions = all;
+    const opSel = form.elements.operator;
+    for (const o of ops) {
+      if (!operators.has(o.id)) opSel.append(el("option", { value: o.anon_id }, o.anon_id));
+      operators.set(o.id, o.anon_id);
+    }
     await refresh();
   } catch (err) {
     bar.classList.add("hidden");

@@ -103,6 +103,8 @@ def test_two_people_invited_demonstrate_upload_review_and_deploy_each_credited(b
     value, top = vera.locator("#upload-progress").evaluate("b => [b.value, b.max]")
     assert value == top >= upload.stat().st_size, (value, top)  # the bar ran full, counting the form's bytes
     session_id = int(status.get_attribute("data-session"))
+    expect(vera.locator(f'#sessions tbody tr[data-session-id="{session_id}"]')).to_contain_text("vera-bench")
+    expect(vera.locator("#episodes tbody tr", has_text="bench-a")).to_contain_text("vera-bench")  # a new operator
     # a bad file: the server's reason, plainly, and nothing stored
     bad = tmp_path / "broken.npz"
     bad.write_bytes(b"not an npz")
