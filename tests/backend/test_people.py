@@ -165,6 +165,16 @@ def test_every_record_names_the_person_who_made_it(svc, tmp_path: Path) -> None:
                files=[("files", ("v7_01.npz", npz_bytes(ep), "application/octet-stream"))], headers=bearer(vol))
     assert r.status_code == 201, r.text
     assert r.json()["uploaded_by"] == "Hana Operator" and r.json()["operator"]["anon_id"] == "v-7"
+    upload_id = r.json()["id"]
+
+    # "just my upload": the episode filter (and a dataset's) by robot and by session
+    assert c.get("/api/v1/episodes", params={"robot": "bench-1"}, headers=bearer(vol)).json()["total"] == 1
+    assert c.get("/api/v1/episodes", params={"robot": "bench-2"}, headers=bearer(vol)).json()["total"] == 0
+    for f in ({"robot": "bench-1"}, {"session_id": upload_id, "operator": "v-7", "phantom": "default"}):
+        r = c.post("/api/v1/datasets", json={"name": f"mine-{len(f)}", "filter": f}, headers=bearer(dep))
+        assert r.status_code == 201 and r.json()["episode_ids"] == r.json()["episode_ids"][:1], r.text
+        assert r.json()["n_episodes"] == 1 and r.json()["filter"] == {**r.json()["filter"], **f}
+    assert c.get("/api/v1/episodes", params={"robot": "x" * 201}, headers=bearer(vol)).status_code == 422
 
     # a span and a note by the reviewer
     r = c.post(f"/api/v1/episodes/{episode_id}/spans", json={"t_start": 0, "t_end": 1, "label": "tip-lost"},
