@@ -137,8 +137,10 @@ def test_each_route_needs_its_scope(auth_client) -> None:
     assert c.patch("/api/v1/episodes/1", json={"notes": "x"}, headers=bearer(both)).status_code == 404
 
 
-OPEN_TO_ANY_TOKEN = {("/api/v1/auth/whoami", "GET")}
-"""Routes that need only a valid token (when auth is on) and no scope: the sign-in check."""
+OPEN_TO_ANY_TOKEN = {("/api/v1/auth/whoami", "GET"), ("/api/v1/auth/sign-out-everywhere", "POST"),
+                     ("/api/v1/auth/redeem", "POST")}
+"""Routes that need no scope: the sign-in check and signing oneself out everywhere (any valid token, when auth
+is on), and redeeming a sign-in link (no token: the link is the credential, ``tests/backend/test_people.py``)."""
 
 
 def test_every_api_route_declares_one_scope() -> None:
