@@ -182,7 +182,10 @@ def test_whoami_names_the_token_and_its_scopes(auth_client) -> None:
     tok = make_token(c, "read", "upload")
     r = c.get("/api/v1/auth/whoami", headers=bearer(tok))
     assert r.status_code == 200
-    assert r.json() == {"name": "read-upload", "scopes": ["read", "upload"], "auth_required": True}
+    who = r.json()
+    assert {k: who[k] for k in ("name", "scopes", "auth_required", "person_id", "role", "kind")} == {
+        "name": "read-upload", "scopes": ["read", "upload"], "auth_required": True, "person_id": None, "role": None,
+        "kind": "token"}  # a token of no person: its own name
 
 
 def test_whoami_without_auth_is_an_anonymous_caller_who_may_do_everything(client) -> None:
@@ -190,7 +193,8 @@ def test_whoami_without_auth_is_an_anonymous_caller_who_may_do_everything(client
 
     r = client.get("/api/v1/auth/whoami")
     assert r.status_code == 200
-    assert r.json() == {"name": "anonymous", "scopes": sorted(SCOPES), "auth_required": False}
+    assert r.json() == {"name": "anonymous", "scopes": sorted(SCOPES), "auth_required": False, "person_id": None,
+                        "role": None, "token_id": None, "kind": None}
 
 
 def test_pages_are_served_from_the_frontend_folder(client) -> None:
