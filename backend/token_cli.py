@@ -63,8 +63,8 @@ def create(
                                          help="print an API token of that name instead of a sign-in link (for a "
                                               "robot bridge or a script; never expires)"),
 ) -> None:
-    """Invite a person (NAME, --role) and print their sign-in link, shown once; for a person invited before,
-    print a new link. The link signs in once and expires after CASOG_SIGNIN_LINK_TTL_S (a week)."""
+    """Invite a person and print their sign-in link (shown once; it signs in once and expires after
+    CASOG_SIGNIN_LINK_TTL_S, a week). For a person invited before: a new link, or --api-token."""
     from sqlalchemy import select
 
     from backend import models
@@ -119,8 +119,10 @@ def revoke(
     token_id: int | None = typer.Argument(None, help="the id of a token or link (casog token list)"),
     person: str | None = typer.Option(None, "--person", help="instead: sign this person out everywhere (all their "
                                       "links, sessions and tokens)"),
+    expire: bool = typer.Option(False, "--expire", help="expire the token or link now instead (listed as expired, "
+                                "not revoked)"),
 ) -> None:
-    """Revoke a token or a sign-in link, or (--person) every one of a person's."""
+    """Revoke a token or a sign-in link (or --expire it), or (--person) every one of a person's."""
     from backend.errors import ServiceError
     from backend.services import people, tokens
 
@@ -132,7 +134,7 @@ def revoke(
                 n = people.sign_out_everywhere(db, people.by_name(db, person).id)
                 typer.echo(f"{person}: signed out everywhere ({n} revoked)")
             else:
-                row = tokens.revoke(db, token_id)
-                typer.echo(f"revoked {row.kind} {row.id} ({row.name})")
+                row = (tokens.expire if expire else tokens.revoke)(db, token_id)
+                typer.echo(f"{'expired' if expire else 'revoked'} {row.kind} {row.id} ({row.name})")
         except ServiceError as e:
             raise _fail(e) from None

@@ -263,4 +263,9 @@ def test_casog_token_create_list_revoke(db_url: str, tmp_path: Path, monkeypatch
     finally:
         rt.close()
     assert cli.invoke(casog_app, ["token", "revoke", "9999"]).exit_code == 1
+    out = cli.invoke(casog_app, ["token", "create", "Iris"])  # a new link for her
+    link_id = int(re.search(r"sign-in link \(token (\d+)\)", out.output).group(1))
+    assert "expired link" in cli.invoke(casog_app, ["token", "revoke", str(link_id), "--expire"]).output
+    assert re.search(rf"^\s*{link_id}\s+link\s+Iris\s+reviewer\s+expired", cli.invoke(
+        casog_app, ["token", "list", "--all"]).output, re.M)
     assert "revoked" in cli.invoke(casog_app, ["token", "list", "--all"]).output
