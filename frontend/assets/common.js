@@ -30,7 +30,8 @@
  *                                    The token lives in sessionStorage (this tab only, gone when it closes —
  *                                    the default on shared clinical workstations); setToken(t, {remember:true})
  *                                    keeps it in localStorage instead (every tab, until sign-out).
- *                                    signOut() forgets it everywhere and goes to the sign-in page.
+ *                                    signOut() forgets it everywhere (a browser session from a person's sign-in
+ *                                    link is revoked on the server too) and goes to the sign-in page.
  *   whoami({force})                  GET /auth/whoami, cached per page: {name, scopes, auth_required, person_id, role, kind}
  *   requireSignIn()                  resolves to whoami; when a token is needed and there is no valid one it
  *                                    redirects to signin.html?next=<this page> (and never resolves)
@@ -205,8 +206,12 @@ function takeLinkInvite() {
 }
 
 export function signOut() {
+  const token = getToken();
   setToken(null);
-  location.href = "signin.html";
+  // a browser session from a sign-in link ends on the server too (POST /auth/sign-out; an API token stays)
+  const done = () => { location.href = "signin.html"; };
+  if (!token) return done();
+  api("/auth/sign-out", { method: "POST", token }).catch(() => {}).finally(done);
 }
 
 export async function signOutEverywhere() {

@@ -138,6 +138,7 @@ def test_each_route_needs_its_scope(auth_client) -> None:
 
 
 OPEN_TO_ANY_TOKEN = {("/api/v1/auth/whoami", "GET"), ("/api/v1/auth/sign-out-everywhere", "POST"),
+                     ("/api/v1/auth/sign-out", "POST"),
                      ("/api/v1/auth/redeem", "POST")}
 """Routes that need no scope: the sign-in check and signing oneself out everywhere (any valid token, when auth
 is on), and redeeming a sign-in link (no token: the link is the credential, ``tests/backend/test_people.py``)."""

@@ -133,6 +133,12 @@ def test_sign_out_everywhere_revokes_the_persons_sessions_tokens_and_links_only(
         assert c.get("/api/v1/auth/whoami", headers=bearer(t)).status_code == 401
     assert c.post("/api/v1/auth/redeem", json={"link": unused["link"]["token"]}).status_code == 401
     assert c.get("/api/v1/auth/whoami", headers=bearer(gus_tab)).json()["name"] == "Gus"
+    # signing out ends a browser session on the server; an API token is left alone
+    gus_tab2 = sign_in(c, c.post(f"/api/v1/people/{gus['person']['id']}/links", headers=bearer(ADMIN)).json())
+    assert c.post("/api/v1/auth/sign-out", headers=bearer(gus_tab2)).status_code == 204
+    assert c.get("/api/v1/auth/whoami", headers=bearer(gus_tab2)).status_code == 401
+    assert c.post("/api/v1/auth/sign-out", headers=bearer(ADMIN)).status_code == 204
+    assert c.get("/api/v1/auth/whoami", headers=bearer(ADMIN)).status_code == 200
     # a token of no person has nobody to sign out
     r = c.post("/api/v1/auth/sign-out-everywhere", headers=bearer(ADMIN))
     assert r.status_code == 422 and c.get("/api/v1/auth/whoami", headers=bearer(ADMIN)).status_code == 200

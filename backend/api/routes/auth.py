@@ -3,7 +3,7 @@ sign-in link, and signing out everywhere."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Response
 
 from backend.api.deps import SessionDep, SettingsDep, TokenDep
 from backend.errors import InvalidInput, responses
@@ -35,6 +35,15 @@ def sign_out_everywhere(db: SessionDep, token: TokenDep) -> SignedOut:
         raise InvalidInput("only a person signs out everywhere: this token belongs to no person (revoke it "
                            "with DELETE /tokens/{id})", field="token")
     return SignedOut(revoked=people.sign_out_everywhere(db, token.person_id))
+
+
+@router.post("/sign-out", status_code=204)
+def sign_out(db: SessionDep, token: TokenDep) -> Response:
+    """End this browser session (a session made from a sign-in link is revoked; an API token, which a
+    script or another tab may still use, is left as it is: revoke it on the People page)."""
+    if token is not None and token.kind == "session":
+        tokens.revoke(db, token.id)
+    return Response(status_code=204)
 
 
 @public_router.post("/redeem", response_model=SignedIn, responses=responses(401))
