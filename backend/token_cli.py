@@ -82,6 +82,9 @@ def create(
             elif role is not None and role != person.role:
                 raise _fail(ValueError(f"{name!r} exists with the role {person.role!r}; leave --role out for a "
                                        "new link or token"))
+            if api_token is None and person.role == "robot":  # nothing is stored
+                raise _fail(ValueError(f"{person.name} is a robot: robots get API tokens (--api-token NAME), not "
+                                       "sign-in links"))
             if api_token is not None:
                 row, secret = people.new_token(db, person.id, api_token)  # commits the new person too
                 typer.echo(f"{person.name} ({person.role}): API token {row.id} {row.name!r}, shown once:\n{secret}")

@@ -37,9 +37,10 @@ class PersonPublic(BaseModel):
 
 class Invitation(BaseModel):
     person: PersonPublic
-    link: TokenPublic = Field(description="the sign-in link's row; its secret is in `url` and `link.token`")
-    url: str = Field(description="the sign-in link (path of this service: prefix it with its address); shown "
-                                 "once, opened once")
+    link: TokenPublic | None = Field(description="the sign-in link's row; its secret is in `url` and `link.token` "
+                                                 "(null for a robot: it gets API tokens)")
+    url: str | None = Field(description="the sign-in link (path of this service: prefix it with its address); "
+                                        "shown once, opened once")
 
 
 class Redeem(BaseModel):

@@ -92,7 +92,8 @@ def tokens_of(db: Session, person_id: int | None = None) -> list[models.ApiToken
 
 class Invited(NamedTuple):
     person: models.Person
-    link: tokens.Minted
+    link: tokens.Minted | None
+    """None for a robot: robots get API tokens (:func:`new_token`), never a browser sign-in."""
 
 
 def add(db: Session, name: str, role: str) -> models.Person:
@@ -110,9 +111,9 @@ def add(db: Session, name: str, role: str) -> models.Person:
 
 
 def invite(db: Session, name: str, role: str, link_ttl_s: float) -> Invited:
-    """A new person and their first sign-in link."""
+    """A new person and their first sign-in link (none for a robot)."""
     person = add(db, name, role)
-    link = _link(db, person, link_ttl_s)
+    link = None if role == "robot" else _link(db, person, link_ttl_s)
     db.commit()
     return Invited(person, link)
 
@@ -125,6 +126,9 @@ def _link(db: Session, person: models.Person, ttl_s: float) -> tokens.Minted:
 def new_link(db: Session, person_id: int, ttl_s: float) -> tokens.Minted:
     """Another sign-in link for a person (the earlier ones stay valid until used, expired or revoked)."""
     person = get(db, person_id)
+    if person.role == "robot":
+        raise InvalidInput(f"{person.name} is a robot: robots get API tokens (POST /people/{person.id}/tokens), not "
+                           "sign-in links", field="role")
     minted = _link(db, person, ttl_s)
     db.commit()
     return minted

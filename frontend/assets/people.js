@@ -107,6 +107,10 @@ form.addEventListener("submit", (ev) => {
   form.elements.name.removeAttribute("aria-invalid");
   act(() => api("/people", { method: "POST", json: { name, role } }), (inv) => {
     form.reset();
+    if (!inv.url) {
+      showNotice(`${inv.person.name} (robot) is added: make its API token with “New API token”.`);
+      return;
+    }
     showSecret(`${inv.person.name} (${inv.person.role}) is invited. Send them this link; it signs in once, until `
       + `${fmtDateTime(inv.link.expires_at)}.`, linkUrl(inv));
   });

@@ -216,7 +216,11 @@ def test_a_robot_token_is_bound_to_its_own_policy_sessions(svc, tmp_path: Path) 
     c, rt = svc
     r = c.post("/api/v1/deployments", json={"model_id": model_with(rt, tmp_path, GOOD)}, headers=bearer(ADMIN))
     assert r.status_code == 201, r.text
-    robot = invite(c, "bench robot", "robot")["person"]["id"]
+    inv = invite(c, "bench robot", "robot")
+    robot = inv["person"]["id"]
+    assert (inv["url"], inv["link"]) == (None, None)  # robots get tokens, not browser sign-ins
+    r = c.post(f"/api/v1/people/{robot}/links", headers=bearer(ADMIN))
+    assert r.status_code == 422 and "API tokens" in r.json()["error"]["message"]
     t1 = c.post(f"/api/v1/people/{robot}/tokens", json={"name": "bridge-1"}, headers=bearer(ADMIN)).json()
     t2 = c.post(f"/api/v1/people/{robot}/tokens", json={"name": "bridge-2"}, headers=bearer(ADMIN)).json()
     assert t1["scopes"] == ["robot"]

@@ -29,7 +29,9 @@ def public(db: SessionDep, row: models.Person) -> PersonPublic:
                         created_at=row.created_at, tokens=[token_public(t) for t in people.tokens_of(db, row.id)])
 
 
-def invitation(db: SessionDep, person: models.Person, link: people.tokens.Minted) -> Invitation:
+def invitation(db: SessionDep, person: models.Person, link: people.tokens.Minted | None) -> Invitation:
+    if link is None:
+        return Invitation(person=public(db, person), link=None, url=None)
     return Invitation(person=public(db, person), link=token_public(link.row, link.secret),
                       url=SIGNIN_PATH + link.secret)
 
@@ -43,7 +45,7 @@ def list_people(db: SessionDep) -> list[PersonPublic]:
 @router.post("", dependencies=[ADMIN], response_model=Invitation, status_code=201, responses=responses(409))
 def invite(db: SessionDep, settings: SettingsDep, body: PersonCreate) -> Invitation:
     """Invite a person: their row and a sign-in link, shown in this answer only (it expires after
-    ``CASOG_SIGNIN_LINK_TTL_S`` and signs in once)."""
+    ``CASOG_SIGNIN_LINK_TTL_S`` and signs in once); a robot gets no link (make it API tokens)."""
     person, link = people.invite(db, body.name, body.role, settings.signin_link_ttl_s)
     return invitation(db, person, link)
 
@@ -55,7 +57,7 @@ def get_person(db: SessionDep, person_id: IdPath) -> PersonPublic:
 
 
 @router.post("/{person_id}/links", dependencies=[ADMIN], response_model=Invitation, status_code=201,
-             responses=responses(404))
+             responses=responses(404, 422))
 def new_link(db: SessionDep, settings: SettingsDep, person_id: IdPath) -> Invitation:
     """Another sign-in link for the person (shown once)."""
     link = people.new_link(db, person_id, settings.signin_link_ttl_s)
