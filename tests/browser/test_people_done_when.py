@@ -173,8 +173,8 @@ def test_two_people_invited_demonstrate_upload_review_and_deploy_each_credited(b
     rui.goto("/ui/signin.html")
     ready(rui)
     rui.once("dialog", lambda d: d.accept())
-    rui.get_by_role("button", name="Sign out everywhere").click()
-    expect(rui).to_have_url(re.compile(r"/ui/signin\.html$"))
+    with rui.expect_navigation(url=re.compile(r"/ui/signin\.html$")):  # signed out, back to the sign-in page
+        rui.get_by_role("button", name="Sign out everywhere").click()
     rui.goto("/ui/episodes.html")
     expect(rui).to_have_url(re.compile(r"/ui/signin\.html\?next="))  # his session is revoked
     vera.goto("/ui/episodes.html")
