@@ -183,6 +183,11 @@ def test_two_people_invited_demonstrate_upload_review_and_deploy_each_credited(b
     admin.goto("/ui/people.html")
     ready(admin)
     expect(admin.locator('#people tr[data-person="Rui Reviewer"]')).to_contain_text("none live")
+    # Vera signs out (this browser only): her session ends on the server too
+    vera_token = vera.evaluate("() => sessionStorage.getItem('casog.token')")
+    with vera.expect_navigation(url=re.compile(r"/ui/signin\.html$")):
+        vera.get_by_role("button", name="Sign out", exact=True).click()
+    assert lab.api("GET", "/auth/whoami", headers={"Authorization": f"Bearer {vera_token}"}).status_code == 401
     assert vera.casog_errors == [] and rui.casog_errors == []  # no page script failed
     admin_ctx.close()
     vera.context.close()
