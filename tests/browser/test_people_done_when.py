@@ -128,10 +128,10 @@ def test_two_people_invited_demonstrate_upload_review_and_deploy_each_credited(b
 
     rui.goto("/ui/datasets.html")
     ready(rui)
-    rui.get_by_label("Session").select_option(str(session_id))
-    rui.get_by_label("Robot").select_option("bench robot 7")
+    rui.get_by_label("Session", exact=True).select_option(str(session_id))
+    rui.get_by_label("Robot", exact=True).select_option("bench robot 7")
     expect(rui.locator("#match-count")).to_have_attribute("data-count", "1")
-    rui.get_by_label("Name").fill("vera-bench")
+    rui.locator("#d-name").fill("vera-bench")
     rui.get_by_role("button", name="Create dataset").click()
     row = rui.locator("#datasets tbody tr", has_text="vera-bench")
     expect(row).to_have_count(1)
