@@ -34,6 +34,7 @@ from backend.schemas.sessions import SessionCreate
 from backend.services import archives, uploads
 from backend.services import datasets as datasets_service
 from backend.services import phantoms as phantoms_service
+from backend.services.people import Who
 
 EXPORT_FORMATS = ("npz", "lerobot", "minari")
 IMPORT_FORMATS = ("lerobot", "minari")
@@ -167,7 +168,7 @@ def _registered(db: Session, blobs: BlobStore):
 
 def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, fmt: str,
                    archive: BinaryIO | bytes, limits: uploads.Limits, data_dir: Path,
-                   mapping: str | bytes | None = None) -> uploads.Stored:
+                   mapping: str | bytes | None = None, by: Who | None = None) -> uploads.Stored:
     """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing).
 
     The archive (a file, e.g. the upload's spooled part) is unpacked into ``<data>/tmp`` with every size
@@ -212,7 +213,7 @@ def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
                 phantoms_service.register(db, blobs, phantoms_service.checked(ph, field="mapping.phantom"))
             _check_phantom(db, blobs, pid, ph)
         return uploads.ingest_episodes(db, blobs, journal_dir, meta, dataset.episodes,
-                                       [p.name for p in dataset.paths], limits)
+                                       [p.name for p in dataset.paths], limits, by=by)
 
 
 TENSORBOARD_DIR = "tensorboard"  # casog.train.trainer.TENSORBOARD_DIR, without importing torch here

@@ -99,6 +99,7 @@ def test_a_lab_dataset_comes_in_as_a_session(client, tmp_path, fmt) -> None:
     assert r.status_code == 201, r.text
     session = r.json()
     assert session["operator"]["anon_id"] == "lab-B" and session["notes"] == f"from {fmt}"
+    assert session["uploaded_by"] == "no token (authentication off)"  # who imports is recorded (issue 32)
     for ep_id, ep in zip(session["episode_ids"], theirs, strict=True):
         got = client.get(f"/api/v1/episodes/{ep_id}").json()
         assert [s["action"] for s in got["steps"][:-1]] == ep.actions.tolist()

@@ -124,8 +124,11 @@ IMPORT_BODY = {
              openapi_extra=IMPORT_BODY,
              responses={200: {"model": SessionPublic, "description": "already stored (same content)"},
                         **responses(409, 413, 501)})
-async def import_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep) -> SessionPublic:
-    """Import a LeRobot or Minari dataset (zipped) as one session; all of it is stored, or nothing."""
+async def import_session(request: Request, response: Response, rt: RuntimeDep, limits: LimitsDep,
+                         token: TokenDep) -> SessionPublic:
+    """Import a LeRobot or Minari dataset (zipped) as one session; all of it is stored, or nothing (who
+    imports is recorded as the session's uploader)."""
+    by = people.who(token)
     form = await _form(request, 1)
     try:
         meta = _metadata(form.get("metadata"), required=False)
@@ -147,7 +150,7 @@ async def import_session(request: Request, response: Response, rt: RuntimeDep, l
             # unpacked to <data>/tmp, read and stored in a worker thread, one import or upload at a time
             with rt.ingest_slots, rt.sessions() as db:
                 session, created = interchange.import_session(db, rt.blobs, rt.journal_dir, meta, fmt, item.file,
-                                                              limits, rt.settings.data_dir, mapping)
+                                                              limits, rt.settings.data_dir, mapping, by=by)
                 return _public(session, created)
 
         out = await run_in_threadpool(ingest)
