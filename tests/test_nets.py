@@ -2,6 +2,7 @@
 shift both), the kernel against the reference, ND against a hand computation, S's direction of learning, the ensemble head and its l2 projection, the on-device bit unpacking."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -136,6 +137,34 @@ def test_alix_gradient_of_a_flattened_channels_last_map_stays_channels_last(dtyp
 
 def z_format(z: torch.Tensor) -> torch.memory_format:
     return torch.contiguous_format if z.is_contiguous() else torch.channels_last
+
+
+def test_a_killed_builds_leftover_lock_does_not_stop_the_next_build(monkeypatch, tmp_path):
+    """A build killed mid-way leaves torch's ``lock`` file in its folder, and torch's ``load`` waits for it
+    for ever (it hung a CI run). The next build removes it under its own flock and goes on."""
+    import torch.utils.cpp_extension as cpp
+
+    from casog import kernels
+
+    monkeypatch.delenv(ENV, raising=False)
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    isa = torch.backends.cpu.get_cpu_capability().lower()
+    folder = kernels.build_directory(f"casog_alix_shift_{isa}")
+    (folder / "lock").write_text("")  # what the killed build left
+    seen = {}
+
+    def fake_load(name, sources, build_directory, **kw):
+        seen.update(name=name, folder=build_directory, lock_left=(Path(build_directory) / "lock").exists())
+        return "built"
+
+    monkeypatch.setattr(cpp, "load", fake_load)
+    alix_shift_kernel.cache_clear()
+    try:
+        assert alix_shift_kernel() == "built"
+    finally:
+        alix_shift_kernel.cache_clear()
+    assert seen == {"name": f"casog_alix_shift_{isa}", "folder": str(folder), "lock_left": False}
+    assert folder.parent.parent == tmp_path and f"torch{torch.__version__}" in folder.parent.name
 
 
 def test_fused_kernel_is_off_on_request(monkeypatch):

@@ -10,17 +10,25 @@ The kernel computes the same function as the reference (``tests/test_nets.py`` c
 gradients against it, in both memory formats, float32, bf16 and float64) and is used for CPU tensors,
 under ``torch.compile`` as well (a custom operator the compiler calls as it is); CUDA tensors, and every case the kernel does not take, use the reference.
 ``CASOG_ALIX_KERNEL=torch`` turns the kernel off; a machine without a C++ compiler falls back to the
-reference with one warning. The first build takes about a minute and is cached by torch
-(``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``).
+reference with one warning. The first build takes about a minute and is cached in
+:func:`build_directory` (under ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``, one
+folder per Python, torch and ISA).
+
+Builds are serialised by an ``flock`` of our own, which the kernel releases when its holder dies. torch's
+own baton (a ``lock`` file in the build folder) is not: a build killed mid-way leaves it behind and every
+later ``load`` of that name waits for it for ever. Holding our lock, nobody else is building, so a ``lock``
+found then is such a leftover and is removed.
 """
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import logging
 import math
 import os
 import shutil
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -54,11 +62,25 @@ def alix_shift_kernel() -> ModuleType | None:
         # at::parallel_for is OpenMP in torch's own build; without -fopenmp its pragma is dropped and
         # the kernel runs on one thread (2.6x slower on 2 cores; nothing else changes).
         omp = ["-fopenmp"] if torch._C.has_openmp else []
-        return load(f"casog_alix_shift_{isa}", [str(Path(__file__).with_name("alix_shift.cpp"))],
-                    extra_cflags=["-O3", *ISA_FLAGS.get(isa, []), *omp], extra_ldflags=omp, verbose=False)
+        name = f"casog_alix_shift_{isa}"
+        folder = build_directory(name)
+        with (folder / "casog.flock").open("a") as baton:
+            fcntl.flock(baton, fcntl.LOCK_EX)  # released by the kernel if this process dies
+            (folder / "lock").unlink(missing_ok=True)  # torch's baton, left by a killed build
+            return load(name, [str(Path(__file__).with_name("alix_shift.cpp"))], build_directory=str(folder),
+                        extra_cflags=["-O3", *ISA_FLAGS.get(isa, []), *omp], extra_ldflags=omp, verbose=False)
     except Exception as exc:  # no compiler, no ninja, a failed build: the reference still works
         log.warning("A-LIX's fused CPU kernel could not be built (%s); using the reference shift", exc)
         return None
+
+
+def build_directory(name: str) -> Path:
+    """Where the extension ``name`` is built and cached (made if missing): one folder per Python and torch
+    version, so that a cache shared by two installs never loads a build made against another torch."""
+    root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions")
+    folder = root / f"casog-py{sys.version_info.major}{sys.version_info.minor}-torch{torch.__version__}" / name
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
 
 
 @torch.compiler.assume_constant_result

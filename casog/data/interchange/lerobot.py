@@ -431,6 +431,26 @@ def _check_types(pa: Any, member: str, schema: Any, columns: tuple[str, ...]) ->
             raise DatasetFormatError(member, f"column {col!r} is {typ}; it must hold {what}", col)
 
 
+INFO = "meta/info.json"
+
+
+def read_info(src: Path, limits: ReadLimits) -> tuple[dict, int, dict]:
+    """A LeRobot v3 folder's ``meta/info.json``: the whole of it, its episode count (checked against
+    ``limits`` first, before any episode is looked at) and its features (``{}`` when absent)."""
+    if not (src / INFO).exists():
+        raise DatasetFormatError(INFO, "missing: not a LeRobot dataset")
+    info = read_json(src / INFO, src)
+    if not str(info.get("codebase_version", "")).startswith("v3."):
+        raise DatasetFormatError(INFO, f"codebase_version {str(info.get('codebase_version'))[:40]!r}; only v3.x "
+                                 "is read", "codebase_version")
+    total = info.get("total_episodes")
+    if not isinstance(total, int) or isinstance(total, bool) or total < 0:
+        raise DatasetFormatError(INFO, f"total_episodes is {str(total)[:40]!r}, not a count", "total_episodes")
+    limits.episodes(INFO, total, "total_episodes")
+    feats = info.get("features")
+    return info, total, feats if isinstance(feats, dict) else {}
+
+
 def read_lerobot(src: str | os.PathLike, limits: ReadLimits | None = None) -> Dataset:
     """Read a LeRobotDataset v3.0 folder written by :func:`write_lerobot` back into episodes.
 
@@ -443,19 +463,8 @@ def read_lerobot(src: str | os.PathLike, limits: ReadLimits | None = None) -> Da
 
     limits = limits or ReadLimits()
     src = Path(src)
-    info_name = "meta/info.json"
-    if not (src / info_name).exists():
-        raise DatasetFormatError(info_name, "missing: not a LeRobot dataset")
-    info = read_json(src / info_name, src)
-    if not str(info.get("codebase_version", "")).startswith("v3."):
-        raise DatasetFormatError(info_name, f"codebase_version {str(info.get('codebase_version'))[:40]!r}; only v3.x "
-                                 "is read", "codebase_version")
-    total = info.get("total_episodes")
-    if not isinstance(total, int) or isinstance(total, bool) or total < 0:
-        raise DatasetFormatError(info_name, f"total_episodes is {str(total)[:40]!r}, not a count", "total_episodes")
-    limits.episodes(info_name, total, "total_episodes")  # first: before any episode is looked at
-    feats = info.get("features")
-    feats = feats if isinstance(feats, dict) else {}
+    info_name = INFO
+    info, total, feats = read_info(src, limits)
     missing = [k for k in ("observation.images.wire", "observation.state", "action", "next.reward",
                            "next.done", "next.truncated") if k not in feats]
     if missing:

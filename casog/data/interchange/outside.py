@@ -663,22 +663,12 @@ def read_lerobot_outside(src: str | os.PathLike, mapping: Mapping, phantoms: Cal
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from casog.data.interchange.lerobot import _declared_bytes, _parquet_files
+    from casog.data.interchange.lerobot import INFO, _declared_bytes, _parquet_files, read_info
 
     limits = limits or ReadLimits()
     src = Path(src)
-    info_name = "meta/info.json"
-    if not (src / info_name).exists():
-        raise DatasetFormatError(info_name, "missing: not a LeRobot dataset")
-    info = read_json(src / info_name, src)
-    if not str(info.get("codebase_version", "")).startswith("v3."):
-        raise DatasetFormatError(info_name, f"codebase_version {str(info.get('codebase_version'))[:40]!r}; only v3.x "
-                                 "is read", "codebase_version")
-    total = info.get("total_episodes")
-    if not isinstance(total, int) or isinstance(total, bool) or total < 0:
-        raise DatasetFormatError(info_name, f"total_episodes is {str(total)[:40]!r}, not a count", "total_episodes")
-    limits.episodes(info_name, total, "total_episodes")
-    feats = info.get("features") if isinstance(info.get("features"), dict) else {}
+    info_name = INFO
+    info, total, feats = read_info(src, limits)
     m = replace(mapping, action=mapping.action or Field("action"),
                 reward=mapping.reward if mapping.reward is not None else
                 Field("next.reward") if "next.reward" in feats else "tip")
