@@ -74,3 +74,16 @@ def test_train_defaults_to_the_cpu_preset_without_cuda(monkeypatch) -> None:
     assert resolve_config(None, "paper", None, None, None, []).rl_steps == 50_000
     with pytest.raises(typer.BadParameter):
         resolve_config(None, "fast", None, None, None, [])
+
+
+def test_a_spec_is_read_with_the_lazy_imports(tmp_path) -> None:
+    """What the worker runs (``casog train --spec run.json``): the spec path needs ``TrainConfig`` at run
+    time, not only for the type checker (a lazy import once left it undefined and every job failed)."""
+    from casog.train.config import make_config
+
+    spec = tmp_path / "run.json"
+    make_config("bc", "smoke", {"seed": 3}).save(spec)
+    cfg = resolve_config(None, None, spec, None, None, ["rl_steps=7"])
+    assert (cfg.seed, cfg.rl_steps) == (3, 7)
+    with pytest.raises(typer.BadParameter, match="spec holds the whole config"):
+        resolve_config("bc", None, spec, None, None, [])

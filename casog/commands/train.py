@@ -62,7 +62,7 @@ def resolve_config(algo: str | None, preset: str | None, spec: Path | None, seed
     """The run's config from ``--spec`` or from ``--algo``/``--preset``, then ``--seed``, ``--device``,
     ``extra`` (the learning curve's options) and the ``--set`` overrides (typed by the fields:
     ``--set rl_steps=1000``)."""
-    from casog.train.config import apply_overrides, make_config, parse_set
+    from casog.train.config import TrainConfig, apply_overrides, make_config, parse_set
 
     given = {k: v for k, v in (("seed", seed), ("device", device)) if v is not None} | (extra or {})
     try:
