@@ -324,8 +324,12 @@ def test_smoke_job_runs_to_success_and_its_model_is_deployed(signed_in_page: Pag
     expect(page.locator("#detail-h")).to_contain_text(f"Job #{job['id']}")
 
     # The page follows the job by itself (polling): no reload from here on.
-    expect(page.locator("#detail-status [data-status]")).to_have_attribute("data-status", "succeeded",
-                                                                            timeout=JOB_TIMEOUT_MS)
+    # Waiting for any end, not for success: a job that fails ends the wait at once, with its error.
+    expect(page.locator("#detail-status [data-status]")).to_have_attribute(
+        "data-status", re.compile(r"^(succeeded|failed|cancelled)$"), timeout=JOB_TIMEOUT_MS)
+    ended = api_json(live_server, "GET", f"/jobs/{job['id']}")
+    assert ended["status"] == "succeeded", ended.get("error")
+    expect(page.locator("#detail-status [data-status]")).to_have_attribute("data-status", "succeeded")
     expect(page.locator(f'#jobs tr[data-job-id="{job["id"]}"]')).to_have_attribute("data-status", "succeeded")
     expect(page.locator("#loss-chart path[data-series]").first).to_have_attribute("d", re.compile(r"^M.*L"))
     expect(page.locator('#td-chart path[data-series="td_train"]')).to_have_attribute("d", re.compile(r"^M"))

@@ -144,9 +144,10 @@ def test_two_people_invited_demonstrate_upload_review_and_deploy_each_credited(b
     rui.get_by_label("Overrides (JSON, optional)").fill(json.dumps(spec_steps(3)))
     rui.get_by_role("button", name="Start job").click()
     expect(rui.get_by_role("status")).to_contain_text("queued")
-    expect(rui.locator("#detail-status [data-status]")).to_have_attribute("data-status", "succeeded",
-                                                                           timeout=JOB_BOUND_MS)
+    expect(rui.locator("#detail-status [data-status]")).to_have_attribute(  # any end: a failure stops the wait
+        "data-status", re.compile(r"^(succeeded|failed|cancelled)$"), timeout=JOB_BOUND_MS)
     [job] = [j for j in lab.api("GET", "/jobs").json()["items"] if j["dataset_id"] == ds["id"]]
+    assert job["status"] == "succeeded", job.get("error")
     rui.get_by_role("link", name=re.compile(f"model {job['model_id']} \\(deploy")).click()
     model_row = rui.locator(f"#model-{job['model_id']}")
     model_row.get_by_role("button", name=re.compile(r"^Deploy \S+ anyway")).click()  # 3 deliveries < 20
