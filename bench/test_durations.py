@@ -1,8 +1,8 @@
 """Where the test suite's time goes: per-file totals from a pytest run's JUnit XML.
 
-    .venv/bin/pytest -q -p no:cacheprovider --junitxml=/tmp/run.xml
-    python bench/test_durations.py /tmp/run.xml [--top 25] [--tests 20] [--markdown]
-    python bench/test_durations.py /tmp/before.xml /tmp/after.xml   # the two side by side
+    .venv/bin/pytest -q -p no:cacheprovider --junitxml=run.xml
+    python bench/test_durations.py run.xml [--top 25] [--tests 20] [--markdown]
+    python bench/test_durations.py before.xml after.xml   # the two side by side
 
 A test's time is pytest's own (setup, call and teardown together: ``junit_duration_report`` total), so a
 package- or session-scoped fixture counts in the first test that uses it. Nothing is run here.
