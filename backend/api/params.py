@@ -17,7 +17,8 @@ from urllib.parse import quote
 
 from fastapi import Path, Query
 
-from backend.schemas.common import MAX_ID, NO_CONTROL_CHARS
+from backend.schemas.common import MAX_ID, NO_CONTROL_CHARS, Key
+from backend.schemas.models import MAX_DEPLOYMENT_PHANTOMS
 
 MAX_PAGE = 1000
 """The most rows one page answers (``limit``)."""
@@ -34,6 +35,11 @@ TextQuery = Annotated[str | None, Query(min_length=1, max_length=200, pattern=NO
 than the longest such column."""
 KeyPath = Annotated[str, Path(min_length=1, max_length=100, pattern=NO_CONTROL_CHARS,
                               description="a string id (phantom, policy session)")]
+
+PhantomsQuery = Annotated[list[Key] | None, Query(
+    max_length=MAX_DEPLOYMENT_PHANTOMS,
+    description="judge the deployment gate for a deployment to these registered phantoms (repeat the parameter: "
+                "?phantoms=a&phantoms=b) instead of each model's default (its dataset's phantoms)")]
 
 _UNSAFE_FALLBACK = re.compile(r'[^A-Za-z0-9._ ()+,=@-]')
 _PATH_OR_CONTROL = re.compile(r'[\x00-\x1f\x7f-\x9f/\\]')

@@ -23,7 +23,7 @@ from backend.schemas.operators import OperatorCreate
 from backend.schemas.policy import PolicySessionCreate
 from backend.schemas.sessions import SessionCreate
 from backend.services import phantoms as phantoms_service
-from backend.services import tokens, uploads
+from backend.services import registry, tokens, uploads
 from backend.services.frames import MAX_TORQUE, Observation, unpack_mask
 from backend.services.step_recorder import StepRecorder
 from casog.data.episode import Episode
@@ -46,15 +46,23 @@ def may_use(caller: models.ApiToken | None, owner: int | None) -> bool:
     return tokens.allows(caller, tokens.ADMIN) or (owner is not None and owner == caller.id)
 
 
-def open_session(db: Session, body: PolicySessionCreate,
-                 caller: models.ApiToken | None = None, blobs: BlobStore | None = None) -> models.PolicySession:
+def open_session(db: Session, body: PolicySessionCreate, caller: models.ApiToken | None = None,
+                 blobs: BlobStore | None = None, deployment_id: int | None = None) -> models.PolicySession:
     """Open a delivery, owned by ``caller`` (the token that opened it), to ``body.target`` (snapped to its
-    phantom's nearest centreline node; ``blobs`` holds the phantom's mask) or the phantom's own target."""
+    phantom's nearest centreline node; ``blobs`` holds the phantom's mask) or the phantom's own target.
+
+    ``deployment_id``: the deployment being served. A delivery on a phantom it is not for (the phantoms its
+    gate judged, ``registry.deployed_for``) is refused (409): the model was never shown to deliver there."""
     target = None
     if body.phantom_id is not None:
         ph = db.get(models.Phantom, body.phantom_id)
         if ph is None:
             raise InvalidInput(f"phantom {body.phantom_id!r} is not registered", field="phantom_id")
+        dep = None if deployment_id is None else db.get(models.Deployment, deployment_id)
+        if dep is not None and body.phantom_id not in (where := registry.deployed_for(dep)):
+            raise Conflict(f"the deployed model (deployment {dep.id}) is for the phantoms {where}, not for "
+                           f"{body.phantom_id!r}: its gate never judged it there. Deploy it for that phantom "
+                           "(POST /deployments with phantoms), after an evaluation there", field="phantom_id")
         target = (ph.target_x, ph.target_y)
         if body.target is not None:
             phantom = phantoms_service.load(db, blobs, body.phantom_id)

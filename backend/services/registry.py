@@ -440,12 +440,26 @@ def deployment_phantoms(db: Session, row: models.Model) -> list[str]:
             else None) or [DEFAULT_PHANTOM]
 
 
+def deployed_for(dep: models.Deployment) -> list[str]:
+    """The phantoms a recorded deployment is for: the ones its gate judged; the default phantom for a
+    deployment from before deployments named phantoms (their gate judged the default phantom only)."""
+    return list((dep.gate_report or {}).get("phantoms") or [DEFAULT_PHANTOM])
+
+
 def deployment_phantoms_of(db: Session, rows: list[models.Model]) -> dict[int, list[str]]:
     """:func:`deployment_phantoms` of many models at once, by model id."""
     from backend.services import datasets
 
     by_dataset = datasets.phantom_ids(db, [r.dataset_id for r in rows if r.dataset_id is not None])
     return {r.id: by_dataset.get(r.dataset_id) or [DEFAULT_PHANTOM] for r in rows}
+
+
+def require_registered(db: Session, phantoms: list[str] | None) -> None:
+    """Raise :class:`NotFound` (404, field ``phantoms``) naming the first of ``phantoms`` not registered."""
+    if phantoms:
+        missing = sorted(set(phantoms) - set(db.scalars(select(models.Phantom.id).where(models.Phantom.id.in_(phantoms)))))
+        if missing:
+            raise NotFound(f"phantom {missing[0]!r} is not registered", field="phantoms")
 
 
 def decide(db: Session, model_id: int, limits: GateThresholds, token: models.ApiToken | None,
@@ -459,10 +473,7 @@ def decide(db: Session, model_id: int, limits: GateThresholds, token: models.Api
     then names who gave it (``people.who``: the person, else the token's name; and the token's id). Every
     decision names who deploys."""
     row = get(db, model_id)
-    if phantoms:
-        missing = sorted(set(phantoms) - set(db.scalars(select(models.Phantom.id).where(models.Phantom.id.in_(phantoms)))))
-        if missing:
-            raise NotFound(f"phantom {missing[0]!r} is not registered", field="phantoms")
+    require_registered(db, phantoms)
     verdict = judge(row, limits, selection, phantoms or deployment_phantoms(db, row))
     by = who(token)
     if verdict.passed:

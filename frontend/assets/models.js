@@ -6,7 +6,9 @@
 // "sampled") or takes each gamepad control's own mode (selection "controls"), each judged on the model's
 // evaluations with that selection. Under the success rate: the model's greedy success on the phantoms of
 // its dataset (seen in training, whatever they are; each phantom's own below) and on the held-out ones no
-// training set holds (unseen). The gate judges the phantoms a default deployment is for: its dataset's.
+// training set holds (unseen). The gate judges the phantoms a deployment is for: by default its dataset's;
+// "Deploy for" names others (ticked registered phantoms, kept in the page's ?phantoms=): the gates shown are
+// then judged there (GET /models?phantoms=…) and Deploy sends them.
 import {
   api, clear, clearError, el, fmtDateTime, fmtHours, fmtNum, fmtPct, hasScope, renderNav, requireSignIn, showError,
   showNotice,
@@ -16,6 +18,10 @@ import {
 renderNav("models");
 const who = await requireSignIn();
 const canDeploy = hasScope(who, "deploy");
+
+/** The phantoms ticked under "Deploy for" ([]: each model's own), from the page's ?phantoms=a&phantoms=b. */
+let deployFor = new URLSearchParams(location.search).getAll("phantoms");
+const phantomsQuery = () => deployFor.map((p) => `phantoms=${encodeURIComponent(p)}`).join("&");
 
 const mean = (xs) => xs.reduce((a, b) => a + b, 0) / xs.length;
 const std = (xs) => { const m = mean(xs); return Math.sqrt(mean(xs.map((x) => (x - m) ** 2))); };
@@ -43,10 +49,11 @@ async function deploy(model, selection, btn, overrideReason) {
   btn.textContent = "Deploying…";
   try {
     const json = { model_id: model.id, selection };
+    if (deployFor.length) json.phantoms = deployFor;
     if (overrideReason !== undefined) json.override_reason = overrideReason;
     const dep = await api("/deployments", { method: "POST", json });
     showNotice(`Now serving ${dep.model_name}:v${dep.model_version}${OTHER[dep.selection] ? ", " + OTHER[dep.selection].serving : ""}` +
-      (dep.gate === "overridden" ? ` (gate overridden by ${dep.override_by}).` : "."));
+      ` for ${dep.phantoms.join(", ")}` + (dep.gate === "overridden" ? ` (gate overridden by ${dep.override_by}).` : "."));
     await load();
   } catch (err) {
     showError(err);
@@ -193,9 +200,30 @@ function humanRow(stats) {
     ...Object.keys(OTHER).map(() => el("td", {}, "")), el("td", {}, ""));
 }
 
+/** "Deploy for": a checkbox per registered phantom; ticking one judges (and deploys) every model there. */
+function deployForChoices(phantoms) {
+  const known = new Set(phantoms.map((p) => p.id));
+  deployFor = deployFor.filter((p) => known.has(p));  // a phantom removed since the link was made
+  clear(document.getElementById("deploy-phantoms"), phantoms.map((p) => {
+    const box = el("input", { type: "checkbox", value: p.id, checked: deployFor.includes(p.id) });
+    box.addEventListener("change", async () => {
+      deployFor = [...document.querySelectorAll("#deploy-phantoms input:checked")].map((b) => b.value);
+      const qs = phantomsQuery();
+      history.replaceState(null, "", location.pathname + (qs ? "?" + qs : "") + location.hash);
+      try {
+        await load();
+      } catch (err) {
+        showError(err, { retry: load });
+      }
+    });
+    return el("label", { class: "nowrap" }, box, " ", p.id);
+  }));
+}
+
 async function load() {
+  const qs = phantomsQuery();
   const [list, current, datasets, stats] = await Promise.all([
-    api("/models"), api("/deployments/current"), api("/datasets"),
+    api(`/models${qs ? "?" + qs : ""}`), api("/deployments/current"), api("/datasets"),
     api("/operators/stats").catch(() => ({ overall: null })),
   ]);
   const byId = new Map(datasets.map((d) => [d.id, d]));
@@ -205,12 +233,14 @@ async function load() {
   humanRow(stats));
   clear(document.getElementById("current"), current
     ? [el("span", { class: "muted" }, "Serving "), el("strong", { id: "serving" }, `${current.model_name}:v${current.model_version}`),
-      el("span", { class: "muted" }, `${OTHER[current.selection] ? `, ${OTHER[current.selection].serving},` : ""} since ${fmtDateTime(current.created_at)}`)]
+      el("span", { class: "muted" }, `${OTHER[current.selection] ? `, ${OTHER[current.selection].serving},` : ""}` +
+        `${current.phantoms.length ? ` for ${current.phantoms.join(", ")},` : ""} since ${fmtDateTime(current.created_at)}`)]
     : el("span", { class: "muted", id: "serving" }, "No model deployed: the policy endpoint answers 503."));
   if (location.hash) document.querySelector(location.hash)?.scrollIntoView({ block: "center" });
 }
 
 try {
+  deployForChoices(await api("/phantoms"));  // once: a reload of the table keeps the focus on a ticked box
   await load();
 } catch (err) {
   showError(err, { retry: load });

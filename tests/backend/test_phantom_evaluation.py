@@ -157,12 +157,29 @@ def test_the_gate_judges_each_phantom_of_the_deployment(client, runtime: Runtime
     g = client.get(f"/api/v1/models/{mid}").json()["gate"]
     assert g["status"] == "fail" and g["phantoms"] == ["bench-lab"] and g["success_rate"] == pytest.approx(0.7)
     assert [(f["phantom"], f["n_episodes"]) for f in g["per_phantom"]] == [("bench-lab", 30)]
+    # the gate shown for a deployment to named phantoms (the Models page's choice): as the deployment judges
+    for q, status, where in (("?phantoms=generated-3", "pass", ["generated-3"]),
+                             ("?phantoms=generated-3&phantoms=bench-lab&phantoms=generated-3", "fail", ["generated-3", "bench-lab"]),
+                             ("", "fail", ["bench-lab"])):
+        g = client.get(f"/api/v1/models/{mid}{q}").json()["gate"]
+        listed = next(m for m in client.get(f"/api/v1/models{q}").json() if m["id"] == mid)["gate"]
+        assert (g["status"], g["phantoms"]) == (status, where) and listed == g, q
+    for bad, code in (("nowhere", 404), ("a/b", 422), ("x" * 101, 422)):
+        assert client.get(f"/api/v1/models?phantoms={bad}").status_code == code, bad
+    assert client.get("/api/v1/models?" + "&".join(["phantoms=default"] * 101)).status_code == 422
     # named phantoms: generated-3 passes (30 of 30); the default phantom too; with bench-lab it fails
     for phantoms, code in ((["generated-3"], 201), (["default", "generated-3"], 201), (["generated-3", "bench-lab"], 409)):
         r = client.post("/api/v1/deployments", json={"model_id": mid, "phantoms": phantoms})
         assert r.status_code == code, (phantoms, r.text)
     dep = client.get("/api/v1/deployments/current").json()
     assert dep["phantoms"] == ["default", "generated-3"] and dep["gate"] == "passed"
+    # the robot: a delivery on a phantom this deployment is not for is refused, named; on one it is for, opens
+    r = client.post("/api/v1/policy/sessions", json={"phantom_id": "bench-lab"})
+    assert r.status_code == 409 and r.json()["error"]["field"] == "phantom_id", r.text
+    assert "is for the phantoms ['default', 'generated-3'], not for 'bench-lab'" in r.json()["error"]["message"]
+    for ok in ("generated-3", "default", None):
+        r = client.post("/api/v1/policy/sessions", json={} if ok is None else {"phantom_id": ok})
+        assert r.status_code == 201, (ok, r.text)
     # a phantom never evaluated on, or one that is not registered
     assert client.post("/api/v1/phantoms", json={"definition": Phantom.generate(4).to_json()}).status_code == 201
     r = client.post("/api/v1/deployments", json={"model_id": mid, "phantoms": ["generated-4"]})

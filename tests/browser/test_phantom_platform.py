@@ -149,3 +149,62 @@ def test_a_new_user_trains_on_a_mask_phantom_and_sees_the_models_success_there(
     expect(row.locator("td.gate")).to_contain_text(f"success on {pid}")
     shot(page, "models-mask-phantom")
     assert page.casog_errors == []
+
+
+def test_models_page_deploys_for_the_ticked_phantoms(signed_in_page, live_server) -> None:
+    """"Deploy for": ticking a phantom judges every model's gate there (as GET /models?phantoms= does), keeps
+    the choice in the page's address, and the deployment the page sends names the ticked phantoms."""
+    import json
+
+    from backend import models
+    from backend.services import registry
+
+    tag = uuid.uuid4().hex[:6]
+    ph = Phantom.generate(7)
+    r = live_server.api("POST", "/phantoms", json={"definition": ph.to_json()})
+    assert r.status_code in (200, 201), r.text
+    with live_server.runtime.sessions() as db:
+        row = models.Model(name=f"for-{tag}", version=1, algorithm="casog", checkpoint_blob="0" * 64,
+                           config_blob="0" * 64, config={}, metrics={})
+        db.add(row)
+        db.commit()
+        mid = row.id
+        registry.add_evaluation(db, mid, {"n_episodes": 50, "seeds": [0], "success_rate": 0.96,
+                                          "torque_stop_rate": 0.0, "episode_reward_mean": 1.0})
+    page = signed_in_page
+    del page.casog_errors[:]  # the sign-in page's own (its 401 probe before the token is kept)
+    page.goto("/ui/models.html")
+    page.locator("html[data-ready=true]").wait_for(state="attached")
+    gate = page.locator(f"#model-{mid} td.gate")
+    expect(gate).to_have_attribute("data-gate", "pass")  # its own phantoms: the default one
+    page.locator("#deploy-phantoms").get_by_label(ph.id, exact=True).check()
+    expect(gate).to_have_attribute("data-gate", "not_evaluated")
+    expect(gate).to_contain_text(f"no evaluation in the simulator on phantom '{ph.id}'")
+    assert re.search(rf"[?&]phantoms={ph.id}(&|$)", page.url), page.url
+    api_gate = live_server.api("GET", f"/models/{mid}", params={"phantoms": ph.id}).json()["gate"]
+    assert api_gate["status"] == "not_evaluated" and api_gate["phantoms"] == [ph.id]
+
+    sent = []
+
+    def answer(route):  # the deployment as the server would record it (loading this stub model would fail)
+        body = json.loads(route.request.post_data)
+        sent.append(body)
+        route.fulfill(status=201, content_type="application/json", body=json.dumps({
+            "id": 1, "model_id": mid, "model_name": f"for-{tag}", "model_version": 1, "created_at": "2026-12-22T10:00:00",
+            "gate": "overridden", "override_by": "admin", "override_reason": body.get("override_reason"),
+            "selection": "greedy", "phantoms": body.get("phantoms", []), "deployed_by": "admin"}))
+
+    page.route("**/api/v1/deployments", lambda route: answer(route) if route.request.method == "POST" else route.continue_())
+    row = page.locator(f"#model-{mid}")
+    row.locator("td.deploy-cell").get_by_role("button", name=f"Deploy for-{tag}:v1 anyway").click()
+    row.locator("td.deploy-cell").get_by_label(f"Reason for overriding the gate (for-{tag}:v1)", exact=True).fill("bench run")
+    row.locator("td.deploy-cell").get_by_role("button", name="Deploy with override").click()
+    expect(page.locator("#notice-banner")).to_contain_text(f"for {ph.id}")
+    assert sent == [{"model_id": mid, "selection": "greedy", "phantoms": [ph.id], "override_reason": "bench run"}]
+    # reloaded from its address, the page keeps the choice
+    page.unroute("**/api/v1/deployments")
+    page.reload()
+    page.locator("html[data-ready=true]").wait_for(state="attached")
+    expect(page.locator("#deploy-phantoms").get_by_label(ph.id, exact=True)).to_be_checked()
+    expect(gate).to_have_attribute("data-gate", "not_evaluated")
+    assert page.casog_errors == []

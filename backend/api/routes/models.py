@@ -7,7 +7,7 @@ from sqlalchemy.orm import Session
 
 from backend import models
 from backend.api.deps import DEPLOY, READ, RuntimeDep, SessionDep, TokenDep
-from backend.api.params import IdPath
+from backend.api.params import IdPath, PhantomsQuery
 from backend.errors import responses
 from backend.schemas.common import ErrorBody
 from backend.schemas.models import (
@@ -64,21 +64,25 @@ def _deployed_id(db: Session) -> int | None:
     return dep.model_id if dep else None
 
 
-@router.get("", dependencies=[READ], response_model=list[ModelPublic])
-def list_models(db: SessionDep, rt: RuntimeDep) -> list[ModelPublic]:
-    """Model versions with their evaluations (rows of the paper's results table) and the gate's verdict."""
+@router.get("", dependencies=[READ], response_model=list[ModelPublic], responses=responses(404))
+def list_models(db: SessionDep, rt: RuntimeDep, phantoms: PhantomsQuery = None) -> list[ModelPublic]:
+    """Model versions with their evaluations (rows of the paper's results table) and the gate's verdict for
+    a deployment to ``phantoms`` (default: each model's dataset's)."""
+    registry.require_registered(db, phantoms)
     dep, limits, over = _deployed_id(db), registry.GateThresholds.from_settings(rt.settings), registry.overrides(db)
     rows = registry.list_all(db)
-    where = registry.deployment_phantoms_of(db, rows)
+    where = {m.id: list(dict.fromkeys(phantoms)) for m in rows} if phantoms else registry.deployment_phantoms_of(db, rows)
     return [public(m, dep, limits, over.get(m.id, {}), where[m.id]) for m in rows]
 
 
 @router.get("/{model_id}", dependencies=[READ], response_model=ModelPublic, responses=responses(404))
-def get_model(db: SessionDep, rt: RuntimeDep, model_id: IdPath) -> ModelPublic:
-    """One model version, with the deployment gate's verdict."""
+def get_model(db: SessionDep, rt: RuntimeDep, model_id: IdPath, phantoms: PhantomsQuery = None) -> ModelPublic:
+    """One model version, with the deployment gate's verdict (for a deployment to ``phantoms``, as above)."""
     row = registry.get(db, model_id)
+    registry.require_registered(db, phantoms)
     return public(row, _deployed_id(db), registry.GateThresholds.from_settings(rt.settings),
-                  registry.overrides(db, [row.id]).get(row.id, {}), registry.deployment_phantoms(db, row))
+                  registry.overrides(db, [row.id]).get(row.id, {}),
+                  list(dict.fromkeys(phantoms)) if phantoms else registry.deployment_phantoms(db, row))
 
 
 @router.get("/{model_id}/checkpoint.safetensors", dependencies=[READ], response_class=Response,

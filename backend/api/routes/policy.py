@@ -68,12 +68,13 @@ def _public(s: models.PolicySession, model_id: int | None, n_steps: int | None =
 
 
 @router.post("/sessions", dependencies=[ROBOT], response_model=PolicySessionPublic, status_code=201,
-             responses={503: {"model": ErrorBody, "description": "no model deployed"}})
+             responses={503: {"model": ErrorBody, "description": "no model deployed"},
+                        409: {"model": ErrorBody, "description": "the deployment is not for this phantom"}})
 def open_session(db: SessionDep, rt: RuntimeDep, token: TokenDep, body: PolicySessionCreate) -> PolicySessionPublic:
     """Open a delivery; the server keeps o_{t-1} and a_{t-1} for it. It is the calling token's: only that
     token (or an admin token) may read, drive and close it — to any other its id is unknown (404)."""
     loaded = rt.policy.require(db)
-    return _public(policy_sessions.open_session(db, body, token, rt.blobs), loaded.model_id)
+    return _public(policy_sessions.open_session(db, body, token, rt.blobs, loaded.deployment_id), loaded.model_id)
 
 
 @router.get("/sessions/{session_id}", dependencies=[ROBOT], response_model=PolicySessionPublic,
