@@ -212,10 +212,16 @@ def test_compiled_alix_calls_the_kernel_in_one_graph(channels_last):
     torch.testing.assert_close(out, (shift_separable(torch.relu(z), s) * 2).sum(dim=1))
 
 
-def test_alix_compiled_by_inductor_keeps_the_kernels_values_and_gradients():
+def test_alix_compiled_by_inductor_keeps_the_kernels_values_and_gradients(monkeypatch):
     """Inductor (what ``compile=True`` uses) around the custom operator: the strides it is told
-    (``register_fake``) are the ones the kernel returns, in both layouts, forward and backward."""
+    (``register_fake``) are the ones the kernel returns, in both layouts, forward and backward; and the
+    compiled graph does call the kernel (asked eagerly first, as ``compile=True`` does)."""
+    import casog.kernels as kernels
+
     torch._dynamo.reset()
+    assert kernels.kernel_available()
+    calls, run = [], kernels._run
+    monkeypatch.setattr(kernels, "_run", lambda fn, *a: calls.append(fn) or run(fn, *a))
     f = lambda z, s: torch.tanh(shift_bilinear(z * 1.5, s))  # noqa: E731
     fc = torch.compile(f, fullgraph=True)
     s = torch.tensor([-0.7, 1.2])
@@ -227,6 +233,7 @@ def test_alix_compiled_by_inductor_keeps_the_kernels_values_and_gradients():
         (out * g).sum().backward()
         (ref * g).sum().backward()
         torch.testing.assert_close(z1.grad, z2.grad)
+    assert {"shift_forward", "shift_backward"} <= set(calls)
 
 
 def test_a_failed_kernel_build_falls_back_to_the_reference_with_a_warning(monkeypatch, caplog):

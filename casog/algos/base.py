@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from casog.algos import losses as L
+from casog.kernels import kernel_available
 from casog.nets import CasogNet, NetConfig, param_groups
 
 PHASES = ("pretrain", "critic", "rl")  # "critic": pretraining's J(Q) steps after imitation (pretrain_critic)
@@ -129,6 +130,7 @@ class Algorithm:
         self._online_params = [p for n, p in self.net.named_parameters() if _averaged(n)]
         self.compute_fn = self.compute
         if getattr(cfg, "compile", False):
+            kernel_available()  # asked eagerly once: the compiled graph reads the answer as a constant
             self.compute_fn = torch.compile(self.compute)
 
     # -- to override ---------------------------------------------------------------------------

@@ -83,11 +83,20 @@ def build_directory(name: str) -> Path:
     return folder
 
 
-@torch.compiler.assume_constant_result
+_built: bool | None = None
+"""The answer of :func:`kernel_available`'s latest eager call (None before one)."""
+
+
 def kernel_available() -> bool:
-    """Whether the kernel is built (building it on the first call); under ``torch.compile`` the answer
-    is taken once, at tracing, as a constant of the graph."""
-    return alix_shift_kernel() is not None
+    """Whether the kernel is built (building it on the first call). Under ``torch.compile`` it is the answer
+    of an earlier eager call (``False`` without one: the graph then takes the reference), read as a constant
+    of the graph; the caller that compiles asks once first (``casog.algos.base``). Not
+    ``torch.compiler.assume_constant_result``: that imports torch._dynamo, 1.3 s of every process's start."""
+    global _built
+    if torch.compiler.is_compiling():
+        return bool(_built)
+    _built = alix_shift_kernel() is not None  # cached by alix_shift_kernel (its cache_clear starts over)
+    return _built
 
 
 def fused_shift_applies(z: torch.Tensor) -> bool:
