@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import threading
 from pathlib import Path
 
 import pytest
@@ -26,12 +28,14 @@ COSTLY_FIRST = (
 
 
 def pytest_sessionstart(session):
-    # A-LIX's C++ kernel (casog/kernels) takes about a minute to build on a cold cache: build it once here,
-    # before any test waits on a training job with a timeout, rather than inside the first such job.
-    # (Each xdist worker is a session of its own; torch's extension build holds a lock, so one builds.)
-    from casog.kernels import alix_shift_kernel
+    # A-LIX's C++ kernel (casog/kernels) takes 40 s to build on a cold cache (a clean machine): started here
+    # in the background, by one process (the first xdist worker, or a plain run), it is built while the
+    # first tests run; a test or a job's trainer that needs it before then waits on the build's lock (its
+    # waits are hang bounds, tests/waiting.py). Blocking here made every worker wait the whole build.
+    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") == "gw0":
+        from casog.kernels import alix_shift_kernel
 
-    alix_shift_kernel()
+        threading.Thread(target=alix_shift_kernel, name="alix-kernel-build", daemon=True).start()
 
 
 def _group(item: pytest.Item) -> str:

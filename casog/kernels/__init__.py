@@ -29,6 +29,7 @@ import math
 import os
 import shutil
 import sys
+import threading
 from pathlib import Path
 from types import ModuleType
 
@@ -38,6 +39,11 @@ log = logging.getLogger(__name__)
 
 ENV = "CASOG_ALIX_KERNEL"  # "auto" (default) or "torch" (the reference, no build)
 ISA_FLAGS = {"avx2": ["-mavx2", "-mfma", "-mf16c"], "avx512": ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mfma"]}
+
+
+_THREADS = threading.Lock()
+"""Threads of one process (a background build and a first use) take turns: the later one loads the
+finished build instead of racing torch's build of the same folder."""
 
 
 @functools.cache
@@ -64,7 +70,7 @@ def alix_shift_kernel() -> ModuleType | None:
         omp = ["-fopenmp"] if torch._C.has_openmp else []
         name = f"casog_alix_shift_{isa}"
         folder = build_directory(name)
-        with (folder / "casog.flock").open("a") as baton:
+        with _THREADS, (folder / "casog.flock").open("a") as baton:
             fcntl.flock(baton, fcntl.LOCK_EX)  # released by the kernel if this process dies
             (folder / "lock").unlink(missing_ok=True)  # torch's baton, left by a killed build
             return load(name, [str(Path(__file__).with_name("alix_shift.cpp"))], build_directory=str(folder),
