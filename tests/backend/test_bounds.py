@@ -30,9 +30,21 @@ ROOT = Path(__file__).resolve().parents[2]
 TOO_BIG = "99999999999999999999"  # > 2^64: overflowed SQLite's driver (500) before
 
 
+_SCHEMAS: dict[tuple, dict] = {}
+
+
+def schema(client) -> dict:
+    """The app's OpenAPI schema, built once per set of routes (0.6 s each; every test has its own app, the
+    same routes: what the schema documents does not depend on a test's settings)."""
+    key = tuple(sorted((getattr(r, "path", ""), tuple(sorted(getattr(r, "methods", None) or ()))) for r in client.app.routes))
+    if key not in _SCHEMAS:
+        _SCHEMAS[key] = client.app.openapi()
+    return _SCHEMAS[key]
+
+
 def documented(client, method: str, path: str) -> set[int]:
     """The status codes the app's OpenAPI schema declares for ``method path`` (a template path)."""
-    op = client.app.openapi()["paths"][path][method.lower()]
+    op = schema(client)["paths"][path][method.lower()]
     return {int(c) for c in op["responses"]}
 
 
@@ -248,7 +260,7 @@ def test_explicit_episode_lists_are_looked_up_in_chunks(client, seeded) -> None:
 
 # ----------------------------------------------------------------------------- the schema's side
 def test_every_api_route_documents_the_shared_codes_and_its_own(client) -> None:
-    spec = client.app.openapi()
+    spec = schema(client)
     for path, ops in spec["paths"].items():
         for method, op in ops.items():
             codes = {int(c) for c in op["responses"]}
