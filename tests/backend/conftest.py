@@ -152,3 +152,37 @@ def redis_url() -> str:
         pytest.fail(f"Redis is not reachable at {REDIS_URL} ({type(e).__name__}: {e}); "
                     "start it (.ci/run does) — these tests do not skip", pytrace=False)
     return REDIS_URL
+
+
+@pytest.fixture
+def proxied_viewer(runtime: Runtime, tmp_path: Path) -> Iterator[tuple[str, object]]:
+    """(``host:port`` of the service, the viewer): the service (uvicorn, a real port) in a thread, proxying
+    to a viewer of ``runtime`` started on a free port."""
+    import socket
+    import threading
+    import time
+
+    import uvicorn
+
+    from backend.app import create_app
+    from backend.viewer.app import ReplayViewer
+
+    viewer = ReplayViewer(runtime, "127.0.0.1", 0)
+    api_rt = Runtime(make_settings(runtime.settings.database_url, tmp_path,
+                                   viewer_upstream=f"http://127.0.0.1:{viewer.port}"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(create_app(runtime=api_rt), host="127.0.0.1", port=port,
+                                           log_level="warning", lifespan="on"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started and thread.is_alive():
+        time.sleep(0.05)
+    try:
+        yield f"127.0.0.1:{port}", viewer
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        viewer.stop()
+        api_rt.close()

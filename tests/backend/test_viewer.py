@@ -5,9 +5,7 @@ directly and through the service's proxy."""
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import parse_qsl
 
@@ -381,40 +379,12 @@ def complete(messages: list[dict]) -> bool:
             and {"/episode/a/step_0/wire", "/episode/b/step_0/wire"} <= shown(messages))
 
 
-@pytest.fixture
-def api_server(runtime: Runtime, tmp_path: Path) -> Iterator[tuple[str, Runtime]]:
-    """The service (uvicorn, a real port) in a thread, proxying to a viewer started on a free port."""
-    import uvicorn
-
-    from backend.app import create_app
-    from backend.viewer.app import ReplayViewer
-    from tests.backend.test_cli import free_port
-
-    viewer = ReplayViewer(runtime, "127.0.0.1", 0)
-    api_rt = Runtime(make_settings(runtime.settings.database_url, tmp_path,
-                                   viewer_upstream=f"http://127.0.0.1:{viewer.port}"))
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(create_app(runtime=api_rt), host="127.0.0.1", port=port,
-                                           log_level="warning", lifespan="on"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started and thread.is_alive():
-        time.sleep(0.05)
-    try:
-        yield f"127.0.0.1:{port}", viewer
-    finally:
-        server.should_exit = True
-        thread.join(30)
-        viewer.stop()
-        api_rt.close()
-
-
 @pytest.mark.parametrize("engine_kind", ["sqlite"])
 def test_viser_protocol_directly_and_through_the_proxy(client, runtime: Runtime, stored: dict,
-                                                       api_server) -> None:
+                                                       proxied_viewer) -> None:
     import httpx
 
-    api, viewer = api_server
+    api, viewer = proxied_viewer
     a, b = stored["ids"]
     m = stored["model"]
     with runtime.sessions() as db:

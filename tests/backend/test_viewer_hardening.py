@@ -26,10 +26,8 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -137,33 +135,6 @@ def test_the_pages_policy_names_exactly_vizers_scripts() -> None:
 # ---- a real viewer behind a real service --------------------------------------------------------------------
 
 
-@pytest.fixture
-def served(runtime: Runtime, tmp_path: Path) -> Iterator[tuple[str, object]]:
-    """(``host:port`` of the service, the viewer): uvicorn in a thread, proxying to a viewer on a free port."""
-    import uvicorn
-
-    from backend.app import create_app
-    from backend.viewer.app import ReplayViewer
-
-    viewer = ReplayViewer(runtime, "127.0.0.1", 0)
-    api_rt = Runtime(make_settings(runtime.settings.database_url, tmp_path,
-                                   viewer_upstream=f"http://127.0.0.1:{viewer.port}"))
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(create_app(runtime=api_rt), host="127.0.0.1", port=port,
-                                           log_level="warning", lifespan="on"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started and thread.is_alive():
-        time.sleep(0.05)
-    try:
-        yield f"127.0.0.1:{port}", viewer
-    finally:
-        server.should_exit = True
-        thread.join(30)
-        viewer.stop()
-        api_rt.close()
-
-
 def raw_request(port: int, lines: list[str]) -> tuple[int, dict[str, str]]:
     """Send a request as written (the Host header exactly as given); (status, headers) of the answer."""
     with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
@@ -193,8 +164,8 @@ def page_request(host: str, extra: dict[str, str] | None = None) -> list[str]:
 
 
 @pytest.mark.parametrize("engine_kind", ["sqlite"])
-def test_the_viewers_port_refuses_every_request_not_from_the_proxy(runtime: Runtime, served) -> None:
-    api, viewer = served
+def test_the_viewers_port_refuses_every_request_not_from_the_proxy(runtime: Runtime, proxied_viewer) -> None:
+    api, viewer = proxied_viewer
     port, key = viewer.port, identity.instance_key(runtime.settings)
     local = f"127.0.0.1:{port}"
 
@@ -225,8 +196,8 @@ def test_the_viewers_port_refuses_every_request_not_from_the_proxy(runtime: Runt
 
 
 @pytest.mark.parametrize("engine_kind", ["sqlite"])
-def test_the_proxied_page_carries_the_policy(runtime: Runtime, served) -> None:
-    api, _ = served
+def test_the_proxied_page_carries_the_policy(runtime: Runtime, proxied_viewer) -> None:
+    api, _ = proxied_viewer
     for encoding in ("identity", "gzip"):
         r = httpx.get(f"http://{api}/viewer/", headers={"Accept-Encoding": encoding}, timeout=60)
         assert r.status_code == 200
@@ -241,14 +212,14 @@ def test_the_proxied_page_carries_the_policy(runtime: Runtime, served) -> None:
 
 
 @pytest.mark.parametrize("engine_kind", ["sqlite"])
-def test_a_hostile_dataset_name_shows_as_text_in_the_real_viewer(client, runtime: Runtime, served) -> None:
+def test_a_hostile_dataset_name_shows_as_text_in_the_real_viewer(client, runtime: Runtime, proxied_viewer) -> None:
     """End to end in Chromium: the note names the hostile dataset; no element of it appears, nothing of
     it runs, the page's own scripts run under the policy."""
     from playwright.sync_api import sync_playwright
 
     from tests.browser.conftest import CHROMIUM, CHROMIUM_ARGS
 
-    api, _ = served
+    api, _ = proxied_viewer
     [episode_id] = upload(client, [make_episode([0, 5, 1, 0], seed=5, name="xss")])["episode_ids"]
     name = HOSTILE_NAMES[0] + " " + HOSTILE_NAMES[1]
     ds = client.post("/api/v1/datasets", json={"name": name, "episode_ids": [episode_id]}).json()["id"]
