@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-from casog.evaluate import EvalReport, SimDelivery, phantoms_from, summarise_seed
 from casog.sim.phantom_sets import parse_phantom_seeds
 from casog.train.config import MODEL_FORMAT_KEY, TrainConfig
 
@@ -81,6 +80,11 @@ HELD_OUT_SUCCESS = 0.4
 
 
 def evaluate(args: argparse.Namespace) -> int:
+    from casog.evaluate import (  # here: the other commands start without the simulator
+        EvalReport,
+        phantoms_from,
+    )
+
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.phantoms_from:
         return evaluate_on(args, seeds, phantoms_from(args.phantoms_from))
@@ -99,6 +103,8 @@ def evaluate_on(args: argparse.Namespace, seeds: list[int], goals: list) -> int:
     """``--phantoms-from``: the phantoms (and targets) the library reads from the folders or files given
     (``casog.evaluate.phantoms_from``, as the real ``casog eval`` does), each (phantom, target, seed) with
     ``--n`` deliveries of which the selection's share succeed and the rest are truncated."""
+    from casog.evaluate import EvalReport, SimDelivery, summarise_seed
+
     results = []
     for ph in goals:
         for seed in seeds:
