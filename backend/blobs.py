@@ -1,219 +1,226 @@
-"""Content-addressed blob store (sha256 keys) behind one interface, so an object store can replace the
-local disk, and a journal that makes a batch of puts all-or-nothing together with a database commit.
+"""Content-addressed blob store (sha256 keys) on the storage interface (``backend/storage.py``: the local
+disk or an object store), and a journal in the database that makes a batch of puts all-or-nothing
+together with a database commit.
 
-``with blob_batch(store, journal_dir, is_referenced) as batch: key = batch.put(data); db.commit()`` — if
-the block raises (the commit included), the blobs this batch wrote are deleted unless a committed row
-references them or another live batch uses them; if the process is killed, the journal survives and
-:func:`recover_journals` deletes those blobs later under the same rule.
+``with blob_batch(store, journal) as batch: key = batch.put(data); db.commit()`` — if the block raises (the
+commit included), the blobs this batch wrote are deleted unless a committed row references them or another
+live batch uses them; if the process is killed, its journal rows survive and :meth:`BlobJournal.recover`
+deletes those blobs later under the same rule.
 
 Blobs are shared by content, so two uploads may hold the same key at once. The invariant that keeps a
-shared blob safe: a key a batch uses is listed in its journal (written before the put) until the batch's
-rows are committed, and the journal is removed only after the commit; so at any moment a needed blob is
-journalled or referenced. Deleting checks both, and the check and the delete happen under a lock that the
-journal-and-put also takes (``journal_dir/.lock``, an ``flock`` shared by threads and processes).
+shared blob safe: a key a batch uses is listed in its journal (a row of ``blob_journal``, committed before
+the put) until the batch's rows are committed, and the journal is removed only after the commit; so at any
+moment a needed blob is journalled or referenced. Deleting checks both, and the check and the delete happen
+in one transaction under a database lock that the journalling transaction also takes (PostgreSQL:
+``pg_advisory_xact_lock``; SQLite: its write lock, taken by the transaction's first statement) — so a
+journal row is either committed before a check (which then sees it and keeps the blob) or after the delete
+(and the put that follows it writes the blob again). No file lock: processes that share only the database
+and the store (``flock`` does not reach through NFS or an object store) keep the invariant.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import json
-import os
-import threading
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO, Protocol
+from typing import BinaryIO
 
-from casog.files import atomic_write_bytes
+from sqlalchemy import Connection, Engine, delete, func, insert, select, text
+from sqlalchemy.orm import Session
+
+from backend.storage import Storage
+
+JOURNAL_LOCK_ID = 0x6361736F67  # "casog": the advisory lock every journal transaction takes on PostgreSQL
 
 
 def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-class BlobStore(Protocol):
-    """What the service needs of a blob store."""
+class BlobStore:
+    """Blobs as ``ab/cdef...`` keys (today's ``data/blobs/ab/cdef...`` on the local disk) in a storage."""
+
+    def __init__(self, storage: Storage):
+        self.storage = storage
+
+    @staticmethod
+    def _key(key: str) -> str:
+        if len(key) != 64 or any(c not in "0123456789abcdef" for c in key):
+            raise ValueError(f"not a blob key: {key!r}")
+        return f"{key[:2]}/{key[2:]}"
 
     def put(self, data: bytes) -> tuple[str, bool]:
         """Store ``data`` under its sha256; return (key, created) — created is false if it was there."""
-
-    def get(self, key: str) -> bytes: ...
-
-    def open(self, key: str) -> BinaryIO: ...
-
-    def exists(self, key: str) -> bool: ...
-
-    def delete(self, key: str) -> None: ...
-
-    def keys(self) -> Iterator[str]: ...
-
-
-class LocalBlobStore:
-    """Blobs as files ``root/ab/cdef...`` written atomically (temporary file, fsync, rename)."""
-
-    def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
-
-    def _path(self, key: str) -> Path:
-        if len(key) != 64 or any(c not in "0123456789abcdef" for c in key):
-            raise ValueError(f"not a blob key: {key!r}")
-        return self.root / key[:2] / key[2:]
-
-    def put(self, data: bytes) -> tuple[str, bool]:
         key = sha256_hex(data)
-        path = self._path(key)
-        if path.exists():
+        path = self._key(key)
+        if self.storage.exists(path):
             return key, False
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, data, fsync=True, mode=0o600)
+        self.storage.put(path, data)
         return key, True
 
     def get(self, key: str) -> bytes:
-        return self._path(key).read_bytes()
+        return self.storage.get(self._key(key))
 
     def open(self, key: str) -> BinaryIO:
-        return self._path(key).open("rb")
+        return self.storage.open(self._key(key))
 
     def exists(self, key: str) -> bool:
-        return self._path(key).exists()
+        return self.storage.exists(self._key(key))
 
     def delete(self, key: str) -> None:
-        self._path(key).unlink(missing_ok=True)
+        self.storage.delete(self._key(key))
 
     def keys(self) -> Iterator[str]:
-        for sub in sorted(self.root.iterdir()):
-            if sub.is_dir() and len(sub.name) == 2:
-                for f in sorted(sub.iterdir()):
-                    if not f.name.startswith("."):
-                        yield sub.name + f.name
+        for path in self.storage.list(""):
+            head, _, tail = path.partition("/")
+            if len(head) == 2 and len(tail) == 62 and "/" not in tail:
+                yield head + tail
 
 
-try:
-    import fcntl
-except ImportError:  # not POSIX: threads of one process are still serialised
-    fcntl = None
+class BlobJournal:
+    """The ``blob_journal`` table: which batch is storing which key. ``is_referenced(conn, key)`` asks the
+    committed rows (``models.blob_referenced``) on the journal's own connection, under its lock."""
 
-_thread_locks: dict[Path, threading.Lock] = {}
-_thread_locks_guard = threading.Lock()
+    def __init__(self, engine: Engine, is_referenced: Callable[[Connection, str], bool]):
+        from backend.models import BlobJournalEntry
+
+        self.engine = engine
+        self.table = BlobJournalEntry.__table__
+        self.is_referenced = is_referenced
+
+    @contextmanager
+    def _locked(self) -> Iterator[Connection]:
+        """A transaction that holds the journal lock until it commits."""
+        with self.engine.begin() as conn:
+            if conn.dialect.name == "postgresql":
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": JOURNAL_LOCK_ID})
+            else:  # SQLite: a write statement takes the database's write lock (held to the commit)
+                conn.execute(delete(self.table).where(text("0 = 1")))
+            yield conn
+
+    def note(self, batch: str, key: str) -> None:
+        """Journal ``key`` as in use by ``batch``, committed before the blob is put."""
+        with self._locked() as conn:
+            conn.execute(insert(self.table).values(batch=batch, key=key, created_at=_now()))
+
+    def forget(self, batch: str) -> None:
+        """The batch committed: its keys are referenced now (or never were needed)."""
+        with self.engine.begin() as conn:
+            conn.execute(delete(self.table).where(self.table.c.batch == batch))
+
+    def release(self, store: BlobStore, batch: str, keys: list[str] | None = None) -> list[str]:
+        """Delete the blobs of ``batch`` (its journalled keys, or ``keys``) that no committed row references
+        and no other batch journals, then its journal; returns the keys deleted."""
+        t = self.table
+        removed = []
+        with self._locked() as conn:
+            if keys is None:
+                keys = list(conn.scalars(select(t.c.key).where(t.c.batch == batch)))
+            for key in dict.fromkeys(keys):
+                # the journal before the references: a batch that committed meanwhile is seen in one or
+                # the other (its journal goes only after its commit)
+                other = conn.scalar(select(t.c.id).where(t.c.key == key, t.c.batch != batch).limit(1))
+                if other is None and not self.is_referenced(conn, key) and store.exists(key):
+                    store.delete(key)
+                    removed.append(key)
+            conn.execute(delete(t).where(t.c.batch == batch))
+        return removed
+
+    def batches(self, min_age_s: float = 0.0) -> list[str]:
+        """Batches whose last journal row is older than ``min_age_s``."""
+        t = self.table
+        cutoff = _now() - dt.timedelta(seconds=min_age_s)
+        with self.engine.connect() as conn:
+            return list(conn.scalars(select(t.c.batch).group_by(t.c.batch)
+                                     .having(func.max(t.c.created_at) <= cutoff).order_by(t.c.batch)))
+
+    def recover(self, store: BlobStore, min_age_s: float = 0.0) -> list[str]:
+        """After a crash: delete the journalled blobs that no database row references; return their keys.
+
+        Batches journalled within ``min_age_s`` are left alone: another process may still be committing them
+        (and the blobs they list are kept even when an old batch lists them too)."""
+        removed: list[str] = []
+        for batch in self.batches(min_age_s):
+            removed += self.release(store, batch)
+        return removed
+
+    def adopt_files(self, journal_dir: Path) -> int:
+        """Take in the ``*.journal`` files that the file journal before this one left (a key a line) as
+        batches dated by the file's time, so :meth:`recover` treats them; returns how many."""
+        n = 0
+        for path in sorted(journal_dir.glob("*.journal")) if journal_dir.is_dir() else []:
+            when = dt.datetime.fromtimestamp(path.stat().st_mtime, dt.UTC).replace(tzinfo=None)
+            keys = path.read_text().split()
+            with self._locked() as conn:
+                for key in keys:
+                    conn.execute(insert(self.table).values(batch=path.stem[:32], key=key, created_at=when))
+            path.unlink()
+            n += 1
+        return n
 
 
-@contextmanager
-def journal_lock(journal_dir: Path) -> Iterator[None]:
-    """Exclusive across threads and processes sharing ``journal_dir`` (an ``flock`` on ``.lock``)."""
-    journal_dir.mkdir(parents=True, exist_ok=True)
-    with _thread_locks_guard:
-        tlock = _thread_locks.setdefault(journal_dir.resolve(), threading.Lock())
-    with tlock:
-        if fcntl is None:
-            yield
-            return
-        with (journal_dir / ".lock").open("a") as f:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-
-
-def _journalled_keys(journal_dir: Path, exclude: Path | None = None) -> set[str]:
-    """Keys listed by the journals in ``journal_dir`` (other than ``exclude``): blobs in use right now."""
-    keys: set[str] = set()
-    for journal in journal_dir.glob("*.journal"):
-        if journal != exclude:
-            try:
-                keys.update(journal.read_text().split())
-            except FileNotFoundError:  # its batch finished meanwhile
-                pass
-    return keys
-
-
-def _delete_unused(store: BlobStore, keys: list[str], journal_dir: Path, journal: Path,
-                   is_referenced: Callable[[str], bool]) -> list[str]:
-    """Delete the ``keys`` that no committed row references and no other journal lists; call under the lock."""
-    in_use = _journalled_keys(journal_dir, exclude=journal)
-    removed = []
-    for key in dict.fromkeys(keys):
-        if key not in in_use and store.exists(key) and not is_referenced(key):
-            store.delete(key)
-            removed.append(key)
-    return removed
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC).replace(tzinfo=None)  # stored naive UTC, as models.UTCDateTime does
 
 
 class BlobBatch:
-    """Puts journalled before they happen; :meth:`rollback` deletes the blobs no one else needs."""
+    """Puts journalled before they happen; :meth:`rollback` deletes the blobs no one else needs.
 
-    def __init__(self, store: BlobStore, journal: Path, is_referenced: Callable[[str], bool]):
+    On SQLite every put comes before the session's first write: SQLite has one writer, and a journal row
+    cannot be committed while the batch's own transaction holds the write lock (a put after it raises
+    at once instead of waiting out the busy timeout)."""
+
+    def __init__(self, store: BlobStore, journal: BlobJournal, db: Session):
         self.store = store
         self.journal = journal
-        self.is_referenced = is_referenced
+        self.db = db
+        self.id = uuid.uuid4().hex
         self.used: list[str] = []
 
     def put(self, data: bytes) -> str:
         key = sha256_hex(data)
-        with journal_lock(self.journal.parent):
-            # Journal first, even for a blob that exists: it marks the key as in use until our commit (so
-            # a concurrent rollback keeps it), and a kill before the commit leaves a trace to clean up.
-            with self.journal.open("a") as f:
-                f.write(key + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            self.store.put(data)  # a no-op when it exists
+        if _holds_sqlite_write_lock(self.db):
+            raise RuntimeError("blob put after the batch's first write on SQLite: put every blob first")
+        # Journal first, even for a blob that exists: it marks the key as in use until our commit (so a
+        # concurrent rollback keeps it), and a kill before the commit leaves a trace to clean up.
+        self.journal.note(self.id, key)
+        self.store.put(data)  # a no-op when it exists
         self.used.append(key)
         return key
 
     def rollback(self) -> list[str]:
-        """Delete this batch's blobs that no committed row references and no other batch uses."""
-        with journal_lock(self.journal.parent):
-            removed = _delete_unused(self.store, self.used, self.journal.parent, self.journal, self.is_referenced)
-            self.journal.unlink(missing_ok=True)
+        """Roll the session back, then delete this batch's blobs that no committed row references and no
+        other batch uses."""
+        self.db.rollback()
+        removed = self.journal.release(self.store, self.id, self.used)
         self.used.clear()
         return removed
 
     def close(self) -> None:
-        self.journal.unlink(missing_ok=True)
+        self.journal.forget(self.id)
+
+
+def _holds_sqlite_write_lock(db: Session) -> bool:
+    bind = db.get_bind()
+    if bind.dialect.name != "sqlite" or not db.in_transaction():
+        return False
+    return bool(db.connection().connection.dbapi_connection.in_transaction)  # a BEGIN was sent: a write
 
 
 @contextmanager
-def blob_batch(store: BlobStore, journal_dir: Path, is_referenced: Callable[[str], bool]) -> Iterator[BlobBatch]:
-    """``is_referenced(key)`` must look at committed rows only (a fresh session, not the failing one)."""
-    journal_dir.mkdir(parents=True, exist_ok=True)
-    batch = BlobBatch(store, journal_dir / f"{uuid.uuid4().hex}.journal", is_referenced)
+def blob_batch(store: BlobStore, journal: BlobJournal, db: Session) -> Iterator[BlobBatch]:
+    """Blobs put through the batch, all-or-nothing with ``db``'s commit inside the block."""
+    batch = BlobBatch(store, journal, db)
     try:
         yield batch
     except BaseException:
         batch.rollback()
         raise
     batch.close()
-
-
-def recover_journals(store: BlobStore, journal_dir: Path, is_referenced: Callable[[str], bool],
-                     min_age_s: float = 0.0) -> list[str]:
-    """After a crash: delete the journalled blobs that no database row references; return their keys.
-
-    Journals younger than ``min_age_s`` are left alone: another process may still be committing them
-    (and the blobs they list are kept even when an old journal lists them too).
-    """
-    removed: list[str] = []
-    if not journal_dir.is_dir():
-        return removed
-    now = time.time()
-    for journal in sorted(journal_dir.glob("*.journal")):
-        try:
-            if now - journal.stat().st_mtime < min_age_s:
-                continue
-        except FileNotFoundError:
-            continue
-        with journal_lock(journal_dir):
-            try:
-                keys = journal.read_text().split()
-            except FileNotFoundError:
-                continue
-            removed += _delete_unused(store, keys, journal_dir, journal, is_referenced)
-            journal.unlink(missing_ok=True)
-    return removed
 
 
 def dump_json(obj: object) -> bytes:

@@ -82,7 +82,7 @@ def seed_demo(rt: Runtime) -> None:
     episode_ids: list[int] = []
     for (operator, phantom), named in sorted(groups.items()):
         with rt.sessions() as db:
-            sess, created = uploads.ingest_episodes(db, rt.blobs, rt.journal_dir,
+            sess, created = uploads.ingest_episodes(db, rt.blobs, rt.journal,
                                                     SessionCreate(phantom_id=phantom, notes="synthetic volunteers"),
                                                     [ep for _, ep in named], [n for n, _ in named], limits)
             episode_ids += [e.id for e in sess.episodes]

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import (
     JSON,
     Boolean,
+    Connection,
     Date,
     DateTime,
-    Engine,
     Float,
     ForeignKey,
     Index,
@@ -439,21 +438,24 @@ class PolicyStep(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
+class BlobJournalEntry(Base):
+    """A blob key a batch is storing (``backend/blobs.py``): committed before the put, deleted after the
+    batch's rows are committed, or with the blobs no one needs when it fails or is found after a kill."""
+
+    __tablename__ = "blob_journal"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    batch: Mapped[str] = mapped_column(String(32), index=True)
+    key: Mapped[str] = mapped_column(String(64), index=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 BLOB_COLUMNS = (Episode.blob_key, Phantom.mask_blob, Model.checkpoint_blob, Model.config_blob)
 """Every column that holds a blob-store key: a blob is garbage only when none of them names it."""
 
 
-def blob_referenced(db: Session, key: str) -> bool:
+def blob_referenced(db: Session | Connection, key: str) -> bool:
+    """Whether a row names ``key`` (committed rows only, asked on a connection of their own)."""
     return any(db.scalar(select(col).where(col == key).limit(1)) is not None for col in BLOB_COLUMNS)
-
-
-def committed_reference_check(bind: Engine) -> Callable[[str], bool]:
-    """``is_referenced`` for a blob batch: asks a fresh session, so only committed rows count."""
-    def check(key: str) -> bool:
-        with Session(bind) as db:
-            return blob_referenced(db, key)
-
-    return check
 
 
 # ---- model vs human (issue 11, item 1) -----------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""Everything one process of the service holds, built from settings: engine, sessions, blob store, queue,
-policy server. The app, ``casog worker`` and tests each build their own (nothing at import time)."""
+"""Everything one process of the service holds, built from settings: engine, sessions, storage (blobs, job
+folders), blob journal, queue, policy server. The app, ``casog worker`` and tests each build their own (nothing at import time)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend import models
-from backend.blobs import LocalBlobStore, recover_journals
+from backend.blobs import BlobJournal, BlobStore
 from backend.db import make_engine, make_session_factory
 from backend.settings import Settings
+from backend.storage import LocalStorage, Storage, open_storage
 
 
 @dataclass
@@ -22,21 +23,33 @@ class Runtime:
     settings: Settings
     engine: Engine = field(init=False)
     sessions: sessionmaker[Session] = field(init=False)
-    blobs: LocalBlobStore = field(init=False)
+    storage: Storage = field(init=False)
+    """Everything kept: the data folder (``file://``, the default) or an object store (``s3://…``)."""
+    blobs: BlobStore = field(init=False)
+    journal: BlobJournal = field(init=False)
+    work: Storage = field(init=False)
+    """Job folders (``job-N/``: the dataset, the run folder with checkpoints and event files, logs)."""
 
     def __post_init__(self) -> None:
-        self.settings.data_dir.mkdir(parents=True, exist_ok=True)
-        self.engine = make_engine(self.settings.database_url)
+        s = self.settings
+        s.data_dir.mkdir(parents=True, exist_ok=True)
+        self.engine = make_engine(s.database_url)
         self.sessions = make_session_factory(self.engine)
-        self.blobs = LocalBlobStore(self.settings.resolved_blob_dir)
+        self.storage = open_storage(s.resolved_storage_url)
+        local = s.is_local_storage
+        self.blobs = BlobStore(LocalStorage(s.blob_dir) if local and s.blob_dir else self.storage.sub("blobs"))
+        self.work = LocalStorage(s.work_dir) if local and s.work_dir else self.storage.sub("jobs")
+        self.journal = BlobJournal(self.engine, models.blob_referenced)
 
-    @property
-    def journal_dir(self) -> Path:
-        return self.settings.data_dir / "journals"
+    def job_folder(self, name: str) -> Path:
+        """Where this process works on the job folder ``name`` (``job-3``): the folder itself on a local
+        storage, a scratch folder of this machine's (synced with :meth:`Storage.upload_dir` and
+        :meth:`Storage.download_prefix`) on an object store."""
+        return self.work.local_path(name) or self.settings.resolved_scratch_dir / "jobs" / name
 
     @property
     def models_dir(self) -> Path:
-        """Model folders materialised from the blob store for loading (a cache; safe to delete)."""
+        """Model folders materialised from the blob store for loading (this machine's cache; safe to delete)."""
         return self.settings.data_dir / "models"
 
     @cached_property
@@ -66,13 +79,11 @@ class Runtime:
 
         return StepRecorder(self.sessions)
 
-    def blob_referenced(self, key: str) -> bool:
-        with self.sessions() as db:
-            return models.blob_referenced(db, key)
-
     def recover(self, min_age_s: float = 0.0) -> list[str]:
-        """Delete blobs of uploads and registrations that were killed before their commit."""
-        return recover_journals(self.blobs, self.journal_dir, self.blob_referenced, min_age_s)
+        """Delete blobs of uploads and registrations that were killed before their commit (journal files of
+        a deployment from before the journal moved into the database included)."""
+        self.journal.adopt_files(self.settings.data_dir / "journals")
+        return self.journal.recover(self.blobs, min_age_s)
 
     def close(self) -> None:
         if "recorder" in self.__dict__:

@@ -31,10 +31,21 @@ class Settings(BaseSettings):
 
     queue_name: str = "casog"
     data_dir: Path = Path("./data")
+    storage_url: str | None = None
+    """Where blobs, job folders (datasets, checkpoints, models, TensorBoard event files, logs) and the
+    viewer's key are kept (``backend/storage.py``): ``file:///path`` — default ``data_dir`` itself, the
+    embedded layout — or an object store, ``s3://bucket/prefix`` (``gs://``, ``az://``), with the usual
+    credential variables (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_REGION``,
+    ``AWS_ENDPOINT_URL`` for MinIO, ``AWS_ALLOW_HTTP=true`` for a plain-HTTP endpoint). With an object
+    store, PostgreSQL, Redis and the store are all that API processes and workers share."""
+    scratch_dir: Path | None = None
+    """This machine's own working folder when storage is an object store: the datasets a worker trains on,
+    its run folders, the model folders policies load; default ``data_dir/scratch``. A cache: safe to delete
+    between runs."""
     blob_dir: Path | None = None
-    """Content-addressed blob store root; default ``data_dir/blobs``."""
+    """Content-addressed blob store root on a ``file://`` storage; default ``data_dir/blobs``."""
     work_dir: Path | None = None
-    """Where training jobs write their run folders; default ``data_dir/jobs``."""
+    """Where training jobs write their run folders on a ``file://`` storage; default ``data_dir/jobs``."""
 
     embedded_worker: bool = True
     """Run a queue consumer inside ``casog serve`` (only when the queue is SQLite)."""
@@ -174,6 +185,18 @@ class Settings(BaseSettings):
         return self.frontend_dir or Path(__file__).resolve().parents[1] / "frontend"
 
     @property
+    def resolved_storage_url(self) -> str:
+        return self.storage_url or self.data_dir.resolve().as_uri()
+
+    @property
+    def is_local_storage(self) -> bool:
+        return self.resolved_storage_url.startswith("file:")
+
+    @property
+    def resolved_scratch_dir(self) -> Path:
+        return self.scratch_dir or self.data_dir / "scratch"
+
+    @property
     def resolved_blob_dir(self) -> Path:
         return self.blob_dir or self.data_dir / "blobs"
 
@@ -208,6 +231,9 @@ class Settings(BaseSettings):
         if not self.require_auth and not is_loopback(self.viewer_host):
             problems.append(f"CASOG_REQUIRE_AUTH=false is allowed only with the replay viewer on a loopback "
                             f"address, not CASOG_VIEWER_HOST={self.viewer_host!r}: it shows every episode")
+        if not self.is_local_storage and (self.blob_dir is not None or self.work_dir is not None):
+            problems.append("CASOG_BLOB_DIR and CASOG_WORK_DIR are folders of a file:// storage; with "
+                            f"CASOG_STORAGE_URL={self.storage_url} blobs and jobs live in the object store")
         if self.environment == "development":
             if problems:
                 raise ValueError("unsafe settings: " + "; ".join(problems))

@@ -257,7 +257,7 @@ def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None 
         with session_scope(rt.sessions) as db:
             final = progress.history[-1] if progress.history else {}
             existing = jobs.model_id_of(db, job_id)  # registered by an attempt that died afterwards
-            model = registry.get(db, existing) if existing is not None else registry.register(db, rt.blobs, rt.journal_dir, out_dir, name=job.algorithm,
+            model = registry.get(db, existing) if existing is not None else registry.register(db, rt.blobs, rt.journal, out_dir, name=job.algorithm,
                                       algorithm=job.algorithm, job_id=job_id, dataset_id=job.dataset_id,
                                       metrics=final, training_hours=hours)
             model_id = model.id

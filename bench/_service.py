@@ -104,7 +104,7 @@ run.mkdir(parents=True, exist_ok=True)
 rt = Runtime(Settings(_env_file=None))
 migrate.upgrade(rt.engine)
 with rt.sessions() as db:
-    m = registry.register(db, rt.blobs, rt.journal_dir, run, name="fake", algorithm="casog", job_id=None,
+    m = registry.register(db, rt.blobs, rt.journal, run, name="fake", algorithm="casog", job_id=None,
                           dataset_id=None, metrics={}, training_hours=None)
     print(m.id)
 rt.close()

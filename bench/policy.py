@@ -174,7 +174,7 @@ def main() -> None:
         rt = Runtime(settings_for(env))
         startup(rt)
         with rt.sessions() as db:
-            model_id = registry.register(db, rt.blobs, rt.journal_dir, run, name="casog", algorithm="casog",
+            model_id = registry.register(db, rt.blobs, rt.journal, run, name="casog", algorithm="casog",
                                          job_id=None, dataset_id=None, metrics={}, training_hours=None).id
         rt.close()
         obs = observations(tmp / "demos", 64)

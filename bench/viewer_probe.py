@@ -136,10 +136,10 @@ with TestClient(create_app(runtime=rt)) as c:
     out["robot B on robot A's session (GET, act, close)"] = " / ".join(map(str, got))
 
     # a full disk
-    from backend.blobs import LocalBlobStore
+    from backend.blobs import BlobStore
     def full(self, data):
         raise OSError(errno.ENOSPC, "No space left on device")
-    LocalBlobStore.put = full
+    BlobStore.put = full
     files = [("files", ("f.npz", npz_bytes(make_episode([0, 1, 1], seed=4)), "application/octet-stream"))]
     c2 = TestClient(c.app, raise_server_exceptions=False)
     r = c2.post("/api/v1/sessions", data={"metadata": json.dumps({"phantom_id": "default"})}, files=files,

@@ -27,7 +27,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.blobs import BlobStore
+from backend.blobs import BlobJournal, BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, NotInstalled, TooLarge
 from backend.schemas.phantoms import MAX_PHANTOM_NODES
 from backend.schemas.sessions import SessionCreate
@@ -166,7 +166,7 @@ def _registered(db: Session, blobs: BlobStore):
     return lookup
 
 
-def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, fmt: str,
+def import_session(db: Session, blobs: BlobStore, journal: BlobJournal, meta: SessionCreate, fmt: str,
                    archive: BinaryIO | bytes, limits: uploads.Limits, data_dir: Path,
                    mapping: str | bytes | None = None, by: Who | None = None) -> uploads.Stored:
     """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing).
@@ -212,7 +212,7 @@ def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
                                        f"{MAX_PHANTOM_NODES}", field="mapping.phantom.mask")
                 phantoms_service.register(db, blobs, phantoms_service.checked(ph, field="mapping.phantom"))
             _check_phantom(db, blobs, pid, ph)
-        return uploads.ingest_episodes(db, blobs, journal_dir, meta, dataset.episodes,
+        return uploads.ingest_episodes(db, blobs, journal, meta, dataset.episodes,
                                        [p.name for p in dataset.paths], limits, by=by)
 
 

@@ -9,14 +9,13 @@ from __future__ import annotations
 import logging
 import math
 import uuid
-from pathlib import Path
 
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.blobs import BlobStore
+from backend.blobs import BlobJournal, BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.policy import Loaded
 from backend.schemas.operators import OperatorCreate
@@ -102,7 +101,7 @@ def steps(db: Session, session_id: str) -> list[models.PolicyStep]:
                            .order_by(models.PolicyStep.t)))
 
 
-def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, outcome: str,
+def close(db: Session, blobs: BlobStore, journal: BlobJournal, session_id: str, outcome: str,
           limits: uploads.Limits, recorder: StepRecorder | None = None,
           caller: models.ApiToken | None | object = ANYONE) -> models.PolicySession:
     """Close the delivery; with a phantom and at least two steps it is stored as an autonomous episode.
@@ -143,7 +142,7 @@ def close(db: Session, blobs: BlobStore, journal_dir: Path, session_id: str, out
                              phantom_id=sess.phantom_id, date=sess.created_at.date(), robot=sess.robot,
                              notes=f"autonomous delivery, policy session {session_id}")
         try:
-            demo, _ = uploads.ingest_episodes(db, blobs, journal_dir, meta, [ep], [f"policy-{session_id}.npz"],
+            demo, _ = uploads.ingest_episodes(db, blobs, journal, meta, [ep], [f"policy-{session_id}.npz"],
                                               limits, kind="autonomous")
             episode_id = demo.episodes[0].id
         except (InvalidInput, TooLarge) as e:

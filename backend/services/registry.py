@@ -23,7 +23,7 @@ from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session, selectinload
 
 from backend import models
-from backend.blobs import BlobStore, blob_batch
+from backend.blobs import BlobJournal, BlobStore, blob_batch
 from backend.errors import Conflict, InvalidInput, NotFound
 from backend.services.people import Who, who
 from casog.evaluate import SELECTIONS
@@ -37,7 +37,7 @@ CHECKPOINT = "model.safetensors"
 CONFIG = "config.json"
 
 
-def register(db: Session, blobs: BlobStore, journal_dir: Path, run_dir: Path, *, name: str, algorithm: str,
+def register(db: Session, blobs: BlobStore, journal: BlobJournal, run_dir: Path, *, name: str, algorithm: str,
              job_id: int | None, dataset_id: int | None, metrics: dict,
              training_hours: float | None) -> models.Model:
     """Store ``run_dir/model.safetensors`` and ``config.json`` as the next version of ``name``."""
@@ -50,7 +50,7 @@ def register(db: Session, blobs: BlobStore, journal_dir: Path, run_dir: Path, *,
         config = json.loads(config_bytes)
     except json.JSONDecodeError as e:
         raise InvalidInput(f"{cfg} is not JSON ({e})", field=CONFIG) from None
-    with blob_batch(blobs, journal_dir, models.committed_reference_check(db.get_bind())) as batch:
+    with blob_batch(blobs, journal, db) as batch:
         version = (db.scalar(select(func.max(models.Model.version)).where(models.Model.name == name)) or 0) + 1
         row = models.Model(name=name, version=version, algorithm=algorithm, job_id=job_id,
                            dataset_id=dataset_id, checkpoint_blob=batch.put(ckpt.read_bytes()),

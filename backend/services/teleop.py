@@ -38,7 +38,6 @@ import json
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -46,7 +45,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.blobs import BlobStore
+from backend.blobs import BlobJournal, BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound
 from backend.schemas.operators import OperatorCreate
 from backend.schemas.sessions import SessionCreate
@@ -284,7 +283,7 @@ def _input_device(devices: list[str] | None) -> str:
     return kinds[0] if len(kinds) == 1 else "mixed" if kinds else "unknown"
 
 
-def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limits, body: TeleopSave,
+def save(db: Session, blobs: BlobStore, journal: BlobJournal, limits: uploads.Limits, body: TeleopSave,
          operator: str, by: people.Who | None = None) -> uploads.Stored:
     """Replay the delivery and store it as a demonstration session of ``operator`` (one episode, with
     the env's rewards, tip, torque and on-path flags); nothing is stored unless all of it is."""
@@ -309,6 +308,6 @@ def save(db: Session, blobs: BlobStore, journal_dir: Path, limits: uploads.Limit
     _, ep = replay(phantom, body.seed, body.actions, meta, start, target)
     session_meta = SessionCreate(operator=OperatorCreate(anon_id=operator), phantom_id=body.phantom_id,
                                  date=now.date(), robot=ROBOT, notes=body.notes)
-    return uploads.ingest_episodes(db, blobs, journal_dir, session_meta, [ep], [f"{name}.npz"], limits,
+    return uploads.ingest_episodes(db, blobs, journal, session_meta, [ep], [f"{name}.npz"], limits,
                                    kind="demonstration", start=None if start is None else (start.episode_id, start.t),
                                    by=by)

@@ -38,7 +38,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.blobs import BlobStore, blob_batch, dump_json, sha256_hex
+from backend.blobs import BlobJournal, BlobStore, blob_batch, dump_json, sha256_hex
 from backend.errors import Conflict, InvalidInput, NotFound, TooLarge
 from backend.schemas.operators import OperatorCreate
 from backend.schemas.sessions import SessionCreate
@@ -349,24 +349,24 @@ def check_episodes(episodes: Sequence[Episode], names: Sequence[str], limits: Li
     return out
 
 
-def ingest_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
+def ingest_session(db: Session, blobs: BlobStore, journal: BlobJournal, meta: SessionCreate,
                    files: Iterable[UploadedFile], limits: Limits, kind: str = "demonstration",
                    by: Who | None = None) -> Stored:
     """An upload: :func:`parse_upload`, then :func:`ingest`."""
-    return ingest(db, blobs, journal_dir, meta, parse_upload(files, limits), kind, by=by)
+    return ingest(db, blobs, journal, meta, parse_upload(files, limits), kind, by=by)
 
 
-def ingest_episodes(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate,
+def ingest_episodes(db: Session, blobs: BlobStore, journal: BlobJournal, meta: SessionCreate,
                     episodes: Sequence[Episode], names: Sequence[str], limits: Limits,
                     kind: str = "demonstration", start: tuple[int, int] | None = None,
                     by: Who | None = None) -> Stored:
     """Episodes built in this process (teleoperation, a served delivery, the demo seed, an import), each
     with its file name: :func:`check_episodes`, then :func:`ingest` — no bytes parsed back. ``start``: see
     :func:`ingest`."""
-    return ingest(db, blobs, journal_dir, meta, check_episodes(episodes, names, limits), kind, start=start, by=by)
+    return ingest(db, blobs, journal, meta, check_episodes(episodes, names, limits), kind, start=start, by=by)
 
 
-def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, checked: list[CheckedEpisode],
+def ingest(db: Session, blobs: BlobStore, journal: BlobJournal, meta: SessionCreate, checked: list[CheckedEpisode],
            kind: str = "demonstration", start: tuple[int, int] | None = None, by: Who | None = None) -> Stored:
     """Store a session of checked episodes; returns (session, created). Nothing is stored unless all of it is.
 
@@ -401,7 +401,10 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
         raise conflict
 
     try:
-        with blob_batch(blobs, journal_dir, models.committed_reference_check(db.get_bind())) as batch:
+        with blob_batch(blobs, journal, db) as batch:
+            # Every blob before the first row (one episode's bytes in memory at a time): SQLite's one
+            # writer would otherwise hold the journal's next row back (backend/blobs.py).
+            keys = [batch.put(c.read()) for c in checked]
             op_row = _get_or_create_operator(db, operator)
             session = models.DemoSession(content_hash=content_hash, kind=kind, operator_id=op_row.id,
                                          phantom_id=phantom_id, date=date, robot=meta.robot,
@@ -410,8 +413,7 @@ def ingest(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate
                                          uploaded_by_person_id=None if by is None else by.person_id)
             db.add(session)
             db.flush()
-            for i, c in enumerate(checked):
-                key = batch.put(c.read())  # one episode's bytes in memory at a time
+            for i, (c, key) in enumerate(zip(checked, keys, strict=True)):
                 ep = c.episode
                 row = models.Episode(
                     session_id=session.id, index=i, name=PurePosixPath(c.name).stem, blob_key=key,

@@ -152,3 +152,56 @@ def redis_url() -> str:
         pytest.fail(f"Redis is not reachable at {REDIS_URL} ({type(e).__name__}: {e}); "
                     "start it (.ci/run does) — these tests do not skip", pytrace=False)
     return REDIS_URL
+
+
+# ---- the object store: moto's S3 server on 127.0.0.1, one for the session, a fresh bucket per test ----
+
+S3_ENV = {"AWS_ACCESS_KEY_ID": "casog-test", "AWS_SECRET_ACCESS_KEY": "casog-test-secret",
+          "AWS_REGION": "us-east-1", "AWS_ALLOW_HTTP": "true"}
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint() -> Iterator[str]:
+    """``http://127.0.0.1:PORT`` of moto's S3 server; the AWS_* variables point every client (and every
+    process the tests start) at it."""
+    import logging
+
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
+    saved = {k: os.environ.get(k) for k in [*S3_ENV, "AWS_ENDPOINT_URL"]}
+    os.environ.update(S3_ENV, AWS_ENDPOINT_URL=endpoint)
+    yield endpoint
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    server.stop()
+
+
+@pytest.fixture
+def s3_url(s3_endpoint: str) -> str:
+    """``s3://<fresh bucket>/casog``: an empty object store for this test."""
+    import boto3
+
+    bucket = f"casog-{uuid.uuid4().hex[:12]}"
+    boto3.client("s3", endpoint_url=s3_endpoint, region_name=S3_ENV["AWS_REGION"]).create_bucket(Bucket=bucket)
+    return f"s3://{bucket}/casog"
+
+
+@pytest.fixture(params=["local", "s3"])
+def storage_kind(request) -> str:
+    return request.param
+
+
+@pytest.fixture
+def storage_url(storage_kind: str, tmp_path: Path, request) -> str:
+    """The storage of this test's kind: a folder of its own, or a fresh bucket."""
+    if storage_kind == "local":
+        return (tmp_path / "store").resolve().as_uri()
+    return request.getfixturevalue("s3_url")

@@ -55,7 +55,7 @@ def test_every_served_step_is_in_the_stored_episode_under_uploads(client, runtim
             files = [uploads.UploadedFile(f"u{u}-{e}.npz", npz_bytes(make_episode([0] * 60, seed=1000 * u + e)))
                      for e in range(3)]
             with runtime.sessions() as db:
-                uploads.ingest_session(db, runtime.blobs, runtime.journal_dir, SessionCreate(), files,
+                uploads.ingest_session(db, runtime.blobs, runtime.journal, SessionCreate(), files,
                                        uploads.Limits(10**7, 100, 10**8))
             u += 1
 
@@ -137,7 +137,7 @@ def test_a_session_closed_by_another_process_refuses_further_steps(client, runti
     other = Runtime(runtime.settings)
     try:
         with other.sessions() as db:
-            sess = ps.close(db, other.blobs, other.journal_dir, sid, "stopped", uploads.Limits(10**7, 10, 10**8),
+            sess = ps.close(db, other.blobs, other.journal, sid, "stopped", uploads.Limits(10**7, 10, 10**8),
                             other.recorder)
         assert sess.episode_id is not None
     finally:

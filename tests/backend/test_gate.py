@@ -49,7 +49,7 @@ def model_with(rt: Runtime, tmp_path: Path, evaluation: dict | None, name: str =
     (run / "model.safetensors").write_bytes(b"weights " + run.name.encode())
     (run / "config.json").write_text(json.dumps({"image_shape": [140, 140], "fake": {"action": 1}}))
     with rt.sessions() as db:
-        mid = registry.register(db, rt.blobs, rt.journal_dir, run, name=name, algorithm="casog", job_id=None,
+        mid = registry.register(db, rt.blobs, rt.journal, run, name=name, algorithm="casog", job_id=None,
                                 dataset_id=None, metrics={}, training_hours=None).id
         if evaluation is not None:
             registry.add_evaluation(db, mid, {"seeds": [0], "episode_reward_mean": 10.0, **evaluation})

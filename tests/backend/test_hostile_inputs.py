@@ -272,7 +272,7 @@ KILLED_CHILD = textwrap.dedent("""
     limits = uploads.Limits(rt.settings.max_episode_bytes, rt.settings.max_files_per_upload,
                             rt.settings.max_upload_bytes)
     with rt.sessions() as db, open(archive, "rb") as f:
-        interchange.import_session(db, rt.blobs, rt.journal_dir, SessionCreate(), "lerobot", f, limits,
+        interchange.import_session(db, rt.blobs, rt.journal, SessionCreate(), "lerobot", f, limits,
                                    rt.settings.data_dir)
 """)
 

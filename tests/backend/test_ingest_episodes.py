@@ -85,7 +85,7 @@ def test_ingested_objects_are_the_session_an_upload_of_their_files_finds(client,
     eps = [loose_episode(1), make_episode([0, 2, 0], outcome="torque", seed=2)]
     names = ["ep0.npz", "ep1.npz"]
     with runtime.sessions() as db:
-        sess, created = uploads.ingest_episodes(db, runtime.blobs, runtime.journal_dir, SessionCreate(**META),
+        sess, created = uploads.ingest_episodes(db, runtime.blobs, runtime.journal, SessionCreate(**META),
                                                 eps, names, LIMITS)
         ids = [e.id for e in sess.episodes]
         rows = [(e.name, e.blob_key, e.length, e.episode_reward, e.outcome, e.meta) for e in sess.episodes]

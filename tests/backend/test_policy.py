@@ -23,7 +23,7 @@ def add_model(rt: Runtime, tmp_path: Path, name: str = "casog", **fake) -> int:
     (run / "model.safetensors").write_bytes(b"weights " + json.dumps(fake).encode() + run.name.encode())
     (run / "config.json").write_text(json.dumps({"image_shape": [140, 140], "fake": fake}))
     with rt.sessions() as db:
-        mid = registry.register(db, rt.blobs, rt.journal_dir, run, name=name, algorithm="casog", job_id=None,
+        mid = registry.register(db, rt.blobs, rt.journal, run, name=name, algorithm="casog", job_id=None,
                                 dataset_id=None, metrics={}, training_hours=None).id
         registry.add_evaluation(db, mid, PASSING_EVALUATION)  # through the deployment gate (test_gate.py)
         return mid

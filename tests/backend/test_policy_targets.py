@@ -69,7 +69,7 @@ def deploy(client, rt: Runtime, tmp_path: Path, observation: str) -> int:
     (run / "model.safetensors").write_bytes(f"weights {observation}".encode())
     (run / "config.json").write_text(json.dumps({"image_shape": [140, 140], "observation": observation}))
     with rt.sessions() as db:
-        mid = registry.register(db, rt.blobs, rt.journal_dir, run, name=observation, algorithm="casog", job_id=None,
+        mid = registry.register(db, rt.blobs, rt.journal, run, name=observation, algorithm="casog", job_id=None,
                                 dataset_id=None, metrics={}, training_hours=None).id
         registry.add_evaluation(db, mid, PASSING)
     r = client.post("/api/v1/deployments", json={"model_id": mid})

@@ -168,14 +168,16 @@ def test_killed_upload_is_cleaned_on_recovery(client, runtime: Runtime) -> None:
         files = [uploads.UploadedFile(n, d) for n, d in two_episodes()]
         limits = uploads.Limits(10**7, 100, 10**8)
         with rt.sessions() as db:
-            uploads.ingest_session(db, rt.blobs, rt.journal_dir, SessionCreate(**META), files, limits)
+            uploads.ingest_session(db, rt.blobs, rt.journal, SessionCreate(**META), files, limits)
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 9, proc.stderr
     left = counts(runtime)
-    assert left["episodes"] == before["episodes"] and left["blobs"] == before["blobs"] + 1  # the orphan
+    # the orphans: both episodes' blobs (every blob is put before the first row), journalled
+    assert left["episodes"] == before["episodes"] and left["blobs"] == before["blobs"] + 2
+    assert journalled(runtime) == 2
     removed = runtime.recover()
-    assert len(removed) == 1 and counts(runtime) == before
+    assert len(removed) == 2 and counts(runtime) == before and journalled(runtime) == 0
 
 
 def test_duplicate_file_within_an_upload_is_refused(client, runtime: Runtime) -> None:
@@ -201,10 +203,14 @@ def test_episode_stored_in_another_session_is_a_conflict(client, runtime: Runtim
 # committed rows reference, or that another upload in flight is about to reference.
 
 def _batch(rt: Runtime):
-    from backend import models
     from backend.blobs import blob_batch
 
-    return blob_batch(rt.blobs, rt.journal_dir, models.committed_reference_check(rt.engine))
+    return blob_batch(rt.blobs, rt.journal, rt.sessions())
+
+
+def journalled(rt: Runtime) -> int:
+    with rt.sessions() as db:
+        return db.scalar(select(func.count()).select_from(models.BlobJournalEntry))
 
 
 class _Abort(Exception):
@@ -235,7 +241,7 @@ def test_rollback_keeps_a_blob_another_upload_is_storing(runtime: Runtime) -> No
     a.rollback()  # A fails while B still needs the blob
     assert runtime.blobs.exists(key)
     b.rollback()  # then B fails too: now nobody needs it
-    assert not runtime.blobs.exists(key) and list(runtime.journal_dir.glob("*.journal")) == []
+    assert not runtime.blobs.exists(key) and list(runtime.journal.glob("*.journal")) == []
 
 
 def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime, monkeypatch) -> None:
@@ -274,7 +280,7 @@ def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime,
         keys = set(db.scalars(select(models.Episode.blob_key))) | set(db.scalars(select(models.Phantom.mask_blob)))
         stored = list(db.scalars(select(models.Episode.id).order_by(models.Episode.id)))
     assert set(runtime.blobs.keys()) == keys  # nothing lost, nothing left over
-    assert list(runtime.journal_dir.glob("*.journal")) == []
+    assert list(runtime.journal.glob("*.journal")) == []
     for ep_id, (_, data) in zip(stored, two_episodes(), strict=True):
         assert client.get(f"/api/v1/episodes/{ep_id}/arrays.npz").content == data
 

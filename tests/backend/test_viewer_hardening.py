@@ -496,12 +496,12 @@ def test_a_robot_token_acts_on_and_closes_only_its_own_sessions(robots) -> None:
 
 
 def test_a_full_disk_is_507_and_stores_nothing(client, runtime: Runtime, monkeypatch: pytest.MonkeyPatch) -> None:
-    from backend.blobs import LocalBlobStore
+    from backend.blobs import BlobStore
 
     def full(self, data: bytes):
         raise OSError(errno.ENOSPC, "No space left on device", str(self.root / "secret" / "path"))
 
-    monkeypatch.setattr(LocalBlobStore, "put", full)
+    monkeypatch.setattr(BlobStore, "put", full)
     from tests.backend.fakes import npz_bytes
 
     before = client.get("/api/v1/episodes").json()["total"]
@@ -521,14 +521,14 @@ def test_another_os_error_stays_a_500(runtime: Runtime, monkeypatch: pytest.Monk
     from fastapi.testclient import TestClient
 
     from backend.app import create_app
-    from backend.blobs import LocalBlobStore
+    from backend.blobs import BlobStore
     from tests.backend.fakes import npz_bytes
 
     def broken(self, data: bytes):
         raise OSError(errno.EIO, "Input/output error")
 
     with TestClient(create_app(runtime=runtime), raise_server_exceptions=False) as c:
-        monkeypatch.setattr(LocalBlobStore, "put", broken)  # after the start-up's own registration
+        monkeypatch.setattr(BlobStore, "put", broken)  # after the start-up's own registration
         files = [("files", ("e.npz", npz_bytes(make_episode([0, 1], seed=8)), "application/octet-stream"))]
         r = c.post("/api/v1/sessions", data={"metadata": json.dumps({"phantom_id": "default"})}, files=files)
         assert r.status_code == 500

@@ -135,7 +135,7 @@ async def act(request: Request, rt: RuntimeDep, token: TokenDep, session_id: Key
 def close_session(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, token: TokenDep, session_id: KeyPath,
                   body: PolicySessionClose) -> PolicySessionPublic:
     """End the delivery; it is stored as an autonomous episode when its phantom is known."""
-    sess = policy_sessions.close(db, rt.blobs, rt.journal_dir, session_id, body.outcome, limits,
+    sess = policy_sessions.close(db, rt.blobs, rt.journal, session_id, body.outcome, limits,
                                  rt.recorder, token)
     if sess.episode_id is not None:
         rt.queue.enqueue_episode_td(sess.episode_id)  # the serving models' TD errors, for review

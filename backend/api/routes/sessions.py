@@ -95,7 +95,7 @@ async def upload_session(request: Request, response: Response, rt: RuntimeDep, l
             # in a worker thread, the episode files spooled to <data>/tmp one by one
             with rt.ingest_slots, archives.workdir(rt.settings.data_dir, "upload") as tmp, rt.sessions() as db:
                 files = uploads.spool(parts, tmp, limits)
-                session, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta, files, limits, by=by)
+                session, created = uploads.ingest_session(db, rt.blobs, rt.journal, meta, files, limits, by=by)
                 return _public(session, created)
 
         out = await run_in_threadpool(ingest)
@@ -149,7 +149,7 @@ async def import_session(request: Request, response: Response, rt: RuntimeDep, l
         def ingest() -> SessionPublic:
             # unpacked to <data>/tmp, read and stored in a worker thread, one import or upload at a time
             with rt.ingest_slots, rt.sessions() as db:
-                session, created = interchange.import_session(db, rt.blobs, rt.journal_dir, meta, fmt, item.file,
+                session, created = interchange.import_session(db, rt.blobs, rt.journal, meta, fmt, item.file,
                                                               limits, rt.settings.data_dir, mapping, by=by)
                 return _public(session, created)
 

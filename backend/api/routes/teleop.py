@@ -34,7 +34,7 @@ def save(db: SessionDep, rt: RuntimeDep, limits: LimitsDep, token: TokenDep, bod
          response: Response) -> TeleopSaved:
     """Store the delivery as a demonstration session of the signed-in operator (one episode)."""
     operator = teleop.operator_for(token, body.operator_id)
-    session, created = teleop.save(db, rt.blobs, rt.journal_dir, limits, body, operator, people.who(token))
+    session, created = teleop.save(db, rt.blobs, rt.journal, limits, body, operator, people.who(token))
     if not created:
         response.status_code = 200
     ep = session.episodes[0]
