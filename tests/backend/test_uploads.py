@@ -241,7 +241,7 @@ def test_rollback_keeps_a_blob_another_upload_is_storing(runtime: Runtime) -> No
     a.rollback()  # A fails while B still needs the blob
     assert runtime.blobs.exists(key)
     b.rollback()  # then B fails too: now nobody needs it
-    assert not runtime.blobs.exists(key) and list(runtime.journal.glob("*.journal")) == []
+    assert not runtime.blobs.exists(key) and journalled(runtime) == 0
 
 
 def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime, monkeypatch) -> None:
@@ -280,7 +280,7 @@ def test_concurrent_uploads_sharing_blobs_lose_nothing(client, runtime: Runtime,
         keys = set(db.scalars(select(models.Episode.blob_key))) | set(db.scalars(select(models.Phantom.mask_blob)))
         stored = list(db.scalars(select(models.Episode.id).order_by(models.Episode.id)))
     assert set(runtime.blobs.keys()) == keys  # nothing lost, nothing left over
-    assert list(runtime.journal.glob("*.journal")) == []
+    assert journalled(runtime) == 0
     for ep_id, (_, data) in zip(stored, two_episodes(), strict=True):
         assert client.get(f"/api/v1/episodes/{ep_id}/arrays.npz").content == data
 
