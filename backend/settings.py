@@ -82,6 +82,9 @@ class Settings(BaseSettings):
     """The executable the worker runs with the ``casog`` CLI's ``train --spec``, ``eval --json`` and
     ``td --json`` (``backend/worker.py``); default ``[python, -m, casog.cli]``. Tests pass a fake here."""
     heartbeat_interval_s: float = 2.0
+    store_sync_interval_s: float = 15.0
+    """With an object store: how often a training worker copies its run folder there (the last complete
+    checkpoint, metrics, TensorBoard event files), so that a worker on another host resumes from it."""
     stale_after_s: float = 60.0
     """A running job whose heartbeat is older than this is taken as dead and re-queued (resumed)."""
     maintenance_every_s: float = 5.0
@@ -141,7 +144,8 @@ class Settings(BaseSettings):
     (set it when API processes run on other machines than the viewer)."""
     viewer_secret: SecretStr | None = None
     """Key that signs viewer tickets and cookies; every API process must share it. Unset: a random key
-    kept in ``data_dir/viewer.key`` (shared storage, so API processes agree)."""
+    kept as ``viewer.key`` in the storage (``CASOG_STORAGE_URL``: ``data_dir/viewer.key`` on the local disk, the
+    object store otherwise), so API processes agree."""
     signin_link_ttl_s: float = Field(7 * 86400.0, gt=0, le=90 * 86400.0)
     """How long a person's sign-in link (``POST /people``) may be opened, once (default a week)."""
     person_session_ttl_s: float = Field(30 * 86400.0, gt=0, le=365 * 86400.0)

@@ -74,9 +74,10 @@ class Storage(Protocol):
     def local_path(self, key: str) -> Path | None:
         """The file a key is kept in when the store is a local folder (work there in place); else None."""
 
-    def upload_dir(self, folder: Path, prefix: str, seen: Seen | None = None) -> list[str]:
-        """Put every file under ``folder`` (hidden names skipped) at ``prefix/<relative path>``; with
-        ``seen``, only those changed since it was last filled in (and fill it in). Returns the keys put."""
+    def upload_dir(self, folder: Path, prefix: str, seen: Seen | None = None, skip: tuple[str, ...] = ()) -> list[str]:
+        """Put every file under ``folder`` (hidden names, and the top-level names in ``skip``, left out) at
+        ``prefix/<relative path>``; with ``seen``, only those changed since it was last filled in (and fill
+        it in). Returns the keys put."""
 
     def download_prefix(self, prefix: str, folder: Path) -> list[Path]:
         """Write every key under ``prefix/`` to ``folder/<rest of the key>`` (atomically); returns the files."""
@@ -85,7 +86,7 @@ class Storage(Protocol):
 class _Folders:
     """upload_dir / download_prefix, written once on top of the methods above."""
 
-    def upload_dir(self, folder: Path, prefix: str, seen: Seen | None = None) -> list[str]:
+    def upload_dir(self, folder: Path, prefix: str, seen: Seen | None = None, skip: tuple[str, ...] = ()) -> list[str]:
         folder = Path(folder)
         local = self.local_path(prefix) if prefix else None
         if local is not None and local.resolve() == folder.resolve():
@@ -93,7 +94,8 @@ class _Folders:
         put = []
         for path in sorted(folder.rglob("*")):
             rel = path.relative_to(folder).as_posix()
-            if not path.is_file() or any(p.startswith(".") for p in rel.split("/")):
+            parts = rel.split("/")
+            if not path.is_file() or parts[0] in skip or any(p.startswith(".") for p in parts):
                 continue
             st = path.stat()
             stamp = (st.st_mtime_ns, st.st_size)

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 from backend import models
 from backend.db import session_scope
 from backend.services import datasets, episodes, jobs, phantoms, registry
+from backend.storage import Storage, join
 from casog.evaluate import dataset_phantoms, selection_suffix
 from casog.sim.phantom import Phantom
 
@@ -186,9 +187,81 @@ def _tail(path: Path) -> str:
         return ""
 
 
+CHECKPOINT_DIR = "checkpoint"  # casog.train.checkpoint.CHECKPOINT_DIR, without importing torch here
+CHECKPOINT_MARK = "state.json"
+"""Written last of a checkpoint's files (``casog.train.checkpoint.save_checkpoint``): the set is complete
+when it is the newest."""
+
+
+class RunSync:
+    """A job's run folder kept in the store, for workers that share no disk; nothing to do when the store
+    is the local folder the trainer writes in.
+
+    The checkpoint goes as a whole: its files to ``job-N/checkpoints/<step>/``, then the pointer
+    ``job-N/checkpoint.json`` (one atomic put), so a worker killed mid-upload leaves the last complete one.
+    The rest of the run folder (metrics, TensorBoard event files, the model at the end) goes to
+    ``job-N/run/`` as it changes. :meth:`fetch` makes a fresh scratch folder the store's copy."""
+
+    def __init__(self, store: Storage, name: str, out_dir: Path, interval_s: float):
+        self.store, self.name, self.out = store, name, out_dir
+        self.active = store.local_path(name) is None
+        self.interval_s = interval_s
+        self.seen: dict[str, tuple[int, int]] = {}
+        self.step: int | None = None
+        self.last = time.monotonic()
+
+    def fetch(self) -> None:
+        """Before training: the run folder as the store has it (nothing on a first attempt)."""
+        if not self.active:
+            return
+        shutil.rmtree(self.out, ignore_errors=True)  # a scratch copy: the store is the truth
+        self.store.download_prefix(join(self.name, "run"), self.out)
+        try:
+            self.step = int(json.loads(self.store.get(join(self.name, "checkpoint.json")))["step"])
+        except FileNotFoundError:
+            return
+        self.store.download_prefix(join(self.name, "checkpoints", str(self.step)), self.out / CHECKPOINT_DIR)
+
+    def maybe_push(self) -> None:
+        if self.active and time.monotonic() - self.last >= self.interval_s:
+            self.push()
+
+    def push(self) -> None:
+        if not self.active:
+            return
+        self.last = time.monotonic()
+        self.store.upload_dir(self.out, join(self.name, "run"), self.seen, skip=(CHECKPOINT_DIR,))
+        ck = self.out / CHECKPOINT_DIR
+        files = sorted(p for p in ck.iterdir() if p.is_file() and not p.name.startswith(".")) if ck.is_dir() else []
+        stamps = {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in files}
+        if CHECKPOINT_MARK not in stamps or any(t > stamps[CHECKPOINT_MARK] for t in stamps.values()):
+            return  # none yet, or the next one is being written
+        data = {p.name: p.read_bytes() for p in files}
+        if {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in files} != stamps:
+            return  # replaced while read: next time
+        step = int(json.loads(data[CHECKPOINT_MARK])["step"])
+        if step == self.step:
+            return
+        for fname in sorted(data, key=lambda n: n == CHECKPOINT_MARK):
+            self.store.put(join(self.name, "checkpoints", str(step), fname), data[fname])
+        self.store.put(join(self.name, "checkpoint.json"), json.dumps({"step": step}).encode())
+        if self.step is not None:
+            for key in list(self.store.list(join(self.name, "checkpoints", str(self.step)) + "/")):
+                self.store.delete(key)
+        self.step = step
+
+    def push_folder(self, work: Path) -> None:
+        """After the job: the run folder and the job's own files (spec, logs, evaluation reports)."""
+        if not self.active:
+            return
+        self.push()
+        self.store.upload_dir(work, self.name, skip=("data", "run"))
+
+
 def _watch(rt: Runtime, job_id: int, worker: str, cmd: list[str], log_path: Path, stop: threading.Event,
-           stage: str, progress: _Progress | None = None) -> int:
-    """Run ``cmd``, heartbeating; returns its exit code, or raises :class:`_Stopped`."""
+           stage: str, progress: _Progress | None = None, sync: RunSync | None = None) -> int:
+    """Run ``cmd``, heartbeating (and copying the run folder to the store: ``sync``); returns its exit code,
+    or raises :class:`_Stopped`."""
     log.info("job %s: %s", job_id, " ".join(cmd))
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with log_path.open("ab") as logf:
@@ -210,6 +283,8 @@ def _watch(rt: Runtime, job_id: int, worker: str, cmd: list[str], log_path: Path
                 values.update(progress.values())
             with session_scope(rt.sessions) as db:
                 ours, cancel = jobs.heartbeat(db, job_id, worker, **values)
+            if sync is not None:
+                sync.maybe_push()
             if rc is not None:
                 return rc
             if cancel:
@@ -232,23 +307,29 @@ def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None 
         job = jobs.get(db, job_id)
         db.expunge(job)
     s = rt.settings
-    work = s.resolved_work_dir / f"job-{job_id}"
+    name = f"job-{job_id}"
+    work = rt.job_folder(name)  # the job folder itself on a local store; this machine's scratch otherwise
     data_dir, out_dir, log_path, spec_path = work / "data", work / "run", work / "train.log", work / SPEC_FILE
     trainer = s.resolved_trainer_command
+    sync = RunSync(rt.work, name, out_dir, s.store_sync_interval_s)
     try:
         spec = jobs.run_spec(job)
         work.mkdir(parents=True, exist_ok=True)
         spec.save(spec_path)
-        if not (work / "data.complete").exists():
+        if not (work / "data.complete").exists():  # the dataset's episodes and phantoms, from the blob store
             with session_scope(rt.sessions) as db:
                 datasets.export_folder(db, rt.blobs, job.dataset_id, data_dir)
             (work / "data.complete").touch()
+        sync.fetch()  # a resumed job on another machine: its last checkpoint, from the store
         resume = out_dir.is_dir() and any(out_dir.iterdir())
         out_dir.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
         progress = _Progress(out_dir / METRICS_FILE, spec.total_steps)
-        rc = _watch(rt, job_id, worker, train_command(trainer, spec_path, data_dir, out_dir, resume), log_path,
-                    stop, "training", progress)
+        try:
+            rc = _watch(rt, job_id, worker, train_command(trainer, spec_path, data_dir, out_dir, resume), log_path,
+                        stop, "training", progress, sync)
+        finally:
+            sync.push_folder(work)  # what it got to, whatever the end: a worker elsewhere resumes from it
         if rc != 0:
             with session_scope(rt.sessions) as db:
                 jobs.finish(db, job_id, worker, "failed", f"trainer exited with code {rc}:\n{_tail(log_path)}")
@@ -262,7 +343,10 @@ def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None 
                                       metrics=final, training_hours=hours)
             model_id = model.id
             model_dir = registry.materialise(rt.blobs, model, rt.models_dir)
-        warnings = _post_training(rt, job_id, worker, model_id, model_dir, data_dir, work, stop, hours)
+        try:
+            warnings = _post_training(rt, job_id, worker, model_id, model_dir, data_dir, work, stop, hours)
+        finally:
+            sync.push_folder(work)  # the evaluation reports and logs beside the run
         with session_scope(rt.sessions) as db:
             jobs.finish(db, job_id, worker, "succeeded", "; ".join(warnings) or None, progress=1.0, stage="done")
     except _Stopped as e:
@@ -349,7 +433,7 @@ def _store_td_output(rt: Runtime, model_id: int, out: dict) -> list[str]:
 def run_episode_td(rt: Runtime, episode_id: int, stop: threading.Event) -> None:
     """The queue task after a policy session closed: per-step TD errors of the episode for each model
     that served it (``meta["model_ids"]``), by the trainer's ``td`` command on a one-episode folder."""
-    work = rt.settings.resolved_work_dir / f"episode-{episode_id}-td-{uuid.uuid4().hex[:8]}"
+    work = rt.job_folder(f"episode-{episode_id}-td-{uuid.uuid4().hex[:8]}")  # removed at the end
     data_dir = work / "data"
     trainer = rt.settings.resolved_trainer_command
     try:

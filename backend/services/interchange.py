@@ -35,6 +35,7 @@ from backend.services import archives, uploads
 from backend.services import datasets as datasets_service
 from backend.services import phantoms as phantoms_service
 from backend.services.people import Who
+from backend.storage import Storage
 
 EXPORT_FORMATS = ("npz", "lerobot", "minari")
 IMPORT_FORMATS = ("lerobot", "minari")
@@ -219,16 +220,17 @@ def import_session(db: Session, blobs: BlobStore, journal: BlobJournal, meta: Se
 TENSORBOARD_DIR = "tensorboard"  # casog.train.trainer.TENSORBOARD_DIR, without importing torch here
 
 
-def tensorboard_archive(work_dir: Path, job_id: int) -> bytes:
-    """A job's TensorBoard event files (``<work>/job-N/run/tensorboard/``, written by the trainer when the
-    ``tensorboard`` extra is installed), zipped so that ``tensorboard --logdir`` opens them unpacked."""
-    root = work_dir / f"job-{job_id}" / "run" / TENSORBOARD_DIR
-    files = sorted(p for p in root.rglob("*") if p.is_file()) if root.is_dir() else []
-    if not files:
+def tensorboard_archive(work: Storage, job_id: int) -> bytes:
+    """A job's TensorBoard event files (``job-N/run/tensorboard/`` of the job folders' storage, written by
+    the trainer when the ``tensorboard`` extra is installed), zipped so that ``tensorboard --logdir`` opens
+    them unpacked."""
+    prefix = f"job-{job_id}/run/{TENSORBOARD_DIR}/"
+    keys = list(work.list(prefix))
+    if not keys:
         raise NotFound(f"job {job_id} has no TensorBoard event files (not started yet, or its trainer ran "
                        "without the 'tensorboard' extra)", field="job_id")
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for p in files:
-            zf.write(p, (Path(f"job-{job_id}") / p.relative_to(root)).as_posix())
+        for key in keys:
+            zf.writestr(f"job-{job_id}/{key[len(prefix):]}", work.get(key))
     return buf.getvalue()

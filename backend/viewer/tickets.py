@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
+import functools
 import hashlib
 import hmac
 import logging
-import os
 import re
 import secrets
 import time
@@ -46,22 +46,21 @@ class Grant:
 
 
 def secret_key(settings: Settings) -> bytes:
-    """``CASOG_VIEWER_SECRET``, else a random key kept in ``data_dir/viewer.key`` (made once, mode 0600)."""
+    """``CASOG_VIEWER_SECRET``, else a random key kept as ``viewer.key`` in the storage (``data_dir/viewer.key``
+    on the local disk, mode 0600; the object store's, shared by API processes on other hosts), made once
+    by whichever process comes first (a conditional put)."""
     if settings.viewer_secret is not None:
         return hashlib.sha256(settings.viewer_secret.get_secret_value().encode()).digest()
-    path = settings.data_dir / "viewer.key"
-    try:
-        return bytes.fromhex(path.read_text().strip())
-    except FileNotFoundError:
-        pass
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:  # another API process made it first
-        return bytes.fromhex(path.read_text().strip())
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32))
-    return bytes.fromhex(path.read_text().strip())
+    return _stored_key(settings.resolved_storage_url)
+
+
+@functools.lru_cache(maxsize=16)
+def _stored_key(storage_url: str) -> bytes:
+    from backend.storage import open_storage
+
+    store = open_storage(storage_url)
+    store.put_if_absent("viewer.key", secrets.token_hex(32).encode())  # another process may have made it first
+    return bytes.fromhex(store.get("viewer.key").decode().strip())
 
 
 def mac(key: bytes, payload: str) -> str:

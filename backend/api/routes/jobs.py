@@ -56,6 +56,6 @@ def cancel_job(db: SessionDep, job_id: IdPath) -> JobPublic:
 def job_tensorboard(db: SessionDep, rt: RuntimeDep, job_id: IdPath) -> Response:
     """The job's TensorBoard event files, zipped: unpack and run ``tensorboard --logdir .``."""
     jobs.get(db, job_id)
-    return Response(interchange.tensorboard_archive(rt.settings.resolved_work_dir, job_id),
+    return Response(interchange.tensorboard_archive(rt.work, job_id),
                     media_type="application/zip",
                     headers={"Content-Disposition": content_disposition(f"job-{job_id}-tensorboard.zip")})
