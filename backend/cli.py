@@ -140,7 +140,7 @@ def _banner(rt: Runtime, host: str, port: int, sign_in_token: str | None, viewer
         f"  listens:  {listen}; answers to {hosts_line}",
         f"  API:      {url}/docs (with examples); health {url}/readyz",
         f"  database: {db}",
-        f"  blobs:    {s.resolved_blob_dir}",
+        f"  storage:  {s.resolved_storage_url} (blobs, job folders)",
         f"  jobs:     {queue}",
         f"  viewer:   {shown_viewer}",
     ] + warning)
