@@ -63,3 +63,13 @@ def test_the_library_extras_stay() -> None:
 def test_torch_stays_pinned() -> None:
     pins = (REPO / "constraints.txt").read_text().splitlines()
     assert "torch==2.13.0" in pins
+
+
+def test_the_main_job_install_brings_the_object_store_client_and_dev_the_s3_server() -> None:
+    """``CASOG_STORAGE_URL=s3://…`` works after the README's install (obstore, the ``storage`` extra, which
+    ``server`` brings), and the tests' S3 server comes with ``dev``; both pinned."""
+    chosen = re.search(r"-e '\.\[([^\]]+)\]'", first_install_command()).group(1).split(",")
+    assert any(r.startswith("obstore") for r in requirements_of(chosen))
+    assert any(r.startswith("moto[server]") for r in extras()["dev"])
+    pins = (REPO / "constraints.txt").read_text().splitlines()
+    assert any(p.startswith("obstore==") for p in pins) and any(p.startswith("moto==") for p in pins)
