@@ -213,7 +213,8 @@ class ObjectStorage(_Folders):
         from obstore.exceptions import AlreadyExistsError
 
         try:
-            obstore.put(self.store, self._k(key), data, mode="create")  # If-None-Match: * on S3
+            # If-None-Match: * on S3; one PUT (a conditional multipart upload is not on every store)
+            obstore.put(self.store, self._k(key), data, mode="create", use_multipart=False)
         except AlreadyExistsError:
             return False
         return True
