@@ -2,7 +2,9 @@
 (``ip netns`` with a veth pair, made by the test as root), each with its own empty data folder, sharing only
 PostgreSQL, Redis and the object store (moto's S3 server). A job submitted to the API is trained by the
 worker over there, and the API serves the model it reads from the store; the delivery's TD errors are
-computed over there too.
+computed over there too. Then that worker is killed (SIGKILL) in the middle of a second job, and a worker
+on a third "machine" (another process with another empty data folder) resumes it from the checkpoint in
+the store.
 
 The worker reaches the three services at the host's end of the veth pair, through TCP forwarders this test
 runs there (PostgreSQL, Redis and moto listen on 127.0.0.1 only). Where namespaces cannot be made (not
@@ -16,6 +18,7 @@ import os
 import secrets
 import selectors
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -27,6 +30,7 @@ from urllib.parse import urlparse
 
 import pytest
 
+from backend.storage import open_storage
 from tests.backend.conftest import FAKE_POLICY_LOADER, FAKE_TRAINER, REDIS_URL, fresh_pg
 from tests.backend.fakes import make_episode, spec_steps, upload
 from tests.backend.test_cli import free_port
@@ -164,12 +168,18 @@ def test_a_job_submitted_here_is_trained_there_and_served_here(other_host, s3_ur
                             "--log-level", "warning"], cwd=api_data, stdout=api_log.open("wb"), stderr=subprocess.STDOUT,
                            env=_env(api_data, db_url, s3_url, s3_endpoint, queue, CASOG_REQUIRE_AUTH="false",
                                     CASOG_VIEWER_SECRET=secrets.token_hex(16)))
-    worker_db = db_url.replace("@127.0.0.1:", f"@{services_at}:")
-    worker_env = _env(worker_data, worker_db, s3_url, s3_endpoint.replace("127.0.0.1", services_at), queue,
-                      CASOG_MIGRATE_ON_START="false")
-    worker_env["CASOG_QUEUE_URL"] = REDIS_URL.replace("127.0.0.1", services_at)
-    worker = subprocess.Popen([*prefix, sys.executable, "-m", "casog.cli", "worker"], cwd=worker_data,
-                              stdout=worker_log.open("wb"), stderr=subprocess.STDOUT, env=worker_env)
+
+    def start_worker(prefix: list[str], data: Path, at: str, log: Path) -> subprocess.Popen:
+        """``casog worker`` (run under ``prefix``: in the other namespace) reaching the services at ``at``."""
+        data.mkdir(exist_ok=True)
+        env = _env(data, db_url.replace("@127.0.0.1:", f"@{at}:"), s3_url, s3_endpoint.replace("127.0.0.1", at),
+                   queue, CASOG_MIGRATE_ON_START="false", CASOG_QUEUE_URL=REDIS_URL.replace("127.0.0.1", at))
+        env["FAKE_TRAINER_SLEEP"] = "0.05"  # the second job takes seconds: long enough to be killed in
+        return subprocess.Popen([*prefix, sys.executable, "-m", "casog.cli", "worker"], cwd=data,
+                                stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
+
+    worker = start_worker(prefix, worker_data, services_at, worker_log)
+    second, second_log = None, tmp_path / "worker-2.log"
     url = f"http://127.0.0.1:{port}"
     try:
         def up() -> bool:
@@ -209,8 +219,35 @@ def test_a_job_submitted_here_is_trained_there_and_served_here(other_host, s3_ur
         assert "scratch" in worker_files and not worker_files & {"blobs", "jobs", "journals"}, worker_files
         assert (worker_data / "scratch" / "jobs" / f"job-{job['id']}" / "run" / "model.safetensors").is_file()
         assert not (api_data / "scratch").exists()
+
+        # The worker over there is killed (SIGKILL) mid-run; a worker on a third machine, with an empty data
+        # folder, takes the job back and resumes it from the checkpoint in the store.
+        jobs_store = open_storage(s3_url).sub("jobs")
+        with httpx.Client(base_url=url, timeout=30) as c:
+            job_id = queue_job(c, ds, **spec_steps(60))["id"]
+
+            def checkpointed() -> int | None:
+                try:
+                    step = json.loads(jobs_store.get(f"job-{job_id}/run/checkpoint.json"))["step"]
+                except FileNotFoundError:
+                    return None
+                return step if step >= 10 else None
+
+            at = wait_until("a checkpoint of the second job in the store", checkpointed, every=0.05)
+            worker.send_signal(signal.SIGKILL)
+            worker.wait(10)
+            second = start_worker([], tmp_path / "third-host", "127.0.0.1", second_log)
+            job = wait(c, job_id, done)
+            assert job["status"] == "succeeded" and job["attempts"] == 2, (job, second_log.read_text()[-3000:])
+            assert job["worker"].split(":")[1] == str(second.pid)
+            assert [m["step"] for m in job["metrics"]] == list(range(1, 61))
+        runs = [json.loads(ln) for ln in jobs_store.get(f"job-{job_id}/run/invocations.jsonl").decode().splitlines()]
+        assert [r["resume"] for r in runs] == [False, True] and runs[1]["pid"] != runs[0]["pid"]
+        assert at >= 10 and not (tmp_path / "third-host" / "blobs").exists()
     finally:
         api_out, worker_out = _stop(api, api_log), _stop(worker, worker_log)
+        second_out = _stop(second, second_log) if second is not None else ""
         drop()
     assert "Traceback" not in worker_out, worker_out
+    assert "Traceback" not in second_out, second_out
     assert "Traceback" not in api_out, api_out
