@@ -87,7 +87,7 @@ def test_put_if_absent_is_decided_by_the_store(store: Storage) -> None:
 
 def test_no_partial_object_is_ever_visible(store: Storage) -> None:
     """A reader during a put of a large object sees the old bytes or the new ones, never a mix or a prefix."""
-    old, new = b"o" * 3_000_000, b"n" * 4_000_000
+    old, new = b"o" * 3_000_000, b"n" * 6_000_000  # the new one over obstore's multipart threshold (5 MiB)
     store.put("big", old)
     seen: set[int] = set()
     done = threading.Event()
@@ -156,3 +156,16 @@ def test_the_default_is_the_data_folder_laid_out_as_before(tmp_path: Path) -> No
         assert list(rt.blobs.keys()) == [key]
     finally:
         rt.close()
+
+
+def test_storage_settings(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from backend.settings import Settings
+
+    s = Settings(data_dir=tmp_path / "data", _env_file=None)
+    assert s.resolved_storage_url == (tmp_path / "data").resolve().as_uri() and s.is_local_storage
+    with pytest.raises(ValidationError, match="CASOG_BLOB_DIR and CASOG_WORK_DIR"):
+        Settings(storage_url="s3://bucket/prefix", blob_dir=tmp_path / "b", _env_file=None)
+    with pytest.raises(ValueError, match="unsupported scheme 'ftp'"):
+        open_storage("ftp://host/x")
