@@ -170,9 +170,11 @@ def _now() -> dt.datetime:
 class BlobBatch:
     """Puts journalled before they happen; :meth:`rollback` deletes the blobs no one else needs.
 
-    On SQLite every put comes before the session's first write: SQLite has one writer, and a journal row
-    cannot be committed while the batch's own transaction holds the write lock (a put after it raises
-    at once instead of waiting out the busy timeout)."""
+    On SQLite, put the blobs before the session's first write where you can: SQLite has one writer, so
+    once the batch's own transaction holds the write lock no journal row can be committed apart from it.
+    A put after that journals in the batch's transaction instead: no other batch can check or delete
+    until it ends, so the invariant holds, but a kill before the commit takes the journal row with it and
+    may leave the blob as garbage (never a row without its blob)."""
 
     def __init__(self, store: BlobStore, journal: BlobJournal, db: Session):
         self.store = store
@@ -183,11 +185,12 @@ class BlobBatch:
 
     def put(self, data: bytes) -> str:
         key = sha256_hex(data)
-        if _holds_sqlite_write_lock(self.db):
-            raise RuntimeError("blob put after the batch's first write on SQLite: put every blob first")
         # Journal first, even for a blob that exists: it marks the key as in use until our commit (so a
         # concurrent rollback keeps it), and a kill before the commit leaves a trace to clean up.
-        self.journal.note(self.id, key)
+        if _holds_sqlite_write_lock(self.db):  # the database is ours until the commit (class docstring)
+            self.db.execute(insert(self.journal.table).values(batch=self.id, key=key, created_at=_now()))
+        else:
+            self.journal.note(self.id, key)
         self.store.put(data)  # a no-op when it exists
         self.used.append(key)
         return key

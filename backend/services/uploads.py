@@ -402,8 +402,8 @@ def ingest(db: Session, blobs: BlobStore, journal: BlobJournal, meta: SessionCre
 
     try:
         with blob_batch(blobs, journal, db) as batch:
-            # Every blob before the first row (one episode's bytes in memory at a time): SQLite's one
-            # writer would otherwise hold the journal's next row back (backend/blobs.py).
+            # Every blob before the first row (one episode's bytes in memory at a time): on SQLite, the
+            # journal's rows are then committed on their own, so a kill leaves them to recover (blobs.py).
             keys = [batch.put(c.read()) for c in checked]
             op_row = _get_or_create_operator(db, operator)
             session = models.DemoSession(content_hash=content_hash, kind=kind, operator_id=op_row.id,

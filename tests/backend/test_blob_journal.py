@@ -144,3 +144,30 @@ def test_journal_files_of_an_older_deployment_are_taken_in(tmp_path: Path, db_ur
         assert list(journals.glob("*.journal")) == [] and not runtime.blobs.exists(key)
     finally:
         runtime.close()
+
+
+def test_a_put_after_the_batchs_first_write_keeps_the_invariant(rt: Runtime) -> None:
+    """An import registers its phantom (a row) before its episodes' blobs: on SQLite the session then holds
+    the write lock, and the journal row goes in the batch's transaction. Committed: referenced, nothing
+    journalled; failed: the blob goes unless another batch journals it."""
+    with rt.sessions() as db, blob_batch(rt.blobs, rt.journal, db) as batch:
+        db.add(models.Model(name="first", version=1, algorithm="casog", checkpoint_blob="0" * 64,
+                            config_blob="0" * 64, config={}, metrics={}))
+        db.flush()  # the session writes first
+        register(db, batch, "second", b"weights after a write", b"config after a write")
+    assert rt.blobs.exists(sha256_hex(b"weights after a write")) and journalled(rt) == 0
+    with rt.sessions() as other_db:
+        other = blob_batch(rt.blobs, rt.journal, other_db).__enter__()
+        other.put(b"shared after a write")
+        other_db.rollback()
+    with pytest.raises(RuntimeError), rt.sessions() as db, blob_batch(rt.blobs, rt.journal, db) as batch:
+        db.add(models.Model(name="third", version=1, algorithm="casog", checkpoint_blob="0" * 64,
+                            config_blob="0" * 64, config={}, metrics={}))
+        db.flush()
+        batch.put(b"only this batch, after a write")
+        batch.put(b"shared after a write")
+        raise RuntimeError("the import fails")
+    assert not rt.blobs.exists(sha256_hex(b"only this batch, after a write"))
+    assert rt.blobs.exists(sha256_hex(b"shared after a write"))  # the other batch still journals it
+    other.rollback()
+    assert not rt.blobs.exists(sha256_hex(b"shared after a write")) and journalled(rt) == 0
