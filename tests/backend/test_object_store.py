@@ -41,6 +41,8 @@ def s3_client(s3_runtime: Runtime):
         yield c
 
 
+# What shares an object store across machines shares PostgreSQL too (SQLite with the store: test_blob_journal.py).
+@pytest.mark.parametrize("engine_kind", ["postgresql"])
 def test_the_pipeline_on_an_object_store(s3_client, s3_runtime: Runtime, monkeypatch) -> None:
     c, rt = s3_client, s3_runtime
     monkeypatch.setenv("FAKE_TRAINER_SLEEP", "0.01")

@@ -133,8 +133,7 @@ def other_host(s3_endpoint: str) -> Iterator[tuple[list[str], str]]:
 def _env(data_dir: Path, db_url: str, s3_url: str, endpoint: str, queue: str, **more: str) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CASOG_")}
     env.update(PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", AWS_ENDPOINT_URL=endpoint,
-               CASOG_DATA_DIR=str(data_dir), CASOG_DATABASE_URL=db_url, CASOG_QUEUE_URL=REDIS_URL,
-               CASOG_QUEUE_NAME=queue, CASOG_STORAGE_URL=s3_url, CASOG_TRAINER_COMMAND=json.dumps(FAKE_TRAINER),
+               CASOG_DATA_DIR=str(data_dir), CASOG_DATABASE_URL=db_url, CASOG_QUEUE_NAME=queue, CASOG_STORAGE_URL=s3_url, CASOG_TRAINER_COMMAND=json.dumps(FAKE_TRAINER),
                CASOG_POLICY_LOADER=FAKE_POLICY_LOADER, CASOG_EVAL_SELECTIONS="greedy", CASOG_EVAL_HELD_OUT="false",
                CASOG_EVAL_EPISODES="3", CASOG_DEPLOY_MIN_EPISODES="3", CASOG_HEARTBEAT_INTERVAL_S="0.3",
                CASOG_STORE_SYNC_INTERVAL_S="0", CASOG_ENVIRONMENT="development", FAKE_TRAINER_SLEEP="0.01",
@@ -166,14 +165,15 @@ def test_a_job_submitted_here_is_trained_there_and_served_here(other_host, s3_ur
     api_log, worker_log = tmp_path / "serve.log", tmp_path / "worker.log"
     api = subprocess.Popen([sys.executable, "-m", "casog.cli", "serve", "--port", str(port), "--no-viewer",
                             "--log-level", "warning"], cwd=api_data, stdout=api_log.open("wb"), stderr=subprocess.STDOUT,
-                           env=_env(api_data, db_url, s3_url, s3_endpoint, queue, CASOG_REQUIRE_AUTH="false",
+                           env=_env(api_data, db_url, s3_url, s3_endpoint, queue, CASOG_QUEUE_URL=REDIS_URL,
+                                    CASOG_REQUIRE_AUTH="false",
                                     CASOG_VIEWER_SECRET=secrets.token_hex(16)))
 
     def start_worker(prefix: list[str], data: Path, at: str, log: Path) -> subprocess.Popen:
         """``casog worker`` (run under ``prefix``: in the other namespace) reaching the services at ``at``."""
         data.mkdir(exist_ok=True)
         env = _env(data, db_url.replace("@127.0.0.1:", f"@{at}:"), s3_url, s3_endpoint.replace("127.0.0.1", at),
-                   queue, CASOG_MIGRATE_ON_START="false", CASOG_QUEUE_URL=REDIS_URL.replace("127.0.0.1", at))
+                   queue, CASOG_QUEUE_URL=REDIS_URL.replace("127.0.0.1", at), CASOG_MIGRATE_ON_START="false")
         env["FAKE_TRAINER_SLEEP"] = "0.05"  # the second job takes seconds: long enough to be killed in
         return subprocess.Popen([*prefix, sys.executable, "-m", "casog.cli", "worker"], cwd=data,
                                 stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
