@@ -499,7 +499,7 @@ def test_a_full_disk_is_507_and_stores_nothing(client, runtime: Runtime, monkeyp
     from backend.blobs import BlobStore
 
     def full(self, data: bytes):
-        raise OSError(errno.ENOSPC, "No space left on device", str(self.root / "secret" / "path"))
+        raise OSError(errno.ENOSPC, "No space left on device", str(self.storage.local_path("secret/path")))
 
     monkeypatch.setattr(BlobStore, "put", full)
     from tests.backend.fakes import npz_bytes
