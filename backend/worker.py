@@ -283,7 +283,7 @@ def _watch(rt: Runtime, job_id: int, worker: str, cmd: list[str], log_path: Path
                 values.update(progress.values())
             with session_scope(rt.sessions) as db:
                 ours, cancel = jobs.heartbeat(db, job_id, worker, **values)
-            if sync is not None:
+            if sync is not None and ours:  # a job another worker took over is no longer ours to write
                 sync.maybe_push()
             if rc is not None:
                 return rc
@@ -328,8 +328,11 @@ def run_job(rt: Runtime, job_id: int, stop: threading.Event, worker: str | None 
         try:
             rc = _watch(rt, job_id, worker, train_command(trainer, spec_path, data_dir, out_dir, resume), log_path,
                         stop, "training", progress, sync)
-        finally:
-            sync.push_folder(work)  # what it got to, whatever the end: a worker elsewhere resumes from it
+        except _Stopped as e:
+            if e.why != "lost":  # canceled or shut down: what it got to, for a worker elsewhere to resume from
+                sync.push_folder(work)
+            raise
+        sync.push_folder(work)
         if rc != 0:
             with session_scope(rt.sessions) as db:
                 jobs.finish(db, job_id, worker, "failed", f"trainer exited with code {rc}:\n{_tail(log_path)}")
