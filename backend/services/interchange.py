@@ -27,7 +27,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from backend import models
-from backend.blobs import BlobStore
+from backend.blobs import BlobJournal, BlobStore
 from backend.errors import Conflict, InvalidInput, NotFound, NotInstalled, TooLarge
 from backend.schemas.phantoms import MAX_PHANTOM_NODES
 from backend.schemas.sessions import SessionCreate
@@ -35,6 +35,7 @@ from backend.services import archives, uploads
 from backend.services import datasets as datasets_service
 from backend.services import phantoms as phantoms_service
 from backend.services.people import Who
+from backend.storage import Storage
 
 EXPORT_FORMATS = ("npz", "lerobot", "minari")
 IMPORT_FORMATS = ("lerobot", "minari")
@@ -166,7 +167,7 @@ def _registered(db: Session, blobs: BlobStore):
     return lookup
 
 
-def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: SessionCreate, fmt: str,
+def import_session(db: Session, blobs: BlobStore, journal: BlobJournal, meta: SessionCreate, fmt: str,
                    archive: BinaryIO | bytes, limits: uploads.Limits, data_dir: Path,
                    mapping: str | bytes | None = None, by: Who | None = None) -> uploads.Stored:
     """Store the episodes of a zipped LeRobot or Minari dataset as one session (all or nothing).
@@ -212,23 +213,24 @@ def import_session(db: Session, blobs: BlobStore, journal_dir: Path, meta: Sessi
                                        f"{MAX_PHANTOM_NODES}", field="mapping.phantom.mask")
                 phantoms_service.register(db, blobs, phantoms_service.checked(ph, field="mapping.phantom"))
             _check_phantom(db, blobs, pid, ph)
-        return uploads.ingest_episodes(db, blobs, journal_dir, meta, dataset.episodes,
+        return uploads.ingest_episodes(db, blobs, journal, meta, dataset.episodes,
                                        [p.name for p in dataset.paths], limits, by=by)
 
 
 TENSORBOARD_DIR = "tensorboard"  # casog.train.trainer.TENSORBOARD_DIR, without importing torch here
 
 
-def tensorboard_archive(work_dir: Path, job_id: int) -> bytes:
-    """A job's TensorBoard event files (``<work>/job-N/run/tensorboard/``, written by the trainer when the
-    ``tensorboard`` extra is installed), zipped so that ``tensorboard --logdir`` opens them unpacked."""
-    root = work_dir / f"job-{job_id}" / "run" / TENSORBOARD_DIR
-    files = sorted(p for p in root.rglob("*") if p.is_file()) if root.is_dir() else []
-    if not files:
+def tensorboard_archive(work: Storage, job_id: int) -> bytes:
+    """A job's TensorBoard event files (``job-N/run/tensorboard/`` of the job folders' storage, written by
+    the trainer when the ``tensorboard`` extra is installed), zipped so that ``tensorboard --logdir`` opens
+    them unpacked."""
+    prefix = f"job-{job_id}/run/{TENSORBOARD_DIR}/"
+    keys = list(work.list(prefix))
+    if not keys:
         raise NotFound(f"job {job_id} has no TensorBoard event files (not started yet, or its trainer ran "
                        "without the 'tensorboard' extra)", field="job_id")
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for p in files:
-            zf.write(p, (Path(f"job-{job_id}") / p.relative_to(root)).as_posix())
+        for key in keys:
+            zf.writestr(f"job-{job_id}/{key[len(prefix):]}", work.get(key))
     return buf.getvalue()
