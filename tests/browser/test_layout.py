@@ -112,7 +112,7 @@ def add_autonomous_episode(live_server) -> tuple[int, str]:
                          phantom_id=phantom_id, notes=f"autonomous delivery, policy session {sid}")
     limits = uploads.Limits(s.max_episode_bytes, s.max_files_per_upload, s.max_upload_bytes)
     with rt.sessions() as db:
-        sess, created = uploads.ingest_session(db, rt.blobs, rt.journal_dir, meta,
+        sess, created = uploads.ingest_session(db, rt.blobs, rt.journal, meta,
                                                [uploads.UploadedFile(f"policy-{sid}.npz", buf.getvalue())],
                                                limits, kind="autonomous")
         assert created
