@@ -17,14 +17,27 @@ ROOT = Path(__file__).resolve().parents[1]
 # `Item._nodeid`, which pytest 9 no longer reads.
 COSTLY_FIRST = (
     "tests/browser",
-    "tests/test_trainer.py",
     "tests/backend/test_real_trainer.py",
-    "tests/test_reproduce.py",
+    "tests/test_trainer.py",
     "tests/test_e2e_http.py",
-    "tests/backend/test_viewer.py",
-    "tests/backend/test_instances.py",
     "tests/backend/test_cli.py",
+    "tests/backend/test_jobs.py",
+    "tests/backend/test_instances.py",
+    "tests/backend/test_hardening_input.py",
+    "tests/backend/test_phantoms.py",
+    "tests/backend/test_viewer_hardening.py",
+    "tests/backend/test_policy_agreement.py",
+    "tests/backend/test_two_hosts.py",
+    "tests/test_targets.py",
+    "tests/backend/test_hostile_inputs.py",
 )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # xdist hands out the files with the most tests first unless told not to (--loadscope-reorder is its
+    # default): the one-test pipelines (e2e, the real trainer) then started last and ran on alone at the end.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
 def pytest_sessionstart(session):
