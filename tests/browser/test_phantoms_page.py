@@ -27,7 +27,7 @@ def test_register_a_phantom_from_a_mask_by_clicking(signed_in_page, live_server,
     expect(page.locator("nav a[aria-current=page]")).to_have_text("Phantoms")
     default = page.locator("article[data-phantom=default]")
     expect(default).to_be_visible()
-    page.wait_for_function("document.querySelector('article[data-phantom=default] img').naturalWidth === 140")
+    expect(default.locator("img")).to_have_js_property("naturalWidth", 140)  # no string eval: the page's CSP
 
     page.locator("#f-image").set_input_files(str(mask_file))
     expect(page.locator("#pick")).to_be_visible()
@@ -44,8 +44,7 @@ def test_register_a_phantom_from_a_mask_by_clicking(signed_in_page, live_server,
     card = page.locator("article[data-phantom=bench-from-page]")
     expect(card).to_be_visible()
     expect(card).to_contain_text("140×140 px")
-    page.wait_for_function(
-        "document.querySelector('article[data-phantom=\"bench-from-page\"] img').naturalWidth === 140")
+    expect(card.locator("img")).to_have_js_property("naturalWidth", 140)
     shot(page, "phantoms")
     assert page.evaluate("document.documentElement.scrollWidth") <= 1366  # fits the laptop screen
     assert page.casog_errors == []
