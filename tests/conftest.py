@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from pathlib import Path
 
-import pytest
+# Bytecode: the suite starts a few hundred Python processes (casog serve, workers, the trainer, every
+# evaluation and TD run, fake trainers), and most of them import torch. Where the environment sets
+# PYTHONDONTWRITEBYTECODE (our machines do) and the venv holds no .pyc (uv installs none), each of them
+# compiled torch's ~1,300 modules from source again: 2 s per process here, 147 s against 90 s for the
+# e2e test alone. The tests' own processes, and the ones they start, cache the bytecode they compile
+# (atomically, as Python always does); nothing else in the environment changes.
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
+
+import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
