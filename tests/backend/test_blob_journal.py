@@ -4,6 +4,7 @@ sharing a key, a failed commit, and a process killed with SIGKILL mid-batch foll
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 import signal
 import subprocess
@@ -15,7 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 
 from backend import models
 from backend.blobs import blob_batch, sha256_hex
@@ -121,12 +122,16 @@ def test_a_batch_killed_mid_way_is_recovered(rt: Runtime) -> None:
     assert proc.returncode == -signal.SIGKILL
     mine, shared = sha256_hex(b"only the killed batch"), sha256_hex(b"shared with a live batch")
     assert rt.blobs.exists(mine) and rt.blobs.exists(shared) and journalled(rt) == 2
-    time.sleep(0.5)
     with rt.sessions() as db:
         live = blob_batch(rt.blobs, rt.journal, db).__enter__()
         live.put(b"shared with a live batch")
-        assert rt.recover(min_age_s=3600) == []  # too young to judge
-        assert rt.recover(min_age_s=0.4) == [mine]  # the dead batch, not the live one
+        assert rt.recover(min_age_s=600) == []  # too young to judge
+        # an hour later for the dead batch (its rows dated back, not slept for): the live batch stays far
+        # younger than the bound however slow the machine, so the recovery may judge the dead one alone
+        t = rt.journal.table
+        with rt.journal.engine.begin() as conn:
+            conn.execute(update(t).where(t.c.batch != live.id).values(created_at=models.utcnow() - dt.timedelta(hours=1)))
+        assert rt.recover(min_age_s=600) == [mine]  # the dead batch, not the live one
         assert not rt.blobs.exists(mine) and rt.blobs.exists(shared)
         live.rollback()  # the live batch fails too: now nobody needs it
     assert not rt.blobs.exists(shared) and journalled(rt) == 0

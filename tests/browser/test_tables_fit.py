@@ -20,7 +20,7 @@ from backend.services import datasets, registry
 from casog.sim.phantom import Phantom
 
 EPS = 1  # px: sub-pixel layout rounding
-ACTIONS = [0, 0, 1, 0, 2, 0, 0, 3, 0, 5, 0, 0]  # stays inside the model from seeds 7 and 8 (test_demonstrate.py)
+ACTIONS = [0, 0, 1, 0, 2, 0, 0, 3, 0, 5, 0, 0]  # stays inside the vessel from seeds 7–12 (test_demonstrate.py)
 
 # every visible table: its width against its box's, its box's own overflow, and each cell's content
 MEASURE = r"""() => {
@@ -124,7 +124,7 @@ def filled(live_server) -> Iterator[dict]:
         out["models"] = model_ids
     # a model's TD errors over two deliveries of our own: regions and states with "Demonstrate here"
     ids = []
-    for seed in (7, 8):
+    for seed in (9, 10):  # not test_demonstrate.py's 7 and 8: the same delivery twice on the shared server is a 409
         r = live_server.api("POST", "/teleop/save", json={"phantom_id": "default", "seed": seed, "actions": ACTIONS,
                                                           "notes": f"tables-{tag}"})
         assert r.status_code == 201, r.text
