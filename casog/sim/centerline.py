@@ -16,7 +16,6 @@ from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
@@ -103,6 +102,8 @@ def _skeleton_neighbours(skel: np.ndarray, y: int, x: int) -> list[tuple[int, in
 
 def prune_spurs(skel: np.ndarray, min_len: int) -> np.ndarray:
     """Remove skeleton end branches shorter than ``min_len`` px (skeletonization noise)."""
+    from scipy import ndimage  # here, not at import: only masks are skeletonised (0.35 s a process)
+
     skel = skel.copy()
     k = np.ones((3, 3), dtype=int)
     for _ in range(2):

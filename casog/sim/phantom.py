@@ -25,7 +25,6 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from casog.sim.centerline import (
     Tree,
@@ -190,6 +189,8 @@ class Phantom:
             xi, yi = round(x), round(y)
             if not (0 <= xi < w and 0 <= yi < h) or not mask[yi, xi]:
                 raise PhantomError(f"{label} {(x, y)} is not inside a vessel of {png_path}")
+        from scipy import ndimage  # here: scipy.ndimage costs every process that imports phantoms 0.35 s
+
         lab, _ = ndimage.label(mask, structure=np.ones((3, 3)))
         if lab[round(outset[1]), round(outset[0])] != lab[round(target[1]), round(target[0])]:
             raise PhantomError(f"outset {outset} and target {target} are not connected by vessels")
