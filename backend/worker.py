@@ -85,18 +85,25 @@ def train_command(trainer: list[str], spec: Path, data_dir: Path, out_dir: Path,
             *(["--resume"] if resume else [])]
 
 
-def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], out: Path,
-                 selection: str = "greedy", phantoms: str | None = None,
-                 phantoms_from: Path | None = None) -> list[str]:
-    """``casog eval --json [--selection S] [--phantoms P | --phantoms-from DIR]``: writes a
-    ``casog.evaluate.EvalReport`` (a GPU worker evaluates on its GPU); ``selection``: how each action is
-    picked from π (``casog.evaluate.SELECTIONS``); ``phantoms``: generated phantoms by seed (``held-out`` or
-    ``3,7``), ``phantoms_from``: the phantoms of a dataset folder (each to each target its episodes went
-    to), instead of the default phantom."""
+def eval_command(trainer: list[str], model_dir: Path, episodes: int, seeds: list[int], plan: Path) -> list[str]:
+    """``casog eval --plan PLAN``: the evaluations of ``plan`` (``eval_plan``) in one process, each writing
+    a ``casog.evaluate.EvalReport`` to its ``json`` (a GPU worker evaluates on its GPU)."""
     return [*trainer, "eval", str(model_dir), "--n", str(episodes), "--seeds", ",".join(str(s) for s in seeds),
-            "--device", "auto", "--json", str(out), *(["--selection", selection] if selection != "greedy" else []),
-            *(["--phantoms", phantoms] if phantoms is not None else []),
-            *(["--phantoms-from", str(phantoms_from)] if phantoms_from is not None else [])]
+            "--device", "auto", "--plan", str(plan)]
+
+
+def eval_plan(out: Path, episodes: int, selection: str = "greedy", phantoms: str | None = None,
+              phantoms_from: Path | None = None) -> dict:
+    """One entry of ``casog eval --plan``: ``selection``, how each action is picked from π
+    (``casog.evaluate.SELECTIONS``); ``phantoms``: generated phantoms by seed (``held-out`` or ``3,7``),
+    ``phantoms_from``: the phantoms of a dataset folder (each to each target its episodes went to),
+    instead of the default phantom."""
+    entry: dict = {"json": str(out), "n": episodes, "selection": selection}
+    if phantoms is not None:
+        entry["phantoms"] = phantoms
+    if phantoms_from is not None:
+        entry["phantoms_from"] = [str(phantoms_from)]
+    return entry
 
 
 def td_command(trainer: list[str], model_dir: Path, data_dir: Path, out: Path) -> list[str]:
@@ -392,12 +399,20 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
             runs += [(sel, None, data_dir, -(-s.eval_episodes // len(goals)), "seen") for sel in s.eval_selections]
     if s.eval_held_out:
         runs.append(("greedy", "held-out", None, s.resolved_eval_held_out_episodes, "held-out"))
+    plan, named = [], []
     for selection, on, on_data, n, where in runs:
         name = "eval" + selection_suffix(selection) + ("" if where == "default" else f"-{where}")
+        (work / f"{name}.json").unlink(missing_ok=True)  # a report is this attempt's, never an earlier one's
+        plan.append(eval_plan(work / f"{name}.json", n, selection, on, on_data))
+        named.append((name, selection, where))
+    plan_path = work / "eval-plan.json"
+    plan_path.write_text(json.dumps(plan, indent=1))
+    # one process for them all: torch and the simulator start once (a smoke job's evaluations took four)
+    rc = _watch(rt, job_id, worker, eval_command(trainer, model_dir, s.eval_episodes, s.eval_seeds, plan_path),
+                work / "eval.log", stop, "evaluating")
+    for name, selection, where in named:
         eval_json = work / f"{name}.json"
-        cmd = eval_command(trainer, model_dir, n, s.eval_seeds, eval_json, selection, on, on_data)
-        rc = _watch(rt, job_id, worker, cmd, work / f"{name}.log", stop, "evaluating")
-        if rc == 0 and eval_json.is_file():
+        if eval_json.is_file():
             result = json.loads(eval_json.read_text())
             result.setdefault("training_hours", hours)
             with session_scope(rt.sessions) as db:
@@ -405,7 +420,7 @@ def _post_training(rt: Runtime, job_id: int, worker: str, model_id: int, model_d
         else:
             what = "evaluation" if selection == "greedy" else f"{selection} evaluation"
             what += "" if where == "default" else f" on the {where} phantoms"
-            warnings.append(f"{what} failed (exit {rc}): {_tail(work / f'{name}.log')[-500:]}")
+            warnings.append(f"{what} failed (exit {rc}): {_tail(work / 'eval.log')[-500:]}")
     td_json = work / "td.json"
     rc = _watch(rt, job_id, worker, td_command(trainer, model_dir, data_dir, td_json), work / "td.log", stop, "td")
     if rc == 0 and td_json.is_file():

@@ -282,3 +282,24 @@ def test_casog_eval_on_a_dataset_folder_evaluates_exactly_its_phantoms_and_targe
     assert res.exit_code != 0 and "not both" in res.output
     res = runner.invoke(app, ["eval", str(model), "--phantoms-from", str(tmp_path / "nowhere")])
     assert res.exit_code != 0 and "neither a dataset folder" in res.output
+
+    # --plan: several evaluations in one process, each entry's keys over the command line's; one that fails
+    # is said and the rest still run (exit 1); a malformed plan runs nothing (exit 2)
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps([
+        {"json": str(tmp_path / "p-default.json")},
+        {"json": str(tmp_path / "p-missing.json"), "phantoms_from": [str(tmp_path / "nowhere")]},
+        {"json": str(tmp_path / "p-lab.json"), "selection": "controls", "seeds": [0, 1], "phantoms_from": [str(data)]},
+    ]))
+    res = runner.invoke(app, ["eval", str(model), "--n", "1", "--seeds", "0", "--plan", str(plan)])
+    assert res.exit_code == 1 and "evaluation 1" in res.output and "neither a dataset folder" in res.output
+    default = EvalReport.from_dict(json.loads((tmp_path / "p-default.json").read_text()))
+    assert (default.selection, default.n_episodes, default.seeds, default.phantoms) == ("greedy", 1, [0], [])
+    lab_report = EvalReport.from_dict(json.loads((tmp_path / "p-lab.json").read_text()))
+    assert (lab_report.selection, lab_report.n_episodes, lab_report.seeds) == ("controls", 4, [0, 1])
+    assert lab_report.phantoms == ["lab-bench"] and not (tmp_path / "p-missing.json").exists()
+    for bad in ([{"json": str(tmp_path / "x.json"), "selectoin": "greedy"}], [], {"json": "x"},
+                [{"json": str(tmp_path / "x.json"), "phantoms": "held-out", "phantoms_from": [str(data)]}]):
+        plan.write_text(json.dumps(bad))
+        res = runner.invoke(app, ["eval", str(model), "--plan", str(plan)])
+        assert res.exit_code == 2 and "--plan" in res.output and not (tmp_path / "x.json").exists(), res.output

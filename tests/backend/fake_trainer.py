@@ -10,7 +10,7 @@ It follows the same contract as the real CLI the worker runs (see ``backend/work
   checkpoint it can ``--resume`` from, and at the end ``model.safetensors`` + ``config.json`` (the config
   it ran, with the model format marker, and ``fake.action`` for the fake policy).
 - ``eval MODEL --n N --seeds S,... --device D --json FILE [--selection S] [--phantoms P]`` writes a fixed
-  ``casog.evaluate.EvalReport``: 90 % success greedy, 96 % sampled, 93 % with the per-control mode; on
+  ``casog.evaluate.EvalReport`` (``--plan FILE``: each of its entries, as the real one reads them): 90 % success greedy, 96 % sampled, 93 % with the per-control mode; on
   the held-out phantoms (``--phantoms held-out``) 40 %, naming them ``generated-<seed>``. With
   ``--phantoms-from DIR`` (repeatable) it reads the phantoms and targets from the folder as the real one
   does (``casog.evaluate.phantoms_from``) and reports each one's deliveries at the selection's rate.
@@ -79,7 +79,20 @@ HELD_OUT_SUCCESS = 0.4
 """... and of the greedy one on the held-out phantoms (``--phantoms held-out``)."""
 
 
+def evaluate_plan(args: argparse.Namespace) -> int:
+    """``--plan FILE`` (as the real ``casog eval`` reads it): each entry's keys over the command line's."""
+    for entry in json.loads(Path(args.plan).read_text()):
+        seeds = entry.get("seeds", args.seeds)
+        one = argparse.Namespace(**{**vars(args), **entry, "plan": None})
+        one.seeds = seeds if isinstance(seeds, str) else ",".join(str(s) for s in seeds)
+        one.phantoms_from = entry.get("phantoms_from", args.phantoms_from)
+        evaluate(one)
+    return 0
+
+
 def evaluate(args: argparse.Namespace) -> int:
+    if args.plan:
+        return evaluate_plan(args)
     from casog.evaluate import (  # here: the other commands start without the simulator
         EvalReport,
         phantoms_from,
@@ -145,7 +158,8 @@ def main() -> int:
     e.add_argument("--n", type=int, default=50)
     e.add_argument("--seeds", default="0,1,2")
     e.add_argument("--device", default="cpu")
-    e.add_argument("--json", required=True)
+    e.add_argument("--json")
+    e.add_argument("--plan")
     e.add_argument("--selection", choices=sorted(SUCCESS), default="greedy")
     e.add_argument("--phantoms", default=None)
     e.add_argument("--phantoms-from", action="append", default=[])
