@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import AsyncIterator
@@ -131,6 +132,21 @@ def startup(rt: Runtime) -> None:
         rt.policy.sync(db, force=True)
 
 
+@functools.cache
+def api_router() -> APIRouter:
+    """The API's routes behind the token, assembled once per process and included by every app: they depend
+    on no settings (a route reads the runtime from its request's app). FastAPI resolves every route's
+    dependencies again each time a router is included without a prefix; once per app, that was 0.2–0.5 s
+    of each app the tests create (hundreds of them), so the prefix is given where the app includes this."""
+    api = APIRouter(dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
+    for module in (auth, sessions, episodes, operators, datasets, jobs, algorithms, models, policy, phantoms, tokens,
+                   people, teleop, viewer, hotspots):
+        api.include_router(module.router)
+    api.include_router(models.deployments_router)
+    api.include_router(sessions.imports_router)
+    return api
+
+
 def create_app(settings: Settings | None = None, runtime: Runtime | None = None, *,
                started_up: bool = False) -> FastAPI:
     """The app; its lifespan runs ``startup`` on the runtime unless ``started_up`` says that ``runtime``
@@ -209,13 +225,7 @@ def create_app(settings: Settings | None = None, runtime: Runtime | None = None,
         return error_response({"error": {"code": "http_error", "message": str(exc.detail)}}, exc.status_code,
                               headers)
 
-    api = APIRouter(prefix=API_PREFIX, dependencies=[Depends(require_token)], responses=responses(*API_ROUTE))
-    for module in (auth, sessions, episodes, operators, datasets, jobs, algorithms, models, policy, phantoms, tokens,
-                   people, teleop, viewer, hotspots):
-        api.include_router(module.router)
-    api.include_router(models.deployments_router)
-    api.include_router(sessions.imports_router)
-    app.include_router(api)
+    app.include_router(api_router(), prefix=API_PREFIX)
     app.include_router(auth.public_router, prefix=API_PREFIX, responses=responses(*API_ROUTE))  # no token: a link
     app.include_router(health.router)
     app.include_router(viewer_proxy.router)  # /viewer/: the replay viewer behind tickets (docs/viewer.md)
