@@ -34,3 +34,18 @@ def wait_until(what: str, check: Callable[[], T], bound_s: float = HANG_BOUND_S,
         if time.monotonic() - start > bound_s:
             raise AssertionError(f"still waiting for {what} after {bound_s:.0f} s (a hang bound); last: {value!r}")
         time.sleep(every)
+
+
+def wait_steady(what: str, read: Callable[[], T], every: float = 0.25, bound_s: float = HANG_BOUND_S) -> T:
+    """Read ``read()`` every ``every`` seconds until it gives something truthy twice running, the same both
+    times (an animation, a scroll snap or a camera come to rest), and return it. Fails with ``what`` after
+    ``bound_s`` (a hang bound, as :func:`wait_until`)."""
+    start, last = time.monotonic(), None
+    while True:
+        value = read()
+        if value and value == last:
+            return value
+        if time.monotonic() - start > bound_s:
+            raise AssertionError(f"{what} never came to rest in {bound_s:.0f} s (a hang bound); last: {value!r}")
+        last = value
+        time.sleep(every)

@@ -31,6 +31,7 @@ from backend.services import jobs
 from backend.settings import Settings
 from tests.backend.conftest import make_settings
 from tests.backend.fakes import make_episode, spec_steps, upload
+from tests.waiting import HANG_BOUND_S
 
 ADMIN = "instances-admin-token-" + "x" * 24
 NEVER_STALE = 3600.0
@@ -76,7 +77,7 @@ def job_row(rt: Runtime, job_id: int) -> models.TrainingJob:
         return jobs.get(db, job_id)
 
 
-def wait_job(rt: Runtime, job_id: int, until, limit_s: float = 60.0) -> models.TrainingJob:
+def wait_job(rt: Runtime, job_id: int, until, limit_s: float = HANG_BOUND_S) -> models.TrainingJob:
     """Poll until ``until(job)``; the limit only stops a hung test (the assertions after it decide)."""
     end = time.monotonic() + limit_s
     while not until(job := job_row(rt, job_id)) and time.monotonic() < end:

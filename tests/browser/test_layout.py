@@ -25,9 +25,10 @@ from backend.schemas.sessions import SessionCreate
 from backend.services import uploads
 from casog.data.episode import load_episode
 from tests.browser.conftest import sign_in
+from tests.waiting import HANG_BOUND_MS, wait_steady
 
 LAPTOP = {"width": 1280, "height": 800}
-SCENE_TIMEOUT_MS = 30_000  # as test_viewer_page.py: the first websocket message is big on a busy machine
+SCENE_TIMEOUT_MS = HANG_BOUND_MS  # as test_viewer_page.py: a hang bound (the first websocket message is big)
 EPS = 0.5  # px: sub-pixel layout rounding
 
 
@@ -198,11 +199,11 @@ def test_teleop_action_chips_are_never_cut_at_the_top(laptop: Page) -> None:
     assert inside(last, history.bounding_box())
     assert history.evaluate(CUT_CHIPS) == 0
     # the reader scrolls a little: the box comes to rest on a whole row
+    at_rest = lambda: (history.evaluate("h => h.scrollTop"), history.evaluate(CUT_CHIPS))  # noqa: E731
     history.evaluate("h => { h.scrollTop = 30; }")
-    page.wait_for_timeout(500)
-    assert history.evaluate(CUT_CHIPS) == 0
+    assert wait_steady("the scrolled history box", at_rest)[1] == 0  # at rest (waited for, not slept): no row cut
     history.evaluate("h => { h.scrollTop = 0; }")
-    page.wait_for_timeout(300)
+    wait_steady("the history box scrolled back", at_rest)
     first = page.locator("#history li").first.bounding_box()
     assert first["y"] >= history.bounding_box()["y"] - EPS
     assert history.evaluate(CUT_CHIPS) == 0
@@ -249,13 +250,8 @@ def test_the_viewers_episode_labels_are_clear_of_its_gui_panel(laptop: Page, liv
         boxes = [page.evaluate(LABEL_BOX, f"/episode/{k}/label") for k in "ab"]
         return None if None in boxes else (boxes[0], boxes[1])
 
-    deadline_ms = SCENE_TIMEOUT_MS
-    while (boxes := settled()) is None and deadline_ms > 0:
-        page.wait_for_timeout(250)
-        deadline_ms -= 250
-    assert boxes is not None, "the labels were never drawn"
-    page.wait_for_timeout(500)  # the camera framed after the scene: measure where it came to rest
-    label_a, label_b = settled()
+    # drawn, and the camera (framed after the scene) come to rest: two equal reads 0.25 s apart
+    label_a, label_b = wait_steady("the episode labels", settled)
     gui = panel.bounding_box()
     for box in (label_a, label_b):
         assert not intersect(box, gui), (box, gui)

@@ -21,10 +21,11 @@ from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 from sqlalchemy import func, select
 
 from backend import models
+from tests.waiting import HANG_BOUND_MS
 
 T = TypeVar("T")
 VIEWPORT_H = 768  # conftest's VIEWPORT
-SCENE_TIMEOUT_MS = 30_000  # the first websocket message carries every step's wire: a big frame on a busy machine
+SCENE_TIMEOUT_MS = HANG_BOUND_MS  # a hang bound: the first websocket message carries every step's wire, big on a busy machine
 
 
 CHARTS = """() => Object.values(window.__viserTestpoints?.uplots ?? {})
