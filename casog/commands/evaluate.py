@@ -36,11 +36,12 @@ def _seeds(text: str, hint: str) -> list[int]:
         raise typer.BadParameter(f"comma-separated integers, not {text!r}", param_hint=hint) from None
 
 
-def _checked(ev: Evaluation, hint: str) -> Evaluation:
+def _checked(ev: Evaluation, hint: str | None = None) -> Evaluation:
+    """``ev`` if it can run; ``hint`` names a plan entry (the options' own names otherwise)."""
     if ev.phantoms is not None and ev.phantoms_from:
-        raise typer.BadParameter("give --phantoms or --phantoms-from, not both", param_hint=hint)
+        raise typer.BadParameter("give --phantoms or --phantoms-from, not both", param_hint=hint or "--phantoms-from")
     if ev.n < 1 or not ev.seeds:
-        raise typer.BadParameter("at least one delivery and one seed", param_hint=hint)
+        raise typer.BadParameter("at least one delivery and one seed", param_hint=hint or "--n/--seeds")
     return ev
 
 
@@ -131,7 +132,7 @@ def eval_command(
 
         device = str(resolve_device(device))
     default = _checked(Evaluation(n, _seeds(seeds, "--seeds"), selection_of(selection, sample), phantoms,
-                                  list(phantoms_from or []), json_out), "--phantoms-from")
+                                  list(phantoms_from or []), json_out))
     if plan is None:
         _run(model, default, device)
         return
